@@ -1,0 +1,250 @@
+//! The one config of a run: what `--config` files, CLI flags and the service's job JSON fill in.
+//! Every field has a default, so `{}` is a valid config; unknown fields are rejected.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Config {
+    /// PointCloud2 topic to label; `None` = the bag's only one.
+    pub lidar: Option<String>,
+    /// Image topics to use as cameras; empty = every Image/CompressedImage topic.
+    pub cameras: Vec<String>,
+    /// CameraInfo topic per image topic, where it is not `<namespace>/camera_info`.
+    pub camera_info: BTreeMap<String, String>,
+    pub sync: SyncConfig,
+    pub detector: DetectorConfig,
+    pub fusion: FusionConfig,
+    pub denoise: DenoiseConfig,
+    /// Worker threads for decode/detect/fuse; 0 = one per core.
+    pub threads: usize,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Config {
+            lidar: None,
+            cameras: Vec::new(),
+            camera_info: BTreeMap::new(),
+            sync: SyncConfig::default(),
+            detector: DetectorConfig::default(),
+            fusion: FusionConfig::default(),
+            denoise: DenoiseConfig::default(),
+            threads: 0,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SyncConfig {
+    /// Largest |image stamp − sweep stamp| for a pair, milliseconds.
+    pub tolerance_ms: f64,
+}
+
+impl Default for SyncConfig {
+    fn default() -> Self {
+        SyncConfig { tolerance_ms: 50.0 }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Tiling {
+    /// Tile images whose width/height ratio exceeds `tile_aspect`.
+    Auto,
+    On,
+    Off,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DetectorConfig {
+    /// YOLOX ONNX model file.
+    pub model: PathBuf,
+    /// Class names, one per line, in model order.
+    pub class_names: Option<PathBuf>,
+    /// Network input side, pixels.
+    pub input_size: u32,
+    /// Keep detections with score strictly above this.
+    pub score_threshold: f32,
+    /// Per-class NMS IoU threshold.
+    pub nms_iou: f32,
+    /// COCO class names to keep.
+    pub classes: Vec<String>,
+    pub tiling: Tiling,
+    /// Aspect ratio (width / height) above which `auto` tiles.
+    pub tile_aspect: f32,
+    /// Smallest overlap between neighbouring tiles, as a share of the tile side.
+    pub tile_overlap: f32,
+    /// The paper's large-box filter: drop boxes covering more than this share of the image
+    /// (the paper used 0.25). `None` = off.
+    pub max_box_area_fraction: Option<f32>,
+    /// ONNX Runtime intra-op threads per session; 0 = 1 (we parallelise across frames).
+    pub intra_threads: usize,
+}
+
+impl Default for DetectorConfig {
+    fn default() -> Self {
+        DetectorConfig {
+            model: default_model_path(),
+            class_names: None,
+            input_size: 416,
+            score_threshold: 0.3,
+            nms_iou: 0.45,
+            classes: ["car", "truck", "bus", "person", "bicycle", "motorcycle"]
+                .map(String::from)
+                .to_vec(),
+            tiling: Tiling::Auto,
+            tile_aspect: 2.0,
+            tile_overlap: 0.2,
+            max_box_area_fraction: None,
+            intra_threads: 0,
+        }
+    }
+}
+
+/// The YOLOX-Nano model from `../shared/models`, found relative to the working directory.
+pub fn default_model_path() -> PathBuf {
+    PathBuf::from("../shared/models/yolox_nano.onnx")
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct FusionConfig {
+    /// Points nearer than this to the camera plane (m) are not projected.
+    pub min_depth: f64,
+}
+
+impl Default for FusionConfig {
+    fn default() -> Self {
+        FusionConfig { min_depth: 0.1 }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DenoiseMethod {
+    /// Every frustum point is a label (the paper's "without k-means").
+    None,
+    /// The paper's method: k-means on the frustum points, keep the largest cluster.
+    Kmeans,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DenoiseConfig {
+    pub method: DenoiseMethod,
+    /// k of k-means.
+    pub k: usize,
+    /// Seed of k-means++ initialisation.
+    pub seed: u64,
+    pub max_iterations: usize,
+}
+
+impl Default for DenoiseConfig {
+    fn default() -> Self {
+        DenoiseConfig {
+            method: DenoiseMethod::Kmeans,
+            k: 2,
+            seed: 0x5eed,
+            max_iterations: 100,
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("cannot read config {path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("invalid config {path}: {message}")]
+    Parse { path: PathBuf, message: String },
+    #[error("invalid config: {field}: {message}")]
+    Invalid { field: String, message: String },
+}
+
+impl Config {
+    /// Reads a JSON (`.json`) or TOML (anything else) config file.
+    pub fn from_file(path: &Path) -> Result<Config, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io {
+            path: path.into(),
+            source,
+        })?;
+        let parse = |message: String| ConfigError::Parse {
+            path: path.into(),
+            message,
+        };
+        let cfg: Config = if path.extension().is_some_and(|e| e == "json") {
+            serde_json::from_str(&text).map_err(|e| parse(e.to_string()))?
+        } else {
+            toml::from_str(&text).map_err(|e| parse(e.to_string()))?
+        };
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    pub fn from_json(text: &str) -> Result<Config, ConfigError> {
+        let cfg: Config = serde_json::from_str(text).map_err(|e| ConfigError::Parse {
+            path: "<json>".into(),
+            message: e.to_string(),
+        })?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let bad = |field: &str, message: String| {
+            Err(ConfigError::Invalid {
+                field: field.into(),
+                message,
+            })
+        };
+        let d = &self.detector;
+        if !(d.score_threshold >= 0.0 && d.score_threshold < 1.0) {
+            return bad("detector.score_threshold", format!("{} is not in [0, 1)", d.score_threshold));
+        }
+        if !(d.nms_iou > 0.0 && d.nms_iou <= 1.0) {
+            return bad("detector.nms_iou", format!("{} is not in (0, 1]", d.nms_iou));
+        }
+        if d.input_size < 32 || d.input_size % 32 != 0 || d.input_size > 4096 {
+            return bad("detector.input_size", format!("{} is not a multiple of 32 in 32..4096", d.input_size));
+        }
+        if !(d.tile_overlap >= 0.0 && d.tile_overlap < 0.9) {
+            return bad("detector.tile_overlap", format!("{} is not in [0, 0.9)", d.tile_overlap));
+        }
+        if !(d.tile_aspect >= 1.0) {
+            return bad("detector.tile_aspect", format!("{} is below 1", d.tile_aspect));
+        }
+        if let Some(f) = d.max_box_area_fraction {
+            if !(f > 0.0 && f <= 1.0) {
+                return bad("detector.max_box_area_fraction", format!("{f} is not in (0, 1]"));
+            }
+        }
+        if d.classes.is_empty() {
+            return bad("detector.classes", "is empty: nothing would be labelled".into());
+        }
+        if !(self.sync.tolerance_ms >= 0.0 && self.sync.tolerance_ms.is_finite()) {
+            return bad("sync.tolerance_ms", format!("{} is not a non-negative number", self.sync.tolerance_ms));
+        }
+        if !(self.fusion.min_depth >= 0.0 && self.fusion.min_depth.is_finite()) {
+            return bad("fusion.min_depth", format!("{} is not a non-negative number", self.fusion.min_depth));
+        }
+        if self.denoise.k == 0 || self.denoise.k > 64 {
+            return bad("denoise.k", format!("{} is not in 1..=64", self.denoise.k));
+        }
+        if self.denoise.max_iterations == 0 {
+            return bad("denoise.max_iterations", "must be at least 1".into());
+        }
+        if self.threads > 256 {
+            return bad("threads", format!("{} is more than 256", self.threads));
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,344 @@
+//! The dataset on disk: `points.parquet`, `boxes.parquet`, `frames.parquet` (the layout of
+//! `shared/dataset-contract.md`, schema in `schemas/dataset.schema.json`) and `summary.json`.
+//!
+//! Everything is written into a hidden temporary directory beside the output and renamed
+//! into place by [`DatasetWriter::finish`]; dropping the writer (an error, a cancel, a
+//! panic unwinding) removes the temporary directory, so `--out` never holds half a dataset.
+
+use std::fs::File;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use arrow_array::builder::{Float32Builder, StringBuilder, UInt32Builder};
+use arrow_array::{ArrayRef, Float32Array, Int64Array, RecordBatch, StringArray, UInt32Array};
+use arrow_schema::{DataType, Field, Schema, SchemaRef};
+use parquet::arrow::ArrowWriter;
+use parquet::basic::{Compression, ZstdLevel};
+use parquet::file::properties::WriterProperties;
+use parquet::file::metadata::KeyValue;
+
+use crate::cloud::Cloud;
+use crate::fusion::FrameLabels;
+
+#[derive(Debug, thiserror::Error)]
+pub enum DatasetError {
+    #[error("output {path}: {message}")]
+    Output { path: PathBuf, message: String },
+    #[error("writing {file}: {source}")]
+    Parquet {
+        file: &'static str,
+        #[source]
+        source: parquet::errors::ParquetError,
+    },
+    #[error("building {file} rows: {source}")]
+    Arrow {
+        file: &'static str,
+        #[source]
+        source: arrow_schema::ArrowError,
+    },
+}
+
+pub fn points_schema() -> SchemaRef {
+    Arc::new(Schema::new(vec![
+        Field::new("frame", DataType::UInt32, false),
+        Field::new("point", DataType::UInt32, false),
+        Field::new("x", DataType::Float32, false),
+        Field::new("y", DataType::Float32, false),
+        Field::new("z", DataType::Float32, false),
+        Field::new("intensity", DataType::Float32, false),
+        Field::new("label", DataType::Utf8, true),
+        Field::new("instance", DataType::UInt32, false),
+        Field::new("score", DataType::Float32, true),
+    ]))
+}
+
+pub fn boxes_schema() -> SchemaRef {
+    let f = |n: &str| Field::new(n, DataType::Float32, false);
+    Arc::new(Schema::new(vec![
+        Field::new("frame", DataType::UInt32, false),
+        Field::new("instance", DataType::UInt32, false),
+        Field::new("label", DataType::Utf8, false),
+        f("score"),
+        f("x"),
+        f("y"),
+        f("z"),
+        f("length"),
+        f("width"),
+        f("height"),
+        f("yaw"),
+        Field::new("num_points", DataType::UInt32, false),
+        Field::new("camera", DataType::Utf8, false),
+        f("x1"),
+        f("y1"),
+        f("x2"),
+        f("y2"),
+    ]))
+}
+
+pub fn frames_schema() -> SchemaRef {
+    Arc::new(Schema::new(vec![
+        Field::new("frame", DataType::UInt32, false),
+        Field::new("stamp_ns", DataType::Int64, false),
+        Field::new("num_points", DataType::UInt32, false),
+        Field::new("num_labelled", DataType::UInt32, false),
+        Field::new("num_removed", DataType::UInt32, false),
+    ]))
+}
+
+/// One box row, as stored.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BoxRow {
+    pub frame: u32,
+    pub instance: u32,
+    pub label: String,
+    pub score: f32,
+    pub xyz: [f32; 3],
+    pub lwh: [f32; 3],
+    pub yaw: f32,
+    pub num_points: u32,
+    pub camera: String,
+    pub bbox: [f32; 4],
+}
+
+/// One frame row, as stored.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FrameRow {
+    pub frame: u32,
+    pub stamp_ns: i64,
+    pub num_points: u32,
+    pub num_labelled: u32,
+    pub num_removed: u32,
+}
+
+pub struct DatasetWriter {
+    out: PathBuf,
+    tmp: Option<tempfile::TempDir>,
+    points: Option<ArrowWriter<File>>,
+    boxes: Vec<BoxRow>,
+    frames: Vec<FrameRow>,
+    metadata: Vec<KeyValue>,
+    overwrite: bool,
+}
+
+fn out_err(path: &Path, message: impl std::fmt::Display) -> DatasetError {
+    DatasetError::Output {
+        path: path.to_path_buf(),
+        message: message.to_string(),
+    }
+}
+
+fn props(metadata: &[KeyValue]) -> WriterProperties {
+    WriterProperties::builder()
+        .set_compression(Compression::ZSTD(ZstdLevel::try_new(1).unwrap_or_default()))
+        .set_key_value_metadata(Some(metadata.to_vec()))
+        .build()
+}
+
+impl DatasetWriter {
+    /// Prepares a dataset at `out`. Refuses an existing non-empty `out` unless `overwrite`.
+    pub fn create(
+        out: &Path,
+        overwrite: bool,
+        metadata: Vec<(String, String)>,
+    ) -> Result<Self, DatasetError> {
+        if out.exists() {
+            let empty_dir = out.is_dir()
+                && std::fs::read_dir(out)
+                    .map_err(|e| out_err(out, e))?
+                    .next()
+                    .is_none();
+            if !empty_dir && !overwrite {
+                return Err(out_err(out, "already exists and is not empty (use --overwrite to replace it)"));
+            }
+        }
+        let parent = match out.parent() {
+            Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+            _ => PathBuf::from("."),
+        };
+        std::fs::create_dir_all(&parent).map_err(|e| out_err(&parent, e))?;
+        let tmp = tempfile::Builder::new()
+            .prefix(".lidarlabel-partial-")
+            .tempdir_in(&parent)
+            .map_err(|e| out_err(&parent, e))?;
+        let metadata: Vec<KeyValue> = metadata
+            .into_iter()
+            .map(|(k, v)| KeyValue::new(k, v))
+            .collect();
+        let file = File::create(tmp.path().join("points.parquet")).map_err(|e| out_err(tmp.path(), e))?;
+        let points = ArrowWriter::try_new(file, points_schema(), Some(props(&metadata)))
+            .map_err(|source| DatasetError::Parquet { file: "points.parquet", source })?;
+        Ok(DatasetWriter {
+            out: out.to_path_buf(),
+            tmp: Some(tmp),
+            points: Some(points),
+            boxes: Vec::new(),
+            frames: Vec::new(),
+            metadata,
+            overwrite,
+        })
+    }
+
+    /// Appends one frame; frames must come in order.
+    pub fn write_frame(
+        &mut self,
+        frame: u32,
+        cloud: &Cloud,
+        labels: &FrameLabels,
+        class_names: &[String],
+        camera_names: &[String],
+    ) -> Result<(), DatasetError> {
+        let n = cloud.len();
+        let perr = |source| DatasetError::Arrow { file: "points.parquet", source };
+        let mut label = StringBuilder::with_capacity(n, labels.num_labelled as usize * 4);
+        let mut score = Float32Builder::with_capacity(n);
+        let mut instance = UInt32Builder::with_capacity(n);
+        for i in 0..n {
+            let id = labels.instance.get(i).copied().unwrap_or(0);
+            instance.append_value(id);
+            if id == 0 {
+                label.append_null();
+                score.append_null();
+            } else {
+                let inst = &labels.instances[id as usize - 1];
+                label.append_value(&class_names[inst.class_id]);
+                score.append_value(inst.score);
+            }
+        }
+        let col = |f: fn(&[f32; 3]) -> f32| -> ArrayRef {
+            Arc::new(Float32Array::from_iter_values(cloud.xyz.iter().map(f)))
+        };
+        let batch = RecordBatch::try_new(
+            points_schema(),
+            vec![
+                Arc::new(UInt32Array::from(vec![frame; n])),
+                Arc::new(UInt32Array::from_iter_values(0..n as u32)),
+                col(|p| p[0]),
+                col(|p| p[1]),
+                col(|p| p[2]),
+                Arc::new(Float32Array::from(cloud.intensity.clone())),
+                Arc::new(label.finish()),
+                Arc::new(instance.finish()),
+                Arc::new(score.finish()),
+            ],
+        )
+        .map_err(perr)?;
+        if let Some(w) = self.points.as_mut() {
+            w.write(&batch)
+                .map_err(|source| DatasetError::Parquet { file: "points.parquet", source })?;
+        }
+        for inst in &labels.instances {
+            let b = &inst.box3d;
+            self.boxes.push(BoxRow {
+                frame,
+                instance: inst.id,
+                label: class_names[inst.class_id].clone(),
+                score: inst.score,
+                xyz: b.center,
+                lwh: [b.length, b.width, b.height],
+                yaw: b.yaw,
+                num_points: inst.num_points,
+                camera: camera_names[inst.camera].clone(),
+                bbox: inst.bbox2d,
+            });
+        }
+        self.frames.push(FrameRow {
+            frame,
+            stamp_ns: cloud.stamp_ns,
+            num_points: n as u32,
+            num_labelled: labels.num_labelled,
+            num_removed: labels.num_candidates - labels.num_labelled,
+        });
+        Ok(())
+    }
+
+    fn write_table(&self, name: &'static str, batch: RecordBatch) -> Result<(), DatasetError> {
+        let dir = self.tmp.as_ref().map(|t| t.path().to_path_buf()).unwrap_or_default();
+        let file = File::create(dir.join(name)).map_err(|e| out_err(&dir, e))?;
+        let mut w = ArrowWriter::try_new(file, batch.schema(), Some(props(&self.metadata)))
+            .map_err(|source| DatasetError::Parquet { file: name, source })?;
+        w.write(&batch).map_err(|source| DatasetError::Parquet { file: name, source })?;
+        w.close().map_err(|source| DatasetError::Parquet { file: name, source })?;
+        Ok(())
+    }
+
+    /// Writes the remaining tables and `summary.json`, then moves the dataset into place.
+    pub fn finish(mut self, summary: &serde_json::Value) -> Result<PathBuf, DatasetError> {
+        if let Some(w) = self.points.take() {
+            w.close()
+                .map_err(|source| DatasetError::Parquet { file: "points.parquet", source })?;
+        }
+        let b = &self.boxes;
+        let f32col = |f: &dyn Fn(&BoxRow) -> f32| -> ArrayRef {
+            Arc::new(Float32Array::from_iter_values(b.iter().map(f)))
+        };
+        let boxes = RecordBatch::try_new(
+            boxes_schema(),
+            vec![
+                Arc::new(UInt32Array::from_iter_values(b.iter().map(|r| r.frame))),
+                Arc::new(UInt32Array::from_iter_values(b.iter().map(|r| r.instance))),
+                Arc::new(StringArray::from_iter_values(b.iter().map(|r| r.label.as_str()))),
+                f32col(&|r| r.score),
+                f32col(&|r| r.xyz[0]),
+                f32col(&|r| r.xyz[1]),
+                f32col(&|r| r.xyz[2]),
+                f32col(&|r| r.lwh[0]),
+                f32col(&|r| r.lwh[1]),
+                f32col(&|r| r.lwh[2]),
+                f32col(&|r| r.yaw),
+                Arc::new(UInt32Array::from_iter_values(b.iter().map(|r| r.num_points))),
+                Arc::new(StringArray::from_iter_values(b.iter().map(|r| r.camera.as_str()))),
+                f32col(&|r| r.bbox[0]),
+                f32col(&|r| r.bbox[1]),
+                f32col(&|r| r.bbox[2]),
+                f32col(&|r| r.bbox[3]),
+            ],
+        )
+        .map_err(|source| DatasetError::Arrow { file: "boxes.parquet", source })?;
+        self.write_table("boxes.parquet", boxes)?;
+        let f = &self.frames;
+        let frames = RecordBatch::try_new(
+            frames_schema(),
+            vec![
+                Arc::new(UInt32Array::from_iter_values(f.iter().map(|r| r.frame))),
+                Arc::new(Int64Array::from_iter_values(f.iter().map(|r| r.stamp_ns))),
+                Arc::new(UInt32Array::from_iter_values(f.iter().map(|r| r.num_points))),
+                Arc::new(UInt32Array::from_iter_values(f.iter().map(|r| r.num_labelled))),
+                Arc::new(UInt32Array::from_iter_values(f.iter().map(|r| r.num_removed))),
+            ],
+        )
+        .map_err(|source| DatasetError::Arrow { file: "frames.parquet", source })?;
+        self.write_table("frames.parquet", frames)?;
+
+        let tmp = self.tmp.take().expect("finish runs once");
+        let text = serde_json::to_string_pretty(summary).map_err(|e| out_err(tmp.path(), e))?;
+        std::fs::write(tmp.path().join("summary.json"), text + "\n").map_err(|e| out_err(tmp.path(), e))?;
+        for name in ["points.parquet", "boxes.parquet", "frames.parquet", "summary.json"] {
+            File::open(tmp.path().join(name))
+                .and_then(|f| f.sync_all())
+                .map_err(|e| out_err(tmp.path(), e))?;
+        }
+        // Move the old dataset aside first, so a failed rename leaves it intact.
+        let mut old = None;
+        if self.out.exists() {
+            let parent = tmp.path().parent().map(Path::to_path_buf).unwrap_or_default();
+            let aside = tempfile::Builder::new()
+                .prefix(".lidarlabel-old-")
+                .tempdir_in(&parent)
+                .map_err(|e| out_err(&parent, e))?;
+            let aside_path = aside.path().join("old");
+            std::fs::rename(&self.out, &aside_path).map_err(|e| out_err(&self.out, e))?;
+            debug_assert!(self.overwrite || std::fs::read_dir(&aside_path).map(|mut d| d.next().is_none()).unwrap_or(true));
+            old = Some(aside);
+        }
+        let tmp_path = tmp.keep();
+        if let Err(e) = std::fs::rename(&tmp_path, &self.out) {
+            let _ = std::fs::remove_dir_all(&tmp_path);
+            if let Some(old) = &old {
+                let _ = std::fs::rename(old.path().join("old"), &self.out);
+            }
+            return Err(out_err(&self.out, e));
+        }
+        drop(old);
+        Ok(self.out.clone())
+    }
+}

@@ -1,0 +1,138 @@
+//! Camera images from `sensor_msgs/Image` and `sensor_msgs/CompressedImage` → packed RGB8.
+
+use crate::msgs::{CompressedImage, Image};
+
+/// A packed 8-bit RGB image, row-major, `width * height * 3` bytes.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RgbImage {
+    pub width: u32,
+    pub height: u32,
+    pub data: Vec<u8>,
+}
+
+impl RgbImage {
+    #[inline]
+    pub fn pixel(&self, x: u32, y: u32) -> [u8; 3] {
+        let i = (y as usize * self.width as usize + x as usize) * 3;
+        [self.data[i], self.data[i + 1], self.data[i + 2]]
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ImageError {
+    #[error("image encoding '{0}' is not supported: 16-bit and float images cannot go to an 8-bit detector; publish rgb8, bgr8 or mono8, or a JPEG/PNG CompressedImage")]
+    UnsupportedEncoding(String),
+    #[error("image encoding '{0}' is unknown (supported: rgb8, bgr8, mono8, rgba8, bgra8)")]
+    UnknownEncoding(String),
+    #[error("image {width}x{height} {encoding} with step {step} needs {needed} bytes, message has {got}")]
+    Size {
+        width: u32,
+        height: u32,
+        encoding: String,
+        step: u32,
+        needed: u64,
+        got: usize,
+    },
+    #[error("image of {width}x{height} pixels exceeds the limit of {limit} pixels")]
+    TooLarge { width: u32, height: u32, limit: u64 },
+    #[error("cannot decode compressed image (format '{format}'): {message}")]
+    Compressed { format: String, message: String },
+}
+
+/// Largest image accepted, in pixels (a 16k × 16k frame): bounds memory before decoding.
+pub const MAX_PIXELS: u64 = 16384 * 16384;
+
+pub fn decode_raw(msg: &Image) -> Result<RgbImage, ImageError> {
+    let (w, h) = (msg.width, msg.height);
+    if w as u64 * h as u64 > MAX_PIXELS {
+        return Err(ImageError::TooLarge {
+            width: w,
+            height: h,
+            limit: MAX_PIXELS,
+        });
+    }
+    let enc = msg.encoding.as_str();
+    let (channels, order): (usize, [usize; 3]) = match enc {
+        "rgb8" | "8UC3" => (3, [0, 1, 2]),
+        "bgr8" => (3, [2, 1, 0]),
+        "rgba8" | "8UC4" => (4, [0, 1, 2]),
+        "bgra8" => (4, [2, 1, 0]),
+        "mono8" | "8UC1" => (1, [0, 0, 0]),
+        "rgb16" | "bgr16" | "rgba16" | "bgra16" | "mono16" | "16UC1" | "16SC1" | "32FC1"
+        | "64FC1" | "16UC3" => return Err(ImageError::UnsupportedEncoding(enc.into())),
+        e if e.starts_with("bayer_") || e.contains("16") || e.contains("32") => {
+            return Err(ImageError::UnsupportedEncoding(enc.into()))
+        }
+        _ => return Err(ImageError::UnknownEncoding(enc.into())),
+    };
+    let row_bytes = w as u64 * channels as u64;
+    let step = msg.step as u64;
+    let needed = if h == 0 { 0 } else { (h as u64 - 1) * step + row_bytes };
+    if step < row_bytes || (msg.data.len() as u64) < needed {
+        return Err(ImageError::Size {
+            width: w,
+            height: h,
+            encoding: enc.into(),
+            step: msg.step,
+            needed,
+            got: msg.data.len(),
+        });
+    }
+    let mut data = Vec::with_capacity(w as usize * h as usize * 3);
+    for y in 0..h as usize {
+        let row = &msg.data[y * step as usize..y * step as usize + row_bytes as usize];
+        if channels == 3 && order == [0, 1, 2] {
+            data.extend_from_slice(row);
+            continue;
+        }
+        for px in row.chunks_exact(channels) {
+            data.extend_from_slice(&[px[order[0]], px[order[1]], px[order[2]]]);
+        }
+    }
+    Ok(RgbImage {
+        width: w,
+        height: h,
+        data,
+    })
+}
+
+pub fn decode_compressed(msg: &CompressedImage) -> Result<RgbImage, ImageError> {
+    let err = |m: String| ImageError::Compressed {
+        format: msg.format.clone(),
+        message: m,
+    };
+    let fmt = image::guess_format(&msg.data).map_err(|e| err(e.to_string()))?;
+    if !matches!(fmt, image::ImageFormat::Jpeg | image::ImageFormat::Png) {
+        return Err(err(format!("{fmt:?} is not supported, only JPEG and PNG")));
+    }
+    let mut reader = image::ImageReader::with_format(std::io::Cursor::new(&msg.data[..]), fmt);
+    let mut limits = image::Limits::default();
+    limits.max_alloc = Some(MAX_PIXELS * 4);
+    reader.limits(limits);
+    let img = reader.decode().map_err(|e| err(e.to_string()))?;
+    if matches!(
+        img.color(),
+        image::ColorType::L16 | image::ColorType::La16 | image::ColorType::Rgb16 | image::ColorType::Rgba16
+    ) {
+        return Err(ImageError::UnsupportedEncoding(format!("{:?}", img.color())));
+    }
+    let rgb = img.into_rgb8();
+    Ok(RgbImage {
+        width: rgb.width(),
+        height: rgb.height(),
+        data: rgb.into_raw(),
+    })
+}
+
+/// Reads a PNG or JPEG file (KITTI `image_2`, nuScenes camera JPEGs) as RGB8.
+pub fn load_file(path: &std::path::Path) -> Result<RgbImage, ImageError> {
+    let data = std::fs::read(path).map_err(|e| ImageError::Compressed {
+        format: path.display().to_string(),
+        message: e.to_string(),
+    })?;
+    decode_compressed(&CompressedImage {
+        header: Default::default(),
+        format: path.display().to_string(),
+        data,
+    })
+}

@@ -1,0 +1,520 @@
+//! The run: a reader thread streams sweeps and their paired images out of the bag, worker
+//! threads (one ONNX session each) decode, detect and fuse different frames at once, and the
+//! calling thread writes the frames in order. Queues are bounded, so memory stays flat.
+
+use std::collections::{BTreeMap, HashMap, HashSet};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use crossbeam_channel::{bounded, Receiver, Sender};
+use serde::Serialize;
+
+use crate::bag::Bag;
+use crate::cloud::{decode_cloud, Cloud};
+use crate::config::Config;
+use crate::dataset::DatasetWriter;
+use crate::detect::{Detection, Detector};
+use crate::fusion::{label_frame, CameraView, FrameLabels};
+use crate::image::{decode_compressed, decode_raw};
+use crate::msgs::{self, types, CompressedImage, Image, PointCloud2};
+use crate::plan::{plan, Plan};
+use crate::Error;
+
+/// What a run needs besides the config.
+#[derive(Debug, Clone, Default)]
+pub struct RunOptions {
+    /// libonnxruntime.so; `None` = the default search (see [`crate::detect::runtime_candidates`]).
+    pub runtime: Option<PathBuf>,
+    /// Replace an existing dataset at the output.
+    pub overwrite: bool,
+}
+
+/// Progress of a run. `frame_done` returning `false` cancels the run between two frames.
+pub trait Progress: Sync {
+    fn started(&self, _total_frames: usize) {}
+    fn frame_done(&self, _done: usize, _total: usize) -> bool {
+        true
+    }
+}
+
+/// No progress reporting.
+pub struct Quiet;
+impl Progress for Quiet {}
+
+/// Seconds spent per stage, summed over frames (stages of different frames overlap in time).
+#[derive(Debug, Clone, Copy, Default, Serialize, PartialEq)]
+pub struct StageTimes {
+    pub plan_s: f64,
+    pub read_s: f64,
+    pub decode_s: f64,
+    pub detect_s: f64,
+    pub project_s: f64,
+    pub denoise_s: f64,
+    pub boxes_s: f64,
+    pub write_s: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct CameraSummary {
+    pub name: String,
+    pub topic: String,
+    pub camera_info_topic: String,
+    pub width: u32,
+    pub height: u32,
+    pub distortion: crate::calib::Distortion,
+    pub calibration_source: String,
+    pub frames_matched: u32,
+    pub frames_unmatched: u32,
+    pub detections: u64,
+    /// Mean |image stamp − sweep stamp| over matched frames, ms.
+    pub mean_skew_ms: f64,
+}
+
+/// The one-screen result of a run, also written as `summary.json`.
+#[derive(Debug, Clone, Serialize)]
+pub struct Summary {
+    pub bag: String,
+    pub output: String,
+    pub lidar_topic: String,
+    pub lidar_frame_id: String,
+    pub cameras: Vec<CameraSummary>,
+    pub frames: u32,
+    pub frames_without_images: u32,
+    pub points: u64,
+    pub points_in_frustums: u64,
+    pub points_labelled: u64,
+    pub points_removed: u64,
+    pub objects: u64,
+    pub objects_per_class: BTreeMap<String, u64>,
+    pub class_names: Vec<String>,
+    pub stage_seconds: StageTimes,
+    pub wall_seconds: f64,
+    pub frames_per_second: f64,
+    pub config: Config,
+}
+
+/// A sweep ready for the workers: its cloud and paired images, still encoded.
+struct FrameJob {
+    frame: u32,
+    cloud: Arc<Vec<u8>>,
+    images: Vec<Option<Arc<Vec<u8>>>>,
+}
+
+struct FrameResult {
+    frame: u32,
+    cloud: Cloud,
+    labels: FrameLabels,
+    detections: Vec<usize>,
+    decode: Duration,
+    detect: Duration,
+}
+
+struct Abort(AtomicBool);
+impl Abort {
+    fn set(&self) {
+        self.0.store(true, Ordering::SeqCst)
+    }
+    fn is_set(&self) -> bool {
+        self.0.load(Ordering::SeqCst)
+    }
+}
+
+/// Streams the bag in order and emits each frame once its cloud and images have arrived.
+fn read_frames(
+    bag: &Bag,
+    plan: &Plan,
+    tx: &Sender<FrameJob>,
+    abort: &Abort,
+) -> Result<Duration, Error> {
+    let t0 = Instant::now();
+    let ncam = plan.cameras.len();
+    let cam_of: HashMap<&str, usize> = plan
+        .cameras
+        .iter()
+        .enumerate()
+        .map(|(i, c)| (c.topic.as_str(), i))
+        .collect();
+    // How many frames still need each (camera, image index).
+    let mut need: HashMap<(usize, usize), u32> = HashMap::new();
+    for f in &plan.frames {
+        for (c, img) in f.images.iter().enumerate() {
+            if let Some(i) = img {
+                *need.entry((c, *i)).or_default() += 1;
+            }
+        }
+    }
+    let mut buffered: HashMap<(usize, usize), Arc<Vec<u8>>> = HashMap::new();
+    let mut pending: BTreeMap<u32, FrameJob> = BTreeMap::new();
+    let mut cloud_count = 0usize;
+    let mut img_count = vec![0usize; ncam];
+    let mut topics: HashSet<String> = plan.cameras.iter().map(|c| c.topic.clone()).collect();
+    topics.insert(plan.lidar_topic.clone());
+
+    let try_send = |pending: &mut BTreeMap<u32, FrameJob>,
+                        buffered: &mut HashMap<(usize, usize), Arc<Vec<u8>>>,
+                        need: &mut HashMap<(usize, usize), u32>,
+                        frame: u32|
+     -> Result<(), Error> {
+        let Some(job) = pending.get_mut(&frame) else { return Ok(()) };
+        let fp = &plan.frames[frame as usize];
+        for (c, img) in fp.images.iter().enumerate() {
+            if let (Some(i), None) = (img, &job.images[c]) {
+                if let Some(b) = buffered.get(&(c, *i)) {
+                    job.images[c] = Some(b.clone());
+                }
+            }
+        }
+        let complete = fp
+            .images
+            .iter()
+            .zip(&job.images)
+            .all(|(want, have)| want.is_none() || have.is_some());
+        if complete {
+            let job = pending.remove(&frame).expect("present");
+            for (c, img) in fp.images.iter().enumerate() {
+                if let Some(i) = img {
+                    let n = need.get_mut(&(c, *i)).expect("counted");
+                    *n -= 1;
+                    if *n == 0 {
+                        buffered.remove(&(c, *i));
+                    }
+                }
+            }
+            tx.send(job).map_err(|_| Error::Canceled)?;
+        }
+        Ok(())
+    };
+
+    bag.read(&topics, |m| -> Result<(), Error> {
+        if abort.is_set() {
+            return Err(Error::Canceled);
+        }
+        if m.topic == plan.lidar_topic {
+            let frame = plan.frame_of_cloud[cloud_count];
+            cloud_count += 1;
+            pending.insert(
+                frame,
+                FrameJob {
+                    frame,
+                    cloud: Arc::new(m.data.to_vec()),
+                    images: vec![None; ncam],
+                },
+            );
+            try_send(&mut pending, &mut buffered, &mut need, frame)?;
+        } else if let Some(&c) = cam_of.get(m.topic) {
+            let idx = img_count[c];
+            img_count[c] += 1;
+            if need.get(&(c, idx)).copied().unwrap_or(0) > 0 {
+                buffered.insert((c, idx), Arc::new(m.data.to_vec()));
+                let waiting: Vec<u32> = pending
+                    .keys()
+                    .copied()
+                    .filter(|f| plan.frames[*f as usize].images[c] == Some(idx))
+                    .collect();
+                for f in waiting {
+                    try_send(&mut pending, &mut buffered, &mut need, f)?;
+                }
+            }
+        }
+        Ok(())
+    })?;
+    if !pending.is_empty() {
+        return Err(Error::Topics(format!(
+            "the bag ended before the images of {} frame(s) arrived (the index and the data disagree)",
+            pending.len()
+        )));
+    }
+    Ok(t0.elapsed())
+}
+
+fn process(
+    job: FrameJob,
+    plan: &Plan,
+    cfg: &Config,
+    detector: &mut Detector,
+) -> Result<FrameResult, Error> {
+    let t0 = Instant::now();
+    let msg: PointCloud2 = msgs::decode(types::POINT_CLOUD2, &job.cloud).map_err(|source| Error::Decode {
+        topic: plan.lidar_topic.clone(),
+        source,
+    })?;
+    let cloud = decode_cloud(&msg).map_err(|source| Error::Cloud {
+        frame: job.frame,
+        topic: plan.lidar_topic.clone(),
+        source,
+    })?;
+    drop(msg);
+    let mut images = Vec::with_capacity(job.images.len());
+    for (c, data) in job.images.iter().enumerate() {
+        let cam = &plan.cameras[c];
+        let img_err = |source| Error::Image {
+            topic: cam.topic.clone(),
+            source,
+        };
+        let dec_err = |source| Error::Decode {
+            topic: cam.topic.clone(),
+            source,
+        };
+        images.push(match data {
+            None => None,
+            Some(d) if cam.compressed => {
+                let m: CompressedImage = msgs::decode(types::COMPRESSED_IMAGE, d).map_err(dec_err)?;
+                Some(decode_compressed(&m).map_err(img_err)?)
+            }
+            Some(d) => {
+                let m: Image = msgs::decode(types::IMAGE, d).map_err(dec_err)?;
+                Some(decode_raw(&m).map_err(img_err)?)
+            }
+        });
+    }
+    let decode = t0.elapsed();
+
+    let t1 = Instant::now();
+    let mut dets: Vec<Vec<Detection>> = Vec::with_capacity(images.len());
+    for (c, img) in images.iter().enumerate() {
+        match img {
+            None => dets.push(Vec::new()),
+            Some(img) => {
+                let cam = &plan.cameras[c];
+                if img.width != cam.model.width || img.height != cam.model.height {
+                    return Err(Error::Topics(format!(
+                        "{}: image is {}x{} but its CameraInfo says {}x{}",
+                        cam.topic, img.width, img.height, cam.model.width, cam.model.height
+                    )));
+                }
+                dets.push(detector.detect(img)?);
+            }
+        }
+    }
+    let detect = t1.elapsed();
+
+    let calibs = plan.calibs_at(cloud.stamp_ns)?;
+    let views: Vec<CameraView<'_>> = calibs
+        .iter()
+        .zip(&dets)
+        .enumerate()
+        .map(|(c, (calib, d))| CameraView {
+            camera: c,
+            calib,
+            detections: d,
+        })
+        .collect();
+    let labels = label_frame(&cloud.xyz, &views, &cfg.fusion, &cfg.denoise);
+    Ok(FrameResult {
+        frame: job.frame,
+        cloud,
+        labels,
+        detections: dets.iter().map(Vec::len).collect(),
+        decode,
+        detect,
+    })
+}
+
+/// Labels `bag` into a dataset at `out`. On any error nothing is left at `out`.
+pub fn run(
+    bag_path: &Path,
+    out: &Path,
+    cfg: &Config,
+    opts: &RunOptions,
+    progress: &dyn Progress,
+) -> Result<Summary, Error> {
+    cfg.validate()?;
+    let wall = Instant::now();
+    let bag = Bag::open(bag_path)?;
+    let plan = plan(&bag, cfg)?;
+    let plan_s = wall.elapsed().as_secs_f64();
+    let total = plan.frames.len();
+    progress.started(total);
+
+    let threads = if cfg.threads == 0 {
+        std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
+    } else {
+        cfg.threads
+    }
+    .clamp(1, total.max(1));
+    // Sessions are made before any work so that a missing runtime or model fails at once.
+    let mut detectors = Vec::with_capacity(threads);
+    for _ in 0..threads {
+        detectors.push(Detector::new(&cfg.detector, opts.runtime.as_deref())?);
+    }
+    let class_names: Vec<String> = detectors[0].class_names().to_vec();
+    let camera_names: Vec<String> = plan.cameras.iter().map(|c| c.name.clone()).collect();
+
+    let method = serde_json::to_string(&cfg.denoise).unwrap_or_default();
+    let mut writer = DatasetWriter::create(
+        out,
+        opts.overwrite,
+        vec![
+            ("lidar_frame_id".into(), plan.lidar_frame_id.clone()),
+            ("lidar_topic".into(), plan.lidar_topic.clone()),
+            ("source".into(), bag_path.display().to_string()),
+            ("method".into(), method),
+            ("config".into(), serde_json::to_string(cfg).unwrap_or_default()),
+        ],
+    )?;
+
+    let abort = Abort(AtomicBool::new(false));
+    let (job_tx, job_rx): (Sender<FrameJob>, Receiver<FrameJob>) = bounded(threads * 2);
+    let (res_tx, res_rx) = bounded::<Result<FrameResult, Error>>(threads * 2);
+    let mut times = StageTimes {
+        plan_s,
+        ..Default::default()
+    };
+    let mut summary_cams: Vec<CameraSummary> = plan
+        .cameras
+        .iter()
+        .map(|c| CameraSummary {
+            name: c.name.clone(),
+            topic: c.topic.clone(),
+            camera_info_topic: c.info_topic.clone(),
+            width: c.model.width,
+            height: c.model.height,
+            distortion: c.model.distortion.clone(),
+            calibration_source: format!("bag: {} + TF", c.info_topic),
+            frames_matched: 0,
+            frames_unmatched: 0,
+            detections: 0,
+            mean_skew_ms: 0.0,
+        })
+        .collect();
+    let mut agg = (0u64, 0u64, 0u64, 0u64);
+    let mut per_class: BTreeMap<String, u64> = BTreeMap::new();
+
+    let outcome: Result<(), Error> = std::thread::scope(|s| {
+        let reader = {
+            let (bag, plan, abort) = (&bag, &plan, &abort);
+            s.spawn(move || {
+                let r = read_frames(bag, plan, &job_tx, abort);
+                if r.is_err() {
+                    abort.set();
+                }
+                r
+            })
+        };
+        let mut workers = Vec::new();
+        for mut det in detectors.drain(..) {
+            let (rx, tx, plan, abort) = (job_rx.clone(), res_tx.clone(), &plan, &abort);
+            workers.push(s.spawn(move || {
+                for job in rx.iter() {
+                    if abort.is_set() {
+                        break;
+                    }
+                    let r = process(job, plan, cfg, &mut det);
+                    let failed = r.is_err();
+                    if tx.send(r).is_err() || failed {
+                        abort.set();
+                        break;
+                    }
+                }
+            }));
+        }
+        drop(job_rx);
+        drop(res_tx);
+
+        let mut first_err: Option<Error> = None;
+        let mut reorder: BTreeMap<u32, FrameResult> = BTreeMap::new();
+        let mut next = 0u32;
+        for r in res_rx.iter() {
+            match r {
+                Err(e) => {
+                    abort.set();
+                    first_err.get_or_insert(e);
+                    break;
+                }
+                Ok(res) => {
+                    reorder.insert(res.frame, res);
+                }
+            }
+            while let Some(res) = reorder.remove(&next) {
+                let t = Instant::now();
+                if let Err(e) = writer.write_frame(res.frame, &res.cloud, &res.labels, &class_names, &camera_names) {
+                    abort.set();
+                    first_err.get_or_insert(e.into());
+                    break;
+                }
+                times.write_s += t.elapsed().as_secs_f64();
+                times.decode_s += res.decode.as_secs_f64();
+                times.detect_s += res.detect.as_secs_f64();
+                times.project_s += res.labels.timings.project.as_secs_f64();
+                times.denoise_s += res.labels.timings.denoise.as_secs_f64();
+                times.boxes_s += res.labels.timings.boxes.as_secs_f64();
+                let fp = &plan.frames[res.frame as usize];
+                for (c, img) in fp.images.iter().enumerate() {
+                    let cs = &mut summary_cams[c];
+                    match img {
+                        Some(i) => {
+                            cs.frames_matched += 1;
+                            cs.mean_skew_ms += (plan.cameras[c].stamps[*i] - fp.stamp_ns).abs() as f64 / 1e6;
+                        }
+                        None => cs.frames_unmatched += 1,
+                    }
+                    cs.detections += res.detections[c] as u64;
+                }
+                if fp.images.iter().all(Option::is_none) {
+                    agg.3 += 1;
+                }
+                agg.0 += res.cloud.len() as u64;
+                agg.1 += res.labels.num_candidates as u64;
+                agg.2 += res.labels.num_labelled as u64;
+                for inst in &res.labels.instances {
+                    *per_class.entry(class_names[inst.class_id].clone()).or_default() += 1;
+                }
+                next += 1;
+                if !progress.frame_done(next as usize, total) {
+                    abort.set();
+                    first_err.get_or_insert(Error::Canceled);
+                }
+            }
+            if first_err.is_some() {
+                break;
+            }
+        }
+        drop(res_rx);
+        let read = reader.join().map_err(|_| Error::Thread("reader panicked".into()))?;
+        for w in workers {
+            w.join().map_err(|_| Error::Thread("worker panicked".into()))?;
+        }
+        if let Some(e) = first_err {
+            return Err(e);
+        }
+        times.read_s = read?.as_secs_f64();
+        if (next as usize) != total {
+            return Err(Error::Thread(format!("only {next} of {total} frames were processed")));
+        }
+        Ok(())
+    });
+    outcome?;
+
+    for c in &mut summary_cams {
+        if c.frames_matched > 0 {
+            c.mean_skew_ms /= c.frames_matched as f64;
+        }
+    }
+    let wall_seconds = wall.elapsed().as_secs_f64();
+    let mut summary = Summary {
+        bag: bag_path.display().to_string(),
+        output: out.display().to_string(),
+        lidar_topic: plan.lidar_topic.clone(),
+        lidar_frame_id: plan.lidar_frame_id.clone(),
+        cameras: summary_cams,
+        frames: total as u32,
+        frames_without_images: agg.3 as u32,
+        points: agg.0,
+        points_in_frustums: agg.1,
+        points_labelled: agg.2,
+        points_removed: agg.1 - agg.2,
+        objects: per_class.values().sum(),
+        objects_per_class: per_class,
+        class_names,
+        stage_seconds: times,
+        wall_seconds,
+        frames_per_second: if wall_seconds > 0.0 { total as f64 / wall_seconds } else { 0.0 },
+        config: cfg.clone(),
+    };
+    let json = serde_json::to_value(&summary).map_err(|e| Error::Thread(e.to_string()))?;
+    writer.finish(&json)?;
+    summary.wall_seconds = wall.elapsed().as_secs_f64();
+    Ok(summary)
+}

@@ -1,0 +1,288 @@
+//! The first pass over a bag: choose the topics, read the calibration, order the sweeps and
+//! pair each with the nearest image of every camera. Only message headers are decoded here.
+
+use std::collections::{BTreeMap, HashSet};
+
+use crate::bag::{Bag, TopicInfo};
+use crate::calib::{CameraCalib, CameraModel, TfTree};
+use crate::config::Config;
+use crate::msgs::{self, types, CameraInfo, HeaderOnly, TFMessage};
+use crate::Error;
+
+/// One camera of the run.
+#[derive(Debug, Clone)]
+pub struct CameraPlan {
+    /// The image `frame_id` (or the topic when it has none): the contract's `camera`.
+    pub name: String,
+    pub topic: String,
+    pub info_topic: String,
+    pub frame_id: String,
+    pub compressed: bool,
+    pub model: CameraModel,
+    /// Header stamps of the images, in bag order.
+    pub stamps: Vec<i64>,
+}
+
+/// One sweep of the run.
+#[derive(Debug, Clone)]
+pub struct FramePlan {
+    pub frame: u32,
+    pub stamp_ns: i64,
+    /// Per camera: the bag-order index of the paired image, if one is within tolerance.
+    pub images: Vec<Option<usize>>,
+}
+
+#[derive(Debug, Clone)]
+pub struct Plan {
+    pub lidar_topic: String,
+    pub lidar_frame_id: String,
+    pub cameras: Vec<CameraPlan>,
+    pub tf: TfTree,
+    /// Bag-order index of a cloud message → its frame number (header-stamp order).
+    pub frame_of_cloud: Vec<u32>,
+    pub frames: Vec<FramePlan>,
+    pub topics: Vec<TopicInfo>,
+}
+
+fn list(topics: &[TopicInfo]) -> String {
+    if topics.is_empty() {
+        return "none".into();
+    }
+    topics
+        .iter()
+        .map(|t| format!("{} ({})", t.name, t.type_name))
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
+/// `/ns/image_raw`, `/ns/image_raw/compressed`, `/ns/image_rect_compressed` → `/ns/camera_info`.
+pub fn camera_info_topic_for(image_topic: &str) -> String {
+    let t = image_topic.strip_suffix("/compressed").unwrap_or(image_topic);
+    match t.rfind('/') {
+        Some(0) | None => "/camera_info".into(),
+        Some(i) => format!("{}/camera_info", &t[..i]),
+    }
+}
+
+fn decode_err(topic: &str) -> impl FnOnce(msgs::DecodeError) -> Error + '_ {
+    move |source| Error::Decode {
+        topic: topic.to_string(),
+        source,
+    }
+}
+
+impl Plan {
+    /// Calibration of every camera at a sweep's stamp (TF may be time-varying).
+    pub fn calibs_at(&self, stamp_ns: i64) -> Result<Vec<CameraCalib>, Error> {
+        self.cameras
+            .iter()
+            .map(|c| {
+                Ok(CameraCalib {
+                    model: c.model.clone(),
+                    cam_from_lidar: self.tf.lookup(&c.frame_id, &self.lidar_frame_id, stamp_ns)?,
+                })
+            })
+            .collect()
+    }
+}
+
+pub fn plan(bag: &Bag, cfg: &Config) -> Result<Plan, Error> {
+    let topics = bag.topics()?;
+    let of_type = |ty: &[&str]| -> Vec<&TopicInfo> {
+        topics.iter().filter(|t| ty.contains(&t.type_name.as_str())).collect()
+    };
+    let clouds = of_type(&[types::POINT_CLOUD2]);
+    let lidar_topic = match &cfg.lidar {
+        Some(l) => {
+            let Some(t) = clouds.iter().find(|t| &t.name == l) else {
+                return Err(Error::Topics(format!(
+                    "LiDAR topic {l} is not a PointCloud2 topic of the bag (PointCloud2 topics: {})",
+                    list(&clouds.iter().map(|t| (*t).clone()).collect::<Vec<_>>())
+                )));
+            };
+            t.name.clone()
+        }
+        None => match clouds.as_slice() {
+            [] => {
+                return Err(Error::Topics(format!(
+                    "the bag has no sensor_msgs/msg/PointCloud2 topic (topics: {})",
+                    list(&topics)
+                )))
+            }
+            [one] => one.name.clone(),
+            many => {
+                return Err(Error::Topics(format!(
+                    "the bag has several PointCloud2 topics, choose one with --lidar: {}",
+                    many.iter().map(|t| t.name.as_str()).collect::<Vec<_>>().join(", ")
+                )))
+            }
+        },
+    };
+
+    let images = of_type(&[types::IMAGE, types::COMPRESSED_IMAGE]);
+    let mut camera_topics: Vec<&TopicInfo> = Vec::new();
+    if cfg.cameras.is_empty() {
+        camera_topics = images.clone();
+    } else {
+        for c in &cfg.cameras {
+            match images.iter().find(|t| &t.name == c) {
+                Some(t) => camera_topics.push(t),
+                None => {
+                    return Err(Error::Topics(format!(
+                        "camera topic {c} is not an Image or CompressedImage topic of the bag (image topics: {})",
+                        list(&images.iter().map(|t| (*t).clone()).collect::<Vec<_>>())
+                    )))
+                }
+            }
+        }
+    }
+    if camera_topics.is_empty() {
+        return Err(Error::Topics(format!(
+            "the bag has no camera: no sensor_msgs/msg/Image or CompressedImage topic (topics: {})",
+            list(&topics)
+        )));
+    }
+    let infos = of_type(&[types::CAMERA_INFO]);
+    let mut info_topics = Vec::new();
+    for cam in &camera_topics {
+        let want = cfg
+            .camera_info
+            .get(&cam.name)
+            .cloned()
+            .unwrap_or_else(|| camera_info_topic_for(&cam.name));
+        let found = infos.iter().any(|t| t.name == want);
+        let chosen = if found {
+            want
+        } else if cfg.camera_info.get(&cam.name).is_none() && infos.len() == 1 && camera_topics.len() == 1 {
+            infos[0].name.clone()
+        } else {
+            return Err(Error::Topics(format!(
+                "no CameraInfo for camera {}: topic {want} is not in the bag (CameraInfo topics: {}); name one with --camera-info {}=TOPIC",
+                cam.name,
+                list(&infos.iter().map(|t| (*t).clone()).collect::<Vec<_>>()),
+                cam.name
+            )));
+        };
+        info_topics.push(chosen);
+    }
+
+    // One pass over headers, calibration and TF.
+    let mut wanted: HashSet<String> = HashSet::new();
+    wanted.insert(lidar_topic.clone());
+    wanted.extend(camera_topics.iter().map(|t| t.name.clone()));
+    wanted.extend(info_topics.iter().cloned());
+    for t in ["/tf", "/tf_static"] {
+        if topics.iter().any(|x| x.name == t && x.type_name == types::TF_MESSAGE) {
+            wanted.insert(t.into());
+        }
+    }
+    let cam_index: BTreeMap<&str, usize> = camera_topics
+        .iter()
+        .enumerate()
+        .map(|(i, t)| (t.name.as_str(), i))
+        .collect();
+    let mut cloud_stamps: Vec<i64> = Vec::new();
+    let mut lidar_frame_id = None;
+    let mut img_stamps: Vec<Vec<i64>> = vec![Vec::new(); camera_topics.len()];
+    let mut img_frame: Vec<Option<String>> = vec![None; camera_topics.len()];
+    let mut cam_info: BTreeMap<String, CameraInfo> = BTreeMap::new();
+    let mut tf = TfTree::default();
+    bag.read(&wanted, |m| -> Result<(), Error> {
+        if m.topic == lidar_topic {
+            let h: HeaderOnly = msgs::decode(types::POINT_CLOUD2, m.data).map_err(decode_err(m.topic))?;
+            cloud_stamps.push(h.header.stamp.to_ns());
+            lidar_frame_id.get_or_insert(h.header.frame_id);
+        } else if let Some(&ci) = cam_index.get(m.topic) {
+            let h: HeaderOnly = msgs::decode(types::IMAGE, m.data).map_err(decode_err(m.topic))?;
+            img_stamps[ci].push(h.header.stamp.to_ns());
+            img_frame[ci].get_or_insert(h.header.frame_id);
+        } else if m.type_name == types::CAMERA_INFO {
+            if !cam_info.contains_key(m.topic) {
+                let info: CameraInfo = msgs::decode(types::CAMERA_INFO, m.data).map_err(decode_err(m.topic))?;
+                cam_info.insert(m.topic.to_string(), info);
+            }
+        } else if m.type_name == types::TF_MESSAGE {
+            let tfm: TFMessage = msgs::decode(types::TF_MESSAGE, m.data).map_err(decode_err(m.topic))?;
+            for t in &tfm.transforms {
+                tf.add(t, m.topic == "/tf_static")?;
+            }
+        }
+        Ok(())
+    })?;
+
+    let mut cameras = Vec::new();
+    for (ci, cam) in camera_topics.iter().enumerate() {
+        let info = cam_info
+            .get(&info_topics[ci])
+            .ok_or_else(|| Error::Topics(format!("CameraInfo topic {} has no messages", info_topics[ci])))?;
+        let frame_id = img_frame[ci]
+            .clone()
+            .filter(|f| !f.is_empty())
+            .or_else(|| Some(info.header.frame_id.clone()).filter(|f| !f.is_empty()))
+            .unwrap_or_default();
+        let name = if frame_id.is_empty() { cam.name.clone() } else { frame_id.clone() };
+        let model = CameraModel::from_camera_info(&name, info)?;
+        cameras.push(CameraPlan {
+            name,
+            topic: cam.name.clone(),
+            info_topic: info_topics[ci].clone(),
+            frame_id,
+            compressed: cam.type_name == types::COMPRESSED_IMAGE,
+            model,
+            stamps: std::mem::take(&mut img_stamps[ci]),
+        });
+    }
+    let lidar_frame_id = lidar_frame_id.unwrap_or_default();
+
+    // Frames in header-stamp order; equal stamps keep bag order.
+    let mut order: Vec<usize> = (0..cloud_stamps.len()).collect();
+    order.sort_by_key(|&i| (cloud_stamps[i], i));
+    let mut frame_of_cloud = vec![0u32; cloud_stamps.len()];
+    let tol = (cfg.sync.tolerance_ms * 1e6) as i64;
+    let sorted_imgs: Vec<Vec<(i64, usize)>> = cameras
+        .iter()
+        .map(|c| {
+            let mut v: Vec<(i64, usize)> = c.stamps.iter().copied().zip(0..).collect();
+            v.sort();
+            v
+        })
+        .collect();
+    let mut frames = Vec::with_capacity(order.len());
+    for (f, &ci) in order.iter().enumerate() {
+        frame_of_cloud[ci] = f as u32;
+        let stamp = cloud_stamps[ci];
+        let images = sorted_imgs
+            .iter()
+            .map(|imgs| {
+                let at = imgs.partition_point(|(s, _)| *s < stamp);
+                [at.checked_sub(1), Some(at)]
+                    .into_iter()
+                    .flatten()
+                    .filter_map(|i| imgs.get(i))
+                    .map(|&(s, idx)| ((s - stamp).abs(), idx))
+                    .filter(|(d, _)| *d <= tol)
+                    .min()
+                    .map(|(_, idx)| idx)
+            })
+            .collect();
+        frames.push(FramePlan {
+            frame: f as u32,
+            stamp_ns: stamp,
+            images,
+        });
+    }
+    let plan = Plan {
+        lidar_topic,
+        lidar_frame_id,
+        cameras,
+        tf,
+        frame_of_cloud,
+        frames,
+        topics,
+    };
+    // Fail before any work when a camera cannot be placed relative to the LiDAR.
+    if let Some(first) = plan.frames.first() {
+        plan.calibs_at(first.stamp_ns)?;
+    }
+    Ok(plan)
+}
