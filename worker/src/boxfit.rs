@@ -27,9 +27,16 @@ pub fn convex_hull(points: &[[f64; 2]]) -> Vec<[f64; 2]> {
         return p;
     }
     let mut hull: Vec<[f64; 2]> = Vec::with_capacity(p.len() * 2);
-    for &pt in p.iter().chain(p.iter().rev().skip(1)) {
-        // Lower hull on the forward pass, upper hull on the way back.
+    for &pt in &p {
         while hull.len() >= 2 && cross(hull[hull.len() - 2], hull[hull.len() - 1], pt) <= 0.0 {
+            hull.pop();
+        }
+        hull.push(pt);
+    }
+    // The upper hull may not pop into the lower one.
+    let lower = hull.len() + 1;
+    for &pt in p.iter().rev().skip(1) {
+        while hull.len() >= lower && cross(hull[hull.len() - 2], hull[hull.len() - 1], pt) <= 0.0 {
             hull.pop();
         }
         hull.push(pt);
@@ -128,5 +135,29 @@ mod tests {
         assert!((b.yaw as f64 - yaw).abs() < 1e-4, "{b:?}");
         assert!((b.center[0] - 5.0).abs() < 1e-3 && (b.center[1] - 3.0).abs() < 1e-3);
         assert!((b.height - 1.0).abs() < 1e-6 && (b.center[2] - 0.5).abs() < 1e-6);
+    }
+
+    #[test]
+    fn the_rectangle_holds_every_point_of_a_scattered_cloud() {
+        // A deterministic scatter (a linear congruential sequence), not a neat outline.
+        let mut x = 12345u64;
+        let mut next = || {
+            x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (x >> 33) as f64 / (1u64 << 31) as f64
+        };
+        let pts: Vec<[f64; 2]> = (0..500).map(|_| [10.0 + 4.0 * next(), 5.0 + 1.5 * next() + next()]).collect();
+        let hull = convex_hull(&pts);
+        let (c, l, w, yaw) = min_area_rect(&pts);
+        let (s, co) = yaw.sin_cos();
+        for p in &pts {
+            let (dx, dy) = (p[0] - c[0], p[1] - c[1]);
+            assert!((dx * co + dy * s).abs() <= l / 2.0 + 1e-9);
+            assert!((-dx * s + dy * co).abs() <= w / 2.0 + 1e-9);
+        }
+        // Every point is on the inner side of every hull edge.
+        for i in 0..hull.len() {
+            let (a, b) = (hull[i], hull[(i + 1) % hull.len()]);
+            assert!(pts.iter().all(|p| cross(a, b, *p) >= -1e-9));
+        }
     }
 }
