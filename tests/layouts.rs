@@ -139,7 +139,10 @@ fn cloud_organised(c: &PointCloud2) -> PointCloud2 {
     let pts = plain_points(c);
     let width = (pts.len() as u32).div_ceil(ROWS);
     build_cloud(c, c.fields.clone(), 16, width, ROWS, false, |i, s| {
-        let p = pts.get(i).copied().unwrap_or([f32::NAN, f32::NAN, f32::NAN, 0.0]);
+        let p = pts
+            .get(i)
+            .copied()
+            .unwrap_or([f32::NAN, f32::NAN, f32::NAN, 0.0]);
         for (k, v) in p.iter().enumerate() {
             s[k * 4..k * 4 + 4].copy_from_slice(&v.to_le_bytes());
         }
@@ -331,6 +334,19 @@ fn write_variant(
     w.finish().unwrap();
     drop(w);
     check_copy(&bytes, dst, cloud.is_none(), image.is_none());
+    let out = std::fs::read(dst).unwrap();
+    let summary = mcap::Summary::read(&out)
+        .unwrap()
+        .expect("a summary section");
+    let want = match compression {
+        Some(Compression::Lz4) => "lz4",
+        Some(Compression::Zstd) => "zstd",
+        None => "",
+    };
+    assert!(!summary.chunk_indexes.is_empty());
+    for c in &summary.chunk_indexes {
+        assert_eq!(c.compression, want, "{}: chunk compression", dst.display());
+    }
     Written { clouds }
 }
 
@@ -338,8 +354,14 @@ fn write_variant(
 /// and channels; messages not transformed are byte-identical.
 fn check_copy(src: &[u8], dst: &Path, same_clouds: bool, same_images: bool) {
     let out = std::fs::read(dst).unwrap();
-    let a: Vec<_> = MessageStream::new(src).unwrap().map(Result::unwrap).collect();
-    let b: Vec<_> = MessageStream::new(&out).unwrap().map(Result::unwrap).collect();
+    let a: Vec<_> = MessageStream::new(src)
+        .unwrap()
+        .map(Result::unwrap)
+        .collect();
+    let b: Vec<_> = MessageStream::new(&out)
+        .unwrap()
+        .map(Result::unwrap)
+        .collect();
     assert_eq!(a.len(), b.len(), "{}: message count", dst.display());
     for (x, y) in a.iter().zip(&b) {
         let (cx, cy) = (&x.channel, &y.channel);
@@ -348,12 +370,25 @@ fn check_copy(src: &[u8], dst: &Path, same_clouds: bool, same_images: bool) {
         assert_eq!(cy.message_encoding, "cdr");
         assert_eq!(cx.metadata, cy.metadata);
         let (sx, sy) = (cx.schema.as_ref().unwrap(), cy.schema.as_ref().unwrap());
-        assert_eq!((&sx.name, &sx.encoding, &sx.data), (&sy.name, &sy.encoding, &sy.data));
+        assert_eq!(
+            (&sx.name, &sx.encoding, &sx.data),
+            (&sy.name, &sy.encoding, &sy.data)
+        );
         assert_eq!(sy.encoding, "ros2msg");
-        assert_eq!((x.log_time, x.publish_time, x.sequence), (y.log_time, y.publish_time, y.sequence));
-        let changed = (cx.topic == CLOUD_TOPIC && !same_clouds) || (cx.topic == IMAGE_TOPIC && !same_images);
+        assert_eq!(
+            (x.log_time, x.publish_time, x.sequence),
+            (y.log_time, y.publish_time, y.sequence)
+        );
+        let changed =
+            (cx.topic == CLOUD_TOPIC && !same_clouds) || (cx.topic == IMAGE_TOPIC && !same_images);
         if !changed {
-            assert!(x.data == y.data, "{}: {} at {} is not byte-identical", dst.display(), cx.topic, x.log_time);
+            assert!(
+                x.data == y.data,
+                "{}: {} at {} is not byte-identical",
+                dst.display(),
+                cx.topic,
+                x.log_time
+            );
         }
     }
     if let Some(s) = a.iter().find(|m| m.channel.topic == CLOUD_TOPIC) {
@@ -373,7 +408,8 @@ struct Output {
 fn run(bag: &Path, out: &Path) -> Result<Output, String> {
     let mut cfg = common::config();
     cfg.threads = 2;
-    lidarlabel_worker::run(bag, out, &cfg, &RunOptions::default(), &Quiet).map_err(|e| e.to_string())?;
+    lidarlabel_worker::run(bag, out, &cfg, &RunOptions::default(), &Quiet)
+        .map_err(|e| e.to_string())?;
     Ok(Output {
         points: common::read_points(out),
         boxes: common::read_boxes(out),
@@ -431,11 +467,18 @@ fn compare(v: &Variant, plain: &Output, var: &Output, written: &Written) -> Vec<
         note(format!("rows per frame {rows:?}, clouds have {want:?}"));
     }
     if var.frames.len() != plain.frames.len() {
-        note(format!("{} frames, plain has {}", var.frames.len(), plain.frames.len()));
+        note(format!(
+            "{} frames, plain has {}",
+            var.frames.len(),
+            plain.frames.len()
+        ));
     }
     for (f, want) in var.frames.iter().zip(&want) {
         if f.2 as usize != *want.1 {
-            note(format!("frames.parquet frame {} num_points {}, cloud has {}", f.0, f.2, want.1));
+            note(format!(
+                "frames.parquet frame {} num_points {}, cloud has {}",
+                f.0, f.2, want.1
+            ));
         }
     }
     let mut by_frame: BTreeMap<u32, Vec<&PointRow>> = BTreeMap::new();
@@ -451,12 +494,16 @@ fn compare(v: &Variant, plain: &Output, var: &Output, written: &Written) -> Vec<
                 start += n;
                 let theirs = by_frame.get(&frame).map(Vec::as_slice).unwrap_or(&[]);
                 if theirs.len() < n {
-                    note(format!("frame {frame}: {} rows, plain has {n}", theirs.len()));
+                    note(format!(
+                        "frame {frame}: {} rows, plain has {n}",
+                        theirs.len()
+                    ));
                     continue;
                 }
                 let mut mismatched = 0usize;
                 for (a, b) in ours.iter().zip(theirs) {
-                    let same_xyz = a.point == b.point && a.xyz.iter().zip(&b.xyz).all(|(p, q)| (p - q).abs() <= 1e-6);
+                    let same_xyz = a.point == b.point
+                        && a.xyz.iter().zip(&b.xyz).all(|(p, q)| (p - q).abs() <= 1e-6);
                     let same = same_xyz
                         && a.label == b.label
                         && a.instance == b.instance
@@ -464,7 +511,10 @@ fn compare(v: &Variant, plain: &Output, var: &Output, written: &Written) -> Vec<
                         && a.intensity == b.intensity;
                     if !same {
                         if mismatched < 3 {
-                            note(format!("frame {frame} point {}: plain {a:?}, variant {b:?}", a.point));
+                            note(format!(
+                                "frame {frame} point {}: plain {a:?}, variant {b:?}",
+                                a.point
+                            ));
                         }
                         mismatched += 1;
                     }
@@ -474,8 +524,14 @@ fn compare(v: &Variant, plain: &Output, var: &Output, written: &Written) -> Vec<
                 }
                 // Padding rows: NaN coordinates, unlabelled.
                 for b in &theirs[n..] {
-                    if !(b.xyz.iter().all(|c| c.is_nan()) && b.label.is_none() && b.instance == 0 && b.score.is_none()) {
-                        note(format!("frame {frame}: padding row {b:?} is not a NaN, unlabelled point"));
+                    if !(b.xyz.iter().all(|c| c.is_nan())
+                        && b.label.is_none()
+                        && b.instance == 0
+                        && b.score.is_none())
+                    {
+                        note(format!(
+                            "frame {frame}: padding row {b:?} is not a NaN, unlabelled point"
+                        ));
                         break;
                     }
                 }
@@ -484,28 +540,45 @@ fn compare(v: &Variant, plain: &Output, var: &Output, written: &Written) -> Vec<
                 note(format!(
                     "boxes differ: plain {} {:?}, variant {} {:?}",
                     plain.boxes.len(),
-                    plain.boxes.iter().map(|b| (b.frame, &b.label, b.num_points)).collect::<Vec<_>>(),
+                    plain
+                        .boxes
+                        .iter()
+                        .map(|b| (b.frame, &b.label, b.num_points))
+                        .collect::<Vec<_>>(),
                     var.boxes.len(),
-                    var.boxes.iter().map(|b| (b.frame, &b.label, b.num_points)).collect::<Vec<_>>()
+                    var.boxes
+                        .iter()
+                        .map(|b| (b.frame, &b.label, b.num_points))
+                        .collect::<Vec<_>>()
                 ));
             }
         }
         Expect::SameClouds => {
             let theirs = rows_per_frame(&var.points);
             if theirs != plain_rows {
-                note(format!("rows per frame {theirs:?}, plain has {plain_rows:?}"));
+                note(format!(
+                    "rows per frame {theirs:?}, plain has {plain_rows:?}"
+                ));
             }
-            if let Some(p) = var.points.iter().find(|p| !p.xyz.iter().all(|c| c.is_finite())) {
+            if let Some(p) = var
+                .points
+                .iter()
+                .find(|p| !p.xyz.iter().all(|c| c.is_finite()))
+            {
                 note(format!("non-finite point {p:?}"));
             }
             let differ = plain
                 .points
                 .iter()
                 .zip(&var.points)
-                .filter(|(a, b)| (a.frame, a.point, a.xyz, a.intensity) != (b.frame, b.point, b.xyz, b.intensity))
+                .filter(|(a, b)| {
+                    (a.frame, a.point, a.xyz, a.intensity) != (b.frame, b.point, b.xyz, b.intensity)
+                })
                 .count();
             if differ > 0 {
-                note(format!("{differ} points differ in frame/index/xyz/intensity"));
+                note(format!(
+                    "{differ} points differ in frame/index/xyz/intensity"
+                ));
             }
             for b in &var.boxes {
                 let members = var
@@ -514,7 +587,10 @@ fn compare(v: &Variant, plain: &Output, var: &Output, written: &Written) -> Vec<
                     .filter(|p| p.frame == b.frame && p.instance == b.instance)
                     .count();
                 if members != b.num_points as usize {
-                    note(format!("box {}/{} has num_points {} but {members} points", b.frame, b.instance, b.num_points));
+                    note(format!(
+                        "box {}/{} has num_points {} but {members} points",
+                        b.frame, b.instance, b.num_points
+                    ));
                 }
             }
         }
@@ -532,18 +608,66 @@ fn variants() -> Vec<Variant> {
         expect,
     };
     vec![
-        v("a_float64", "x/y/z FLOAT64, step 32", Some(cloud_float64 as CloudFn), None, Expect::SameLabels),
-        v("b_bigendian", "big-endian FLOAT32", Some(cloud_big_endian as CloudFn), None, Expect::SameLabels),
-        v("c_organised", "64 rows, NaN padding", Some(cloud_organised as CloudFn), None, Expect::SameLabels),
-        v("d1_velodyne", "XYZIRT, step 22", Some(cloud_velodyne as CloudFn), None, Expect::SameLabels),
-        v("d2_ouster", "ouster_ros, gaps, step 48", Some(cloud_ouster as CloudFn), None, Expect::SameLabels),
+        v(
+            "a_float64",
+            "x/y/z FLOAT64, step 32",
+            Some(cloud_float64 as CloudFn),
+            None,
+            Expect::SameLabels,
+        ),
+        v(
+            "b_bigendian",
+            "big-endian FLOAT32",
+            Some(cloud_big_endian as CloudFn),
+            None,
+            Expect::SameLabels,
+        ),
+        v(
+            "c_organised",
+            "64 rows, NaN padding",
+            Some(cloud_organised as CloudFn),
+            None,
+            Expect::SameLabels,
+        ),
+        v(
+            "d1_velodyne",
+            "XYZIRT, step 22",
+            Some(cloud_velodyne as CloudFn),
+            None,
+            Expect::SameLabels,
+        ),
+        v(
+            "d2_ouster",
+            "ouster_ros, gaps, step 48",
+            Some(cloud_ouster as CloudFn),
+            None,
+            Expect::SameLabels,
+        ),
         Variant {
             compression: Some(Compression::Lz4),
             ..v("e_lz4", "lz4 chunks", None, None, Expect::SameLabels)
         },
-        v("f1_bgr8", "image bgr8", None, Some(image_bgr8 as ImageFn), Expect::SameLabels),
-        v("f2_rgb8_step", "image rgb8, padded step", None, Some(image_rgb8_padded as ImageFn), Expect::SameLabels),
-        v("g_mono8", "image mono8", None, Some(image_mono8 as ImageFn), Expect::SameClouds),
+        v(
+            "f1_bgr8",
+            "image bgr8",
+            None,
+            Some(image_bgr8 as ImageFn),
+            Expect::SameLabels,
+        ),
+        v(
+            "f2_rgb8_step",
+            "image rgb8, padded step",
+            None,
+            Some(image_rgb8_padded as ImageFn),
+            Expect::SameLabels,
+        ),
+        v(
+            "g_mono8",
+            "image mono8",
+            None,
+            Some(image_mono8 as ImageFn),
+            Expect::SameClouds,
+        ),
     ]
 }
 
@@ -558,11 +682,20 @@ fn layouts_and_encodings_label_like_the_plain_bag() {
     let plain_written = write_variant(&src, &plain_bag, None, None, None);
     let plain = run(&plain_bag, &dir.path().join("plain-out")).expect("plain run");
     let original = run(&src, &dir.path().join("original-out")).expect("run of the shared bag");
-    assert_eq!(plain.points, original.points, "rewritten plain bag labels like the shared bag");
+    assert_eq!(
+        plain.points, original.points,
+        "rewritten plain bag labels like the shared bag"
+    );
     assert_eq!(plain.boxes, original.boxes);
-    assert_eq!(plain_written.clouds, [(120268, 1), (126891, 1), (113110, 1)]);
+    assert_eq!(
+        plain_written.clouds,
+        [(120268, 1), (126891, 1), (113110, 1)]
+    );
     assert_eq!(plain.points.len(), 120268 + 126891 + 113110);
-    assert!(labelled(&plain.points) > 0 && !plain.boxes.is_empty(), "the plain bag labels something");
+    assert!(
+        labelled(&plain.points) > 0 && !plain.boxes.is_empty(),
+        "the plain bag labels something"
+    );
 
     let mut table = vec![(
         "plain".to_string(),
@@ -576,30 +709,55 @@ fn layouts_and_encodings_label_like_the_plain_bag() {
     for v in variants() {
         let bag = dir.path().join(format!("{}.mcap", v.name));
         let written = write_variant(&src, &bag, v.compression, v.cloud, v.image);
-        let (rows, lab, boxes, verdict) = match run(&bag, &dir.path().join(format!("{}-out", v.name))) {
-            Err(e) => {
-                failures.push(format!("{}: the run failed: {e}", v.name));
-                (0, 0, 0, "RUN FAILED".to_string())
-            }
-            Ok(out) => {
-                let bad = compare(&v, &plain, &out, &written);
-                let verdict = match (bad.is_empty(), v.expect) {
-                    (true, Expect::SameLabels) => "same labels".to_string(),
-                    (true, Expect::SameClouds) => "same clouds".to_string(),
-                    (false, _) => {
-                        failures.push(format!("{} ({}):\n    {}", v.name, v.what, bad.join("\n    ")));
-                        "MISMATCH".to_string()
-                    }
-                };
-                (out.points.len(), labelled(&out.points), out.boxes.len(), verdict)
-            }
-        };
-        table.push((v.name.to_string(), v.what.to_string(), rows, lab, boxes, verdict));
+        let (rows, lab, boxes, verdict) =
+            match run(&bag, &dir.path().join(format!("{}-out", v.name))) {
+                Err(e) => {
+                    failures.push(format!("{}: the run failed: {e}", v.name));
+                    (0, 0, 0, "RUN FAILED".to_string())
+                }
+                Ok(out) => {
+                    let bad = compare(&v, &plain, &out, &written);
+                    let verdict = match (bad.is_empty(), v.expect) {
+                        (true, Expect::SameLabels) => "same labels".to_string(),
+                        (true, Expect::SameClouds) => "same clouds".to_string(),
+                        (false, _) => {
+                            failures.push(format!(
+                                "{} ({}):\n    {}",
+                                v.name,
+                                v.what,
+                                bad.join("\n    ")
+                            ));
+                            "MISMATCH".to_string()
+                        }
+                    };
+                    (
+                        out.points.len(),
+                        labelled(&out.points),
+                        out.boxes.len(),
+                        verdict,
+                    )
+                }
+            };
+        table.push((
+            v.name.to_string(),
+            v.what.to_string(),
+            rows,
+            lab,
+            boxes,
+            verdict,
+        ));
     }
 
-    println!("\n{:<14} {:<28} {:>8} {:>9} {:>6}  result", "variant", "layout", "rows", "labelled", "boxes");
+    println!(
+        "\n{:<14} {:<28} {:>8} {:>9} {:>6}  result",
+        "variant", "layout", "rows", "labelled", "boxes"
+    );
     for (name, what, rows, lab, boxes, verdict) in &table {
         println!("{name:<14} {what:<28} {rows:>8} {lab:>9} {boxes:>6}  {verdict}");
     }
-    assert!(failures.is_empty(), "variants that differ from the plain bag:\n{}", failures.join("\n"));
+    assert!(
+        failures.is_empty(),
+        "variants that differ from the plain bag:\n{}",
+        failures.join("\n")
+    );
 }

@@ -52,16 +52,17 @@ pub const COCO_CLASSES: [&str; 80] = [
 static RUNTIME: OnceLock<Result<ort::environment::Environment, String>> = OnceLock::new();
 static RUNTIME_PATH: OnceLock<PathBuf> = OnceLock::new();
 
-/// Where ONNX Runtime is looked for, in order: `explicit`, `ORT_DYLIB_PATH`, then `.ort/` in the
-/// working directory and in the ancestors of the executable (where `scripts/setup.sh` puts it).
+/// Where ONNX Runtime is looked for: `explicit`, else `ORT_DYLIB_PATH`, and only when neither
+/// is given `.ort/` in the working directory and in the ancestors of the executable (where
+/// `scripts/setup.sh` puts it). A path the user named is never silently replaced by another.
 pub fn runtime_candidates(explicit: Option<&Path>) -> Vec<PathBuf> {
-    let mut c = Vec::new();
     if let Some(p) = explicit {
-        c.push(p.to_path_buf());
+        return vec![p.to_path_buf()];
     }
-    if let Some(p) = std::env::var_os("ORT_DYLIB_PATH") {
-        c.push(PathBuf::from(p));
+    if let Some(p) = std::env::var_os("ORT_DYLIB_PATH").filter(|p| !p.is_empty()) {
+        return vec![PathBuf::from(p)];
     }
+    let mut c = Vec::new();
     let lib = Path::new(".ort").join("libonnxruntime.so");
     if let Ok(cwd) = std::env::current_dir() {
         c.push(cwd.join(&lib));
