@@ -8,6 +8,8 @@
 //! copied byte for byte with the same log times, schemas and channels. Each variant is run
 //! through the library and its dataset compared with the plain bag's, point by point.
 
+// tests/common/mod.rs is shared by every test binary; its `!(w > 0.0)` (NaN-aware) trips this lint.
+#[allow(clippy::neg_cmp_op_on_partial_ord)]
 mod common;
 
 use std::collections::{BTreeMap, HashMap};
