@@ -137,6 +137,18 @@ fn bag_calibration_projects_like_the_kitti_calib_file() {
         n += 1;
     }
     println!("{n} points in the image, worst difference {worst:.2e} px");
+    // The pipeline's own (f32, folded-matrix) projection agrees as well.
+    let xyz: Vec<[f32; 3]> = kitti_velodyne("000001").iter().map(|q| [q[0], q[1], q[2]]).collect();
+    let projected = lidarlabel_worker::fusion::project(&xyz, calib, 0.1);
+    assert!((n as i64 - projected.len() as i64).abs() <= 2, "{n} vs {}", projected.len());
+    let mut worst32 = 0f64;
+    for p in &projected {
+        let q = xyz[p.index as usize];
+        let [u, v, w] = kitti.project([q[0] as f64, q[1] as f64, q[2] as f64]);
+        worst32 = worst32.max((p.u as f64 - u / w).abs()).max((p.v as f64 - v / w).abs());
+    }
+    println!("pipeline projection: {} points, worst difference {worst32:.2e} px", projected.len());
+    assert!(worst32 < 0.01, "{worst32}");
     // shared/README.md: 18630 points of 000001 are in the image.
     assert!((18600..=18630).contains(&n), "{n}");
     assert!(worst < 0.01, "{worst}");

@@ -1,1 +1,86 @@
-fn main(){}
+//! Per-frame 3D work on KITTI 000001 (120,268 points) with the 2D boxes held fixed: projection,
+//! frustums, denoising and box fitting, without decoding or detection.
+//!
+//! `cargo bench -p lidarlabel-worker --bench frame3d`
+
+use std::collections::HashSet;
+use std::path::PathBuf;
+
+use criterion::{criterion_group, criterion_main, Criterion};
+use lidarlabel_worker::bag::{Bag, BagError};
+use lidarlabel_worker::cloud::{decode_cloud, Cloud};
+use lidarlabel_worker::config::{Config, DenoiseMethod};
+use lidarlabel_worker::detect::{Detection, COCO_CLASSES};
+use lidarlabel_worker::fusion::{label_frame, project, CameraView};
+use lidarlabel_worker::msgs::{decode, types, PointCloud2};
+use lidarlabel_worker::plan::plan;
+
+fn shared() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared")
+}
+
+/// Frame 000001 of the demo bag and its calibration.
+fn frame() -> (Cloud, lidarlabel_worker::calib::CameraCalib) {
+    let bag = Bag::open(&shared().join("bags/kitti_dev")).unwrap();
+    let p = plan(&bag, &Config::default()).unwrap();
+    let mut cloud = None;
+    let topics: HashSet<String> = [p.lidar_topic.clone()].into();
+    bag.read(&topics, |m| -> Result<(), BagError> {
+        if cloud.is_none() {
+            let msg: PointCloud2 = decode(types::POINT_CLOUD2, m.data).unwrap();
+            cloud = Some(decode_cloud(&msg).unwrap());
+        }
+        Ok(())
+    })
+    .unwrap();
+    let calib = p.calibs_at(p.frames[0].stamp_ns).unwrap().remove(0);
+    (cloud.unwrap(), calib)
+}
+
+/// The ground-truth 2D boxes of 000001 (Truck, Car, Cyclist) as detections of their COCO class.
+fn boxes() -> Vec<Detection> {
+    let text = std::fs::read_to_string(shared().join("data/kitti/training/label_2/000001.txt")).unwrap();
+    text.lines()
+        .filter_map(|l| {
+            let f: Vec<&str> = l.split_whitespace().collect();
+            let class = match f[0] {
+                "Car" => "car",
+                "Truck" => "truck",
+                "Cyclist" => "bicycle",
+                _ => return None,
+            };
+            let n = |i: usize| f[i].parse::<f32>().unwrap();
+            Some(Detection {
+                class_id: COCO_CLASSES.iter().position(|c| *c == class).unwrap(),
+                score: 0.9,
+                bbox: [n(4), n(5), n(6), n(7)],
+            })
+        })
+        .collect()
+}
+
+fn bench(c: &mut Criterion) {
+    let (cloud, calib) = frame();
+    let dets = boxes();
+    assert_eq!(cloud.len(), 120_268);
+    assert_eq!(dets.len(), 3);
+    let cfg = Config::default();
+    c.bench_function("project 120k points", |b| {
+        b.iter(|| project(&cloud.xyz, &calib, cfg.fusion.min_depth))
+    });
+    for method in [DenoiseMethod::None, DenoiseMethod::Kmeans] {
+        let mut dn = cfg.denoise.clone();
+        dn.method = method;
+        let views = [CameraView { camera: 0, calib: &calib, detections: &dets }];
+        c.bench_function(&format!("frame 3D work, denoise {method:?}"), |b| {
+            b.iter(|| label_frame(&cloud.xyz, &views, &cfg.fusion, &dn))
+        });
+    }
+}
+
+criterion_group! {
+    name = benches;
+    config = Criterion::default().sample_size(50);
+    targets = bench
+}
+criterion_main!(benches);

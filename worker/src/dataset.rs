@@ -128,8 +128,13 @@ fn out_err(path: &Path, message: impl std::fmt::Display) -> DatasetError {
 }
 
 fn props(metadata: &[KeyValue]) -> WriterProperties {
+    // Coordinates are nearly all distinct: dictionary pages would be built and thrown away
+    // for every column chunk, which costs more than the encoding itself.
     WriterProperties::builder()
         .set_compression(Compression::ZSTD(ZstdLevel::try_new(1).unwrap_or_default()))
+        .set_dictionary_enabled(false)
+        .set_column_dictionary_enabled("label".into(), true)
+        .set_column_dictionary_enabled("camera".into(), true)
         .set_key_value_metadata(Some(metadata.to_vec()))
         .build()
 }

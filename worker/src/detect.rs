@@ -126,27 +126,43 @@ pub fn resize_bilinear(img: &RgbImage, src: [u32; 4], nw: u32, nh: u32) -> Vec<u
     let xt = taps(nw, w);
     let yt = taps(nh, h);
     let stride = img.width as usize * 3;
-    let mut out = vec![0u8; nw as usize * nh as usize * 3];
-    let mut row0 = vec![0f64; nw as usize * 3];
-    let mut row1 = vec![0f64; nw as usize * 3];
+    let row_len = nw as usize * 3;
+    let mut out = vec![0u8; row_len * nh as usize];
+    // Horizontally interpolated source rows, cached: neighbouring output rows share them.
+    let mut cache: [(usize, Vec<f64>); 2] = [(usize::MAX, vec![0.0; row_len]), (usize::MAX, vec![0.0; row_len])];
     let hrow = |y: usize, buf: &mut [f64]| {
         let base = (oy as usize + y) * stride + ox as usize * 3;
         let r = &img.data[base..base + w as usize * 3];
-        for (i, &(x0, x1, fx)) in xt.iter().enumerate() {
+        for (o, &(x0, x1, fx)) in buf.chunks_exact_mut(3).zip(&xt) {
+            let (a, b) = (&r[x0 * 3..x0 * 3 + 3], &r[x1 * 3..x1 * 3 + 3]);
             for c in 0..3 {
-                let a = r[x0 * 3 + c] as f64;
-                let b = r[x1 * 3 + c] as f64;
-                buf[i * 3 + c] = a + (b - a) * fx;
+                let (a, b) = (a[c] as f64, b[c] as f64);
+                o[c] = a + (b - a) * fx;
             }
         }
     };
-    for (oyi, &(y0, y1, fy)) in yt.iter().enumerate() {
-        hrow(y0, &mut row0);
-        hrow(y1, &mut row1);
-        let o = &mut out[oyi * nw as usize * 3..(oyi + 1) * nw as usize * 3];
-        for i in 0..o.len() {
-            let v = row0[i] + (row1[i] - row0[i]) * fy;
-            o[i] = (v + 0.5).floor().clamp(0.0, 255.0) as u8;
+    for (o, &(y0, y1, fy)) in out.chunks_exact_mut(row_len).zip(&yt) {
+        if cache[0].0 != y0 {
+            if cache[1].0 == y0 {
+                cache.swap(0, 1);
+            } else {
+                hrow(y0, &mut cache[0].1);
+                cache[0].0 = y0;
+            }
+        }
+        if cache[1].0 != y1 {
+            let [c0, c1] = &mut cache;
+            if c0.0 == y1 {
+                c1.1.copy_from_slice(&c0.1);
+            } else {
+                hrow(y1, &mut c1.1);
+            }
+            c1.0 = y1;
+        }
+        let (r0, r1) = (&cache[0].1, &cache[1].1);
+        for ((o, a), b) in o.iter_mut().zip(r0).zip(r1) {
+            // v lies in [0, 255]; the saturating cast truncates, so this is floor(v + 0.5).
+            *o = (a + (b - a) * fy + 0.5) as u8;
         }
     }
     out
@@ -317,6 +333,8 @@ impl Detector {
             .map_err(|e| model_err(e.into()))?
             .with_inter_threads(1)
             .map_err(|e| model_err(e.into()))?
+            .with_optimization_level(ort::session::builder::GraphOptimizationLevel::All)
+            .map_err(|e| model_err(e.into()))?
             .commit_from_file(&cfg.model)
             .map_err(model_err)?;
         let layout = |message: String| DetectError::ModelLayout {
@@ -477,5 +495,78 @@ impl Detector {
         let region = [0, 0, image_size.0, image_size.1];
         let dets = self.to_detections(&out[0], scale, region, image_size);
         Ok(nms_per_class(dets, self.cfg.nms_iou))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The rule of MODELS.md written out pixel by pixel, as plainly as it reads.
+    fn naive(img: &RgbImage, src: [u32; 4], nw: u32, nh: u32) -> Vec<u8> {
+        let [ox, oy, w, h] = src;
+        let mut out = Vec::new();
+        for y in 0..nh {
+            let sy = ((y as f64 + 0.5) * h as f64 / nh as f64 - 0.5).clamp(0.0, (h - 1) as f64);
+            let (y0, fy) = (sy.floor() as u32, sy - sy.floor());
+            let y1 = (y0 + 1).min(h - 1);
+            for x in 0..nw {
+                let sx = ((x as f64 + 0.5) * w as f64 / nw as f64 - 0.5).clamp(0.0, (w - 1) as f64);
+                let (x0, fx) = (sx.floor() as u32, sx - sx.floor());
+                let x1 = (x0 + 1).min(w - 1);
+                for c in 0..3 {
+                    let p = |xx: u32, yy: u32| img.pixel(ox + xx, oy + yy)[c] as f64;
+                    let top = p(x0, y0) + (p(x1, y0) - p(x0, y0)) * fx;
+                    let bot = p(x0, y1) + (p(x1, y1) - p(x0, y1)) * fx;
+                    out.push((top + (bot - top) * fy + 0.5).floor() as u8);
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn resize_follows_the_reference_rule_exactly() {
+        let (w, h) = (157u32, 61u32);
+        let mut x = 7u32;
+        let data = (0..w * h * 3)
+            .map(|_| {
+                x = x.wrapping_mul(1103515245).wrapping_add(12345);
+                (x >> 16) as u8
+            })
+            .collect();
+        let img = RgbImage { width: w, height: h, data };
+        for (src, nw, nh) in [
+            ([0, 0, w, h], 52, 20),   // shrink
+            ([0, 0, w, h], 416, 162), // enlarge: the bottom rows clamp
+            ([30, 5, 50, 50], 64, 64), // a tile
+            ([0, 0, w, h], w, h),     // identity
+        ] {
+            assert_eq!(resize_bilinear(&img, src, nw, nh), naive(&img, src, nw, nh), "{src:?} -> {nw}x{nh}");
+        }
+        assert_eq!(resize_bilinear(&img, [0, 0, w, h], w, h), img.data);
+    }
+
+    #[test]
+    fn kitti_frames_tile_into_four_squares_and_a_full_pass() {
+        let cfg = DetectorConfig::default();
+        let p = passes(1242, 375, &cfg);
+        assert_eq!(p.len(), 5);
+        assert_eq!(p[4], [0, 0, 1242, 375]);
+        assert_eq!(p[0][0], 0);
+        assert_eq!(p[3][0] + p[3][2], 1242);
+        for t in p.windows(2).take(3) {
+            let overlap = t[0][0] + t[0][2] - t[1][0];
+            assert!(overlap as f32 >= 0.2 * 375.0, "{overlap}");
+        }
+        // nuScenes 1600x900 is not wide enough to tile by default.
+        assert_eq!(passes(1600, 900, &cfg), vec![[0, 0, 1600, 900]]);
+    }
+
+    #[test]
+    fn nms_keeps_the_best_box_per_class() {
+        let d = |c, s, x| Detection { class_id: c, score: s, bbox: [x, 0.0, x + 10.0, 10.0] };
+        let kept = nms_per_class(vec![d(2, 0.5, 0.0), d(2, 0.9, 1.0), d(7, 0.4, 0.0), d(2, 0.6, 50.0)], 0.45);
+        assert_eq!(kept, vec![d(2, 0.9, 1.0), d(2, 0.6, 50.0), d(7, 0.4, 0.0)]);
     }
 }

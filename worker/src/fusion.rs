@@ -7,7 +7,7 @@
 use std::time::{Duration, Instant};
 
 use crate::boxfit::{fit_box, Box3d};
-use crate::calib::CameraCalib;
+use crate::calib::{CameraCalib, Distortion};
 use crate::config::{DenoiseConfig, FusionConfig};
 use crate::denoise::denoise;
 use crate::detect::Detection;
@@ -23,32 +23,56 @@ pub struct Projected {
 
 /// Projects every finite point into the camera; returns those inside the image.
 pub fn project(xyz: &[[f32; 3]], calib: &CameraCalib, min_depth: f64) -> Vec<Projected> {
-    let (w, h) = (calib.model.width as f64, calib.model.height as f64);
+    let (w, h) = (calib.model.width as f32, calib.model.height as f32);
     let r = calib.cam_from_lidar.rotation.to_rotation_matrix();
     let m = r.matrix();
     let t = calib.cam_from_lidar.translation.vector;
+    // Rows of [R | t]: LiDAR → camera.
+    let ext: [[f64; 4]; 3] = [0, 1, 2].map(|i| [m[(i, 0)], m[(i, 1)], m[(i, 2)], t[i]]);
     let mut out = Vec::with_capacity(xyz.len() / 4);
+    if calib.model.distortion == Distortion::None {
+        // Pinhole: fold P · [R | t] into one 3×4 matrix, applied in f32 (0.1 mm at 100 m,
+        // far below a pixel); the depth row stays separate for the min-depth test.
+        let p = &calib.model.p;
+        let pm: [[f32; 4]; 3] = [0, 1, 2].map(|i| {
+            [0, 1, 2, 3].map(|j| {
+                let v: f64 = (0..3).map(|k| p[i * 4 + k] * ext[k][j]).sum();
+                (v + if j == 3 { p[i * 4 + 3] } else { 0.0 }) as f32
+            })
+        });
+        let dz: [f32; 4] = ext[2].map(|v| v as f32);
+        let min_depth = min_depth as f32;
+        let dot = |r: &[f32; 4], p: &[f32; 3]| r[0] * p[0] + r[1] * p[1] + r[2] * p[2] + r[3];
+        for (i, p) in xyz.iter().enumerate() {
+            let depth = dot(&dz, p);
+            // NaN fails every comparison, so non-finite points drop out here.
+            if !(depth > min_depth) {
+                continue;
+            }
+            let wz = dot(&pm[2], p);
+            let u = dot(&pm[0], p) / wz;
+            let v = dot(&pm[1], p) / wz;
+            if u >= 0.0 && u < w && v >= 0.0 && v < h {
+                out.push(Projected { index: i as u32, u, v, depth });
+            }
+        }
+        return out;
+    }
     for (i, p) in xyz.iter().enumerate() {
         let (x, y, z) = (p[0] as f64, p[1] as f64, p[2] as f64);
         if !(x.is_finite() && y.is_finite() && z.is_finite()) {
             continue;
         }
-        let cz = m[(2, 0)] * x + m[(2, 1)] * y + m[(2, 2)] * z + t.z;
-        if cz <= min_depth {
+        let c = ext.map(|r| r[0] * x + r[1] * y + r[2] * z + r[3]);
+        if c[2] <= min_depth {
             continue;
         }
-        let cx = m[(0, 0)] * x + m[(0, 1)] * y + m[(0, 2)] * z + t.x;
-        let cy = m[(1, 0)] * x + m[(1, 1)] * y + m[(1, 2)] * z + t.y;
-        let Some([u, v]) = calib.model.project([cx, cy, cz]) else {
+        let Some([u, v]) = calib.model.project(c) else {
             continue;
         };
+        let (u, v) = (u as f32, v as f32);
         if u >= 0.0 && u < w && v >= 0.0 && v < h {
-            out.push(Projected {
-                index: i as u32,
-                u: u as f32,
-                v: v as f32,
-                depth: cz as f32,
-            });
+            out.push(Projected { index: i as u32, u, v, depth: c[2] as f32 });
         }
     }
     out

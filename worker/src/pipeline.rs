@@ -323,22 +323,36 @@ pub fn run(
     cfg.validate()?;
     let wall = Instant::now();
     let bag = Bag::open(bag_path)?;
-    let plan = plan(&bag, cfg)?;
-    let plan_s = wall.elapsed().as_secs_f64();
-    let total = plan.frames.len();
-    progress.started(total);
-
     let threads = if cfg.threads == 0 {
         std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
     } else {
         cfg.threads
-    }
-    .clamp(1, total.max(1));
-    // Sessions are made before any work so that a missing runtime or model fails at once.
-    let mut detectors = Vec::with_capacity(threads);
-    for _ in 0..threads {
-        detectors.push(Detector::new(&cfg.detector, opts.runtime.as_deref())?);
-    }
+    };
+    // ONNX sessions take a while to build: build them, one per worker, while the bag is
+    // indexed. They exist before any frame is processed, so a missing runtime or model fails
+    // the run at once.
+    let (plan, detectors) = std::thread::scope(|s| {
+        let builders: Vec<_> = (0..threads)
+            .map(|_| s.spawn(|| Detector::new(&cfg.detector, opts.runtime.as_deref())))
+            .collect();
+        let plan = plan(&bag, cfg);
+        let detectors: Result<Vec<Detector>, Error> = builders
+            .into_iter()
+            .map(|b| {
+                b.join()
+                    .map_err(|_| Error::Thread("building an ONNX session panicked".into()))?
+                    .map_err(Error::from)
+            })
+            .collect();
+        (plan, detectors)
+    });
+    let mut detectors = detectors?;
+    let plan = plan?;
+    let plan_s = wall.elapsed().as_secs_f64();
+    let total = plan.frames.len();
+    progress.started(total);
+    detectors.truncate(total.max(1));
+    let threads = detectors.len();
     let class_names: Vec<String> = detectors[0].class_names().to_vec();
     let camera_names: Vec<String> = plan.cameras.iter().map(|c| c.name.clone()).collect();
 
