@@ -10,7 +10,11 @@ use lidarlabel_worker::config::{DenoiseMethod, Tiling};
 use lidarlabel_worker::{Config, Progress, RunOptions, Summary};
 
 #[derive(Parser)]
-#[command(name = "lidarlabel", version, about = "Automatic LiDAR labelling from camera detections")]
+#[command(
+    name = "lidarlabel",
+    version,
+    about = "Automatic LiDAR labelling from camera detections"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -19,7 +23,7 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     /// Label a bag (rosbag2 directory or .mcap) into a dataset directory.
-    Run(RunArgs),
+    Run(Box<RunArgs>),
     /// List the topics of a bag with their types and message counts.
     Topics {
         /// rosbag2 directory or .mcap file
@@ -169,17 +173,32 @@ impl Progress for Bar {
 }
 
 fn print_summary(s: &Summary) {
-    let pct = |a: u64, b: u64| if b == 0 { 0.0 } else { 100.0 * a as f64 / b as f64 };
+    let pct = |a: u64, b: u64| {
+        if b == 0 {
+            0.0
+        } else {
+            100.0 * a as f64 / b as f64
+        }
+    };
     println!("labelled {} -> {}", s.bag, s.output);
-    println!("  lidar      {} (frame {})", s.lidar_topic, s.lidar_frame_id);
+    println!(
+        "  lidar      {} (frame {})",
+        s.lidar_topic, s.lidar_frame_id
+    );
     for c in &s.cameras {
         println!(
             "  camera     {} {}x{} ({}): {} frames matched, {} unmatched, {} detections, mean skew {:.1} ms",
             c.name, c.width, c.height, c.topic, c.frames_matched, c.frames_unmatched, c.detections, c.mean_skew_ms
         );
     }
-    println!("  frames     {} ({} without any image in tolerance)", s.frames, s.frames_without_images);
-    println!("  points     {} total, {} in box frustums", s.points, s.points_in_frustums);
+    println!(
+        "  frames     {} ({} without any image in tolerance)",
+        s.frames, s.frames_without_images
+    );
+    println!(
+        "  points     {} total, {} in box frustums",
+        s.points, s.points_in_frustums
+    );
     println!(
         "  labelled   {} ({:.1}% of frustum points); removed by denoising {} ({:.1}%)",
         s.points_labelled,
@@ -193,23 +212,42 @@ fn print_summary(s: &Summary) {
         .map(|(k, v)| format!("{k} {v}"))
         .collect::<Vec<_>>()
         .join(", ");
-    println!("  objects    {} ({})", s.objects, if classes.is_empty() { "none".into() } else { classes });
+    println!(
+        "  objects    {} ({})",
+        s.objects,
+        if classes.is_empty() {
+            "none".into()
+        } else {
+            classes
+        }
+    );
     let t = &s.stage_seconds;
-    let per = |x: f64| if s.frames == 0 { 0.0 } else { 1000.0 * x / s.frames as f64 };
+    let per = |x: f64| {
+        if s.frames == 0 {
+            0.0
+        } else {
+            1000.0 * x / s.frames as f64
+        }
+    };
     println!(
         "  ms/frame   read {:.1}  decode {:.1}  detect {:.1}  project {:.2}  denoise {:.2}  boxes {:.2}  write {:.1}  (plan {:.0} ms)",
         per(t.read_s), per(t.decode_s), per(t.detect_s), per(t.project_s), per(t.denoise_s), per(t.boxes_s), per(t.write_s), t.plan_s * 1000.0
     );
-    println!("  wall       {:.2} s, {:.1} frames/s", s.wall_seconds, s.frames_per_second);
+    println!(
+        "  wall       {:.2} s, {:.1} frames/s",
+        s.wall_seconds, s.frames_per_second
+    );
 }
 
 fn run(args: RunArgs) -> Result<()> {
     let cfg = config_from(&args)?;
     let bar = ProgressBar::new(0);
     bar.set_style(
-        ProgressStyle::with_template("{spinner} labelling [{bar:40}] {pos}/{len} frames {per_sec} eta {eta}")
-            .expect("static template")
-            .progress_chars("=> "),
+        ProgressStyle::with_template(
+            "{spinner} labelling [{bar:40}] {pos}/{len} frames {per_sec} eta {eta}",
+        )
+        .expect("static template")
+        .progress_chars("=> "),
     );
     let bar = Bar(bar);
     let opts = RunOptions {
@@ -245,7 +283,7 @@ fn main() -> ExitCode {
         .init();
     let cli = Cli::parse();
     let r = match cli.command {
-        Command::Run(a) => run(a),
+        Command::Run(a) => run(*a),
         Command::Topics { bag } => topics(bag),
     };
     match r {

@@ -9,7 +9,8 @@ use common::{bag, lidarlabel, scratch};
 /// Copies an MCAP, keeping the messages whose topic passes `keep`.
 fn copy_mcap(src: &Path, dst: &Path, keep: impl Fn(&str) -> bool) {
     let data = std::fs::read(src).unwrap();
-    let mut w = mcap::Writer::new(std::io::BufWriter::new(std::fs::File::create(dst).unwrap())).unwrap();
+    let mut w =
+        mcap::Writer::new(std::io::BufWriter::new(std::fs::File::create(dst).unwrap())).unwrap();
     for m in mcap::MessageStream::new(&data).unwrap() {
         let m = m.unwrap();
         if keep(&m.channel.topic) {
@@ -23,17 +24,33 @@ fn copy_mcap(src: &Path, dst: &Path, keep: impl Fn(&str) -> bool) {
 fn fails(bag: &Path, dir: &Path) -> String {
     let out = dir.join("out");
     let model = common::shared().join("models/yolox_nano.onnx");
-    let o = lidarlabel(&["run", bag.to_str().unwrap(), "--out", out.to_str().unwrap(), "--model", model.to_str().unwrap()]);
+    let o = lidarlabel(&[
+        "run",
+        bag.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--model",
+        model.to_str().unwrap(),
+    ]);
     let stderr = String::from_utf8_lossy(&o.stderr).trim().to_string();
     assert!(!o.status.success(), "{} should fail", bag.display());
-    assert_eq!(o.status.code(), Some(1), "an error exit, not a crash: {stderr}");
+    assert_eq!(
+        o.status.code(),
+        Some(1),
+        "an error exit, not a crash: {stderr}"
+    );
     assert_eq!(stderr.lines().count(), 1, "one-line reason, got: {stderr}");
     assert!(stderr.starts_with("error: "), "{stderr}");
     assert!(!out.exists(), "nothing at --out");
     let leftovers: Vec<PathBuf> = std::fs::read_dir(dir)
         .unwrap()
         .map(|e| e.unwrap().path())
-        .filter(|p| p.file_name().unwrap().to_string_lossy().starts_with(".lidarlabel"))
+        .filter(|p| {
+            p.file_name()
+                .unwrap()
+                .to_string_lossy()
+                .starts_with(".lidarlabel")
+        })
         .collect();
     assert!(leftovers.is_empty(), "temporary files left: {leftovers:?}");
     println!("{}: {stderr}", bag.file_name().unwrap().to_string_lossy());
@@ -94,7 +111,10 @@ fn bag_without_point_cloud() {
     let e = fails(&p, dir.path());
     assert!(e.contains("no sensor_msgs/msg/PointCloud2 topic"), "{e}");
     // The reason lists what the bag does have.
-    assert!(e.contains("/kitti/camera_color_left/image_raw (sensor_msgs/msg/Image)"), "{e}");
+    assert!(
+        e.contains("/kitti/camera_color_left/image_raw (sensor_msgs/msg/Image)"),
+        "{e}"
+    );
 }
 
 #[test]
@@ -103,14 +123,20 @@ fn bag_without_the_cameras_transform() {
     let p = dir.path().join("notf.mcap");
     copy_mcap(&dev_mcap(), &p, |t| t != "/tf_static");
     let e = fails(&p, dir.path());
-    assert!(e.contains("no transform from 'velo_link' to 'camera_color_left'"), "{e}");
+    assert!(
+        e.contains("no transform from 'velo_link' to 'camera_color_left'"),
+        "{e}"
+    );
 }
 
 #[test]
 fn bag_without_camera_info() {
     let dir = scratch("nocalib");
     let e = fails(&bag("kitti_dev_nocalib"), dir.path());
-    assert!(e.contains("no CameraInfo for camera /kitti/camera_color_left/image_raw"), "{e}");
+    assert!(
+        e.contains("no CameraInfo for camera /kitti/camera_color_left/image_raw"),
+        "{e}"
+    );
 }
 
 #[test]
@@ -119,7 +145,8 @@ fn several_clouds_need_a_choice() {
     let data = std::fs::read(dev_mcap()).unwrap();
     let p = dir.path().join("two.mcap");
     {
-        let mut w = mcap::Writer::new(std::io::BufWriter::new(std::fs::File::create(&p).unwrap())).unwrap();
+        let mut w =
+            mcap::Writer::new(std::io::BufWriter::new(std::fs::File::create(&p).unwrap())).unwrap();
         for m in mcap::MessageStream::new(&data).unwrap() {
             let m = m.unwrap();
             w.write(&m).unwrap();
@@ -127,18 +154,35 @@ fn several_clouds_need_a_choice() {
                 let mut ch = (*m.channel).clone();
                 ch.topic = "/second/points".into();
                 ch.id = 1000;
-                let m2 = mcap::Message { channel: std::sync::Arc::new(ch), ..m.clone() };
+                let m2 = mcap::Message {
+                    channel: std::sync::Arc::new(ch),
+                    ..m.clone()
+                };
                 w.write(&m2).unwrap();
             }
         }
         w.finish().unwrap();
     }
     let e = fails(&p, dir.path());
-    assert!(e.contains("--lidar") && e.contains("/second/points") && e.contains("/kitti/velo/pointcloud"), "{e}");
+    assert!(
+        e.contains("--lidar")
+            && e.contains("/second/points")
+            && e.contains("/kitti/velo/pointcloud"),
+        "{e}"
+    );
     // Naming one works.
     let out = dir.path().join("ok");
     let model = common::shared().join("models/yolox_nano.onnx");
-    let o = lidarlabel(&["run", p.to_str().unwrap(), "--out", out.to_str().unwrap(), "--lidar", "/second/points", "--model", model.to_str().unwrap()]);
+    let o = lidarlabel(&[
+        "run",
+        p.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--lidar",
+        "/second/points",
+        "--model",
+        model.to_str().unwrap(),
+    ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert_eq!(common::read_frames(&out).len(), 3);
 }
@@ -149,11 +193,25 @@ fn bad_config_and_existing_output() {
     let cfg = dir.path().join("c.json");
     std::fs::write(&cfg, r#"{"detector": {"score_treshold": 0.5}}"#).unwrap();
     let out = dir.path().join("out");
-    let o = lidarlabel(&["run", bag("kitti_dev").to_str().unwrap(), "--out", out.to_str().unwrap(), "--config", cfg.to_str().unwrap()]);
+    let o = lidarlabel(&[
+        "run",
+        bag("kitti_dev").to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--config",
+        cfg.to_str().unwrap(),
+    ]);
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && e.contains("score_treshold"), "{e}");
     std::fs::write(&cfg, r#"{"denoise": {"k": 0}}"#).unwrap();
-    let o = lidarlabel(&["run", bag("kitti_dev").to_str().unwrap(), "--out", out.to_str().unwrap(), "--config", cfg.to_str().unwrap()]);
+    let o = lidarlabel(&[
+        "run",
+        bag("kitti_dev").to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--config",
+        cfg.to_str().unwrap(),
+    ]);
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && e.contains("denoise.k"), "{e}");
     assert!(!out.exists());
@@ -161,19 +219,37 @@ fn bad_config_and_existing_output() {
     // An existing dataset is not overwritten without --overwrite, and survives the refusal.
     std::fs::create_dir_all(&out).unwrap();
     std::fs::write(out.join("keep.txt"), "mine").unwrap();
-    let o = lidarlabel(&["run", bag("kitti_dev").to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    let o = lidarlabel(&[
+        "run",
+        bag("kitti_dev").to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && e.contains("--overwrite"), "{e}");
-    assert_eq!(std::fs::read_to_string(out.join("keep.txt")).unwrap(), "mine");
+    assert_eq!(
+        std::fs::read_to_string(out.join("keep.txt")).unwrap(),
+        "mine"
+    );
 }
 
 #[test]
 fn missing_model_is_a_clear_error() {
     let dir = scratch("nomodel");
     let out = dir.path().join("out");
-    let o = lidarlabel(&["run", bag("kitti_dev").to_str().unwrap(), "--out", out.to_str().unwrap(), "--model", "/nonexistent/model.onnx"]);
+    let o = lidarlabel(&[
+        "run",
+        bag("kitti_dev").to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--model",
+        "/nonexistent/model.onnx",
+    ]);
     let e = String::from_utf8_lossy(&o.stderr);
-    assert!(!o.status.success() && e.contains("/nonexistent/model.onnx") && e.contains("not found"), "{e}");
+    assert!(
+        !o.status.success() && e.contains("/nonexistent/model.onnx") && e.contains("not found"),
+        "{e}"
+    );
     assert!(!out.exists());
 }
 
@@ -183,13 +259,32 @@ fn missing_onnx_runtime_tells_how_to_get_it() {
     let out = dir.path().join("out");
     let o = std::process::Command::new(common::bin())
         .current_dir(dir.path())
-        .env("ORT_DYLIB_PATH", dir.path().join("missing/libonnxruntime.so"))
-        .args(["run", bag("kitti_dev").to_str().unwrap(), "--out", out.to_str().unwrap()])
-        .args(["--model", common::shared().join("models/yolox_nano.onnx").to_str().unwrap()])
+        .env(
+            "ORT_DYLIB_PATH",
+            dir.path().join("missing/libonnxruntime.so"),
+        )
+        .args([
+            "run",
+            bag("kitti_dev").to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ])
+        .args([
+            "--model",
+            common::shared()
+                .join("models/yolox_nano.onnx")
+                .to_str()
+                .unwrap(),
+        ])
         .output()
         .unwrap();
     let e = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(1), "{e}");
-    assert!(e.contains("ONNX Runtime library not found") && e.contains("scripts/setup.sh") && e.contains("missing/libonnxruntime.so"), "{e}");
+    assert!(
+        e.contains("ONNX Runtime library not found")
+            && e.contains("scripts/setup.sh")
+            && e.contains("missing/libonnxruntime.so"),
+        "{e}"
+    );
     assert!(!out.exists());
 }

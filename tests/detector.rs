@@ -27,19 +27,34 @@ fn check(image: &str, ours: &[Detection], refs: &[Value], box_tol: f32, score_to
     for r in refs {
         let cls = r["cls"].as_u64().unwrap() as usize;
         let score = r["score"].as_f64().unwrap() as f32;
-        let rb: Vec<f32> = r["box"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap() as f32).collect();
+        let rb: Vec<f32> = r["box"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap() as f32)
+            .collect();
         let hit = ours.iter().enumerate().find(|(i, d)| {
             !used[*i]
                 && d.class_id == cls
                 && (d.score - score).abs() <= score_tol
-                && d.bbox.iter().zip(&rb).all(|(a, b)| (a - b).abs() <= box_tol)
+                && d.bbox
+                    .iter()
+                    .zip(&rb)
+                    .all(|(a, b)| (a - b).abs() <= box_tol)
         });
         match hit {
             Some((i, d)) => {
                 used[i] = true;
-                println!("{image}: {} {:.4} {:?} ~ ref {score:.4} {rb:?}", COCO_CLASSES[cls], d.score, d.bbox);
+                println!(
+                    "{image}: {} {:.4} {:?} ~ ref {score:.4} {rb:?}",
+                    COCO_CLASSES[cls], d.score, d.bbox
+                );
             }
-            None => assert!(near(score), "{image}: reference {} {score} {rb:?} not found in {ours:?}", COCO_CLASSES[cls]),
+            None => assert!(
+                near(score),
+                "{image}: reference {} {score} {rb:?} not found in {ours:?}",
+                COCO_CLASSES[cls]
+            ),
         }
     }
     for (d, u) in ours.iter().zip(&used) {
@@ -53,12 +68,20 @@ fn reference_canvases_give_reference_detections() {
     let mut det = detector_all_classes();
     let mut checked = 0;
     for (path, r) in refs["results"]["yolox_nano.onnx"].as_object().unwrap() {
-        let stem = std::path::Path::new(path).file_stem().unwrap().to_str().unwrap();
-        let canvas = load_file(&shared().join(format!("models/reference/{stem}_yolox_nano_letterbox.png"))).unwrap();
+        let stem = std::path::Path::new(path)
+            .file_stem()
+            .unwrap()
+            .to_str()
+            .unwrap();
+        let canvas =
+            load_file(&shared().join(format!("models/reference/{stem}_yolox_nano_letterbox.png")))
+                .unwrap();
         assert_eq!((canvas.width, canvas.height), (416, 416));
         let (w, h) = r["image"].as_str().unwrap().split_once('x').unwrap();
         let size = (w.parse().unwrap(), h.parse().unwrap());
-        let ours = det.detect_canvas(&canvas.data, r["r"].as_f64().unwrap(), size).unwrap();
+        let ours = det
+            .detect_canvas(&canvas.data, r["r"].as_f64().unwrap(), size)
+            .unwrap();
         check(stem, &ours, r["detections"].as_array().unwrap(), 1.0, 0.01);
         checked += 1;
     }
@@ -71,20 +94,43 @@ fn letterbox_of_the_png_matches_the_reference_canvas_and_detections() {
     let mut det = detector_all_classes();
     for (path, r) in refs["results"]["yolox_nano.onnx"].as_object().unwrap() {
         let img = load_file(&shared().join(path)).unwrap();
-        let stem = std::path::Path::new(path).file_stem().unwrap().to_str().unwrap();
-        let canvas = load_file(&shared().join(format!("models/reference/{stem}_yolox_nano_letterbox.png"))).unwrap();
+        let stem = std::path::Path::new(path)
+            .file_stem()
+            .unwrap()
+            .to_str()
+            .unwrap();
+        let canvas =
+            load_file(&shared().join(format!("models/reference/{stem}_yolox_nano_letterbox.png")))
+                .unwrap();
         let lb = letterbox(&img, [0, 0, img.width, img.height], 416);
         assert!((lb.scale - r["r"].as_f64().unwrap()).abs() < 1e-12);
-        let max_diff = lb.rgb.iter().zip(&canvas.data).map(|(a, b)| a.abs_diff(*b)).max().unwrap();
+        let max_diff = lb
+            .rgb
+            .iter()
+            .zip(&canvas.data)
+            .map(|(a, b)| a.abs_diff(*b))
+            .max()
+            .unwrap();
         // The exact rule gives the same bytes; a JPEG decoder may differ by a grey level or so.
         let jpeg = path.ends_with(".jpg");
-        assert!(max_diff <= if jpeg { 3 } else { 1 }, "{stem}: letterbox differs by {max_diff}");
-        let ours = det.detect_canvas(&lb.rgb, lb.scale, (img.width, img.height)).unwrap();
+        assert!(
+            max_diff <= if jpeg { 3 } else { 1 },
+            "{stem}: letterbox differs by {max_diff}"
+        );
+        let ours = det
+            .detect_canvas(&lb.rgb, lb.scale, (img.width, img.height))
+            .unwrap();
         println!("{stem}: letterbox max difference {max_diff}");
         // MODELS.md: resampling differences moved scores by up to 0.0081 and boxes by 0.82 px;
         // a different JPEG decoder (its chroma upsampling) adds about as much again.
         let (box_tol, score_tol) = if jpeg { (2.0, 0.02) } else { (1.0, 0.01) };
-        check(stem, &ours, r["detections"].as_array().unwrap(), box_tol, score_tol);
+        check(
+            stem,
+            &ours,
+            r["detections"].as_array().unwrap(),
+            box_tol,
+            score_tol,
+        );
     }
 }
 
@@ -105,5 +151,7 @@ fn tiled_default_finds_the_labelled_car_of_000003() {
         .fold(0.0, f32::max);
     assert!(best >= 0.6, "best IoU with the GT car {best}");
     // Only the configured classes come out.
-    assert!(dets.iter().all(|d| cfg.classes.iter().any(|c| c == COCO_CLASSES[d.class_id])));
+    assert!(dets
+        .iter()
+        .all(|d| cfg.classes.iter().any(|c| c == COCO_CLASSES[d.class_id])));
 }

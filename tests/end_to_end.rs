@@ -2,7 +2,10 @@
 
 mod common;
 
-use common::{bag, kitti_point_counts, kitti_velodyne, lidarlabel, read_boxes, read_frames, read_points, scratch, PointRow};
+use common::{
+    bag, kitti_point_counts, kitti_velodyne, lidarlabel, read_boxes, read_frames, read_points,
+    scratch, PointRow,
+};
 
 const IDS: [&str; 3] = ["000001", "000002", "000003"];
 
@@ -13,7 +16,11 @@ fn run_cli(out: &std::path::Path, extra: &[&str]) -> serde_json::Value {
     args.extend(["--model", model.to_str().unwrap()]);
     args.extend(extra);
     let o = lidarlabel(&args);
-    assert!(o.status.success(), "lidarlabel failed: {}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        o.status.success(),
+        "lidarlabel failed: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
     let stdout = String::from_utf8_lossy(&o.stdout);
     assert!(stdout.contains("frames     3"), "{stdout}");
     serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap()
@@ -28,7 +35,11 @@ fn check_dataset(out: &std::path::Path) -> Vec<PointRow> {
     for (f, (&n, id)) in counts.iter().zip(IDS).enumerate() {
         let bin = kitti_velodyne(id);
         for (i, p) in points[at..at + n].iter().enumerate() {
-            assert_eq!((p.frame, p.point), (f as u32, i as u32), "every point once, in order");
+            assert_eq!(
+                (p.frame, p.point),
+                (f as u32, i as u32),
+                "every point once, in order"
+            );
             assert_eq!(p.xyz, [bin[i][0], bin[i][1], bin[i][2]]);
             assert_eq!(p.intensity, bin[i][3]);
             assert_eq!(p.label.is_none(), p.instance == 0);
@@ -38,31 +49,52 @@ fn check_dataset(out: &std::path::Path) -> Vec<PointRow> {
     }
     let boxes = read_boxes(out);
     for b in &boxes {
-        let members: Vec<&PointRow> = points.iter().filter(|p| p.frame == b.frame && p.instance == b.instance).collect();
+        let members: Vec<&PointRow> = points
+            .iter()
+            .filter(|p| p.frame == b.frame && p.instance == b.instance)
+            .collect();
         assert_eq!(members.len() as u32, b.num_points);
-        assert!(members.iter().all(|p| p.label.as_deref() == Some(b.label.as_str())));
+        assert!(members
+            .iter()
+            .all(|p| p.label.as_deref() == Some(b.label.as_str())));
         assert!(b.lwh.iter().all(|v| *v > 0.0));
         assert_eq!(b.camera, "camera_color_left");
         assert!(b.bbox[2] > b.bbox[0] && b.bbox[3] > b.bbox[1]);
         // The box holds its points (up to float rounding).
         let (s, c) = (b.yaw as f64).sin_cos();
         for p in members {
-            let (dx, dy) = (p.xyz[0] as f64 - b.xyz[0] as f64, p.xyz[1] as f64 - b.xyz[1] as f64);
+            let (dx, dy) = (
+                p.xyz[0] as f64 - b.xyz[0] as f64,
+                p.xyz[1] as f64 - b.xyz[1] as f64,
+            );
             let (u, v) = (dx * c + dy * s, -dx * s + dy * c);
-            assert!(u.abs() <= b.lwh[0] as f64 / 2.0 + 1e-3 && v.abs() <= b.lwh[1] as f64 / 2.0 + 1e-3, "{b:?} {p:?} {u} {v}");
+            assert!(
+                u.abs() <= b.lwh[0] as f64 / 2.0 + 1e-3 && v.abs() <= b.lwh[1] as f64 / 2.0 + 1e-3,
+                "{b:?} {p:?} {u} {v}"
+            );
             assert!((p.xyz[2] - b.xyz[2]).abs() <= b.lwh[2] / 2.0 + 1e-3);
         }
     }
-    let labelled_instances: std::collections::BTreeSet<(u32, u32)> =
-        points.iter().filter(|p| p.instance > 0).map(|p| (p.frame, p.instance)).collect();
-    assert_eq!(labelled_instances.len(), boxes.len(), "one box per instance");
+    let labelled_instances: std::collections::BTreeSet<(u32, u32)> = points
+        .iter()
+        .filter(|p| p.instance > 0)
+        .map(|p| (p.frame, p.instance))
+        .collect();
+    assert_eq!(
+        labelled_instances.len(),
+        boxes.len(),
+        "one box per instance"
+    );
     let frames = read_frames(out);
     assert_eq!(frames.len(), 3);
     for (f, row) in frames.iter().enumerate() {
         assert_eq!(row.0, f as u32);
         assert_eq!(row.1, 1317042000000000000 + f as i64 * 100_000_000);
         assert_eq!(row.2 as usize, counts[f]);
-        let labelled = points.iter().filter(|p| p.frame == f as u32 && p.label.is_some()).count();
+        let labelled = points
+            .iter()
+            .filter(|p| p.frame == f as u32 && p.label.is_some())
+            .count();
         assert_eq!(row.3 as usize, labelled);
     }
     points
@@ -77,7 +109,11 @@ fn precision(points: &[PointRow]) -> (f64, f64, u64) {
         lab += b;
         gt += c;
     }
-    (tp as f64 / lab.max(1) as f64, tp as f64 / gt.max(1) as f64, lab)
+    (
+        tp as f64 / lab.max(1) as f64,
+        tp as f64 / gt.max(1) as f64,
+        lab,
+    )
 }
 
 #[test]
@@ -102,9 +138,15 @@ fn kmeans_labels_are_more_precise_than_raw_frustums() {
     for (s, pts, method) in [(&s_km, &p_km, "kmeans"), (&s_none, &p_none, "none")] {
         assert_eq!(s["frames"], 3);
         assert_eq!(s["points"], 360269);
-        assert_eq!(s["points_labelled"].as_u64().unwrap() as usize, pts.iter().filter(|p| p.label.is_some()).count());
+        assert_eq!(
+            s["points_labelled"].as_u64().unwrap() as usize,
+            pts.iter().filter(|p| p.label.is_some()).count()
+        );
         assert_eq!(s["config"]["denoise"]["method"], method);
-        assert_eq!(s["config"]["detector"]["score_threshold"].as_f64().unwrap() as f32, 0.3);
+        assert_eq!(
+            s["config"]["detector"]["score_threshold"].as_f64().unwrap() as f32,
+            0.3
+        );
     }
     assert_eq!(s_none["points_removed"], 0);
     assert!(s_km["points_removed"].as_u64().unwrap() > 0);
@@ -120,11 +162,19 @@ fn a_run_repeats_exactly_from_its_recorded_config() {
     let cfg = dir.path().join("config.json");
     std::fs::write(&cfg, serde_json::to_string(&s["config"]).unwrap()).unwrap();
     let b = dir.path().join("b");
-    let o = lidarlabel(&["run", bag("kitti_dev").to_str().unwrap(), "--out", b.to_str().unwrap(), "--config", cfg.to_str().unwrap()]);
+    let o = lidarlabel(&[
+        "run",
+        bag("kitti_dev").to_str().unwrap(),
+        "--out",
+        b.to_str().unwrap(),
+        "--config",
+        cfg.to_str().unwrap(),
+    ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert_eq!(read_points(&a), read_points(&b));
     assert_eq!(read_boxes(&a), read_boxes(&b));
-    let sb: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(b.join("summary.json")).unwrap()).unwrap();
+    let sb: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(b.join("summary.json")).unwrap()).unwrap();
     assert_eq!(sb["config"]["denoise"]["k"], 3);
 }
 
@@ -139,11 +189,27 @@ fn toml_config_and_flags_combine() {
     )
     .unwrap();
     let out = dir.path().join("o");
-    let o = lidarlabel(&["run", bag("kitti_dev").to_str().unwrap(), "--out", out.to_str().unwrap(), "--config", cfg.to_str().unwrap(), "--denoise", "kmeans", "--json"]);
+    let o = lidarlabel(&[
+        "run",
+        bag("kitti_dev").to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--config",
+        cfg.to_str().unwrap(),
+        "--denoise",
+        "kmeans",
+        "--json",
+    ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let s: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(s["config"]["threads"], 1);
-    assert_eq!(s["config"]["detector"]["score_threshold"].as_f64().unwrap() as f32, 0.5);
-    assert_eq!(s["config"]["denoise"]["method"], "kmeans", "the flag overrides the file");
+    assert_eq!(
+        s["config"]["detector"]["score_threshold"].as_f64().unwrap() as f32,
+        0.5
+    );
+    assert_eq!(
+        s["config"]["denoise"]["method"], "kmeans",
+        "the flag overrides the file"
+    );
     assert_eq!(read_points(&out).len(), 360269);
 }

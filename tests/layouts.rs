@@ -9,7 +9,6 @@
 //! through the library and its dataset compared with the plain bag's, point by point.
 
 // tests/common/mod.rs is shared by every test binary; its `!(w > 0.0)` (NaN-aware) trips this lint.
-#[allow(clippy::neg_cmp_op_on_partial_ord)]
 mod common;
 
 use std::collections::{BTreeMap, HashMap};

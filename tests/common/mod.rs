@@ -27,7 +27,10 @@ pub fn bag(name: &str) -> PathBuf {
 pub fn scratch(name: &str) -> tempfile::TempDir {
     let base = root().join("target").join("test-scratch");
     std::fs::create_dir_all(&base).unwrap();
-    tempfile::Builder::new().prefix(&format!("{name}-")).tempdir_in(base).unwrap()
+    tempfile::Builder::new()
+        .prefix(&format!("{name}-"))
+        .tempdir_in(base)
+        .unwrap()
 }
 
 pub fn bin() -> &'static str {
@@ -132,9 +135,18 @@ pub fn read_boxes(dir: &Path) -> Vec<BoxRowT> {
                 num_points: col::<UInt32Array>(&b, "num_points").value(i),
                 camera: col::<StringArray>(&b, "camera").value(i).to_string(),
                 xyz: [f("x").value(i), f("y").value(i), f("z").value(i)],
-                lwh: [f("length").value(i), f("width").value(i), f("height").value(i)],
+                lwh: [
+                    f("length").value(i),
+                    f("width").value(i),
+                    f("height").value(i),
+                ],
                 yaw: f("yaw").value(i),
-                bbox: [f("x1").value(i), f("y1").value(i), f("x2").value(i), f("y2").value(i)],
+                bbox: [
+                    f("x1").value(i),
+                    f("y1").value(i),
+                    f("x2").value(i),
+                    f("y2").value(i),
+                ],
             });
         }
     }
@@ -178,7 +190,12 @@ pub fn kitti_calib(id: &str) -> HashMap<String, Vec<f64>> {
         .unwrap()
         .lines()
         .filter_map(|l| l.split_once(':'))
-        .map(|(k, v)| (k.trim().to_string(), v.split_whitespace().map(|x| x.parse().unwrap()).collect()))
+        .map(|(k, v)| {
+            (
+                k.trim().to_string(),
+                v.split_whitespace().map(|x| x.parse().unwrap()).collect(),
+            )
+        })
         .collect()
 }
 
@@ -192,7 +209,13 @@ pub struct KittiCalib {
 impl KittiCalib {
     pub fn load(id: &str) -> Self {
         let c = kitti_calib(id);
-        let m34 = |v: &[f64]| [[v[0], v[1], v[2], v[3]], [v[4], v[5], v[6], v[7]], [v[8], v[9], v[10], v[11]]];
+        let m34 = |v: &[f64]| {
+            [
+                [v[0], v[1], v[2], v[3]],
+                [v[4], v[5], v[6], v[7]],
+                [v[8], v[9], v[10], v[11]],
+            ]
+        };
         let r = &c["R0_rect"];
         KittiCalib {
             p2: m34(&c["P2"]),
@@ -202,7 +225,9 @@ impl KittiCalib {
     }
     pub fn rect(&self, p: [f64; 3]) -> [f64; 3] {
         let t = &self.tr;
-        let c: Vec<f64> = (0..3).map(|i| t[i][0] * p[0] + t[i][1] * p[1] + t[i][2] * p[2] + t[i][3]).collect();
+        let c: Vec<f64> = (0..3)
+            .map(|i| t[i][0] * p[0] + t[i][1] * p[1] + t[i][2] * p[2] + t[i][3])
+            .collect();
         let r = &self.r0;
         [0, 1, 2].map(|i| r[i][0] * c[0] + r[i][1] * c[1] + r[i][2] * c[2])
     }
@@ -246,7 +271,11 @@ pub fn kitti_labels(id: &str) -> Vec<KittiObject> {
 impl KittiObject {
     /// The KITTI convention of shared/README.md, in the rectified camera frame.
     pub fn contains_rect(&self, rect: [f64; 3]) -> bool {
-        let d = [rect[0] - self.loc[0], rect[1] - self.loc[1], rect[2] - self.loc[2]];
+        let d = [
+            rect[0] - self.loc[0],
+            rect[1] - self.loc[1],
+            rect[2] - self.loc[2],
+        ];
         let (s, c) = self.ry.sin_cos();
         let lx = c * d[0] - s * d[2];
         let lz = s * d[0] + c * d[2];
@@ -274,14 +303,19 @@ pub fn pred_group(label: &str) -> Option<&'static str> {
 
 /// Point-level precision/recall counts of one KITTI frame: (true positives, labelled, GT points).
 /// Only points that project into the image count; Misc and DontCare points are ignored.
-pub fn kitti_point_counts(id: &str, rows: &[&PointRow], width: f64, height: f64) -> (u64, u64, u64) {
+pub fn kitti_point_counts(
+    id: &str,
+    rows: &[&PointRow],
+    width: f64,
+    height: f64,
+) -> (u64, u64, u64) {
     let calib = KittiCalib::load(id);
     let objs = kitti_labels(id);
     let (mut tp, mut labelled, mut gt) = (0, 0, 0);
     for r in rows {
         let p = [r.xyz[0] as f64, r.xyz[1] as f64, r.xyz[2] as f64];
         let [u, v, w] = calib.project(p);
-        if !(w > 0.0) {
+        if w.is_nan() || w <= 0.0 {
             continue;
         }
         let (u, v) = (u / w, v / w);
@@ -298,7 +332,11 @@ pub fn kitti_point_counts(id: &str, rows: &[&PointRow], width: f64, height: f64)
         }
         if inside.is_empty()
             && objs.iter().any(|o| {
-                o.kind == "DontCare" && u >= o.bbox[0] && u <= o.bbox[2] && v >= o.bbox[1] && v <= o.bbox[3]
+                o.kind == "DontCare"
+                    && u >= o.bbox[0]
+                    && u <= o.bbox[2]
+                    && v >= o.bbox[1]
+                    && v <= o.bbox[3]
             })
         {
             continue;
@@ -310,9 +348,9 @@ pub fn kitti_point_counts(id: &str, rows: &[&PointRow], width: f64, height: f64)
         }
         if let Some(label) = &r.label {
             labelled += 1;
-            let right = gt_groups.iter().any(|g| {
-                pred_group(label) == Some(*g) || (*g == "cyclist" && label == "person")
-            });
+            let right = gt_groups
+                .iter()
+                .any(|g| pred_group(label) == Some(*g) || (*g == "cyclist" && label == "person"));
             if right {
                 tp += 1;
             }

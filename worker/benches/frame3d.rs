@@ -39,7 +39,8 @@ fn frame() -> (Cloud, lidarlabel_worker::calib::CameraCalib) {
 
 /// The ground-truth 2D boxes of 000001 (Truck, Car, Cyclist) as detections of their COCO class.
 fn boxes() -> Vec<Detection> {
-    let text = std::fs::read_to_string(shared().join("data/kitti/training/label_2/000001.txt")).unwrap();
+    let text =
+        std::fs::read_to_string(shared().join("data/kitti/training/label_2/000001.txt")).unwrap();
     text.lines()
         .filter_map(|l| {
             let f: Vec<&str> = l.split_whitespace().collect();
@@ -71,7 +72,11 @@ fn bench(c: &mut Criterion) {
     for method in [DenoiseMethod::None, DenoiseMethod::Kmeans] {
         let mut dn = cfg.denoise.clone();
         dn.method = method;
-        let views = [CameraView { camera: 0, calib: &calib, detections: &dets }];
+        let views = [CameraView {
+            camera: 0,
+            calib: &calib,
+            detections: &dets,
+        }];
         c.bench_function(&format!("frame 3D work, denoise {method:?}"), |b| {
             b.iter(|| label_frame(&cloud.xyz, &views, &cfg.fusion, &dn))
         });

@@ -19,7 +19,9 @@ pub enum BagError {
         #[source]
         source: std::io::Error,
     },
-    #[error("{path} is not a bag: expected a rosbag2 directory with metadata.yaml or an .mcap file")]
+    #[error(
+        "{path} is not a bag: expected a rosbag2 directory with metadata.yaml or an .mcap file"
+    )]
     NotABag { path: PathBuf },
     #[error("cannot read rosbag2 metadata {path}: {message}")]
     Metadata { path: PathBuf, message: String },
@@ -175,7 +177,11 @@ impl Bag {
                     s.channels
                         .values()
                         .map(|c| {
-                            let n = stats.channel_message_counts.get(&c.id).copied().unwrap_or(0);
+                            let n = stats
+                                .channel_message_counts
+                                .get(&c.id)
+                                .copied()
+                                .unwrap_or(0);
                             (c.clone(), n)
                         })
                         .collect::<Vec<_>>(),
@@ -194,7 +200,10 @@ impl Bag {
                             path: f.path.clone(),
                             source,
                         })?;
-                        by_id.entry(m.channel.id).or_insert((m.channel.clone(), 0)).1 += 1;
+                        by_id
+                            .entry(m.channel.id)
+                            .or_insert((m.channel.clone(), 0))
+                            .1 += 1;
                     }
                     by_id.into_values().collect()
                 }
@@ -202,7 +211,11 @@ impl Bag {
             for (c, n) in counted {
                 let t = topics.entry(c.topic.clone()).or_insert_with(|| TopicInfo {
                     name: c.topic.clone(),
-                    type_name: c.schema.as_ref().map(|s| s.name.clone()).unwrap_or_default(),
+                    type_name: c
+                        .schema
+                        .as_ref()
+                        .map(|s| s.name.clone())
+                        .unwrap_or_default(),
                     count: 0,
                 });
                 t.count += n;
@@ -242,7 +255,8 @@ impl Bag {
                         match event.map_err(mcap_err)? {
                             IndexedReadEvent::ReadChunkRequest { offset, length } => {
                                 let start = offset as usize;
-                                let end = start.checked_add(length).filter(|&e| e <= file.map.len());
+                                let end =
+                                    start.checked_add(length).filter(|&e| e <= file.map.len());
                                 let Some(end) = end else {
                                     return Err(mcap_err(mcap::McapError::BadIndex).into());
                                 };

@@ -59,7 +59,12 @@ pub fn min_area_rect(points: &[[f64; 2]]) -> ([f64; 2], f64, f64, f64) {
         let b = hull[(i + 1) % hull.len()];
         let theta = (b[1] - a[1]).atan2(b[0] - a[0]);
         let (s, c) = theta.sin_cos();
-        let (mut u0, mut u1, mut v0, mut v1) = (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
+        let (mut u0, mut u1, mut v0, mut v1) = (
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+        );
         for p in &hull {
             let u = p[0] * c + p[1] * s;
             let v = -p[0] * s + p[1] * c;
@@ -81,7 +86,12 @@ pub fn min_area_rect(points: &[[f64; 2]]) -> ([f64; 2], f64, f64, f64) {
     if du >= dv {
         (centre, du, dv, wrap_half_pi(theta))
     } else {
-        (centre, dv, du, wrap_half_pi(theta + std::f64::consts::FRAC_PI_2))
+        (
+            centre,
+            dv,
+            du,
+            wrap_half_pi(theta + std::f64::consts::FRAC_PI_2),
+        )
     }
 }
 
@@ -103,8 +113,14 @@ pub fn fit_box(points: &[[f32; 3]]) -> Box3d {
     let (c, l, w, yaw) = min_area_rect(&xy);
     let (z0, z1) = points
         .iter()
-        .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), p| (a.min(p[2]), b.max(p[2])));
-    let (z0, z1) = if points.is_empty() { (0.0, 0.0) } else { (z0, z1) };
+        .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), p| {
+            (a.min(p[2]), b.max(p[2]))
+        });
+    let (z0, z1) = if points.is_empty() {
+        (0.0, 0.0)
+    } else {
+        (z0, z1)
+    };
     Box3d {
         center: [c[0] as f32, c[1] as f32, (z0 + z1) / 2.0],
         length: (l as f32).max(MIN_EXTENT),
@@ -126,7 +142,11 @@ mod tests {
         let mut pts = Vec::new();
         for i in 0..=40 {
             for &(u, v) in &[(i as f64 * 0.1 - 2.0, -1.0), (i as f64 * 0.1 - 2.0, 1.0)] {
-                pts.push([(5.0 + u * c - v * s) as f32, (3.0 + u * s + v * c) as f32, (i % 3) as f32 * 0.5]);
+                pts.push([
+                    (5.0 + u * c - v * s) as f32,
+                    (3.0 + u * s + v * c) as f32,
+                    (i % 3) as f32 * 0.5,
+                ]);
             }
         }
         let b = fit_box(&pts);
@@ -142,10 +162,14 @@ mod tests {
         // A deterministic scatter (a linear congruential sequence), not a neat outline.
         let mut x = 12345u64;
         let mut next = || {
-            x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            x = x
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             (x >> 33) as f64 / (1u64 << 31) as f64
         };
-        let pts: Vec<[f64; 2]> = (0..500).map(|_| [10.0 + 4.0 * next(), 5.0 + 1.5 * next() + next()]).collect();
+        let pts: Vec<[f64; 2]> = (0..500)
+            .map(|_| [10.0 + 4.0 * next(), 5.0 + 1.5 * next() + next()])
+            .collect();
         let hull = convex_hull(&pts);
         let (c, l, w, yaw) = min_area_rect(&pts);
         let (s, co) = yaw.sin_cos();

@@ -8,7 +8,9 @@ use crate::msgs::{CameraInfo, TransformStamped};
 
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum CalibError {
-    #[error("no transform from '{source_frame}' to '{target_frame}' in the TF tree (frames: {frames})")]
+    #[error(
+        "no transform from '{source_frame}' to '{target_frame}' in the TF tree (frames: {frames})"
+    )]
     NoPath {
         source_frame: String,
         target_frame: String,
@@ -53,7 +55,9 @@ fn to_iso(t: &TransformStamped) -> Result<Isometry3<f64>, CalibError> {
     let quat = Quaternion::new(q.w, q.x, q.y, q.z);
     let norm = quat.norm();
     if !(0.9..=1.1).contains(&norm) {
-        return Err(bad(&format!("rotation quaternion has norm {norm:.4}, expected 1")));
+        return Err(bad(&format!(
+            "rotation quaternion has norm {norm:.4}, expected 1"
+        )));
     }
     Ok(Isometry3::from_parts(
         Translation3::new(tr.x, tr.y, tr.z),
@@ -201,9 +205,18 @@ impl CameraModel {
             reason,
         };
         if info.width == 0 || info.height == 0 {
-            return Err(bad(format!("image size {}x{} is empty", info.width, info.height)));
+            return Err(bad(format!(
+                "image size {}x{} is empty",
+                info.width, info.height
+            )));
         }
-        if info.k.iter().chain(info.p.iter()).chain(info.d.iter()).any(|v| !v.is_finite()) {
+        if info
+            .k
+            .iter()
+            .chain(info.p.iter())
+            .chain(info.d.iter())
+            .any(|v| !v.is_finite())
+        {
             return Err(bad("K, P or D holds a non-finite value".into()));
         }
         let d_nonzero = info.d.iter().any(|v| *v != 0.0);
@@ -245,7 +258,9 @@ impl CameraModel {
             info.p
         } else {
             let k = info.k;
-            [k[0], k[1], k[2], 0.0, k[3], k[4], k[5], 0.0, k[6], k[7], k[8], 0.0]
+            [
+                k[0], k[1], k[2], 0.0, k[3], k[4], k[5], 0.0, k[6], k[7], k[8], 0.0,
+            ]
         };
         let mut m = CameraModel {
             width: info.width,
@@ -259,7 +274,12 @@ impl CameraModel {
         };
         if m.distortion != Distortion::None {
             let (cx, cy) = (info.k[2], info.k[5]);
-            let corners = [(0.0, 0.0), (m.width as f64, 0.0), (0.0, m.height as f64), (m.width as f64, m.height as f64)];
+            let corners = [
+                (0.0, 0.0),
+                (m.width as f64, 0.0),
+                (0.0, m.height as f64),
+                (m.width as f64, m.height as f64),
+            ];
             let r2 = corners
                 .iter()
                 .map(|(u, v)| ((u - cx) / fx).powi(2) + ((v - cy) / fy).powi(2))

@@ -32,7 +32,9 @@ pub enum CloudError {
         datatype: u8,
         expected: &'static str,
     },
-    #[error("PointCloud2 field '{name}' at offset {offset} does not fit in point_step {point_step}")]
+    #[error(
+        "PointCloud2 field '{name}' at offset {offset} does not fit in point_step {point_step}"
+    )]
     FieldOutsideStep {
         name: String,
         offset: u32,
@@ -129,7 +131,9 @@ pub fn decode_cloud(msg: &PointCloud2) -> Result<Cloud, CloudError> {
     };
     let (w, h) = (msg.width as u64, msg.height as u64);
     let (ps, rs) = (msg.point_step as u64, msg.row_step as u64);
-    let n = w.checked_mul(h).ok_or_else(|| CloudError::Layout("width × height overflows".into()))?;
+    let n = w
+        .checked_mul(h)
+        .ok_or_else(|| CloudError::Layout("width × height overflows".into()))?;
     if n > 0 {
         if ps == 0 {
             return Err(CloudError::Layout("point_step is 0".into()));
@@ -139,7 +143,9 @@ pub fn decode_cloud(msg: &PointCloud2) -> Result<Cloud, CloudError> {
                 "row_step {rs} is less than width {w} × point_step {ps}"
             )));
         }
-        let needed = (h - 1).saturating_mul(rs).saturating_add(w.saturating_mul(ps));
+        let needed = (h - 1)
+            .saturating_mul(rs)
+            .saturating_add(w.saturating_mul(ps));
         if (msg.data.len() as u64) < needed {
             return Err(CloudError::Layout(format!(
                 "data has {} bytes, {h} rows of row_step {rs} need {needed}",

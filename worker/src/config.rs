@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct Config {
     /// PointCloud2 topic to label; `None` = the bag's only one.
@@ -21,21 +21,6 @@ pub struct Config {
     pub denoise: DenoiseConfig,
     /// Worker threads for decode/detect/fuse; 0 = one per core.
     pub threads: usize,
-}
-
-impl Default for Config {
-    fn default() -> Self {
-        Config {
-            lidar: None,
-            cameras: Vec::new(),
-            camera_info: BTreeMap::new(),
-            sync: SyncConfig::default(),
-            detector: DetectorConfig::default(),
-            fusion: FusionConfig::default(),
-            denoise: DenoiseConfig::default(),
-            threads: 0,
-        }
-    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -208,33 +193,60 @@ impl Config {
         };
         let d = &self.detector;
         if !(d.score_threshold >= 0.0 && d.score_threshold < 1.0) {
-            return bad("detector.score_threshold", format!("{} is not in [0, 1)", d.score_threshold));
+            return bad(
+                "detector.score_threshold",
+                format!("{} is not in [0, 1)", d.score_threshold),
+            );
         }
         if !(d.nms_iou > 0.0 && d.nms_iou <= 1.0) {
-            return bad("detector.nms_iou", format!("{} is not in (0, 1]", d.nms_iou));
+            return bad(
+                "detector.nms_iou",
+                format!("{} is not in (0, 1]", d.nms_iou),
+            );
         }
         if d.input_size < 32 || d.input_size % 32 != 0 || d.input_size > 4096 {
-            return bad("detector.input_size", format!("{} is not a multiple of 32 in 32..4096", d.input_size));
+            return bad(
+                "detector.input_size",
+                format!("{} is not a multiple of 32 in 32..4096", d.input_size),
+            );
         }
         if !(d.tile_overlap >= 0.0 && d.tile_overlap < 0.9) {
-            return bad("detector.tile_overlap", format!("{} is not in [0, 0.9)", d.tile_overlap));
+            return bad(
+                "detector.tile_overlap",
+                format!("{} is not in [0, 0.9)", d.tile_overlap),
+            );
         }
-        if !(d.tile_aspect >= 1.0) {
-            return bad("detector.tile_aspect", format!("{} is below 1", d.tile_aspect));
+        if d.tile_aspect.is_nan() || d.tile_aspect < 1.0 {
+            return bad(
+                "detector.tile_aspect",
+                format!("{} is below 1", d.tile_aspect),
+            );
         }
         if let Some(f) = d.max_box_area_fraction {
             if !(f > 0.0 && f <= 1.0) {
-                return bad("detector.max_box_area_fraction", format!("{f} is not in (0, 1]"));
+                return bad(
+                    "detector.max_box_area_fraction",
+                    format!("{f} is not in (0, 1]"),
+                );
             }
         }
         if d.classes.is_empty() {
-            return bad("detector.classes", "is empty: nothing would be labelled".into());
+            return bad(
+                "detector.classes",
+                "is empty: nothing would be labelled".into(),
+            );
         }
         if !(self.sync.tolerance_ms >= 0.0 && self.sync.tolerance_ms.is_finite()) {
-            return bad("sync.tolerance_ms", format!("{} is not a non-negative number", self.sync.tolerance_ms));
+            return bad(
+                "sync.tolerance_ms",
+                format!("{} is not a non-negative number", self.sync.tolerance_ms),
+            );
         }
         if !(self.fusion.min_depth >= 0.0 && self.fusion.min_depth.is_finite()) {
-            return bad("fusion.min_depth", format!("{} is not a non-negative number", self.fusion.min_depth));
+            return bad(
+                "fusion.min_depth",
+                format!("{} is not a non-negative number", self.fusion.min_depth),
+            );
         }
         if self.denoise.k == 0 || self.denoise.k > 64 {
             return bad("denoise.k", format!("{} is not in 1..=64", self.denoise.k));

@@ -14,8 +14,8 @@ use arrow_array::{ArrayRef, Float32Array, Int64Array, RecordBatch, StringArray, 
 use arrow_schema::{DataType, Field, Schema, SchemaRef};
 use parquet::arrow::ArrowWriter;
 use parquet::basic::{Compression, ZstdLevel};
-use parquet::file::properties::WriterProperties;
 use parquet::file::metadata::KeyValue;
+use parquet::file::properties::WriterProperties;
 
 use crate::cloud::Cloud;
 use crate::fusion::FrameLabels;
@@ -153,7 +153,10 @@ impl DatasetWriter {
                     .next()
                     .is_none();
             if !empty_dir && !overwrite {
-                return Err(out_err(out, "already exists and is not empty (use --overwrite to replace it)"));
+                return Err(out_err(
+                    out,
+                    "already exists and is not empty (use --overwrite to replace it)",
+                ));
             }
         }
         let parent = match out.parent() {
@@ -169,9 +172,14 @@ impl DatasetWriter {
             .into_iter()
             .map(|(k, v)| KeyValue::new(k, v))
             .collect();
-        let file = File::create(tmp.path().join("points.parquet")).map_err(|e| out_err(tmp.path(), e))?;
-        let points = ArrowWriter::try_new(file, points_schema(), Some(props(&metadata)))
-            .map_err(|source| DatasetError::Parquet { file: "points.parquet", source })?;
+        let file =
+            File::create(tmp.path().join("points.parquet")).map_err(|e| out_err(tmp.path(), e))?;
+        let points = ArrowWriter::try_new(file, points_schema(), Some(props(&metadata))).map_err(
+            |source| DatasetError::Parquet {
+                file: "points.parquet",
+                source,
+            },
+        )?;
         Ok(DatasetWriter {
             out: out.to_path_buf(),
             tmp: Some(tmp),
@@ -193,7 +201,10 @@ impl DatasetWriter {
         camera_names: &[String],
     ) -> Result<(), DatasetError> {
         let n = cloud.len();
-        let perr = |source| DatasetError::Arrow { file: "points.parquet", source };
+        let perr = |source| DatasetError::Arrow {
+            file: "points.parquet",
+            source,
+        };
         let mut label = StringBuilder::with_capacity(n, labels.num_labelled as usize * 4);
         let mut score = Float32Builder::with_capacity(n);
         let mut instance = UInt32Builder::with_capacity(n);
@@ -228,8 +239,10 @@ impl DatasetWriter {
         )
         .map_err(perr)?;
         if let Some(w) = self.points.as_mut() {
-            w.write(&batch)
-                .map_err(|source| DatasetError::Parquet { file: "points.parquet", source })?;
+            w.write(&batch).map_err(|source| DatasetError::Parquet {
+                file: "points.parquet",
+                source,
+            })?;
         }
         for inst in &labels.instances {
             let b = &inst.box3d;
@@ -257,20 +270,28 @@ impl DatasetWriter {
     }
 
     fn write_table(&self, name: &'static str, batch: RecordBatch) -> Result<(), DatasetError> {
-        let dir = self.tmp.as_ref().map(|t| t.path().to_path_buf()).unwrap_or_default();
+        let dir = self
+            .tmp
+            .as_ref()
+            .map(|t| t.path().to_path_buf())
+            .unwrap_or_default();
         let file = File::create(dir.join(name)).map_err(|e| out_err(&dir, e))?;
         let mut w = ArrowWriter::try_new(file, batch.schema(), Some(props(&self.metadata)))
             .map_err(|source| DatasetError::Parquet { file: name, source })?;
-        w.write(&batch).map_err(|source| DatasetError::Parquet { file: name, source })?;
-        w.close().map_err(|source| DatasetError::Parquet { file: name, source })?;
+        w.write(&batch)
+            .map_err(|source| DatasetError::Parquet { file: name, source })?;
+        w.close()
+            .map_err(|source| DatasetError::Parquet { file: name, source })?;
         Ok(())
     }
 
     /// Writes the remaining tables and `summary.json`, then moves the dataset into place.
     pub fn finish(mut self, summary: &serde_json::Value) -> Result<PathBuf, DatasetError> {
         if let Some(w) = self.points.take() {
-            w.close()
-                .map_err(|source| DatasetError::Parquet { file: "points.parquet", source })?;
+            w.close().map_err(|source| DatasetError::Parquet {
+                file: "points.parquet",
+                source,
+            })?;
         }
         let b = &self.boxes;
         let f32col = |f: &dyn Fn(&BoxRow) -> f32| -> ArrayRef {
@@ -281,7 +302,9 @@ impl DatasetWriter {
             vec![
                 Arc::new(UInt32Array::from_iter_values(b.iter().map(|r| r.frame))),
                 Arc::new(UInt32Array::from_iter_values(b.iter().map(|r| r.instance))),
-                Arc::new(StringArray::from_iter_values(b.iter().map(|r| r.label.as_str()))),
+                Arc::new(StringArray::from_iter_values(
+                    b.iter().map(|r| r.label.as_str()),
+                )),
                 f32col(&|r| r.score),
                 f32col(&|r| r.xyz[0]),
                 f32col(&|r| r.xyz[1]),
@@ -290,15 +313,22 @@ impl DatasetWriter {
                 f32col(&|r| r.lwh[1]),
                 f32col(&|r| r.lwh[2]),
                 f32col(&|r| r.yaw),
-                Arc::new(UInt32Array::from_iter_values(b.iter().map(|r| r.num_points))),
-                Arc::new(StringArray::from_iter_values(b.iter().map(|r| r.camera.as_str()))),
+                Arc::new(UInt32Array::from_iter_values(
+                    b.iter().map(|r| r.num_points),
+                )),
+                Arc::new(StringArray::from_iter_values(
+                    b.iter().map(|r| r.camera.as_str()),
+                )),
                 f32col(&|r| r.bbox[0]),
                 f32col(&|r| r.bbox[1]),
                 f32col(&|r| r.bbox[2]),
                 f32col(&|r| r.bbox[3]),
             ],
         )
-        .map_err(|source| DatasetError::Arrow { file: "boxes.parquet", source })?;
+        .map_err(|source| DatasetError::Arrow {
+            file: "boxes.parquet",
+            source,
+        })?;
         self.write_table("boxes.parquet", boxes)?;
         let f = &self.frames;
         let frames = RecordBatch::try_new(
@@ -306,18 +336,33 @@ impl DatasetWriter {
             vec![
                 Arc::new(UInt32Array::from_iter_values(f.iter().map(|r| r.frame))),
                 Arc::new(Int64Array::from_iter_values(f.iter().map(|r| r.stamp_ns))),
-                Arc::new(UInt32Array::from_iter_values(f.iter().map(|r| r.num_points))),
-                Arc::new(UInt32Array::from_iter_values(f.iter().map(|r| r.num_labelled))),
-                Arc::new(UInt32Array::from_iter_values(f.iter().map(|r| r.num_removed))),
+                Arc::new(UInt32Array::from_iter_values(
+                    f.iter().map(|r| r.num_points),
+                )),
+                Arc::new(UInt32Array::from_iter_values(
+                    f.iter().map(|r| r.num_labelled),
+                )),
+                Arc::new(UInt32Array::from_iter_values(
+                    f.iter().map(|r| r.num_removed),
+                )),
             ],
         )
-        .map_err(|source| DatasetError::Arrow { file: "frames.parquet", source })?;
+        .map_err(|source| DatasetError::Arrow {
+            file: "frames.parquet",
+            source,
+        })?;
         self.write_table("frames.parquet", frames)?;
 
         let tmp = self.tmp.take().expect("finish runs once");
         let text = serde_json::to_string_pretty(summary).map_err(|e| out_err(tmp.path(), e))?;
-        std::fs::write(tmp.path().join("summary.json"), text + "\n").map_err(|e| out_err(tmp.path(), e))?;
-        for name in ["points.parquet", "boxes.parquet", "frames.parquet", "summary.json"] {
+        std::fs::write(tmp.path().join("summary.json"), text + "\n")
+            .map_err(|e| out_err(tmp.path(), e))?;
+        for name in [
+            "points.parquet",
+            "boxes.parquet",
+            "frames.parquet",
+            "summary.json",
+        ] {
             File::open(tmp.path().join(name))
                 .and_then(|f| f.sync_all())
                 .map_err(|e| out_err(tmp.path(), e))?;
@@ -325,14 +370,23 @@ impl DatasetWriter {
         // Move the old dataset aside first, so a failed rename leaves it intact.
         let mut old = None;
         if self.out.exists() {
-            let parent = tmp.path().parent().map(Path::to_path_buf).unwrap_or_default();
+            let parent = tmp
+                .path()
+                .parent()
+                .map(Path::to_path_buf)
+                .unwrap_or_default();
             let aside = tempfile::Builder::new()
                 .prefix(".lidarlabel-old-")
                 .tempdir_in(&parent)
                 .map_err(|e| out_err(&parent, e))?;
             let aside_path = aside.path().join("old");
             std::fs::rename(&self.out, &aside_path).map_err(|e| out_err(&self.out, e))?;
-            debug_assert!(self.overwrite || std::fs::read_dir(&aside_path).map(|mut d| d.next().is_none()).unwrap_or(true));
+            debug_assert!(
+                self.overwrite
+                    || std::fs::read_dir(&aside_path)
+                        .map(|mut d| d.next().is_none())
+                        .unwrap_or(true)
+            );
             old = Some(aside);
         }
         let tmp_path = tmp.keep();

@@ -103,7 +103,9 @@ pub fn denoise(points: &[[f32; 3]], cfg: &DenoiseConfig) -> Vec<usize> {
                 counts[*a] += 1;
             }
             // Most populated cluster; ties go to the lower cluster index, which is deterministic.
-            let best = (0..k).max_by(|&a, &b| counts[a].cmp(&counts[b]).then(b.cmp(&a))).unwrap_or(0);
+            let best = (0..k)
+                .max_by(|&a, &b| counts[a].cmp(&counts[b]).then(b.cmp(&a)))
+                .unwrap_or(0);
             assign
                 .iter()
                 .enumerate()

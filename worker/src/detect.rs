@@ -37,16 +37,86 @@ pub enum DetectError {
 
 /// The 80 COCO class names in model order (YOLOX and darknet order).
 pub const COCO_CLASSES: [&str; 80] = [
-    "person", "bicycle", "car", "motorcycle", "airplane", "bus", "train", "truck", "boat",
-    "traffic light", "fire hydrant", "stop sign", "parking meter", "bench", "bird", "cat", "dog",
-    "horse", "sheep", "cow", "elephant", "bear", "zebra", "giraffe", "backpack", "umbrella",
-    "handbag", "tie", "suitcase", "frisbee", "skis", "snowboard", "sports ball", "kite",
-    "baseball bat", "baseball glove", "skateboard", "surfboard", "tennis racket", "bottle",
-    "wine glass", "cup", "fork", "knife", "spoon", "bowl", "banana", "apple", "sandwich", "orange",
-    "broccoli", "carrot", "hot dog", "pizza", "donut", "cake", "chair", "couch", "potted plant",
-    "bed", "dining table", "toilet", "tv", "laptop", "mouse", "remote", "keyboard", "cell phone",
-    "microwave", "oven", "toaster", "sink", "refrigerator", "book", "clock", "vase", "scissors",
-    "teddy bear", "hair drier", "toothbrush",
+    "person",
+    "bicycle",
+    "car",
+    "motorcycle",
+    "airplane",
+    "bus",
+    "train",
+    "truck",
+    "boat",
+    "traffic light",
+    "fire hydrant",
+    "stop sign",
+    "parking meter",
+    "bench",
+    "bird",
+    "cat",
+    "dog",
+    "horse",
+    "sheep",
+    "cow",
+    "elephant",
+    "bear",
+    "zebra",
+    "giraffe",
+    "backpack",
+    "umbrella",
+    "handbag",
+    "tie",
+    "suitcase",
+    "frisbee",
+    "skis",
+    "snowboard",
+    "sports ball",
+    "kite",
+    "baseball bat",
+    "baseball glove",
+    "skateboard",
+    "surfboard",
+    "tennis racket",
+    "bottle",
+    "wine glass",
+    "cup",
+    "fork",
+    "knife",
+    "spoon",
+    "bowl",
+    "banana",
+    "apple",
+    "sandwich",
+    "orange",
+    "broccoli",
+    "carrot",
+    "hot dog",
+    "pizza",
+    "donut",
+    "cake",
+    "chair",
+    "couch",
+    "potted plant",
+    "bed",
+    "dining table",
+    "toilet",
+    "tv",
+    "laptop",
+    "mouse",
+    "remote",
+    "keyboard",
+    "cell phone",
+    "microwave",
+    "oven",
+    "toaster",
+    "sink",
+    "refrigerator",
+    "book",
+    "clock",
+    "vase",
+    "scissors",
+    "teddy bear",
+    "hair drier",
+    "toothbrush",
 ];
 
 static RUNTIME: OnceLock<Result<ort::environment::Environment, String>> = OnceLock::new();
@@ -76,7 +146,9 @@ pub fn runtime_candidates(explicit: Option<&Path>) -> Vec<PathBuf> {
 }
 
 /// Loads ONNX Runtime once per process. Later calls return the first outcome.
-pub fn init_runtime(explicit: Option<&Path>) -> Result<&'static ort::environment::Environment, DetectError> {
+pub fn init_runtime(
+    explicit: Option<&Path>,
+) -> Result<&'static ort::environment::Environment, DetectError> {
     if let Some(Ok(env)) = RUNTIME.get() {
         return Ok(env);
     }
@@ -129,7 +201,10 @@ pub fn resize_bilinear(img: &RgbImage, src: [u32; 4], nw: u32, nh: u32) -> Vec<u
     let row_len = nw as usize * 3;
     let mut out = vec![0u8; row_len * nh as usize];
     // Horizontally interpolated source rows, cached: neighbouring output rows share them.
-    let mut cache: [(usize, Vec<f64>); 2] = [(usize::MAX, vec![0.0; row_len]), (usize::MAX, vec![0.0; row_len])];
+    let mut cache: [(usize, Vec<f64>); 2] = [
+        (usize::MAX, vec![0.0; row_len]),
+        (usize::MAX, vec![0.0; row_len]),
+    ];
     let hrow = |y: usize, buf: &mut [f64]| {
         let base = (oy as usize + y) * stride + ox as usize * 3;
         let r = &img.data[base..base + w as usize * 3];
@@ -188,7 +263,11 @@ pub fn letterbox(img: &RgbImage, region: [u32; 4], size: u32) -> Letterbox {
         rgb[dst..dst + nw as usize * 3]
             .copy_from_slice(&resized[y * nw as usize * 3..(y + 1) * nw as usize * 3]);
     }
-    Letterbox { rgb, scale: r, size }
+    Letterbox {
+        rgb,
+        scale: r,
+        size,
+    }
 }
 
 /// Appends a canvas to an NCHW float tensor buffer in the BGR channel order YOLOX expects,
@@ -348,7 +427,9 @@ impl Detector {
         let batch_dynamic = match input.dtype() {
             ort::value::ValueType::Tensor { shape, .. } => {
                 if shape.len() != 4 {
-                    return Err(layout(format!("input has shape {shape:?}, expected [N, 3, H, W]")));
+                    return Err(layout(format!(
+                        "input has shape {shape:?}, expected [N, 3, H, W]"
+                    )));
                 }
                 shape[0] < 0
             }
@@ -373,7 +454,10 @@ impl Detector {
                 .collect(),
             None => COCO_CLASSES.iter().map(|s| s.to_string()).collect(),
         };
-        let keep = class_names.iter().map(|n| cfg.classes.contains(n)).collect();
+        let keep = class_names
+            .iter()
+            .map(|n| cfg.classes.contains(n))
+            .collect();
         Ok(Detector {
             session,
             input,
@@ -399,7 +483,8 @@ impl Detector {
                 push_bgr_planes(c, size, &mut buf);
             }
             let shape = [batch.len(), 3, size as usize, size as usize];
-            let tensor = Tensor::from_array((shape, buf)).map_err(|e| DetectError::Run(e.to_string()))?;
+            let tensor =
+                Tensor::from_array((shape, buf)).map_err(|e| DetectError::Run(e.to_string()))?;
             let outputs = session
                 .run(ort::inputs![input => tensor])
                 .map_err(|e| DetectError::Run(e.to_string()))?;
@@ -408,7 +493,9 @@ impl Detector {
                 .map_err(|e| DetectError::Run(e.to_string()))?;
             let per = data.len() / batch.len();
             if oshape.len() != 3 || oshape[0] as usize != batch.len() {
-                return Err(DetectError::Run(format!("unexpected output shape {oshape:?}")));
+                return Err(DetectError::Run(format!(
+                    "unexpected output shape {oshape:?}"
+                )));
             }
             Ok::<_, DetectError>(data.chunks(per).map(|c| c.to_vec()).collect::<Vec<_>>())
         };
@@ -424,9 +511,18 @@ impl Detector {
     }
 
     /// Decodes raw outputs of a canvas into detections in source pixels (before NMS).
-    fn to_detections(&self, out: &[f32], scale: f64, region: [u32; 4], img: (u32, u32)) -> Vec<Detection> {
+    fn to_detections(
+        &self,
+        out: &[f32],
+        scale: f64,
+        region: [u32; 4],
+        img: (u32, u32),
+    ) -> Vec<Detection> {
         let classes = self.class_names.len();
-        let expected_rows: u32 = [8, 16, 32].iter().map(|s| (self.cfg.input_size / s).pow(2)).sum();
+        let expected_rows: u32 = [8, 16, 32]
+            .iter()
+            .map(|s| (self.cfg.input_size / s).pow(2))
+            .sum();
         if out.len() != expected_rows as usize * (5 + classes) {
             return Vec::new();
         }
@@ -490,7 +586,12 @@ impl Detector {
     }
 
     /// Detections of one prepared canvas (no tiling), as the reference in MODELS.md computes them.
-    pub fn detect_canvas(&mut self, canvas: &[u8], scale: f64, image_size: (u32, u32)) -> Result<Vec<Detection>, DetectError> {
+    pub fn detect_canvas(
+        &mut self,
+        canvas: &[u8],
+        scale: f64,
+        image_size: (u32, u32),
+    ) -> Result<Vec<Detection>, DetectError> {
         let out = self.infer(&[canvas])?;
         let region = [0, 0, image_size.0, image_size.1];
         let dets = self.to_detections(&out[0], scale, region, image_size);
@@ -535,14 +636,22 @@ mod tests {
                 (x >> 16) as u8
             })
             .collect();
-        let img = RgbImage { width: w, height: h, data };
+        let img = RgbImage {
+            width: w,
+            height: h,
+            data,
+        };
         for (src, nw, nh) in [
-            ([0, 0, w, h], 52, 20),   // shrink
-            ([0, 0, w, h], 416, 162), // enlarge: the bottom rows clamp
+            ([0, 0, w, h], 52, 20),    // shrink
+            ([0, 0, w, h], 416, 162),  // enlarge: the bottom rows clamp
             ([30, 5, 50, 50], 64, 64), // a tile
-            ([0, 0, w, h], w, h),     // identity
+            ([0, 0, w, h], w, h),      // identity
         ] {
-            assert_eq!(resize_bilinear(&img, src, nw, nh), naive(&img, src, nw, nh), "{src:?} -> {nw}x{nh}");
+            assert_eq!(
+                resize_bilinear(&img, src, nw, nh),
+                naive(&img, src, nw, nh),
+                "{src:?} -> {nw}x{nh}"
+            );
         }
         assert_eq!(resize_bilinear(&img, [0, 0, w, h], w, h), img.data);
     }
@@ -565,8 +674,20 @@ mod tests {
 
     #[test]
     fn nms_keeps_the_best_box_per_class() {
-        let d = |c, s, x| Detection { class_id: c, score: s, bbox: [x, 0.0, x + 10.0, 10.0] };
-        let kept = nms_per_class(vec![d(2, 0.5, 0.0), d(2, 0.9, 1.0), d(7, 0.4, 0.0), d(2, 0.6, 50.0)], 0.45);
+        let d = |c, s, x| Detection {
+            class_id: c,
+            score: s,
+            bbox: [x, 0.0, x + 10.0, 10.0],
+        };
+        let kept = nms_per_class(
+            vec![
+                d(2, 0.5, 0.0),
+                d(2, 0.9, 1.0),
+                d(7, 0.4, 0.0),
+                d(2, 0.6, 50.0),
+            ],
+            0.45,
+        );
         assert_eq!(kept, vec![d(2, 0.9, 1.0), d(2, 0.6, 50.0), d(7, 0.4, 0.0)]);
     }
 }

@@ -46,14 +46,19 @@ pub fn project(xyz: &[[f32; 3]], calib: &CameraCalib, min_depth: f64) -> Vec<Pro
         for (i, p) in xyz.iter().enumerate() {
             let depth = dot(&dz, p);
             // NaN fails every comparison, so non-finite points drop out here.
-            if !(depth > min_depth) {
+            if depth.is_nan() || depth <= min_depth {
                 continue;
             }
             let wz = dot(&pm[2], p);
             let u = dot(&pm[0], p) / wz;
             let v = dot(&pm[1], p) / wz;
             if u >= 0.0 && u < w && v >= 0.0 && v < h {
-                out.push(Projected { index: i as u32, u, v, depth });
+                out.push(Projected {
+                    index: i as u32,
+                    u,
+                    v,
+                    depth,
+                });
             }
         }
         return out;
@@ -72,7 +77,12 @@ pub fn project(xyz: &[[f32; 3]], calib: &CameraCalib, min_depth: f64) -> Vec<Pro
         };
         let (u, v) = (u as f32, v as f32);
         if u >= 0.0 && u < w && v >= 0.0 && v < h {
-            out.push(Projected { index: i as u32, u, v, depth: c[2] as f32 });
+            out.push(Projected {
+                index: i as u32,
+                u,
+                v,
+                depth: c[2] as f32,
+            });
         }
     }
     out

@@ -67,7 +67,11 @@ pub fn decode_raw(msg: &Image) -> Result<RgbImage, ImageError> {
     };
     let row_bytes = w as u64 * channels as u64;
     let step = msg.step as u64;
-    let needed = if h == 0 { 0 } else { (h as u64 - 1) * step + row_bytes };
+    let needed = if h == 0 {
+        0
+    } else {
+        (h as u64 - 1) * step + row_bytes
+    };
     if step < row_bytes || (msg.data.len() as u64) < needed {
         return Err(ImageError::Size {
             width: w,
@@ -112,9 +116,15 @@ pub fn decode_compressed(msg: &CompressedImage) -> Result<RgbImage, ImageError> 
     let img = reader.decode().map_err(|e| err(e.to_string()))?;
     if matches!(
         img.color(),
-        image::ColorType::L16 | image::ColorType::La16 | image::ColorType::Rgb16 | image::ColorType::Rgba16
+        image::ColorType::L16
+            | image::ColorType::La16
+            | image::ColorType::Rgb16
+            | image::ColorType::Rgba16
     ) {
-        return Err(ImageError::UnsupportedEncoding(format!("{:?}", img.color())));
+        return Err(ImageError::UnsupportedEncoding(format!(
+            "{:?}",
+            img.color()
+        )));
     }
     let rgb = img.into_rgb8();
     Ok(RgbImage {

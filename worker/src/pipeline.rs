@@ -153,11 +153,13 @@ fn read_frames(
     topics.insert(plan.lidar_topic.clone());
 
     let try_send = |pending: &mut BTreeMap<u32, FrameJob>,
-                        buffered: &mut HashMap<(usize, usize), Arc<Vec<u8>>>,
-                        need: &mut HashMap<(usize, usize), u32>,
-                        frame: u32|
+                    buffered: &mut HashMap<(usize, usize), Arc<Vec<u8>>>,
+                    need: &mut HashMap<(usize, usize), u32>,
+                    frame: u32|
      -> Result<(), Error> {
-        let Some(job) = pending.get_mut(&frame) else { return Ok(()) };
+        let Some(job) = pending.get_mut(&frame) else {
+            return Ok(());
+        };
         let fp = &plan.frames[frame as usize];
         for (c, img) in fp.images.iter().enumerate() {
             if let (Some(i), None) = (img, &job.images[c]) {
@@ -236,10 +238,11 @@ fn process(
     detector: &mut Detector,
 ) -> Result<FrameResult, Error> {
     let t0 = Instant::now();
-    let msg: PointCloud2 = msgs::decode(types::POINT_CLOUD2, &job.cloud).map_err(|source| Error::Decode {
-        topic: plan.lidar_topic.clone(),
-        source,
-    })?;
+    let msg: PointCloud2 =
+        msgs::decode(types::POINT_CLOUD2, &job.cloud).map_err(|source| Error::Decode {
+            topic: plan.lidar_topic.clone(),
+            source,
+        })?;
     let cloud = decode_cloud(&msg).map_err(|source| Error::Cloud {
         frame: job.frame,
         topic: plan.lidar_topic.clone(),
@@ -260,7 +263,8 @@ fn process(
         images.push(match data {
             None => None,
             Some(d) if cam.compressed => {
-                let m: CompressedImage = msgs::decode(types::COMPRESSED_IMAGE, d).map_err(dec_err)?;
+                let m: CompressedImage =
+                    msgs::decode(types::COMPRESSED_IMAGE, d).map_err(dec_err)?;
                 Some(decode_compressed(&m).map_err(img_err)?)
             }
             Some(d) => {
@@ -324,7 +328,9 @@ pub fn run(
     let wall = Instant::now();
     let bag = Bag::open(bag_path)?;
     let threads = if cfg.threads == 0 {
-        std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
+        std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(1)
     } else {
         cfg.threads
     };
@@ -365,7 +371,10 @@ pub fn run(
             ("lidar_topic".into(), plan.lidar_topic.clone()),
             ("source".into(), bag_path.display().to_string()),
             ("method".into(), method),
-            ("config".into(), serde_json::to_string(cfg).unwrap_or_default()),
+            (
+                "config".into(),
+                serde_json::to_string(cfg).unwrap_or_default(),
+            ),
         ],
     )?;
 
@@ -443,7 +452,13 @@ pub fn run(
             }
             while let Some(res) = reorder.remove(&next) {
                 let t = Instant::now();
-                if let Err(e) = writer.write_frame(res.frame, &res.cloud, &res.labels, &class_names, &camera_names) {
+                if let Err(e) = writer.write_frame(
+                    res.frame,
+                    &res.cloud,
+                    &res.labels,
+                    &class_names,
+                    &camera_names,
+                ) {
                     abort.set();
                     first_err.get_or_insert(e.into());
                     break;
@@ -460,7 +475,8 @@ pub fn run(
                     match img {
                         Some(i) => {
                             cs.frames_matched += 1;
-                            cs.mean_skew_ms += (plan.cameras[c].stamps[*i] - fp.stamp_ns).abs() as f64 / 1e6;
+                            cs.mean_skew_ms +=
+                                (plan.cameras[c].stamps[*i] - fp.stamp_ns).abs() as f64 / 1e6;
                         }
                         None => cs.frames_unmatched += 1,
                     }
@@ -473,7 +489,9 @@ pub fn run(
                 agg.1 += res.labels.num_candidates as u64;
                 agg.2 += res.labels.num_labelled as u64;
                 for inst in &res.labels.instances {
-                    *per_class.entry(class_names[inst.class_id].clone()).or_default() += 1;
+                    *per_class
+                        .entry(class_names[inst.class_id].clone())
+                        .or_default() += 1;
                 }
                 next += 1;
                 if !progress.frame_done(next as usize, total) {
@@ -486,16 +504,21 @@ pub fn run(
             }
         }
         drop(res_rx);
-        let read = reader.join().map_err(|_| Error::Thread("reader panicked".into()))?;
+        let read = reader
+            .join()
+            .map_err(|_| Error::Thread("reader panicked".into()))?;
         for w in workers {
-            w.join().map_err(|_| Error::Thread("worker panicked".into()))?;
+            w.join()
+                .map_err(|_| Error::Thread("worker panicked".into()))?;
         }
         if let Some(e) = first_err {
             return Err(e);
         }
         times.read_s = read?.as_secs_f64();
         if (next as usize) != total {
-            return Err(Error::Thread(format!("only {next} of {total} frames were processed")));
+            return Err(Error::Thread(format!(
+                "only {next} of {total} frames were processed"
+            )));
         }
         Ok(())
     });
@@ -524,7 +547,11 @@ pub fn run(
         class_names,
         stage_seconds: times,
         wall_seconds,
-        frames_per_second: if wall_seconds > 0.0 { total as f64 / wall_seconds } else { 0.0 },
+        frames_per_second: if wall_seconds > 0.0 {
+            total as f64 / wall_seconds
+        } else {
+            0.0
+        },
         config: cfg.clone(),
     };
     let json = serde_json::to_value(&summary).map_err(|e| Error::Thread(e.to_string()))?;

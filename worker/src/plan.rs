@@ -57,7 +57,9 @@ fn list(topics: &[TopicInfo]) -> String {
 
 /// `/ns/image_raw`, `/ns/image_raw/compressed`, `/ns/image_rect_compressed` → `/ns/camera_info`.
 pub fn camera_info_topic_for(image_topic: &str) -> String {
-    let t = image_topic.strip_suffix("/compressed").unwrap_or(image_topic);
+    let t = image_topic
+        .strip_suffix("/compressed")
+        .unwrap_or(image_topic);
     match t.rfind('/') {
         Some(0) | None => "/camera_info".into(),
         Some(i) => format!("{}/camera_info", &t[..i]),
@@ -79,7 +81,9 @@ impl Plan {
             .map(|c| {
                 Ok(CameraCalib {
                     model: c.model.clone(),
-                    cam_from_lidar: self.tf.lookup(&c.frame_id, &self.lidar_frame_id, stamp_ns)?,
+                    cam_from_lidar: self
+                        .tf
+                        .lookup(&c.frame_id, &self.lidar_frame_id, stamp_ns)?,
                 })
             })
             .collect()
@@ -89,7 +93,10 @@ impl Plan {
 pub fn plan(bag: &Bag, cfg: &Config) -> Result<Plan, Error> {
     let topics = bag.topics()?;
     let of_type = |ty: &[&str]| -> Vec<&TopicInfo> {
-        topics.iter().filter(|t| ty.contains(&t.type_name.as_str())).collect()
+        topics
+            .iter()
+            .filter(|t| ty.contains(&t.type_name.as_str()))
+            .collect()
     };
     let clouds = of_type(&[types::POINT_CLOUD2]);
     let lidar_topic = match &cfg.lidar {
@@ -113,7 +120,10 @@ pub fn plan(bag: &Bag, cfg: &Config) -> Result<Plan, Error> {
             many => {
                 return Err(Error::Topics(format!(
                     "the bag has several PointCloud2 topics, choose one with --lidar: {}",
-                    many.iter().map(|t| t.name.as_str()).collect::<Vec<_>>().join(", ")
+                    many.iter()
+                        .map(|t| t.name.as_str())
+                        .collect::<Vec<_>>()
+                        .join(", ")
                 )))
             }
         },
@@ -153,7 +163,10 @@ pub fn plan(bag: &Bag, cfg: &Config) -> Result<Plan, Error> {
         let found = infos.iter().any(|t| t.name == want);
         let chosen = if found {
             want
-        } else if cfg.camera_info.get(&cam.name).is_none() && infos.len() == 1 && camera_topics.len() == 1 {
+        } else if !cfg.camera_info.contains_key(&cam.name)
+            && infos.len() == 1
+            && camera_topics.len() == 1
+        {
             infos[0].name.clone()
         } else {
             return Err(Error::Topics(format!(
@@ -172,7 +185,10 @@ pub fn plan(bag: &Bag, cfg: &Config) -> Result<Plan, Error> {
     wanted.extend(camera_topics.iter().map(|t| t.name.clone()));
     wanted.extend(info_topics.iter().cloned());
     for t in ["/tf", "/tf_static"] {
-        if topics.iter().any(|x| x.name == t && x.type_name == types::TF_MESSAGE) {
+        if topics
+            .iter()
+            .any(|x| x.name == t && x.type_name == types::TF_MESSAGE)
+        {
             wanted.insert(t.into());
         }
     }
@@ -189,7 +205,8 @@ pub fn plan(bag: &Bag, cfg: &Config) -> Result<Plan, Error> {
     let mut tf = TfTree::default();
     bag.read(&wanted, |m| -> Result<(), Error> {
         if m.topic == lidar_topic {
-            let h: HeaderOnly = msgs::decode(types::POINT_CLOUD2, m.data).map_err(decode_err(m.topic))?;
+            let h: HeaderOnly =
+                msgs::decode(types::POINT_CLOUD2, m.data).map_err(decode_err(m.topic))?;
             cloud_stamps.push(h.header.stamp.to_ns());
             lidar_frame_id.get_or_insert(h.header.frame_id);
         } else if let Some(&ci) = cam_index.get(m.topic) {
@@ -198,11 +215,13 @@ pub fn plan(bag: &Bag, cfg: &Config) -> Result<Plan, Error> {
             img_frame[ci].get_or_insert(h.header.frame_id);
         } else if m.type_name == types::CAMERA_INFO {
             if !cam_info.contains_key(m.topic) {
-                let info: CameraInfo = msgs::decode(types::CAMERA_INFO, m.data).map_err(decode_err(m.topic))?;
+                let info: CameraInfo =
+                    msgs::decode(types::CAMERA_INFO, m.data).map_err(decode_err(m.topic))?;
                 cam_info.insert(m.topic.to_string(), info);
             }
         } else if m.type_name == types::TF_MESSAGE {
-            let tfm: TFMessage = msgs::decode(types::TF_MESSAGE, m.data).map_err(decode_err(m.topic))?;
+            let tfm: TFMessage =
+                msgs::decode(types::TF_MESSAGE, m.data).map_err(decode_err(m.topic))?;
             for t in &tfm.transforms {
                 tf.add(t, m.topic == "/tf_static")?;
             }
@@ -212,15 +231,22 @@ pub fn plan(bag: &Bag, cfg: &Config) -> Result<Plan, Error> {
 
     let mut cameras = Vec::new();
     for (ci, cam) in camera_topics.iter().enumerate() {
-        let info = cam_info
-            .get(&info_topics[ci])
-            .ok_or_else(|| Error::Topics(format!("CameraInfo topic {} has no messages", info_topics[ci])))?;
+        let info = cam_info.get(&info_topics[ci]).ok_or_else(|| {
+            Error::Topics(format!(
+                "CameraInfo topic {} has no messages",
+                info_topics[ci]
+            ))
+        })?;
         let frame_id = img_frame[ci]
             .clone()
             .filter(|f| !f.is_empty())
             .or_else(|| Some(info.header.frame_id.clone()).filter(|f| !f.is_empty()))
             .unwrap_or_default();
-        let name = if frame_id.is_empty() { cam.name.clone() } else { frame_id.clone() };
+        let name = if frame_id.is_empty() {
+            cam.name.clone()
+        } else {
+            frame_id.clone()
+        };
         let model = CameraModel::from_camera_info(&name, info)?;
         cameras.push(CameraPlan {
             name,
