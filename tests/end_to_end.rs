@@ -213,3 +213,37 @@ fn toml_config_and_flags_combine() {
     );
     assert_eq!(read_points(&out).len(), 360269);
 }
+
+#[test]
+fn sweeps_without_an_image_in_tolerance_are_written_unlabelled() {
+    let dir = scratch("sync");
+    let out = dir.path().join("o");
+    // The images are 4.6–5.9 ms after their sweeps.
+    let s = run_cli(&out, &["--sync-tolerance-ms", "4"]);
+    assert_eq!(s["frames_without_images"], 3);
+    assert_eq!(s["cameras"][0]["frames_unmatched"], 3);
+    assert_eq!(s["points_labelled"], 0);
+    let points = read_points(&out);
+    assert_eq!(points.len(), 360269);
+    assert!(points.iter().all(|p| p.label.is_none()));
+    assert!(read_boxes(&out).is_empty());
+    let out = dir.path().join("o2");
+    let s = run_cli(&out, &["--sync-tolerance-ms", "5.5"]);
+    // Frames 0 and 1 (5.2 and 4.6 ms) pair, frame 2 (5.9 ms) does not.
+    assert_eq!(s["frames_without_images"], 1);
+    assert_eq!(s["cameras"][0]["frames_matched"], 2);
+}
+
+#[test]
+fn the_papers_large_box_filter_drops_big_boxes() {
+    let dir = scratch("bigbox");
+    let (all, filtered) = (dir.path().join("all"), dir.path().join("filtered"));
+    run_cli(&all, &[]);
+    run_cli(&filtered, &["--max-box-fraction", "0.02"]);
+    let area = |b: &common::BoxRowT| (b.bbox[2] - b.bbox[0]) * (b.bbox[3] - b.bbox[1]);
+    let limit = 0.02 * 1242.0 * 375.0;
+    let (a, f) = (read_boxes(&all), read_boxes(&filtered));
+    assert!(a.iter().any(|b| area(b) > limit), "the demo has a big box (the near car of 000003)");
+    assert!(f.iter().all(|b| area(b) <= limit));
+    assert!(!f.is_empty() && f.len() < a.len());
+}

@@ -146,3 +146,42 @@ pub fn load_file(path: &std::path::Path) -> Result<RgbImage, ImageError> {
         data,
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn img(encoding: &str, w: u32, h: u32, step: u32, data: Vec<u8>) -> Image {
+        Image {
+            header: Default::default(),
+            height: h,
+            width: w,
+            encoding: encoding.into(),
+            is_bigendian: 0,
+            step,
+            data,
+        }
+    }
+
+    #[test]
+    fn encodings_convert_to_rgb() {
+        let bgr = decode_raw(&img("bgr8", 2, 1, 6, vec![1, 2, 3, 4, 5, 6])).unwrap();
+        assert_eq!(bgr.data, vec![3, 2, 1, 6, 5, 4]);
+        let mono = decode_raw(&img("mono8", 2, 2, 4, vec![9, 8, 0, 0, 7, 6, 0, 0])).unwrap();
+        assert_eq!(mono.data, vec![9, 9, 9, 8, 8, 8, 7, 7, 7, 6, 6, 6]);
+    }
+
+    #[test]
+    fn sixteen_bit_and_short_images_are_refused() {
+        let e = decode_raw(&img("mono16", 2, 2, 4, vec![0; 8])).unwrap_err().to_string();
+        assert!(e.contains("mono16") && e.contains("16-bit"), "{e}");
+        let e = decode_raw(&img("rgb8", 4, 4, 12, vec![0; 40])).unwrap_err().to_string();
+        assert!(e.contains("needs 48 bytes"), "{e}");
+        let e = decode_raw(&img("rgb8", 100_000, 100_000, 300_000, vec![])).unwrap_err().to_string();
+        assert!(e.contains("exceeds the limit"), "{e}");
+        let e = decode_raw(&img("yuv422_weird", 1, 1, 2, vec![0; 2])).unwrap_err().to_string();
+        assert!(e.contains("unknown"), "{e}");
+        let bad = CompressedImage { header: Default::default(), format: "jpeg".into(), data: vec![0xff, 0xd8, 0xff, 0x00, 1, 2] };
+        assert!(decode_compressed(&bad).is_err());
+    }
+}

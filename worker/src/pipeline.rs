@@ -362,6 +362,14 @@ pub fn run(
     let class_names: Vec<String> = detectors[0].class_names().to_vec();
     let camera_names: Vec<String> = plan.cameras.iter().map(|c| c.name.clone()).collect();
 
+    // The config as recorded: file paths made absolute, so the run repeats from anywhere.
+    let mut recorded = cfg.clone();
+    if let Ok(p) = std::fs::canonicalize(&cfg.detector.model) {
+        recorded.detector.model = p;
+    }
+    if let Some(p) = cfg.detector.class_names.as_ref().and_then(|p| std::fs::canonicalize(p).ok()) {
+        recorded.detector.class_names = Some(p);
+    }
     let method = serde_json::to_string(&cfg.denoise).unwrap_or_default();
     let mut writer = DatasetWriter::create(
         out,
@@ -552,7 +560,7 @@ pub fn run(
         } else {
             0.0
         },
-        config: cfg.clone(),
+        config: recorded,
     };
     let json = serde_json::to_value(&summary).map_err(|e| Error::Thread(e.to_string()))?;
     writer.finish(&json)?;
