@@ -243,7 +243,10 @@ fn the_papers_large_box_filter_drops_big_boxes() {
     let area = |b: &common::BoxRowT| (b.bbox[2] - b.bbox[0]) * (b.bbox[3] - b.bbox[1]);
     let limit = 0.02 * 1242.0 * 375.0;
     let (a, f) = (read_boxes(&all), read_boxes(&filtered));
-    assert!(a.iter().any(|b| area(b) > limit), "the demo has a big box (the near car of 000003)");
+    assert!(
+        a.iter().any(|b| area(b) > limit),
+        "the demo has a big box (the near car of 000003)"
+    );
     assert!(f.iter().all(|b| area(b) <= limit));
     assert!(!f.is_empty() && f.len() < a.len());
 }

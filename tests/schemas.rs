@@ -8,7 +8,10 @@ use lidarlabel_worker::dataset::{boxes_schema, frames_schema, points_schema};
 use serde_json::Value;
 
 fn load(name: &str) -> Value {
-    serde_json::from_str(&std::fs::read_to_string(common::root().join("schemas").join(name)).unwrap()).unwrap()
+    serde_json::from_str(
+        &std::fs::read_to_string(common::root().join("schemas").join(name)).unwrap(),
+    )
+    .unwrap()
 }
 
 /// Every key of the serialised default config is in the schema (and the reverse), with the
@@ -16,7 +19,11 @@ fn load(name: &str) -> Value {
 fn walk(schema: &Value, value: &Value, path: &str) {
     match value {
         Value::Object(map) if schema.get("properties").is_some() => {
-            assert_eq!(schema["additionalProperties"], Value::Bool(false), "{path}: unknown fields must be refused");
+            assert_eq!(
+                schema["additionalProperties"],
+                Value::Bool(false),
+                "{path}: unknown fields must be refused"
+            );
             let props = schema["properties"].as_object().unwrap();
             let mut a: Vec<&String> = props.keys().collect();
             let mut b: Vec<&String> = map.keys().collect();
@@ -30,7 +37,9 @@ fn walk(schema: &Value, value: &Value, path: &str) {
         _ => {
             let d = &schema["default"];
             let same = match (d, value) {
-                (Value::Number(x), Value::Number(y)) => (x.as_f64().unwrap() - y.as_f64().unwrap()).abs() < 1e-6,
+                (Value::Number(x), Value::Number(y)) => {
+                    (x.as_f64().unwrap() - y.as_f64().unwrap()).abs() < 1e-6
+                }
                 _ => d == value,
             };
             assert!(same, "{path}: schema default {d} but the code's is {value}");
@@ -53,7 +62,11 @@ fn config_schema_matches_the_config() {
 #[test]
 fn dataset_schema_matches_the_parquet_writer() {
     let schema = load("dataset.schema.json");
-    for (table, arrow) in [("points", points_schema()), ("boxes", boxes_schema()), ("frames", frames_schema())] {
+    for (table, arrow) in [
+        ("points", points_schema()),
+        ("boxes", boxes_schema()),
+        ("frames", frames_schema()),
+    ] {
         let cols = schema["tables"][table]["columns"].as_array().unwrap();
         assert_eq!(cols.len(), arrow.fields().len(), "{table}");
         for (c, f) in cols.iter().zip(arrow.fields()) {
@@ -76,9 +89,20 @@ fn written_files_have_the_schema() {
     let dir = common::scratch("schema");
     let out = dir.path().join("o");
     let model = common::shared().join("models/yolox_nano.onnx");
-    let o = common::lidarlabel(&["run", common::bag("kitti_dev").to_str().unwrap(), "--out", out.to_str().unwrap(), "--model", model.to_str().unwrap()]);
+    let o = common::lidarlabel(&[
+        "run",
+        common::bag("kitti_dev").to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--model",
+        model.to_str().unwrap(),
+    ]);
     assert!(o.status.success());
-    for (file, arrow) in [("points.parquet", points_schema()), ("boxes.parquet", boxes_schema()), ("frames.parquet", frames_schema())] {
+    for (file, arrow) in [
+        ("points.parquet", points_schema()),
+        ("boxes.parquet", boxes_schema()),
+        ("frames.parquet", frames_schema()),
+    ] {
         let f = std::fs::File::open(out.join(file)).unwrap();
         let b = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(f).unwrap();
         assert_eq!(b.schema().fields(), arrow.fields(), "{file}");

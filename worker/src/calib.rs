@@ -354,8 +354,17 @@ mod tests {
             },
             child_frame_id: child.into(),
             transform: Transform {
-                translation: Vector3 { x: t[0], y: t[1], z: t[2] },
-                rotation: Q { x: 0.0, y: 0.0, z: s, w: c },
+                translation: Vector3 {
+                    x: t[0],
+                    y: t[1],
+                    z: t[2],
+                },
+                rotation: Q {
+                    x: 0.0,
+                    y: 0.0,
+                    z: s,
+                    w: c,
+                },
             },
         }
     }
@@ -373,24 +382,48 @@ mod tests {
     fn chains_resolve_through_a_common_ancestor() {
         let mut t = TfTree::default();
         // base -> lidar (1 m up), base -> cam (0.5 m forward, turned 90° left)
-        t.add(&tf("base", "lidar", 0, [0.0, 0.0, 1.0], 0.0), true).unwrap();
-        t.add(&tf("base", "mid", 0, [0.5, 0.0, 0.0], 0.0), true).unwrap();
-        t.add(&tf("mid", "cam", 0, [0.0, 0.0, 0.0], std::f64::consts::FRAC_PI_2), true).unwrap();
+        t.add(&tf("base", "lidar", 0, [0.0, 0.0, 1.0], 0.0), true)
+            .unwrap();
+        t.add(&tf("base", "mid", 0, [0.5, 0.0, 0.0], 0.0), true)
+            .unwrap();
+        t.add(
+            &tf(
+                "mid",
+                "cam",
+                0,
+                [0.0, 0.0, 0.0],
+                std::f64::consts::FRAC_PI_2,
+            ),
+            true,
+        )
+        .unwrap();
         let cam_from_lidar = t.lookup("cam", "lidar", 0).unwrap();
         // The lidar origin is at base (0, 0, 1): in cam, (-0.5, 0, 1) rotated by -90° → (0, 0.5, 1).
-        assert!(close(apply(&cam_from_lidar, [0.0, 0.0, 0.0]), [0.0, 0.5, 1.0]));
+        assert!(close(
+            apply(&cam_from_lidar, [0.0, 0.0, 0.0]),
+            [0.0, 0.5, 1.0]
+        ));
         let back = t.lookup("lidar", "cam", 0).unwrap();
-        assert!(close(apply(&(back * cam_from_lidar), [1.0, 2.0, 3.0]), [1.0, 2.0, 3.0]));
+        assert!(close(
+            apply(&(back * cam_from_lidar), [1.0, 2.0, 3.0]),
+            [1.0, 2.0, 3.0]
+        ));
         let e = t.lookup("cam", "nowhere", 0).unwrap_err();
-        assert!(e.to_string().contains("'nowhere'") && e.to_string().contains("base, cam, lidar, mid"), "{e}");
+        assert!(
+            e.to_string().contains("'nowhere'") && e.to_string().contains("base, cam, lidar, mid"),
+            "{e}"
+        );
     }
 
     #[test]
     fn dynamic_transforms_interpolate_and_hold_at_the_ends() {
         let mut t = TfTree::default();
-        t.add(&tf("odom", "lidar", 1_000, [0.0, 0.0, 0.0], 0.0), false).unwrap();
-        t.add(&tf("odom", "lidar", 3_000, [2.0, 0.0, 0.0], 0.0), false).unwrap();
-        t.add(&tf("odom", "cam", 0, [0.0, 0.0, 0.0], 0.0), true).unwrap();
+        t.add(&tf("odom", "lidar", 1_000, [0.0, 0.0, 0.0], 0.0), false)
+            .unwrap();
+        t.add(&tf("odom", "lidar", 3_000, [2.0, 0.0, 0.0], 0.0), false)
+            .unwrap();
+        t.add(&tf("odom", "cam", 0, [0.0, 0.0, 0.0], 0.0), true)
+            .unwrap();
         let at = |s| apply(&t.lookup("cam", "lidar", s).unwrap(), [0.0, 0.0, 0.0]);
         assert!(close(at(2_000), [1.0, 0.0, 0.0]));
         assert!(close(at(2_500), [1.5, 0.0, 0.0]));
@@ -402,9 +435,18 @@ mod tests {
     fn bad_calibration_is_refused_with_the_reason() {
         let mut t = TfTree::default();
         let mut bad = tf("a", "b", 0, [0.0, 0.0, f64::NAN], 0.0);
-        assert!(t.add(&bad, true).unwrap_err().to_string().contains("non-finite"));
+        assert!(t
+            .add(&bad, true)
+            .unwrap_err()
+            .to_string()
+            .contains("non-finite"));
         bad = tf("a", "b", 0, [0.0; 3], 0.0);
-        bad.transform.rotation = Q { x: 0.0, y: 0.0, z: 0.0, w: 0.0 };
+        bad.transform.rotation = Q {
+            x: 0.0,
+            y: 0.0,
+            z: 0.0,
+            w: 0.0,
+        };
         assert!(t.add(&bad, true).unwrap_err().to_string().contains("norm"));
 
         let mut info = CameraInfo {
@@ -415,7 +457,9 @@ mod tests {
             d: vec![0.0; 5],
             k: [721.5, 0.0, 609.6, 0.0, 721.5, 172.9, 0.0, 0.0, 1.0],
             r: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
-            p: [721.5, 0.0, 609.6, 0.0, 0.0, 721.5, 172.9, 0.0, 0.0, 0.0, 1.0, 0.0],
+            p: [
+                721.5, 0.0, 609.6, 0.0, 0.0, 721.5, 172.9, 0.0, 0.0, 0.0, 1.0, 0.0,
+            ],
             binning_x: 0,
             binning_y: 0,
             roi: Default::default(),
@@ -423,14 +467,24 @@ mod tests {
         let m = CameraModel::from_camera_info("cam", &info).unwrap();
         assert_eq!(m.distortion, Distortion::None);
         let [u, v] = m.project([1.0, -0.5, 10.0]).unwrap();
-        assert!((u - (721.5 * 0.1 + 609.6)).abs() < 1e-9 && (v - (721.5 * -0.05 + 172.9)).abs() < 1e-9);
+        assert!(
+            (u - (721.5 * 0.1 + 609.6)).abs() < 1e-9 && (v - (721.5 * -0.05 + 172.9)).abs() < 1e-9
+        );
         info.k[2] = f64::NAN;
-        assert!(CameraModel::from_camera_info("cam", &info).unwrap_err().to_string().contains("non-finite"));
+        assert!(CameraModel::from_camera_info("cam", &info)
+            .unwrap_err()
+            .to_string()
+            .contains("non-finite"));
         info.k[2] = 609.6;
         info.d = vec![0.1, 0.0, 0.0, 0.0];
         info.distortion_model = "fisheye_unknown".into();
-        let e = CameraModel::from_camera_info("cam", &info).unwrap_err().to_string();
-        assert!(e.contains("fisheye_unknown") && e.contains("camera_info of cam"), "{e}");
+        let e = CameraModel::from_camera_info("cam", &info)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("fisheye_unknown") && e.contains("camera_info of cam"),
+            "{e}"
+        );
     }
 
     #[test]
@@ -445,7 +499,9 @@ mod tests {
             d: d.to_vec(),
             k,
             r: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
-            p: [k[0], 0.0, k[2], 0.0, 0.0, k[4], k[5], 0.0, 0.0, 0.0, 1.0, 0.0],
+            p: [
+                k[0], 0.0, k[2], 0.0, 0.0, k[4], k[5], 0.0, 0.0, 0.0, 1.0, 0.0,
+            ],
             binning_x: 0,
             binning_y: 0,
             roi: Default::default(),

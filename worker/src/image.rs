@@ -173,15 +173,27 @@ mod tests {
 
     #[test]
     fn sixteen_bit_and_short_images_are_refused() {
-        let e = decode_raw(&img("mono16", 2, 2, 4, vec![0; 8])).unwrap_err().to_string();
+        let e = decode_raw(&img("mono16", 2, 2, 4, vec![0; 8]))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("mono16") && e.contains("16-bit"), "{e}");
-        let e = decode_raw(&img("rgb8", 4, 4, 12, vec![0; 40])).unwrap_err().to_string();
+        let e = decode_raw(&img("rgb8", 4, 4, 12, vec![0; 40]))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("needs 48 bytes"), "{e}");
-        let e = decode_raw(&img("rgb8", 100_000, 100_000, 300_000, vec![])).unwrap_err().to_string();
+        let e = decode_raw(&img("rgb8", 100_000, 100_000, 300_000, vec![]))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("exceeds the limit"), "{e}");
-        let e = decode_raw(&img("yuv422_weird", 1, 1, 2, vec![0; 2])).unwrap_err().to_string();
+        let e = decode_raw(&img("yuv422_weird", 1, 1, 2, vec![0; 2]))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("unknown"), "{e}");
-        let bad = CompressedImage { header: Default::default(), format: "jpeg".into(), data: vec![0xff, 0xd8, 0xff, 0x00, 1, 2] };
+        let bad = CompressedImage {
+            header: Default::default(),
+            format: "jpeg".into(),
+            data: vec![0xff, 0xd8, 0xff, 0x00, 1, 2],
+        };
         assert!(decode_compressed(&bad).is_err());
     }
 }

@@ -152,6 +152,8 @@ fn read_frames(
     let mut topics: HashSet<String> = plan.cameras.iter().map(|c| c.topic.clone()).collect();
     topics.insert(plan.lidar_topic.clone());
 
+    // Time blocked on a full queue is the workers' time, not the reader's.
+    let blocked = std::cell::Cell::new(Duration::ZERO);
     let try_send = |pending: &mut BTreeMap<u32, FrameJob>,
                     buffered: &mut HashMap<(usize, usize), Arc<Vec<u8>>>,
                     need: &mut HashMap<(usize, usize), u32>,
@@ -184,7 +186,9 @@ fn read_frames(
                     }
                 }
             }
+            let t = Instant::now();
             tx.send(job).map_err(|_| Error::Canceled)?;
+            blocked.set(blocked.get() + t.elapsed());
         }
         Ok(())
     };
@@ -228,7 +232,7 @@ fn read_frames(
             pending.len()
         )));
     }
-    Ok(t0.elapsed())
+    Ok(t0.elapsed().saturating_sub(blocked.get()))
 }
 
 fn process(
@@ -367,7 +371,12 @@ pub fn run(
     if let Ok(p) = std::fs::canonicalize(&cfg.detector.model) {
         recorded.detector.model = p;
     }
-    if let Some(p) = cfg.detector.class_names.as_ref().and_then(|p| std::fs::canonicalize(p).ok()) {
+    if let Some(p) = cfg
+        .detector
+        .class_names
+        .as_ref()
+        .and_then(|p| std::fs::canonicalize(p).ok())
+    {
         recorded.detector.class_names = Some(p);
     }
     let method = serde_json::to_string(&cfg.denoise).unwrap_or_default();

@@ -1,0 +1,7 @@
+#!/usr/bin/env bash
+# Runs every test: unit tests of the pipeline and the end-to-end tests on the shared bags.
+# Tests build in the dev profile with the pipeline and its dependencies optimised.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+./scripts/setup.sh
+cargo test --workspace --locked "$@"
