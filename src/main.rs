@@ -24,6 +24,10 @@ struct Cli {
 enum Command {
     /// Label a bag (rosbag2 directory or .mcap) into a dataset directory.
     Run(Box<RunArgs>),
+    /// Run the labelling service: HTTP API, job store and in-process workers.
+    Serve(Box<ServiceArgs>),
+    /// Run workers on a data directory shared with `serve` (any number of processes).
+    Worker(Box<ServiceArgs>),
     /// List the topics of a bag with their types and message counts.
     Topics {
         /// rosbag2 directory or .mcap file
@@ -101,6 +105,126 @@ struct RunArgs {
     json: bool,
 }
 
+/// Settings of `serve` and `worker`. Each comes from its flag, else its environment
+/// variable, else the `--settings` TOML file (same names, with underscores), else the default.
+#[derive(clap::Args, Default, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+struct ServiceArgs {
+    /// Address to listen on (serve only) [default: 127.0.0.1:8080]
+    #[arg(long, env = "LIDARLABEL_LISTEN")]
+    listen: Option<std::net::SocketAddr>,
+    /// Data directory: the SQLite database, stored bags, job outputs [default: ./lidarlabel-data]
+    #[arg(long = "data", env = "LIDARLABEL_DATA")]
+    data: Option<PathBuf>,
+    /// Worker threads labelling jobs (serve: in-process; 0 = API only) [default: 1]
+    #[arg(long, env = "LIDARLABEL_WORKERS")]
+    workers: Option<usize>,
+    /// Largest accepted upload, bytes [default: 17179869184 = 16 GiB]
+    #[arg(long, env = "LIDARLABEL_MAX_UPLOAD_BYTES")]
+    max_upload_bytes: Option<u64>,
+    /// Most entries of an uploaded archive [default: 10000]
+    #[arg(long, env = "LIDARLABEL_MAX_ARCHIVE_ENTRIES")]
+    max_archive_entries: Option<usize>,
+    /// Largest unpacked size of an uploaded archive, bytes [default: 4 × max-upload-bytes]
+    #[arg(long, env = "LIDARLABEL_MAX_UNPACKED_BYTES")]
+    max_unpacked_bytes: Option<u64>,
+    /// Attempts of a job whose worker dies before it fails [default: 3]
+    #[arg(long, env = "LIDARLABEL_MAX_ATTEMPTS")]
+    max_attempts: Option<i64>,
+    /// Most queued jobs; more are refused with 409 [default: 10000]
+    #[arg(long, env = "LIDARLABEL_MAX_QUEUED_JOBS")]
+    max_queued_jobs: Option<i64>,
+    /// Lease of a running job, seconds: a worker silent this long has its job requeued [default: 15]
+    #[arg(long, env = "LIDARLABEL_LEASE_SECS")]
+    lease_secs: Option<f64>,
+    /// Time between lease renewals, seconds [default: lease / 5]
+    #[arg(long, env = "LIDARLABEL_HEARTBEAT_SECS")]
+    heartbeat_secs: Option<f64>,
+    /// Detector model for jobs whose config names none [default: ../shared/models/yolox_nano.onnx]
+    #[arg(long, env = "LIDARLABEL_MODEL")]
+    model: Option<PathBuf>,
+    /// libonnxruntime.so [default: $ORT_DYLIB_PATH, then .ort/]
+    #[arg(long, env = "LIDARLABEL_ORT_LIB")]
+    ort_lib: Option<PathBuf>,
+    /// A TOML file with any of these settings
+    #[arg(long, env = "LIDARLABEL_SETTINGS")]
+    #[serde(skip)]
+    settings: Option<PathBuf>,
+}
+
+fn service_settings(a: ServiceArgs) -> Result<lidarlabel_server::Settings> {
+    let file: ServiceArgs = match &a.settings {
+        Some(p) => {
+            let text = std::fs::read_to_string(p)
+                .with_context(|| format!("settings file {}", p.display()))?;
+            toml::from_str(&text).with_context(|| format!("settings file {}", p.display()))?
+        }
+        None => ServiceArgs::default(),
+    };
+    let max_upload = a
+        .max_upload_bytes
+        .or(file.max_upload_bytes)
+        .unwrap_or(16 << 30);
+    let lease = a.lease_secs.or(file.lease_secs).unwrap_or(15.0);
+    anyhow::ensure!(
+        lease > 0.0 && lease.is_finite(),
+        "lease-secs must be a positive number"
+    );
+    let heartbeat = a
+        .heartbeat_secs
+        .or(file.heartbeat_secs)
+        .unwrap_or(lease / 5.0);
+    anyhow::ensure!(
+        heartbeat > 0.0 && heartbeat < lease,
+        "heartbeat-secs must be positive and shorter than the lease"
+    );
+    let model = a
+        .model
+        .or(file.model)
+        .unwrap_or_else(lidarlabel_worker::config::default_model_path);
+    Ok(lidarlabel_server::Settings {
+        listen: a
+            .listen
+            .or(file.listen)
+            .unwrap_or_else(|| "127.0.0.1:8080".parse().expect("static")),
+        data_dir: a
+            .data
+            .or(file.data)
+            .unwrap_or_else(|| PathBuf::from("lidarlabel-data")),
+        workers: a.workers.or(file.workers).unwrap_or(1),
+        max_upload_bytes: max_upload,
+        max_archive_entries: a
+            .max_archive_entries
+            .or(file.max_archive_entries)
+            .unwrap_or(10_000),
+        max_unpacked_bytes: a
+            .max_unpacked_bytes
+            .or(file.max_unpacked_bytes)
+            .unwrap_or(max_upload.saturating_mul(4)),
+        max_attempts: a.max_attempts.or(file.max_attempts).unwrap_or(3).max(1),
+        max_queued_jobs: a.max_queued_jobs.or(file.max_queued_jobs).unwrap_or(10_000),
+        lease: std::time::Duration::from_secs_f64(lease),
+        heartbeat: std::time::Duration::from_secs_f64(heartbeat),
+        ort_lib: a.ort_lib.or(file.ort_lib),
+        // Absolute, so worker processes started elsewhere find the same file.
+        default_model: Some(std::fs::canonicalize(&model).unwrap_or(model)),
+    })
+}
+
+fn service(args: ServiceArgs, serve: bool) -> Result<()> {
+    let settings = service_settings(args)?;
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?;
+    rt.block_on(async move {
+        if serve {
+            lidarlabel_server::serve(settings).await
+        } else {
+            lidarlabel_server::work(settings).await
+        }
+    })
+}
+
 fn parse_pair(s: &str) -> Result<(String, String), String> {
     s.split_once('=')
         .map(|(a, b)| (a.to_string(), b.to_string()))
@@ -166,8 +290,8 @@ impl Progress for Bar {
     fn started(&self, total: usize) {
         self.0.set_length(total as u64);
     }
-    fn frame_done(&self, done: usize, _total: usize) -> bool {
-        self.0.set_position(done as u64);
+    fn frame_done(&self, r: &lidarlabel_worker::FrameReport) -> bool {
+        self.0.set_position(r.done as u64);
         true
     }
 }
@@ -284,6 +408,8 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let r = match cli.command {
         Command::Run(a) => run(*a),
+        Command::Serve(a) => service(*a, true),
+        Command::Worker(a) => service(*a, false),
         Command::Topics { bag } => topics(bag),
     };
     match r {

@@ -358,3 +358,12 @@ pub fn kitti_point_counts(
     }
     (tp, labelled, gt)
 }
+
+pub mod service;
+
+/// A process-unique counter for file names.
+pub fn unique() -> u64 {
+    use std::sync::atomic::{AtomicU64, Ordering};
+    static N: AtomicU64 = AtomicU64::new(0);
+    N.fetch_add(1, Ordering::SeqCst) * 1000 + std::process::id() as u64 % 1000
+}

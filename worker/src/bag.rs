@@ -167,6 +167,23 @@ impl Bag {
         &self.path
     }
 
+    /// Log times of the first and the last message, ns, from the files' summaries.
+    pub fn time_range(&self) -> Option<(u64, u64)> {
+        let mut range: Option<(u64, u64)> = None;
+        for f in &self.files {
+            let s = f.summary.as_ref()?.stats.as_ref()?;
+            if s.message_count == 0 {
+                continue;
+            }
+            let (a, b) = (s.message_start_time, s.message_end_time);
+            range = Some(match range {
+                None => (a, b),
+                Some((x, y)) => (x.min(a), y.max(b)),
+            });
+        }
+        range
+    }
+
     /// Topics with their types and message counts, in name order.
     pub fn topics(&self) -> Result<Vec<TopicInfo>, BagError> {
         let mut topics: BTreeMap<String, TopicInfo> = BTreeMap::new();

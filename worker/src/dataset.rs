@@ -86,7 +86,7 @@ pub fn frames_schema() -> SchemaRef {
 }
 
 /// One box row, as stored.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct BoxRow {
     pub frame: u32,
     pub instance: u32,
@@ -101,7 +101,7 @@ pub struct BoxRow {
 }
 
 /// One frame row, as stored.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct FrameRow {
     pub frame: u32,
     pub stamp_ns: i64,
@@ -191,7 +191,8 @@ impl DatasetWriter {
         })
     }
 
-    /// Appends one frame; frames must come in order.
+    /// Appends one frame; frames must come in order. Returns the frame's rows of
+    /// `frames.parquet` and `boxes.parquet`.
     pub fn write_frame(
         &mut self,
         frame: u32,
@@ -199,7 +200,7 @@ impl DatasetWriter {
         labels: &FrameLabels,
         class_names: &[String],
         camera_names: &[String],
-    ) -> Result<(), DatasetError> {
+    ) -> Result<(FrameRow, Vec<BoxRow>), DatasetError> {
         let n = cloud.len();
         let perr = |source| DatasetError::Arrow {
             file: "points.parquet",
@@ -244,6 +245,7 @@ impl DatasetWriter {
                 source,
             })?;
         }
+        let first_box = self.boxes.len();
         for inst in &labels.instances {
             let b = &inst.box3d;
             self.boxes.push(BoxRow {
@@ -259,14 +261,15 @@ impl DatasetWriter {
                 bbox: inst.bbox2d,
             });
         }
-        self.frames.push(FrameRow {
+        let row = FrameRow {
             frame,
             stamp_ns: cloud.stamp_ns,
             num_points: n as u32,
             num_labelled: labels.num_labelled,
             num_removed: labels.num_candidates - labels.num_labelled,
-        });
-        Ok(())
+        };
+        self.frames.push(row);
+        Ok((row, self.boxes[first_box..].to_vec()))
     }
 
     fn write_table(&self, name: &'static str, batch: RecordBatch) -> Result<(), DatasetError> {

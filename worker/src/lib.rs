@@ -15,12 +15,13 @@ pub mod denoise;
 pub mod detect;
 pub mod fusion;
 pub mod image;
+pub mod jobs;
 pub mod msgs;
 pub mod pipeline;
 pub mod plan;
 
 pub use config::Config;
-pub use pipeline::{run, Progress, RunOptions, Summary};
+pub use pipeline::{run, FrameReport, Progress, RunOptions, Summary};
 
 /// Everything that can stop a run, each with the reason a user needs.
 #[derive(Debug, thiserror::Error)]

@@ -14,7 +14,7 @@ use serde::Serialize;
 use crate::bag::Bag;
 use crate::cloud::{decode_cloud, Cloud};
 use crate::config::Config;
-use crate::dataset::DatasetWriter;
+use crate::dataset::{BoxRow, DatasetWriter, FrameRow};
 use crate::detect::{Detection, Detector};
 use crate::fusion::{label_frame, CameraView, FrameLabels};
 use crate::image::{decode_compressed, decode_raw};
@@ -31,10 +31,26 @@ pub struct RunOptions {
     pub overwrite: bool,
 }
 
+/// What a finished frame reports, in frame order.
+#[derive(Debug, Clone)]
+pub struct FrameReport {
+    /// Frames written so far, this one included, and the run's total.
+    pub done: usize,
+    pub total: usize,
+    pub row: FrameRow,
+    pub boxes: Vec<BoxRow>,
+    /// Names of the cameras with an image paired to this sweep.
+    pub cameras: Vec<String>,
+    pub decode: Duration,
+    pub detect: Duration,
+    /// Projection, denoising and boxes.
+    pub fuse: Duration,
+}
+
 /// Progress of a run. `frame_done` returning `false` cancels the run between two frames.
 pub trait Progress: Sync {
     fn started(&self, _total_frames: usize) {}
-    fn frame_done(&self, _done: usize, _total: usize) -> bool {
+    fn frame_done(&self, _report: &FrameReport) -> bool {
         true
     }
 }
@@ -469,17 +485,20 @@ pub fn run(
             }
             while let Some(res) = reorder.remove(&next) {
                 let t = Instant::now();
-                if let Err(e) = writer.write_frame(
+                let (row, boxes) = match writer.write_frame(
                     res.frame,
                     &res.cloud,
                     &res.labels,
                     &class_names,
                     &camera_names,
                 ) {
-                    abort.set();
-                    first_err.get_or_insert(e.into());
-                    break;
-                }
+                    Ok(r) => r,
+                    Err(e) => {
+                        abort.set();
+                        first_err.get_or_insert(e.into());
+                        break;
+                    }
+                };
                 times.write_s += t.elapsed().as_secs_f64();
                 times.decode_s += res.decode.as_secs_f64();
                 times.detect_s += res.detect.as_secs_f64();
@@ -511,7 +530,24 @@ pub fn run(
                         .or_default() += 1;
                 }
                 next += 1;
-                if !progress.frame_done(next as usize, total) {
+                let t = &res.labels.timings;
+                let report = FrameReport {
+                    done: next as usize,
+                    total,
+                    row,
+                    boxes,
+                    cameras: fp
+                        .images
+                        .iter()
+                        .zip(&camera_names)
+                        .filter(|(img, _)| img.is_some())
+                        .map(|(_, n)| n.clone())
+                        .collect(),
+                    decode: res.decode,
+                    detect: res.detect,
+                    fuse: t.project + t.denoise + t.boxes,
+                };
+                if !progress.frame_done(&report) {
                     abort.set();
                     first_err.get_or_insert(Error::Canceled);
                 }

@@ -1,0 +1,55 @@
+//! Job configs are checked against `schemas/config.schema.json`, then parsed by the pipeline's
+//! own `Config`, so the API refuses exactly what the schema documents.
+
+use std::sync::OnceLock;
+
+use jsonschema::error::ValidationErrorKind;
+use lidarlabel_worker::Config;
+
+use crate::error::ApiError;
+
+pub const CONFIG_SCHEMA: &str = include_str!("../../schemas/config.schema.json");
+
+fn validator() -> &'static jsonschema::Validator {
+    static V: OnceLock<jsonschema::Validator> = OnceLock::new();
+    V.get_or_init(|| {
+        let schema: serde_json::Value =
+            serde_json::from_str(CONFIG_SCHEMA).expect("the config schema is valid JSON");
+        jsonschema::validator_for(&schema).expect("the config schema is a valid JSON Schema")
+    })
+}
+
+/// Checks a submitted config; the error names the first offending field as a JSON pointer.
+pub fn check(value: &serde_json::Value) -> Result<Config, ApiError> {
+    if let Some(e) = validator().iter_errors(value).next() {
+        let mut field = e.instance_path.to_string();
+        if let ValidationErrorKind::AdditionalProperties { unexpected } = &e.kind {
+            if let Some(u) = unexpected.first() {
+                field = format!("{field}/{u}");
+                return Err(ApiError::invalid_config(
+                    Some(field.clone()),
+                    format!("unknown field {field}"),
+                ));
+            }
+        }
+        let field = if field.is_empty() {
+            "/".to_string()
+        } else {
+            field
+        };
+        return Err(ApiError::invalid_config(
+            Some(field.clone()),
+            format!("{field}: {e}"),
+        ));
+    }
+    let cfg: Config = serde_json::from_value(value.clone())
+        .map_err(|e| ApiError::invalid_config(None, e.to_string()))?;
+    cfg.validate().map_err(|e| match e {
+        lidarlabel_worker::config::ConfigError::Invalid { field, message } => {
+            let ptr = format!("/{}", field.replace('.', "/"));
+            ApiError::invalid_config(Some(ptr.clone()), format!("{ptr}: {message}"))
+        }
+        e => ApiError::invalid_config(None, e.to_string()),
+    })?;
+    Ok(cfg)
+}

@@ -1,0 +1,212 @@
+//! The lidarlabel service: an HTTP API over a job store, with workers that run the pipeline.
+//! This crate knows nothing of point geometry: it stores bags, queues jobs and serves what
+//! the pipeline wrote.
+
+pub mod api;
+pub mod config_check;
+pub mod error;
+pub mod queue;
+pub mod storage;
+pub mod store;
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::Context;
+use lidarlabel_worker::jobs::WorkerOptions;
+
+use crate::api::{AppState, Limits};
+use crate::storage::{ArchiveLimits, Layout};
+use crate::store::Store;
+
+/// Settings of `serve` and `worker`.
+#[derive(Debug, Clone)]
+pub struct Settings {
+    pub listen: SocketAddr,
+    pub data_dir: PathBuf,
+    /// In-process worker threads (`serve`), or worker threads of a `worker` process.
+    pub workers: usize,
+    pub max_upload_bytes: u64,
+    pub max_archive_entries: usize,
+    pub max_unpacked_bytes: u64,
+    pub max_attempts: i64,
+    pub max_queued_jobs: i64,
+    pub lease: Duration,
+    pub heartbeat: Duration,
+    pub ort_lib: Option<PathBuf>,
+    pub default_model: Option<PathBuf>,
+}
+
+/// An opened data directory: layout and store, with crash leftovers cleared.
+pub async fn open_data(settings: &Settings) -> anyhow::Result<(Layout, Store)> {
+    let layout = Layout::new(&settings.data_dir)
+        .with_context(|| format!("data directory {}", settings.data_dir.display()))?;
+    let store = Store::open(&layout.db())
+        .await
+        .with_context(|| format!("database {}", layout.db().display()))?;
+    Ok((layout, store))
+}
+
+/// Bag directories with no database row are leftovers of a crash between the move and the
+/// insert; they are not listed and are removed at start.
+async fn remove_orphans(layout: &Layout, store: &Store) -> anyhow::Result<()> {
+    let known: std::collections::HashSet<String> = store
+        .bag_paths()
+        .await?
+        .into_iter()
+        .filter_map(|p| p.split('/').nth(1).map(String::from))
+        .collect();
+    for e in std::fs::read_dir(layout.root.join("bags"))?.flatten() {
+        let name = e.file_name().to_string_lossy().into_owned();
+        if !known.contains(&name) {
+            tracing::info!("removing unrecorded bag directory {name}");
+            let _ = std::fs::remove_dir_all(e.path());
+        }
+    }
+    let jobs: std::collections::HashSet<String> = store.job_ids().await?.into_iter().collect();
+    for e in std::fs::read_dir(layout.root.join("jobs"))?.flatten() {
+        let name = e.file_name().to_string_lossy().into_owned();
+        if !jobs.contains(&name) {
+            let _ = std::fs::remove_dir_all(e.path());
+        }
+    }
+    Ok(())
+}
+
+/// Starts `n` worker threads on the store; they stop when `shutdown` is set.
+pub fn spawn_workers(
+    settings: &Settings,
+    layout: &Layout,
+    store: &Store,
+    shutdown: Arc<AtomicBool>,
+) -> Vec<std::thread::JoinHandle<()>> {
+    let queue = Arc::new(queue::SqlQueue {
+        store: store.clone(),
+        layout: layout.clone(),
+        rt: tokio::runtime::Handle::current(),
+        lease_ms: settings.lease.as_millis() as i64,
+        default_model: settings.default_model.clone(),
+    });
+    let opts = WorkerOptions {
+        runtime: settings.ort_lib.clone(),
+        heartbeat: settings.heartbeat,
+        idle: Duration::from_millis(200),
+    };
+    let host = std::process::id();
+    (0..settings.workers)
+        .map(|i| {
+            let (queue, shutdown, opts) = (queue.clone(), shutdown.clone(), opts.clone());
+            let name = format!(
+                "worker-{host}-{i}-{}",
+                &uuid::Uuid::new_v4().simple().to_string()[..8]
+            );
+            std::thread::Builder::new()
+                .name(name.clone())
+                .spawn(move || {
+                    lidarlabel_worker::jobs::work(queue.as_ref(), &name, &shutdown, &opts)
+                })
+                .expect("spawn a worker thread")
+        })
+        .collect()
+}
+
+/// Resolves when SIGTERM or Ctrl-C arrives.
+pub async fn shutdown_signal() {
+    let term = async {
+        #[cfg(unix)]
+        {
+            if let Ok(mut s) =
+                tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+            {
+                s.recv().await;
+                return;
+            }
+        }
+        std::future::pending::<()>().await
+    };
+    tokio::select! {
+        _ = tokio::signal::ctrl_c() => {},
+        _ = term => {},
+    }
+}
+
+/// Runs the API server (and its in-process workers) until SIGTERM or Ctrl-C.
+pub async fn serve(settings: Settings) -> anyhow::Result<()> {
+    let (layout, store) = open_data(&settings).await?;
+    layout.clear_tmp()?;
+    remove_orphans(&layout, &store).await?;
+    let (events, _) = tokio::sync::broadcast::channel(1024);
+    let state = Arc::new(AppState {
+        store: store.clone(),
+        layout: layout.clone(),
+        limits: Limits {
+            max_upload_bytes: settings.max_upload_bytes,
+            archive: ArchiveLimits {
+                max_entries: settings.max_archive_entries,
+                max_bytes: settings.max_unpacked_bytes,
+            },
+            max_attempts: settings.max_attempts,
+            max_queued_jobs: settings.max_queued_jobs,
+        },
+        events,
+        upload_bytes: AtomicU64::new(0),
+        uploads_total: AtomicU64::new(0),
+    });
+    tokio::spawn(api::watch_jobs(state.clone()));
+    // Leases of jobs whose worker died are returned even when no worker is claiming.
+    let reaper = store.clone();
+    tokio::spawn(async move {
+        loop {
+            let _ = reaper.requeue_expired().await;
+            tokio::time::sleep(Duration::from_millis(500)).await;
+        }
+    });
+    let shutdown = Arc::new(AtomicBool::new(false));
+    let workers = spawn_workers(&settings, &layout, &store, shutdown.clone());
+    let listener = tokio::net::TcpListener::bind(settings.listen)
+        .await
+        .with_context(|| format!("listen on {}", settings.listen))?;
+    let addr = listener.local_addr()?;
+    tracing::info!(%addr, data = %settings.data_dir.display(), workers = settings.workers, "serving");
+    eprintln!(
+        "lidarlabel listening on http://{addr} (data in {}, {} worker(s))",
+        settings.data_dir.display(),
+        settings.workers
+    );
+    let app = api::router(state);
+    let sd = shutdown.clone();
+    axum::serve(listener, app)
+        .with_graceful_shutdown(async move {
+            shutdown_signal().await;
+            tracing::info!("shutting down: no new jobs are claimed");
+            sd.store(true, Ordering::SeqCst);
+        })
+        .await?;
+    shutdown.store(true, Ordering::SeqCst);
+    let joined =
+        tokio::task::spawn_blocking(move || workers.into_iter().for_each(|w| drop(w.join())));
+    let _ = joined.await;
+    Ok(())
+}
+
+/// Runs worker threads on a data directory until SIGTERM or Ctrl-C.
+pub async fn work(settings: Settings) -> anyhow::Result<()> {
+    let (layout, store) = open_data(&settings).await?;
+    let shutdown = Arc::new(AtomicBool::new(false));
+    let workers = spawn_workers(&settings, &layout, &store, shutdown.clone());
+    eprintln!(
+        "lidarlabel worker on {} ({} thread(s))",
+        settings.data_dir.display(),
+        settings.workers
+    );
+    shutdown_signal().await;
+    tracing::info!("shutting down: finishing or handing back the current jobs");
+    shutdown.store(true, Ordering::SeqCst);
+    let joined =
+        tokio::task::spawn_blocking(move || workers.into_iter().for_each(|w| drop(w.join())));
+    let _ = joined.await;
+    Ok(())
+}

@@ -1,0 +1,157 @@
+//! The pipeline's job queue over the SQL store. Worker threads are plain threads (the
+//! pipeline is CPU-bound and blocking); each call runs on the tokio runtime and waits.
+
+use std::path::PathBuf;
+
+use lidarlabel_worker::jobs::{Claim, Control, JobQueue, JobResult, QueueError};
+use lidarlabel_worker::Config;
+
+use crate::storage::Layout;
+use crate::store::{FrameProgress, JobState, Store};
+
+pub struct SqlQueue {
+    pub store: Store,
+    pub layout: Layout,
+    pub rt: tokio::runtime::Handle,
+    pub lease_ms: i64,
+    /// The detector model used when a job's config names none.
+    pub default_model: Option<PathBuf>,
+}
+
+fn q<E: std::fmt::Display>(e: E) -> QueueError {
+    QueueError(e.to_string())
+}
+
+impl JobQueue for SqlQueue {
+    fn claim(&self, worker: &str) -> Result<Option<Claim>, QueueError> {
+        let Some(row) = self
+            .rt
+            .block_on(self.store.claim(worker, self.lease_ms))
+            .map_err(q)?
+        else {
+            return Ok(None);
+        };
+        let raw: serde_json::Value = serde_json::from_str(&row.config).map_err(q)?;
+        let mut config: Config = match serde_json::from_value(raw.clone()) {
+            Ok(c) => c,
+            Err(e) => {
+                // Checked at submission; a config the pipeline no longer reads fails the job.
+                let reason = format!("invalid config: {e}");
+                self.rt
+                    .block_on(self.store.finish(
+                        &row.job_id,
+                        worker,
+                        row.attempt,
+                        JobState::Failed,
+                        Some(&reason),
+                    ))
+                    .map_err(q)?;
+                return Ok(None);
+            }
+        };
+        let names_model = raw.get("detector").and_then(|d| d.get("model")).is_some();
+        if let (false, Some(m)) = (names_model, &self.default_model) {
+            config.detector.model = m.clone();
+        }
+        let out_dir = self
+            .layout
+            .abs(&self.layout.attempt_dir(&row.job_id, row.attempt));
+        Ok(Some(Claim {
+            job_id: row.job_id,
+            attempt: row.attempt,
+            bag: self.layout.abs(&row.bag_path),
+            config,
+            out_dir,
+        }))
+    }
+
+    fn heartbeat(&self, c: &Claim, worker: &str) -> Result<Control, QueueError> {
+        self.rt
+            .block_on(
+                self.store
+                    .heartbeat(&c.job_id, worker, c.attempt, self.lease_ms),
+            )
+            .map_err(q)
+    }
+
+    fn progress(
+        &self,
+        c: &Claim,
+        worker: &str,
+        done: usize,
+        total: usize,
+        fps: f64,
+    ) -> Result<Control, QueueError> {
+        self.rt
+            .block_on(self.store.progress(
+                &c.job_id,
+                worker,
+                c.attempt,
+                FrameProgress {
+                    done: done as i64,
+                    total: total as i64,
+                    fps,
+                },
+                self.lease_ms,
+            ))
+            .map_err(q)
+    }
+
+    fn complete(&self, c: &Claim, worker: &str, result: &JobResult) -> Result<(), QueueError> {
+        let rel = self.layout.attempt_dir(&c.job_id, c.attempt);
+        let ok = self
+            .rt
+            .block_on(
+                self.store
+                    .complete(&c.job_id, worker, c.attempt, &rel, result),
+            )
+            .map_err(q)?;
+        if !ok {
+            // Another attempt owns the job now: this attempt's files are not the dataset.
+            let _ = std::fs::remove_dir_all(self.layout.abs(&rel));
+            return Err(QueueError(format!(
+                "job {} attempt {} was taken over; results dropped",
+                c.job_id, c.attempt
+            )));
+        }
+        // Earlier attempts' leftovers (a killed worker's) are not needed any more.
+        if let Ok(entries) = std::fs::read_dir(self.layout.abs(&format!("jobs/{}", c.job_id))) {
+            for e in entries.flatten() {
+                if e.file_name().to_string_lossy() != format!("attempt-{}", c.attempt) {
+                    let _ = std::fs::remove_dir_all(e.path());
+                }
+            }
+        }
+        Ok(())
+    }
+
+    fn fail(&self, c: &Claim, worker: &str, reason: &str) -> Result<(), QueueError> {
+        self.rt
+            .block_on(self.store.finish(
+                &c.job_id,
+                worker,
+                c.attempt,
+                JobState::Failed,
+                Some(reason),
+            ))
+            .map_err(q)?;
+        Ok(())
+    }
+
+    fn canceled(&self, c: &Claim, worker: &str) -> Result<(), QueueError> {
+        self.rt
+            .block_on(
+                self.store
+                    .finish(&c.job_id, worker, c.attempt, JobState::Canceled, None),
+            )
+            .map_err(q)?;
+        Ok(())
+    }
+
+    fn release(&self, c: &Claim, worker: &str) -> Result<(), QueueError> {
+        self.rt
+            .block_on(self.store.release(&c.job_id, worker, c.attempt))
+            .map_err(q)?;
+        Ok(())
+    }
+}

@@ -1,0 +1,909 @@
+//! The job store on SQLite (WAL): bags, jobs with leases, and the results of finished jobs.
+//! Every state change is one statement or one transaction, so any number of processes can
+//! share the database file.
+
+use std::path::Path;
+use std::str::FromStr;
+use std::time::Duration;
+
+use lidarlabel_worker::jobs::{Control, JobResult};
+use serde::Serialize;
+use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
+use sqlx::{Row, SqlitePool};
+use utoipa::ToSchema;
+
+pub fn now_ms() -> i64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_millis() as i64)
+        .unwrap_or(0)
+}
+
+fn rfc3339(ms: i64) -> String {
+    time::OffsetDateTime::from_unix_timestamp_nanos(ms as i128 * 1_000_000)
+        .ok()
+        .and_then(|t| {
+            t.format(&time::format_description::well_known::Rfc3339)
+                .ok()
+        })
+        .unwrap_or_default()
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    #[error("database: {0}")]
+    Db(#[from] sqlx::Error),
+    #[error("database migration: {0}")]
+    Migrate(#[from] sqlx::migrate::MigrateError),
+    #[error("{0}")]
+    Conflict(String),
+    #[error("{0}")]
+    NotFound(String),
+}
+
+#[derive(Debug, Clone, Serialize, ToSchema, PartialEq)]
+pub struct Topic {
+    pub name: String,
+    #[serde(rename = "type")]
+    pub type_name: String,
+    pub count: u64,
+}
+
+/// An uploaded bag.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct Bag {
+    pub id: String,
+    pub name: String,
+    pub sha256: String,
+    pub size_bytes: i64,
+    /// How it was uploaded: mcap, tar, tar.gz or zip.
+    pub format: String,
+    /// Seconds between the first and the last message.
+    pub duration_s: Option<f64>,
+    pub start_ns: Option<i64>,
+    pub end_ns: Option<i64>,
+    pub topics: Vec<Topic>,
+    pub created_at: String,
+    #[serde(skip)]
+    pub path: String,
+}
+
+/// A bag about to be recorded.
+pub struct NewBag {
+    pub id: String,
+    pub name: String,
+    pub sha256: String,
+    pub size_bytes: i64,
+    pub format: String,
+    pub path: String,
+    pub start_ns: Option<i64>,
+    pub end_ns: Option<i64>,
+    pub topics: Vec<Topic>,
+}
+
+#[derive(Debug, Clone, Copy, Serialize, ToSchema, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum JobState {
+    Queued,
+    Running,
+    Succeeded,
+    Failed,
+    Canceled,
+}
+
+impl JobState {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            JobState::Queued => "queued",
+            JobState::Running => "running",
+            JobState::Succeeded => "succeeded",
+            JobState::Failed => "failed",
+            JobState::Canceled => "canceled",
+        }
+    }
+    pub const ALL: [JobState; 5] = [
+        JobState::Queued,
+        JobState::Running,
+        JobState::Succeeded,
+        JobState::Failed,
+        JobState::Canceled,
+    ];
+}
+
+impl FromStr for JobState {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        JobState::ALL
+            .into_iter()
+            .find(|j| j.as_str() == s)
+            .ok_or_else(|| {
+                format!("unknown state '{s}' (queued, running, succeeded, failed, canceled)")
+            })
+    }
+}
+
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct JobProgress {
+    pub frames_done: i64,
+    pub frames_total: Option<i64>,
+    /// 0..1
+    pub fraction: f64,
+}
+
+/// A labelling job.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct Job {
+    pub id: String,
+    pub bag: String,
+    pub state: JobState,
+    /// The run config as submitted (`{}` = defaults).
+    #[schema(value_type = Object)]
+    pub config: serde_json::Value,
+    pub attempts: i64,
+    pub max_attempts: i64,
+    pub cancel_requested: bool,
+    pub progress: JobProgress,
+    pub frames_per_second: Option<f64>,
+    /// Seconds per stage of the succeeded run (summary.json's stage_seconds).
+    #[schema(value_type = Option<Object>)]
+    pub stage_seconds: Option<serde_json::Value>,
+    /// Why the job failed.
+    pub error: Option<String>,
+    /// Counts of the succeeded run.
+    #[schema(value_type = Option<Object>)]
+    pub results: Option<serde_json::Value>,
+    pub created_at: String,
+    pub started_at: Option<String>,
+    pub finished_at: Option<String>,
+    #[serde(skip)]
+    pub updated_at: i64,
+    #[serde(skip)]
+    pub result_dir: Option<String>,
+}
+
+/// One processed sweep of a job.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct Frame {
+    pub frame: i64,
+    pub stamp_ns: i64,
+    pub num_points: i64,
+    pub num_labelled: i64,
+    pub num_removed: i64,
+    pub num_boxes: i64,
+    /// Cameras with an image paired to the sweep.
+    pub cameras: Vec<String>,
+    pub decode_ms: f64,
+    pub detect_ms: f64,
+    pub fuse_ms: f64,
+}
+
+/// A labelled object: the 3D box in the LiDAR frame and the 2D box it came from.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct Box3 {
+    pub frame: i64,
+    pub instance: i64,
+    pub label: String,
+    pub score: f64,
+    pub x: f64,
+    pub y: f64,
+    pub z: f64,
+    pub length: f64,
+    pub width: f64,
+    pub height: f64,
+    pub yaw: f64,
+    pub num_points: i64,
+    pub camera: String,
+    pub x1: f64,
+    pub y1: f64,
+    pub x2: f64,
+    pub y2: f64,
+}
+
+/// Progress of a running job: frames done of total, and the rate so far.
+#[derive(Debug, Clone, Copy)]
+pub struct FrameProgress {
+    pub done: i64,
+    pub total: i64,
+    pub fps: f64,
+}
+
+/// A claimed job, as the store hands it to a worker.
+#[derive(Debug, Clone)]
+pub struct ClaimRow {
+    pub job_id: String,
+    pub attempt: u32,
+    pub bag_path: String,
+    pub config: String,
+}
+
+#[derive(Clone)]
+pub struct Store {
+    pool: SqlitePool,
+}
+
+const JOB_COLUMNS: &str = "id, bag_id, config, state, attempts, max_attempts, cancel_requested, frames_done, frames_total, frames_per_second, error, summary, result_dir, created_at, started_at, finished_at, updated_at";
+
+fn job_from_row(r: &sqlx::sqlite::SqliteRow) -> Job {
+    let state: String = r.get("state");
+    let summary: Option<String> = r.get("summary");
+    let summary: Option<serde_json::Value> = summary.and_then(|s| serde_json::from_str(&s).ok());
+    let done: i64 = r.get("frames_done");
+    let total: Option<i64> = r.get("frames_total");
+    let results = summary.as_ref().map(|s| {
+        serde_json::json!({
+            "frames": s["frames"],
+            "frames_without_images": s["frames_without_images"],
+            "points": s["points"],
+            "points_in_frustums": s["points_in_frustums"],
+            "points_labelled": s["points_labelled"],
+            "points_removed": s["points_removed"],
+            "objects": s["objects"],
+            "objects_per_class": s["objects_per_class"],
+            "cameras": s["cameras"],
+        })
+    });
+    Job {
+        id: r.get("id"),
+        bag: r.get("bag_id"),
+        state: state.parse().unwrap_or(JobState::Failed),
+        config: serde_json::from_str(r.get::<&str, _>("config")).unwrap_or_default(),
+        attempts: r.get("attempts"),
+        max_attempts: r.get("max_attempts"),
+        cancel_requested: r.get::<i64, _>("cancel_requested") != 0,
+        progress: JobProgress {
+            frames_done: done,
+            frames_total: total,
+            fraction: match total {
+                Some(t) if t > 0 => done as f64 / t as f64,
+                _ if state == "succeeded" => 1.0,
+                _ => 0.0,
+            },
+        },
+        frames_per_second: r.get("frames_per_second"),
+        stage_seconds: summary.as_ref().map(|s| s["stage_seconds"].clone()),
+        error: r.get("error"),
+        results,
+        created_at: rfc3339(r.get("created_at")),
+        started_at: r.get::<Option<i64>, _>("started_at").map(rfc3339),
+        finished_at: r.get::<Option<i64>, _>("finished_at").map(rfc3339),
+        updated_at: r.get("updated_at"),
+        result_dir: r.get("result_dir"),
+    }
+}
+
+fn bag_from_row(r: &sqlx::sqlite::SqliteRow) -> Bag {
+    let topics: Vec<serde_json::Value> =
+        serde_json::from_str(r.get::<&str, _>("topics")).unwrap_or_default();
+    let start: Option<i64> = r.get("start_ns");
+    let end: Option<i64> = r.get("end_ns");
+    Bag {
+        id: r.get("id"),
+        name: r.get("name"),
+        sha256: r.get("sha256"),
+        size_bytes: r.get("size_bytes"),
+        format: r.get("format"),
+        duration_s: start.zip(end).map(|(s, e)| (e - s) as f64 / 1e9),
+        start_ns: start,
+        end_ns: end,
+        topics: topics
+            .iter()
+            .map(|t| Topic {
+                name: t["name"].as_str().unwrap_or_default().into(),
+                type_name: t["type"].as_str().unwrap_or_default().into(),
+                count: t["count"].as_u64().unwrap_or(0),
+            })
+            .collect(),
+        created_at: rfc3339(r.get("created_at")),
+        path: r.get("path"),
+    }
+}
+
+impl Store {
+    /// Opens (creating if needed) the database and applies the migrations.
+    pub async fn open(path: &Path) -> Result<Store, StoreError> {
+        let opts = SqliteConnectOptions::new()
+            .filename(path)
+            .create_if_missing(true)
+            .journal_mode(SqliteJournalMode::Wal)
+            .synchronous(SqliteSynchronous::Normal)
+            .foreign_keys(true)
+            .busy_timeout(Duration::from_secs(30));
+        let pool = SqlitePoolOptions::new()
+            .max_connections(8)
+            .connect_with(opts)
+            .await?;
+        sqlx::migrate!("../migrations").run(&pool).await?;
+        Ok(Store { pool })
+    }
+
+    pub fn pool(&self) -> &SqlitePool {
+        &self.pool
+    }
+
+    // ---- bags ----
+
+    pub async fn insert_bag(&self, b: &NewBag) -> Result<Bag, StoreError> {
+        let topics = serde_json::to_string(&b.topics).unwrap_or_else(|_| "[]".into());
+        sqlx::query("INSERT INTO bags (id, name, sha256, size_bytes, format, path, start_ns, end_ns, topics, created_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)")
+            .bind(&b.id)
+            .bind(&b.name)
+            .bind(&b.sha256)
+            .bind(b.size_bytes)
+            .bind(&b.format)
+            .bind(&b.path)
+            .bind(b.start_ns)
+            .bind(b.end_ns)
+            .bind(topics)
+            .bind(now_ms())
+            .execute(&self.pool)
+            .await?;
+        self.bag(&b.id)
+            .await?
+            .ok_or_else(|| StoreError::NotFound(b.id.clone()))
+    }
+
+    pub async fn bag(&self, id: &str) -> Result<Option<Bag>, StoreError> {
+        let r = sqlx::query("SELECT * FROM bags WHERE id = ?")
+            .bind(id)
+            .fetch_optional(&self.pool)
+            .await?;
+        Ok(r.as_ref().map(bag_from_row))
+    }
+
+    pub async fn bag_by_sha(&self, sha: &str) -> Result<Option<Bag>, StoreError> {
+        let r = sqlx::query("SELECT * FROM bags WHERE sha256 = ?")
+            .bind(sha)
+            .fetch_optional(&self.pool)
+            .await?;
+        Ok(r.as_ref().map(bag_from_row))
+    }
+
+    pub async fn bags(&self) -> Result<Vec<Bag>, StoreError> {
+        let rows = sqlx::query("SELECT * FROM bags ORDER BY created_at, id")
+            .fetch_all(&self.pool)
+            .await?;
+        Ok(rows.iter().map(bag_from_row).collect())
+    }
+
+    pub async fn bag_paths(&self) -> Result<Vec<String>, StoreError> {
+        Ok(sqlx::query_scalar("SELECT path FROM bags")
+            .fetch_all(&self.pool)
+            .await?)
+    }
+
+    /// Deletes a bag's record unless a queued or running job uses it. Returns its path.
+    pub async fn delete_bag(&self, id: &str) -> Result<String, StoreError> {
+        let mut tx = self.pool.begin().await?;
+        let path: Option<String> = sqlx::query_scalar("SELECT path FROM bags WHERE id = ?")
+            .bind(id)
+            .fetch_optional(&mut *tx)
+            .await?;
+        let Some(path) = path else {
+            return Err(StoreError::NotFound(format!("no bag {id}")));
+        };
+        let active: i64 = sqlx::query_scalar(
+            "SELECT COUNT(*) FROM jobs WHERE bag_id = ? AND state IN ('queued', 'running')",
+        )
+        .bind(id)
+        .fetch_one(&mut *tx)
+        .await?;
+        if active > 0 {
+            return Err(StoreError::Conflict(format!(
+                "bag {id} is used by {active} queued or running job(s); cancel them first"
+            )));
+        }
+        sqlx::query("DELETE FROM bags WHERE id = ?")
+            .bind(id)
+            .execute(&mut *tx)
+            .await?;
+        tx.commit().await?;
+        Ok(path)
+    }
+
+    // ---- jobs ----
+
+    pub async fn create_job(
+        &self,
+        id: &str,
+        bag: &str,
+        config: &serde_json::Value,
+        max_attempts: i64,
+        max_queued: i64,
+    ) -> Result<Job, StoreError> {
+        let now = now_ms();
+        let mut tx = self.pool.begin().await?;
+        let exists: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM bags WHERE id = ?")
+            .bind(bag)
+            .fetch_one(&mut *tx)
+            .await?;
+        if exists == 0 {
+            return Err(StoreError::NotFound(format!("no bag {bag}")));
+        }
+        let queued: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM jobs WHERE state = 'queued'")
+            .fetch_one(&mut *tx)
+            .await?;
+        if queued >= max_queued {
+            return Err(StoreError::Conflict(format!(
+                "{queued} jobs are queued, the limit is {max_queued}; try again later"
+            )));
+        }
+        sqlx::query("INSERT INTO jobs (id, bag_id, config, state, max_attempts, created_at, updated_at) VALUES (?, ?, ?, 'queued', ?, ?, ?)")
+            .bind(id)
+            .bind(bag)
+            .bind(config.to_string())
+            .bind(max_attempts)
+            .bind(now)
+            .bind(now)
+            .execute(&mut *tx)
+            .await?;
+        tx.commit().await?;
+        self.job(id)
+            .await?
+            .ok_or_else(|| StoreError::NotFound(id.into()))
+    }
+
+    pub async fn job(&self, id: &str) -> Result<Option<Job>, StoreError> {
+        let r = sqlx::query(&format!("SELECT {JOB_COLUMNS} FROM jobs WHERE id = ?"))
+            .bind(id)
+            .fetch_optional(&self.pool)
+            .await?;
+        Ok(r.as_ref().map(job_from_row))
+    }
+
+    /// Jobs, newest first; with the total count for paging.
+    pub async fn jobs(
+        &self,
+        state: Option<JobState>,
+        limit: i64,
+        offset: i64,
+    ) -> Result<(Vec<Job>, i64), StoreError> {
+        let (rows, total) = match state {
+            Some(s) => (
+                sqlx::query(&format!("SELECT {JOB_COLUMNS} FROM jobs WHERE state = ? ORDER BY created_at DESC, id LIMIT ? OFFSET ?"))
+                    .bind(s.as_str())
+                    .bind(limit)
+                    .bind(offset)
+                    .fetch_all(&self.pool)
+                    .await?,
+                sqlx::query_scalar("SELECT COUNT(*) FROM jobs WHERE state = ?").bind(s.as_str()).fetch_one(&self.pool).await?,
+            ),
+            None => (
+                sqlx::query(&format!("SELECT {JOB_COLUMNS} FROM jobs ORDER BY created_at DESC, id LIMIT ? OFFSET ?"))
+                    .bind(limit)
+                    .bind(offset)
+                    .fetch_all(&self.pool)
+                    .await?,
+                sqlx::query_scalar("SELECT COUNT(*) FROM jobs").fetch_one(&self.pool).await?,
+            ),
+        };
+        Ok((rows.iter().map(job_from_row).collect(), total))
+    }
+
+    /// Jobs changed at or after `since_ms` (for the event stream).
+    pub async fn jobs_changed_since(&self, since_ms: i64) -> Result<Vec<Job>, StoreError> {
+        let rows = sqlx::query(&format!(
+            "SELECT {JOB_COLUMNS} FROM jobs WHERE updated_at >= ? ORDER BY updated_at"
+        ))
+        .bind(since_ms)
+        .fetch_all(&self.pool)
+        .await?;
+        Ok(rows.iter().map(job_from_row).collect())
+    }
+
+    pub async fn job_ids(&self) -> Result<Vec<String>, StoreError> {
+        Ok(sqlx::query_scalar("SELECT id FROM jobs")
+            .fetch_all(&self.pool)
+            .await?)
+    }
+
+    /// Queued → canceled at once; running → asked to stop between two frames.
+    pub async fn cancel(&self, id: &str) -> Result<Job, StoreError> {
+        let now = now_ms();
+        let r = sqlx::query("UPDATE jobs SET state = 'canceled', finished_at = ?, updated_at = ? WHERE id = ? AND state = 'queued'")
+            .bind(now)
+            .bind(now)
+            .bind(id)
+            .execute(&self.pool)
+            .await?;
+        if r.rows_affected() == 0 {
+            let r = sqlx::query("UPDATE jobs SET cancel_requested = 1, updated_at = ? WHERE id = ? AND state = 'running'")
+                .bind(now)
+                .bind(id)
+                .execute(&self.pool)
+                .await?;
+            if r.rows_affected() == 0 {
+                let job = self
+                    .job(id)
+                    .await?
+                    .ok_or_else(|| StoreError::NotFound(format!("no job {id}")))?;
+                return Err(StoreError::Conflict(format!(
+                    "job {id} is {} and cannot be canceled",
+                    job.state.as_str()
+                )));
+            }
+        }
+        self.job(id)
+            .await?
+            .ok_or_else(|| StoreError::NotFound(format!("no job {id}")))
+    }
+
+    /// A failed or canceled job goes back to the queue with a fresh set of attempts.
+    pub async fn retry(&self, id: &str) -> Result<Job, StoreError> {
+        let r = sqlx::query("UPDATE jobs SET state = 'queued', attempts = 0, error = NULL, cancel_requested = 0, worker = NULL, lease_until = NULL, frames_done = 0, frames_per_second = NULL, started_at = NULL, finished_at = NULL, updated_at = ? WHERE id = ? AND state IN ('failed', 'canceled')")
+            .bind(now_ms())
+            .bind(id)
+            .execute(&self.pool)
+            .await?;
+        if r.rows_affected() == 0 {
+            let job = self
+                .job(id)
+                .await?
+                .ok_or_else(|| StoreError::NotFound(format!("no job {id}")))?;
+            return Err(StoreError::Conflict(format!(
+                "job {id} is {}; only failed or canceled jobs can be retried",
+                job.state.as_str()
+            )));
+        }
+        self.job(id)
+            .await?
+            .ok_or_else(|| StoreError::NotFound(format!("no job {id}")))
+    }
+
+    /// Deletes a job that is not running, with its results.
+    pub async fn delete_job(&self, id: &str) -> Result<(), StoreError> {
+        let mut tx = self.pool.begin().await?;
+        let state: Option<String> = sqlx::query_scalar("SELECT state FROM jobs WHERE id = ?")
+            .bind(id)
+            .fetch_optional(&mut *tx)
+            .await?;
+        match state.as_deref() {
+            None => return Err(StoreError::NotFound(format!("no job {id}"))),
+            Some("running") => {
+                return Err(StoreError::Conflict(format!(
+                    "job {id} is running; cancel it first"
+                )))
+            }
+            _ => {}
+        }
+        sqlx::query("DELETE FROM boxes WHERE job_id = ?")
+            .bind(id)
+            .execute(&mut *tx)
+            .await?;
+        sqlx::query("DELETE FROM frames WHERE job_id = ?")
+            .bind(id)
+            .execute(&mut *tx)
+            .await?;
+        sqlx::query("DELETE FROM jobs WHERE id = ?")
+            .bind(id)
+            .execute(&mut *tx)
+            .await?;
+        tx.commit().await?;
+        Ok(())
+    }
+
+    /// Running jobs whose lease lapsed go back to the queue, or fail once out of attempts.
+    pub async fn requeue_expired(&self) -> Result<u64, StoreError> {
+        let now = now_ms();
+        let mut tx = self.pool.begin().await?;
+        let failed = sqlx::query("UPDATE jobs SET state = 'failed', error = 'the worker stopped responding (lease expired) on attempt ' || attempts || ' of ' || max_attempts, worker = NULL, lease_until = NULL, finished_at = ?, updated_at = ? WHERE state = 'running' AND lease_until < ? AND attempts >= max_attempts")
+            .bind(now)
+            .bind(now)
+            .bind(now)
+            .execute(&mut *tx)
+            .await?;
+        let requeued = sqlx::query("UPDATE jobs SET state = 'queued', worker = NULL, lease_until = NULL, frames_done = 0, updated_at = ? WHERE state = 'running' AND lease_until < ?")
+            .bind(now)
+            .bind(now)
+            .execute(&mut *tx)
+            .await?;
+        tx.commit().await?;
+        Ok(failed.rows_affected() + requeued.rows_affected())
+    }
+
+    /// Takes the oldest queued job, atomically, with a lease of `lease_ms`.
+    pub async fn claim(&self, worker: &str, lease_ms: i64) -> Result<Option<ClaimRow>, StoreError> {
+        self.requeue_expired().await?;
+        let now = now_ms();
+        let row = sqlx::query("UPDATE jobs SET state = 'running', worker = ?, lease_until = ?, attempts = attempts + 1, started_at = ?, frames_done = 0, cancel_requested = 0, updated_at = ? WHERE id = (SELECT id FROM jobs WHERE state = 'queued' ORDER BY created_at, id LIMIT 1) AND state = 'queued' RETURNING id, attempts, bag_id, config")
+            .bind(worker)
+            .bind(now + lease_ms)
+            .bind(now)
+            .bind(now)
+            .fetch_optional(&self.pool)
+            .await?;
+        let Some(row) = row else { return Ok(None) };
+        let bag_id: String = row.get("bag_id");
+        let bag_path: Option<String> = sqlx::query_scalar("SELECT path FROM bags WHERE id = ?")
+            .bind(&bag_id)
+            .fetch_optional(&self.pool)
+            .await?;
+        Ok(Some(ClaimRow {
+            job_id: row.get("id"),
+            attempt: row.get::<i64, _>("attempts") as u32,
+            bag_path: bag_path.unwrap_or_default(),
+            config: row.get("config"),
+        }))
+    }
+
+    async fn control(
+        &self,
+        id: &str,
+        worker: &str,
+        attempt: u32,
+        set: &str,
+        binds: (Option<i64>, Option<i64>, Option<f64>),
+        lease_ms: i64,
+    ) -> Result<Control, StoreError> {
+        let now = now_ms();
+        let q = format!("UPDATE jobs SET lease_until = ?, updated_at = ?{set} WHERE id = ? AND worker = ? AND attempts = ? AND state = 'running' RETURNING cancel_requested");
+        let mut q = sqlx::query(&q).bind(now + lease_ms).bind(now);
+        if !set.is_empty() {
+            q = q.bind(binds.0).bind(binds.1).bind(binds.2);
+        }
+        let r = q
+            .bind(id)
+            .bind(worker)
+            .bind(attempt as i64)
+            .fetch_optional(&self.pool)
+            .await?;
+        Ok(match r {
+            None => Control::Lost,
+            Some(r) if r.get::<i64, _>("cancel_requested") != 0 => Control::Cancel,
+            Some(_) => Control::Continue,
+        })
+    }
+
+    pub async fn heartbeat(
+        &self,
+        id: &str,
+        worker: &str,
+        attempt: u32,
+        lease_ms: i64,
+    ) -> Result<Control, StoreError> {
+        self.control(id, worker, attempt, "", (None, None, None), lease_ms)
+            .await
+    }
+
+    pub async fn progress(
+        &self,
+        id: &str,
+        worker: &str,
+        attempt: u32,
+        p: FrameProgress,
+        lease_ms: i64,
+    ) -> Result<Control, StoreError> {
+        self.control(
+            id,
+            worker,
+            attempt,
+            ", frames_done = ?, frames_total = ?, frames_per_second = ?",
+            (Some(p.done), Some(p.total), Some(p.fps)),
+            lease_ms,
+        )
+        .await
+    }
+
+    /// Records a finished attempt's results and marks the job succeeded, in one transaction,
+    /// only if `worker` still holds `attempt`. Returns false when it does not.
+    pub async fn complete(
+        &self,
+        id: &str,
+        worker: &str,
+        attempt: u32,
+        result_dir: &str,
+        r: &JobResult,
+    ) -> Result<bool, StoreError> {
+        let now = now_ms();
+        let mut tx = self.pool.begin().await?;
+        let fps = r.summary["frames_per_second"].as_f64();
+        let total = r.summary["frames"].as_i64();
+        let updated = sqlx::query("UPDATE jobs SET state = 'succeeded', worker = NULL, lease_until = NULL, summary = ?, result_dir = ?, error = NULL, frames_done = COALESCE(?, frames_done), frames_total = ?, frames_per_second = ?, finished_at = ?, updated_at = ? WHERE id = ? AND worker = ? AND attempts = ? AND state = 'running'")
+            .bind(r.summary.to_string())
+            .bind(result_dir)
+            .bind(total)
+            .bind(total)
+            .bind(fps)
+            .bind(now)
+            .bind(now)
+            .bind(id)
+            .bind(worker)
+            .bind(attempt as i64)
+            .execute(&mut *tx)
+            .await?;
+        if updated.rows_affected() == 0 {
+            return Ok(false);
+        }
+        sqlx::query("DELETE FROM frames WHERE job_id = ?")
+            .bind(id)
+            .execute(&mut *tx)
+            .await?;
+        sqlx::query("DELETE FROM boxes WHERE job_id = ?")
+            .bind(id)
+            .execute(&mut *tx)
+            .await?;
+        for f in &r.frames {
+            let nboxes = f.boxes.len() as i64;
+            sqlx::query("INSERT INTO frames (job_id, frame, stamp_ns, num_points, num_labelled, num_removed, num_boxes, cameras, decode_ms, detect_ms, fuse_ms) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)")
+                .bind(id)
+                .bind(f.row.frame as i64)
+                .bind(f.row.stamp_ns)
+                .bind(f.row.num_points as i64)
+                .bind(f.row.num_labelled as i64)
+                .bind(f.row.num_removed as i64)
+                .bind(nboxes)
+                .bind(serde_json::to_string(&f.cameras).unwrap_or_else(|_| "[]".into()))
+                .bind(f.decode.as_secs_f64() * 1e3)
+                .bind(f.detect.as_secs_f64() * 1e3)
+                .bind(f.fuse.as_secs_f64() * 1e3)
+                .execute(&mut *tx)
+                .await?;
+        }
+        for b in &r.boxes {
+            sqlx::query("INSERT INTO boxes (job_id, frame, instance, label, score, x, y, z, length, width, height, yaw, num_points, camera, x1, y1, x2, y2) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)")
+                .bind(id)
+                .bind(b.frame as i64)
+                .bind(b.instance as i64)
+                .bind(&b.label)
+                .bind(b.score as f64)
+                .bind(b.xyz[0] as f64)
+                .bind(b.xyz[1] as f64)
+                .bind(b.xyz[2] as f64)
+                .bind(b.lwh[0] as f64)
+                .bind(b.lwh[1] as f64)
+                .bind(b.lwh[2] as f64)
+                .bind(b.yaw as f64)
+                .bind(b.num_points as i64)
+                .bind(&b.camera)
+                .bind(b.bbox[0] as f64)
+                .bind(b.bbox[1] as f64)
+                .bind(b.bbox[2] as f64)
+                .bind(b.bbox[3] as f64)
+                .execute(&mut *tx)
+                .await?;
+        }
+        tx.commit().await?;
+        Ok(true)
+    }
+
+    /// Ends a held attempt in `state` (failed or canceled) with an optional reason.
+    pub async fn finish(
+        &self,
+        id: &str,
+        worker: &str,
+        attempt: u32,
+        state: JobState,
+        error: Option<&str>,
+    ) -> Result<bool, StoreError> {
+        let now = now_ms();
+        let r = sqlx::query("UPDATE jobs SET state = ?, error = ?, worker = NULL, lease_until = NULL, finished_at = ?, updated_at = ? WHERE id = ? AND worker = ? AND attempts = ? AND state = 'running'")
+            .bind(state.as_str())
+            .bind(error)
+            .bind(now)
+            .bind(now)
+            .bind(id)
+            .bind(worker)
+            .bind(attempt as i64)
+            .execute(&self.pool)
+            .await?;
+        Ok(r.rows_affected() > 0)
+    }
+
+    /// Hands a held job back to the queue without counting the attempt.
+    pub async fn release(&self, id: &str, worker: &str, attempt: u32) -> Result<bool, StoreError> {
+        let r = sqlx::query("UPDATE jobs SET state = 'queued', attempts = attempts - 1, worker = NULL, lease_until = NULL, frames_done = 0, updated_at = ? WHERE id = ? AND worker = ? AND attempts = ? AND state = 'running'")
+            .bind(now_ms())
+            .bind(id)
+            .bind(worker)
+            .bind(attempt as i64)
+            .execute(&self.pool)
+            .await?;
+        Ok(r.rows_affected() > 0)
+    }
+
+    // ---- results ----
+
+    pub async fn frames(&self, job: &str) -> Result<Vec<Frame>, StoreError> {
+        let rows = sqlx::query("SELECT * FROM frames WHERE job_id = ? ORDER BY frame")
+            .bind(job)
+            .fetch_all(&self.pool)
+            .await?;
+        Ok(rows.iter().map(frame_from_row).collect())
+    }
+
+    pub async fn frame(
+        &self,
+        job: &str,
+        frame: i64,
+    ) -> Result<Option<(Frame, Vec<Box3>)>, StoreError> {
+        let r = sqlx::query("SELECT * FROM frames WHERE job_id = ? AND frame = ?")
+            .bind(job)
+            .bind(frame)
+            .fetch_optional(&self.pool)
+            .await?;
+        let Some(r) = r else { return Ok(None) };
+        let boxes =
+            sqlx::query("SELECT * FROM boxes WHERE job_id = ? AND frame = ? ORDER BY instance")
+                .bind(job)
+                .bind(frame)
+                .fetch_all(&self.pool)
+                .await?;
+        Ok(Some((
+            frame_from_row(&r),
+            boxes.iter().map(box_from_row).collect(),
+        )))
+    }
+
+    // ---- metrics ----
+
+    pub async fn job_counts(&self) -> Result<Vec<(String, i64)>, StoreError> {
+        let rows = sqlx::query("SELECT state, COUNT(*) AS n FROM jobs GROUP BY state")
+            .fetch_all(&self.pool)
+            .await?;
+        Ok(rows.iter().map(|r| (r.get("state"), r.get("n"))).collect())
+    }
+
+    pub async fn frames_processed(&self) -> Result<i64, StoreError> {
+        Ok(sqlx::query_scalar("SELECT COALESCE(SUM(frames_done), 0) FROM jobs WHERE state IN ('running', 'succeeded')").fetch_one(&self.pool).await?)
+    }
+
+    /// Cumulative counts of per-frame stage latencies at or below each bucket (ms), with
+    /// the sum and count, over all recorded frames.
+    pub async fn stage_histogram(
+        &self,
+        column: &str,
+        buckets: &[f64],
+    ) -> Result<(Vec<i64>, f64, i64), StoreError> {
+        let mut counts = Vec::with_capacity(buckets.len());
+        for b in buckets {
+            let n: i64 =
+                sqlx::query_scalar(&format!("SELECT COUNT(*) FROM frames WHERE {column} <= ?"))
+                    .bind(b)
+                    .fetch_one(&self.pool)
+                    .await?;
+            counts.push(n);
+        }
+        let r = sqlx::query(&format!(
+            "SELECT COALESCE(SUM({column}), 0.0) AS s, COUNT(*) AS n FROM frames"
+        ))
+        .fetch_one(&self.pool)
+        .await?;
+        Ok((counts, r.get("s"), r.get("n")))
+    }
+}
+
+fn frame_from_row(r: &sqlx::sqlite::SqliteRow) -> Frame {
+    Frame {
+        frame: r.get("frame"),
+        stamp_ns: r.get("stamp_ns"),
+        num_points: r.get("num_points"),
+        num_labelled: r.get("num_labelled"),
+        num_removed: r.get("num_removed"),
+        num_boxes: r.get("num_boxes"),
+        cameras: serde_json::from_str(r.get::<&str, _>("cameras")).unwrap_or_default(),
+        decode_ms: r.get("decode_ms"),
+        detect_ms: r.get("detect_ms"),
+        fuse_ms: r.get("fuse_ms"),
+    }
+}
+
+fn box_from_row(r: &sqlx::sqlite::SqliteRow) -> Box3 {
+    Box3 {
+        frame: r.get("frame"),
+        instance: r.get("instance"),
+        label: r.get("label"),
+        score: r.get("score"),
+        x: r.get("x"),
+        y: r.get("y"),
+        z: r.get("z"),
+        length: r.get("length"),
+        width: r.get("width"),
+        height: r.get("height"),
+        yaw: r.get("yaw"),
+        num_points: r.get("num_points"),
+        camera: r.get("camera"),
+        x1: r.get("x1"),
+        y1: r.get("y1"),
+        x2: r.get("x2"),
+        y2: r.get("y2"),
+    }
+}

@@ -1,0 +1,722 @@
+//! The service, black box: the real binary on an ephemeral port, real SQLite files, real HTTP.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+use std::time::Duration;
+
+use common::service::{serve, worker, Server};
+use common::{bag, read_boxes, read_frames, read_points, scratch};
+use serde_json::{json, Value};
+
+/// The heavy tests share two cores: one at a time keeps their timing honest.
+static SERIAL: Mutex<()> = Mutex::new(());
+
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+const MIN: Duration = Duration::from_secs(60);
+
+/// The CLI's dataset of a bag with a config, for comparison.
+fn cli_dataset(bag: &Path, config: &Value, out: &Path) {
+    let cfg = out.with_extension("json");
+    let mut config = config.clone();
+    config["detector"]["model"] = json!(common::shared().join("models/yolox_nano.onnx"));
+    std::fs::write(&cfg, config.to_string()).unwrap();
+    let o = common::lidarlabel(&[
+        "run",
+        bag.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--config",
+        cfg.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
+fn same_dataset(a: &Path, b: &Path) {
+    assert_eq!(read_points(a), read_points(b), "points differ");
+    assert_eq!(read_boxes(a), read_boxes(b), "boxes differ");
+    assert_eq!(read_frames(a), read_frames(b), "frames differ");
+}
+
+fn upload(s: &Server, file: &Path, name: &str) -> Value {
+    let r = s.upload_file(file, name);
+    assert!(
+        r.status == 201 || r.status == 200,
+        "{}: {}",
+        r.status,
+        String::from_utf8_lossy(&r.body)
+    );
+    r.json()
+}
+
+fn tar_of(dir: &Path, out: &Path, gzip: bool) -> PathBuf {
+    let name = dir.file_name().unwrap().to_str().unwrap();
+    let flag = if gzip { "-czf" } else { "-cf" };
+    let st = std::process::Command::new("tar")
+        .arg(flag)
+        .arg(out)
+        .arg("-C")
+        .arg(dir.parent().unwrap())
+        .arg(name)
+        .status()
+        .unwrap();
+    assert!(st.success());
+    out.to_path_buf()
+}
+
+fn files_under(dir: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    if let Ok(rd) = std::fs::read_dir(dir) {
+        for e in rd.flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                out.extend(files_under(&p));
+            } else {
+                out.push(p);
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn upload_label_download_equals_the_cli() {
+    let _g = serial();
+    let dir = scratch("svc-e2e");
+    let s = serve(&dir.path().join("data"), &["--workers", "1"]);
+    assert_eq!(s.get("/healthz").json()["status"], "ok");
+
+    // A bare .mcap, raw body.
+    let mcap = bag("kitti_dev").join("kitti_dev.mcap");
+    let r = s.upload_file(&mcap, "dev");
+    assert_eq!(r.status, 201);
+    let b = r.json();
+    assert_eq!(b["format"], "mcap");
+    assert_eq!(
+        b["size_bytes"].as_u64().unwrap(),
+        std::fs::metadata(&mcap).unwrap().len()
+    );
+    assert_eq!(b["sha256"].as_str().unwrap().len(), 64);
+    let topics = b["topics"].as_array().unwrap();
+    assert!(topics.iter().any(|t| t["name"] == "/kitti/velo/pointcloud"
+        && t["type"] == "sensor_msgs/msg/PointCloud2"
+        && t["count"] == 3));
+    assert!((b["duration_s"].as_f64().unwrap() - 0.2069).abs() < 1e-6);
+    // The same bytes again: the same bag.
+    let again = s.upload_file(&mcap, "dev-again");
+    assert_eq!(again.status, 200);
+    assert_eq!(again.json()["id"], b["id"]);
+
+    // The rosbag2 directory as .tar and .tar.gz.
+    let tar = tar_of(
+        &bag("kitti_dev_jpeg_zstd"),
+        &dir.path().join("jz.tar"),
+        false,
+    );
+    let bt = upload(&s, &tar, "jz");
+    assert_eq!(bt["format"], "tar");
+    assert!(bt["topics"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .any(|t| t["type"] == "sensor_msgs/msg/CompressedImage"));
+    let tgz = tar_of(&bag("kitti_dev"), &dir.path().join("dev.tar.gz"), true);
+    let bz = upload(&s, &tgz, "dev-dir");
+    assert_eq!(bz["format"], "tar.gz");
+    assert_ne!(bz["id"], b["id"], "different bytes, different bag");
+    assert_eq!(
+        s.get("/api/v1/bags").json()["bags"]
+            .as_array()
+            .unwrap()
+            .len(),
+        3
+    );
+
+    let config = json!({"denoise": {"k": 3}});
+    let jobs: Vec<(String, PathBuf)> = [
+        (&b, bag("kitti_dev")),
+        (&bt, bag("kitti_dev_jpeg_zstd")),
+        (&bz, bag("kitti_dev")),
+    ]
+    .into_iter()
+    .map(|(bg, path)| {
+        (
+            s.create_job(bg["id"].as_str().unwrap(), config.clone()),
+            path,
+        )
+    })
+    .collect();
+    let queued = s.job(&jobs[0].0);
+    assert!(matches!(
+        queued["state"].as_str(),
+        Some("queued" | "running" | "succeeded")
+    ));
+    for (id, path) in &jobs {
+        let j = s.wait_final(id, MIN);
+        assert_eq!(j["state"], "succeeded", "{j}");
+        assert_eq!(j["attempts"], 1);
+        assert_eq!(j["progress"]["frames_done"], 3);
+        assert_eq!(j["results"]["points"], 360269);
+        assert!(j["frames_per_second"].as_f64().unwrap() > 0.0);
+        assert!(j["stage_seconds"]["detect_s"].as_f64().unwrap() > 0.0);
+        let got = dir.path().join(format!("got-{id}"));
+        s.download_dataset(id, &got);
+        let want = dir.path().join(format!("want-{id}"));
+        cli_dataset(path, &config, &want);
+        same_dataset(&got, &want);
+
+        // The queryable results agree with the files.
+        let frames = s.get(&format!("/api/v1/jobs/{id}/frames")).json();
+        let files = read_frames(&got);
+        let fr = frames["frames"].as_array().unwrap();
+        assert_eq!(fr.len(), 3);
+        for (f, row) in fr.iter().zip(&files) {
+            assert_eq!(f["num_points"].as_u64().unwrap() as u32, row.2);
+            assert_eq!(f["num_labelled"].as_u64().unwrap() as u32, row.3);
+            assert_eq!(f["cameras"], json!(["camera_color_left"]));
+        }
+        let boxes = read_boxes(&got);
+        for f in 0..3 {
+            let one = s.get(&format!("/api/v1/jobs/{id}/frames/{f}")).json();
+            let want: Vec<_> = boxes.iter().filter(|b| b.frame == f).collect();
+            let got_boxes = one["boxes"].as_array().unwrap();
+            assert_eq!(got_boxes.len(), want.len());
+            for (g, w) in got_boxes.iter().zip(want) {
+                assert_eq!(g["label"], w.label.as_str());
+                assert_eq!(g["num_points"].as_u64().unwrap() as u32, w.num_points);
+                assert!((g["x"].as_f64().unwrap() - w.xyz[0] as f64).abs() < 1e-5);
+            }
+        }
+        assert_eq!(s.get(&format!("/api/v1/jobs/{id}/frames/9")).status, 404);
+        let summary = s.get(&format!("/api/v1/jobs/{id}/summary.json")).json();
+        assert_eq!(summary["config"]["denoise"]["k"], 3);
+    }
+    // Listing, filtering, paging.
+    let all = s.get("/api/v1/jobs?state=succeeded&limit=2").json();
+    assert_eq!(all["total"], 3);
+    assert_eq!(all["jobs"].as_array().unwrap().len(), 2);
+    assert_eq!(s.get("/api/v1/jobs?state=failed").json()["total"], 0);
+    assert_eq!(s.get("/api/v1/jobs?state=bogus").status, 400);
+
+    // Metrics count what happened.
+    let m = String::from_utf8(s.get("/metrics").body).unwrap();
+    assert!(m.contains("lidarlabel_jobs{state=\"succeeded\"} 3"), "{m}");
+    assert!(m.contains("lidarlabel_frames_processed_total 9"), "{m}");
+    assert!(
+        m.contains("lidarlabel_stage_latency_ms_count{stage=\"detect\"} 9"),
+        "{m}"
+    );
+    assert!(m.contains("lidarlabel_upload_bytes_total "));
+
+    // A bag in use by a finished job can be deleted; a job too.
+    assert_eq!(s.delete(&format!("/api/v1/jobs/{}", jobs[2].0)).status, 204);
+    assert_eq!(s.get(&format!("/api/v1/jobs/{}", jobs[2].0)).status, 404);
+    assert_eq!(
+        s.delete(&format!("/api/v1/bags/{}", bz["id"].as_str().unwrap()))
+            .status,
+        204
+    );
+    assert!(!s
+        .data
+        .join("bags")
+        .join(bz["id"].as_str().unwrap())
+        .exists());
+    assert!(!s.data.join("jobs").join(&jobs[2].0).exists());
+}
+
+#[test]
+fn a_killed_worker_s_job_is_finished_by_another_and_equals_an_uninterrupted_run() {
+    let _g = serial();
+    let dir = scratch("svc-kill");
+    let data = dir.path().join("data");
+    let s = serve(
+        &data,
+        &[
+            "--workers",
+            "0",
+            "--lease-secs",
+            "2",
+            "--heartbeat-secs",
+            "0.3",
+        ],
+    );
+    let b = upload(
+        &s,
+        &bag("kitti_raw_seq20").join("kitti_raw_seq20.mcap"),
+        "seq20",
+    );
+    let config = json!({"threads": 1});
+    let id = s.create_job(b["id"].as_str().unwrap(), config.clone());
+    let mut w1 = worker(
+        &data,
+        &[
+            "--workers",
+            "1",
+            "--lease-secs",
+            "2",
+            "--heartbeat-secs",
+            "0.3",
+        ],
+    );
+    s.wait_for(&id, MIN, |j| {
+        j["progress"]["frames_done"].as_i64().unwrap_or(0) >= 3
+    });
+    w1.kill9();
+    let mid = s.job(&id);
+    assert_eq!(mid["state"], "running", "{mid}");
+    assert!(
+        mid["progress"]["frames_done"].as_i64().unwrap() < 20,
+        "killed mid-job: {mid}"
+    );
+    let _w2 = worker(
+        &data,
+        &[
+            "--workers",
+            "1",
+            "--lease-secs",
+            "2",
+            "--heartbeat-secs",
+            "0.3",
+        ],
+    );
+    let j = s.wait_final(&id, MIN);
+    assert_eq!(j["state"], "succeeded", "{j}");
+    assert_eq!(j["attempts"], 2);
+    let got = dir.path().join("got");
+    s.download_dataset(&id, &got);
+    let want = dir.path().join("want");
+    cli_dataset(&bag("kitti_raw_seq20"), &config, &want);
+    same_dataset(&got, &want);
+    // Only the finishing attempt's files remain.
+    let attempts: Vec<String> = std::fs::read_dir(data.join("jobs").join(&id))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    assert_eq!(attempts, vec!["attempt-2".to_string()]);
+}
+
+#[test]
+fn three_workers_eight_jobs_each_done_exactly_once() {
+    let _g = serial();
+    let dir = scratch("svc-many");
+    let data = dir.path().join("data");
+    let s = serve(&data, &["--workers", "0"]);
+    let b = upload(&s, &bag("kitti_dev").join("kitti_dev.mcap"), "dev");
+    let ids: Vec<String> = (0..8)
+        .map(|i| {
+            s.create_job(
+                b["id"].as_str().unwrap(),
+                json!({"threads": 1, "denoise": {"k": 2 + i % 3}}),
+            )
+        })
+        .collect();
+    let workers: Vec<_> = (0..3).map(|_| worker(&data, &["--workers", "1"])).collect();
+    for id in &ids {
+        let j = s.wait_final(id, 3 * MIN);
+        assert_eq!(j["state"], "succeeded", "{j}");
+        assert_eq!(j["attempts"], 1, "run once: {j}");
+        assert_eq!(j["results"]["points"], 360269);
+        let attempts = std::fs::read_dir(data.join("jobs").join(id))
+            .unwrap()
+            .count();
+        assert_eq!(attempts, 1);
+    }
+    // Every worker process took part or at least stayed healthy; none died.
+    for mut w in workers {
+        assert!(
+            w.child.try_wait().unwrap().is_none(),
+            "a worker exited: {}",
+            std::fs::read_to_string(&w.log).unwrap_or_default()
+        );
+        let st = w.term();
+        assert!(st.success(), "worker exit on SIGTERM: {st:?}");
+    }
+    let logs: usize = std::fs::read_dir(dir.path())
+        .unwrap()
+        .filter(|e| {
+            e.as_ref()
+                .unwrap()
+                .file_name()
+                .to_string_lossy()
+                .contains("worker-")
+        })
+        .count();
+    assert_eq!(logs, 3);
+    assert_eq!(s.get("/api/v1/jobs?state=succeeded").json()["total"], 8);
+}
+
+#[test]
+fn bad_uploads_and_configs_are_4xx_and_leave_nothing() {
+    let _g = serial();
+    let dir = scratch("svc-bad");
+    let data = dir.path().join("data");
+    let s = serve(&data, &["--workers", "0", "--max-upload-bytes", "20000000"]);
+    let check = |r: common::service::Reply, status: u16, code: &str| {
+        assert_eq!(r.status, status, "{}", String::from_utf8_lossy(&r.body));
+        let e = r.json();
+        assert_eq!(e["error"]["code"], code, "{e}");
+        assert!(!e["error"]["message"].as_str().unwrap().is_empty());
+    };
+    check(s.put_bytes("/api/v1/bags", b""), 400, "empty_body");
+    let mut x = 99u64;
+    let random: Vec<u8> = (0..200_000)
+        .map(|_| {
+            x = x.wrapping_mul(6364136223846793005).wrapping_add(1);
+            (x >> 56) as u8
+        })
+        .collect();
+    check(s.put_bytes("/api/v1/bags", &random), 415, "unknown_format");
+    let dev = std::fs::read(bag("kitti_dev").join("kitti_dev.mcap")).unwrap();
+    check(
+        s.put_bytes("/api/v1/bags", &dev[..dev.len() / 2]),
+        422,
+        "invalid_bag",
+    );
+    let seq = std::fs::read(bag("kitti_raw_seq20").join("kitti_raw_seq20.mcap")).unwrap();
+    check(s.put_bytes("/api/v1/bags", &seq), 413, "too_large");
+
+    // Archives with a path escaping the bag, and with a symlink.
+    let evil = dir.path().join("evil");
+    std::fs::create_dir_all(evil.join("bag")).unwrap();
+    std::fs::copy(
+        bag("kitti_dev").join("kitti_dev.mcap"),
+        evil.join("bag/kitti_dev.mcap"),
+    )
+    .unwrap();
+    std::fs::write(evil.join("outside.txt"), "x").unwrap();
+    let dotdot = dir.path().join("dotdot.tar");
+    // -P keeps the "../" that tar would otherwise strip.
+    let st = std::process::Command::new("tar")
+        .args([
+            "-P",
+            "-cf",
+            dotdot.to_str().unwrap(),
+            "-C",
+            evil.join("bag").to_str().unwrap(),
+            "kitti_dev.mcap",
+            "../outside.txt",
+        ])
+        .status()
+        .unwrap();
+    assert!(st.success());
+    check(s.upload_file(&dotdot, "evil"), 422, "invalid_archive");
+    std::os::unix::fs::symlink("/etc/passwd", evil.join("bag/link")).unwrap();
+    let link = dir.path().join("link.tar");
+    let st = std::process::Command::new("tar")
+        .args([
+            "-cf",
+            link.to_str().unwrap(),
+            "-C",
+            evil.to_str().unwrap(),
+            "bag",
+        ])
+        .status()
+        .unwrap();
+    assert!(st.success());
+    check(s.upload_file(&link, "link"), 422, "invalid_archive");
+    // A tar without a bag.
+    let nobag = dir.path().join("nobag.tar");
+    let st = std::process::Command::new("tar")
+        .args([
+            "-cf",
+            nobag.to_str().unwrap(),
+            "-C",
+            evil.to_str().unwrap(),
+            "outside.txt",
+        ])
+        .status()
+        .unwrap();
+    assert!(st.success());
+    check(s.upload_file(&nobag, "nobag"), 422, "invalid_archive");
+
+    // Nothing stored, nothing left in the data directory.
+    assert_eq!(s.get("/api/v1/bags").json()["bags"], json!([]));
+    let left: Vec<PathBuf> = files_under(&data.join("tmp"))
+        .into_iter()
+        .chain(files_under(&data.join("bags")))
+        .collect();
+    assert!(left.is_empty(), "left on disk: {left:?}");
+
+    // Job requests.
+    let b = upload(&s, &bag("kitti_dev").join("kitti_dev.mcap"), "dev");
+    let bid = b["id"].as_str().unwrap();
+    let r = s.post_json(
+        "/api/v1/jobs",
+        &json!({"bag": bid, "config": {"detector": {"score_treshold": 0.5}}}),
+    );
+    check(r, 422, "invalid_config");
+    let r = s
+        .post_json(
+            "/api/v1/jobs",
+            &json!({"bag": bid, "config": {"detector": {"score_treshold": 0.5}}}),
+        )
+        .json();
+    assert_eq!(r["error"]["field"], "/detector/score_treshold");
+    let r = s
+        .post_json(
+            "/api/v1/jobs",
+            &json!({"bag": bid, "config": {"sync": {"tolerance_ms": -1}}}),
+        )
+        .json();
+    assert_eq!(r["error"]["field"], "/sync/tolerance_ms");
+    let r = s
+        .post_json(
+            "/api/v1/jobs",
+            &json!({"bag": bid, "config": {"denoise": {"method": "magic"}}}),
+        )
+        .json();
+    assert_eq!(r["error"]["field"], "/denoise/method");
+    check(
+        s.post_json("/api/v1/jobs", &json!({"bag": "bag_missing", "config": {}})),
+        404,
+        "not_found",
+    );
+    check(
+        s.post_json("/api/v1/jobs", &json!({"bag": bid, "confg": {}})),
+        422,
+        "invalid_request",
+    );
+    assert_eq!(
+        s.get("/api/v1/jobs").json()["total"],
+        0,
+        "no job was created"
+    );
+    check(s.get("/api/v1/jobs/job_nope"), 404, "not_found");
+    check(s.get("/api/v1/bags/bag_nope"), 404, "not_found");
+
+    // A queued job holds its bag; results of an unfinished job are refused.
+    let id = s.create_job(bid, json!({}));
+    check(s.delete(&format!("/api/v1/bags/{bid}")), 409, "conflict");
+    check(
+        s.get(&format!("/api/v1/jobs/{id}/points.parquet")),
+        409,
+        "not_finished",
+    );
+    check(
+        s.get(&format!("/api/v1/jobs/{id}/secrets.txt")),
+        404,
+        "not_found",
+    );
+    let c = s.post(&format!("/api/v1/jobs/{id}/cancel")).json();
+    assert_eq!(c["state"], "canceled");
+    check(
+        s.post(&format!("/api/v1/jobs/{id}/cancel")),
+        409,
+        "conflict",
+    );
+    let r = s.post(&format!("/api/v1/jobs/{id}/retry")).json();
+    assert_eq!(r["state"], "queued");
+}
+
+#[test]
+fn cancel_stops_a_running_job_between_frames_and_retry_reruns_it() {
+    let _g = serial();
+    let dir = scratch("svc-cancel");
+    let s = serve(&dir.path().join("data"), &["--workers", "1"]);
+    let b = upload(
+        &s,
+        &bag("kitti_raw_seq20").join("kitti_raw_seq20.mcap"),
+        "seq20",
+    );
+    let id = s.create_job(b["id"].as_str().unwrap(), json!({"threads": 1}));
+    s.wait_for(&id, MIN, |j| {
+        j["progress"]["frames_done"].as_i64().unwrap_or(0) >= 2
+    });
+    let c = s.post(&format!("/api/v1/jobs/{id}/cancel")).json();
+    assert_eq!(c["cancel_requested"], true);
+    let j = s.wait_final(&id, MIN);
+    assert_eq!(j["state"], "canceled", "{j}");
+    assert!(
+        j["progress"]["frames_done"].as_i64().unwrap() < 20,
+        "stopped early: {j}"
+    );
+    let r = s.post(&format!("/api/v1/jobs/{id}/retry")).json();
+    assert_eq!(r["state"], "queued");
+    let j = s.wait_final(&id, MIN);
+    assert_eq!(j["state"], "succeeded", "{j}");
+    assert_eq!(j["progress"]["frames_done"], 20);
+}
+
+#[test]
+fn a_restarted_server_loses_nothing() {
+    let _g = serial();
+    let dir = scratch("svc-restart");
+    let data = dir.path().join("data");
+    let args = [
+        "--workers",
+        "1",
+        "--lease-secs",
+        "2",
+        "--heartbeat-secs",
+        "0.3",
+    ];
+    let mut s = serve(&data, &args);
+    let b = upload(
+        &s,
+        &bag("kitti_raw_seq20").join("kitti_raw_seq20.mcap"),
+        "seq20",
+    );
+    let ids: Vec<String> = (0..3)
+        .map(|_| s.create_job(b["id"].as_str().unwrap(), json!({"threads": 1})))
+        .collect();
+    s.wait_for(&ids[0], MIN, |j| {
+        j["progress"]["frames_done"].as_i64().unwrap_or(0) >= 2
+    });
+    s.proc.kill9();
+    let s = serve(&data, &args);
+    assert_eq!(
+        s.get("/api/v1/bags").json()["bags"]
+            .as_array()
+            .unwrap()
+            .len(),
+        1
+    );
+    for id in &ids {
+        let j = s.wait_final(id, 2 * MIN);
+        assert_eq!(j["state"], "succeeded", "{j}");
+    }
+    assert_eq!(
+        s.job(&ids[0])["attempts"],
+        2,
+        "the interrupted job ran again"
+    );
+    assert_eq!(s.job(&ids[2])["attempts"], 1);
+}
+
+#[test]
+fn sigterm_hands_the_running_job_back() {
+    let _g = serial();
+    let dir = scratch("svc-term");
+    let data = dir.path().join("data");
+    let s = serve(&data, &["--workers", "0"]);
+    let b = upload(
+        &s,
+        &bag("kitti_raw_seq20").join("kitti_raw_seq20.mcap"),
+        "seq20",
+    );
+    let id = s.create_job(b["id"].as_str().unwrap(), json!({"threads": 1}));
+    let mut w = worker(&data, &["--workers", "1"]);
+    s.wait_for(&id, MIN, |j| {
+        j["progress"]["frames_done"].as_i64().unwrap_or(0) >= 2
+    });
+    let st = w.term();
+    assert!(st.success(), "{st:?}");
+    let j = s.job(&id);
+    assert_eq!(j["state"], "queued", "handed back at once: {j}");
+    assert_eq!(
+        j["attempts"], 0,
+        "a handed-back job is not a failed attempt"
+    );
+    let _w = worker(&data, &["--workers", "1"]);
+    assert_eq!(s.wait_final(&id, MIN)["state"], "succeeded");
+}
+
+#[test]
+fn events_stream_job_progress_and_openapi_matches_the_routes() {
+    let _g = serial();
+    let dir = scratch("svc-events");
+    let s = serve(&dir.path().join("data"), &["--workers", "1"]);
+    let b = upload(&s, &bag("kitti_dev").join("kitti_dev.mcap"), "dev");
+    let resp = ureq::get(&s.url("/api/v1/events")).call().unwrap();
+    assert_eq!(resp.header("content-type"), Some("text/event-stream"));
+    let reader = std::io::BufReader::new(resp.into_reader());
+    let id = s.create_job(b["id"].as_str().unwrap(), json!({}));
+    let mut states = Vec::new();
+    let mut progress = Vec::new();
+    use std::io::BufRead;
+    for line in reader.lines() {
+        let line = line.unwrap();
+        let Some(data) = line.strip_prefix("data:") else {
+            continue;
+        };
+        let j: Value = serde_json::from_str(data.trim()).unwrap();
+        if j["id"] != id.as_str() {
+            continue;
+        }
+        states.push(j["state"].as_str().unwrap().to_string());
+        progress.push(j["progress"]["frames_done"].as_i64().unwrap());
+        if j["state"] == "succeeded" {
+            break;
+        }
+    }
+    assert_eq!(states.first().map(String::as_str), Some("queued"));
+    assert_eq!(states.last().map(String::as_str), Some("succeeded"));
+    assert!(states.iter().any(|s| s == "running"), "{states:?}");
+    assert!(progress.windows(2).all(|w| w[0] <= w[1]), "{progress:?}");
+    assert_eq!(*progress.last().unwrap(), 3);
+
+    // Every documented operation is routed (a route miss is an empty 404 or a 405), and the
+    // checked-in description is the one served.
+    let api = s.get("/api/v1/openapi.json").json();
+    let mut n = 0;
+    for (path, ops) in api["paths"].as_object().unwrap() {
+        let url = path
+            .replace("{id}", "x")
+            .replace("{frame}", "0")
+            .replace("{file}", "points.parquet");
+        for method in ops.as_object().unwrap().keys() {
+            let r = match method.as_str() {
+                "get" if path.ends_with("/events") => continue,
+                "get" => s.get(&url),
+                "delete" => s.delete(&url),
+                "post" if path == "/api/v1/bags" => s.put_bytes(&url, b""),
+                "post" => s.post(&url),
+                "put" => s.put_bytes(&url, b""),
+                m => panic!("undocumented method {m}"),
+            };
+            assert_ne!(r.status, 405, "{method} {path}");
+            assert!(
+                !(r.status == 404 && r.body.is_empty()),
+                "{method} {path} is not routed"
+            );
+            n += 1;
+        }
+    }
+    assert!(n >= 14, "{n} operations");
+    let checked_in: Value = serde_json::from_str(
+        &std::fs::read_to_string(common::root().join("schemas/openapi.json")).unwrap(),
+    )
+    .unwrap();
+    if checked_in != api {
+        std::fs::write(
+            common::root().join("target/openapi.json"),
+            serde_json::to_string_pretty(&api).unwrap(),
+        )
+        .unwrap();
+        panic!("schemas/openapi.json is out of date: the served one is in target/openapi.json");
+    }
+}
+
+#[test]
+fn multipart_upload_as_the_dashboard_sends_it() {
+    let _g = serial();
+    let dir = scratch("svc-multipart");
+    let s = serve(&dir.path().join("data"), &["--workers", "0"]);
+    let file = std::fs::read(bag("kitti_dev").join("kitti_dev.mcap")).unwrap();
+    let boundary = "----lidarlabel-test-boundary";
+    let mut body = Vec::new();
+    body.extend_from_slice(format!("--{boundary}\r\nContent-Disposition: form-data; name=\"file\"; filename=\"drive.mcap\"\r\nContent-Type: application/octet-stream\r\n\r\n").as_bytes());
+    body.extend_from_slice(&file);
+    body.extend_from_slice(format!("\r\n--{boundary}--\r\n").as_bytes());
+    let r = ureq::post(&s.url("/api/v1/bags"))
+        .set(
+            "content-type",
+            &format!("multipart/form-data; boundary={boundary}"),
+        )
+        .send_bytes(&body)
+        .unwrap();
+    assert_eq!(r.status(), 201);
+    let b: Value = serde_json::from_reader(r.into_reader()).unwrap();
+    assert_eq!(b["name"], "drive.mcap");
+    assert_eq!(b["size_bytes"].as_u64().unwrap(), file.len() as u64);
+    // The same bytes as a raw body are the same bag.
+    assert_eq!(
+        s.upload_file(&bag("kitti_dev").join("kitti_dev.mcap"), "raw")
+            .json()["id"],
+        b["id"]
+    );
+}
