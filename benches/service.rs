@@ -177,6 +177,69 @@ fn main() {
         let j: serde_json::Value = serde_json::from_reader(r.into_reader()).unwrap();
         j["state"].as_str().unwrap_or("").to_string()
     };
+
+    // Export streaming: a dataset of 1 job and one of 8 jobs (20 and 160 frames); the server's
+    // memory while each tar streams out should not grow with the dataset.
+    let mut ids = vec![job["id"].as_str().unwrap().to_string()];
+    for _ in 0..7 {
+        let r = ureq::post(&format!("{base}/api/v1/jobs"))
+            .send_json(serde_json::json!({"bag": sb["id"], "config": {}}))
+            .unwrap();
+        let j: serde_json::Value = serde_json::from_reader(r.into_reader()).unwrap();
+        ids.push(j["id"].as_str().unwrap().to_string());
+    }
+    for id in &ids {
+        loop {
+            let r = ureq::get(&format!("{base}/api/v1/jobs/{id}"))
+                .call()
+                .unwrap();
+            let j: serde_json::Value = serde_json::from_reader(r.into_reader()).unwrap();
+            if j["state"] != "queued" && j["state"] != "running" {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(200));
+        }
+    }
+    let mut export_rows = Vec::new();
+    for (name, jobs) in [("one", &ids[..1]), ("eight", &ids[..])] {
+        let r = ureq::post(&format!("{base}/api/v1/datasets"))
+            .send_json(serde_json::json!({"name": name, "jobs": jobs}))
+            .unwrap();
+        let ds: serde_json::Value = serde_json::from_reader(r.into_reader()).unwrap();
+        let base_rss = rss_kb(pid).unwrap_or(0);
+        let done = Arc::new(AtomicBool::new(false));
+        let peak = Arc::new(AtomicU64::new(0));
+        let sampler = {
+            let (done, peak) = (done.clone(), peak.clone());
+            std::thread::spawn(move || {
+                while !done.load(Ordering::SeqCst) {
+                    if let Some(r) = rss_kb(pid) {
+                        peak.fetch_max(r, Ordering::SeqCst);
+                    }
+                    std::thread::sleep(Duration::from_millis(20));
+                }
+            })
+        };
+        let t = Instant::now();
+        let r = ureq::get(&format!(
+            "{base}/api/v1/datasets/{}/export?format=kitti",
+            ds["id"].as_str().unwrap()
+        ))
+        .call()
+        .unwrap();
+        let n = std::io::copy(&mut r.into_reader(), &mut std::io::sink()).unwrap();
+        let secs = t.elapsed().as_secs_f64();
+        done.store(true, Ordering::SeqCst);
+        sampler.join().unwrap();
+        export_rows.push((
+            name,
+            ds["frames"].as_u64().unwrap_or(0),
+            n,
+            secs,
+            base_rss,
+            peak.load(Ordering::SeqCst),
+        ));
+    }
     let _ = child.kill();
     let _ = child.wait();
 
@@ -195,5 +258,8 @@ fn main() {
         q(0.5) / 1024,
         peak.load(Ordering::SeqCst) / 1024
     );
+    for (name, frames, bytes, secs, base_rss, peak) in &export_rows {
+        println!("| KITTI export of dataset '{name}' ({frames} frames, {:.0} MB tar, {:.1} s) | server RSS before {} MB, peak {} MB |", *bytes as f64 / 1e6, secs, base_rss / 1024, peak / 1024);
+    }
     println!("| status GETs while a job runs ({clients} clients, {:.0} s; job {state} after) | {:.0} req/s, p50 {:.2} ms, p99 {:.2} ms |", window.as_secs_f64(), all.len() as f64 / window.as_secs_f64(), all[all.len() / 2], all[(all.len() as f64 * 0.99) as usize]);
 }

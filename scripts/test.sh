@@ -4,4 +4,6 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ./scripts/setup.sh
+# The export tests read our files back with independent Python readers.
+python3 -m pip install --quiet --disable-pip-version-check -r tests/python/requirements.txt
 cargo test --workspace --locked "$@"

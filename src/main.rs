@@ -1,5 +1,6 @@
 //! `lidarlabel`: the command line of the labelling pipeline.
 
+
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -28,6 +29,8 @@ enum Command {
     Serve(Box<ServiceArgs>),
     /// Run workers on a data directory shared with `serve` (any number of processes).
     Worker(Box<ServiceArgs>),
+    /// Export a job, a dataset, or a `run` output directory as KITTI, OpenPCDet, Parquet or MCAP.
+    Export(Box<ExportArgs>),
     /// List the topics of a bag with their types and message counts.
     Topics {
         /// rosbag2 directory or .mcap file
@@ -225,6 +228,171 @@ fn service(args: ServiceArgs, serve: bool) -> Result<()> {
     })
 }
 
+#[derive(clap::Args)]
+#[command(group(clap::ArgGroup::new("source").required(true).args(["job", "dataset", "input"])))]
+struct ExportArgs {
+    /// A succeeded job of the data directory
+    #[arg(long)]
+    job: Option<String>,
+    /// A dataset of the data directory, by name or id
+    #[arg(long)]
+    dataset: Option<String>,
+    /// A dataset directory written by `lidarlabel run` (its summary.json names the bag)
+    #[arg(long)]
+    input: Option<PathBuf>,
+    /// The service's data directory
+    #[arg(long, env = "LIDARLABEL_DATA", default_value = "lidarlabel-data")]
+    data: PathBuf,
+    /// kitti, openpcdet, parquet or mcap
+    #[arg(long)]
+    format: String,
+    /// Output directory (written atomically)
+    #[arg(long)]
+    out: PathBuf,
+    /// Split by frame or by job (for --job and --input; a dataset has its own)
+    #[arg(long, default_value = "frame")]
+    split: String,
+    /// Share of frames (or jobs) in the val set
+    #[arg(long, default_value_t = 0.2)]
+    val_fraction: f64,
+    /// Seed of the split
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Camera whose rectified frame the KITTI labels use (default: the first)
+    #[arg(long)]
+    reference_camera: Option<String>,
+    /// JSON file: {"map": {"car": "Car", ...}, "keep_unmapped": false, "rider_radius": 1.0}
+    #[arg(long)]
+    class_map: Option<PathBuf>,
+    /// Replace an existing directory at --out
+    #[arg(long)]
+    overwrite: bool,
+}
+
+fn export_cmd(a: ExportArgs) -> Result<()> {
+    use lidarlabel_server::datasets::{Split, SplitBy};
+    use lidarlabel_worker::export;
+    let format: export::Format = a.format.parse()?;
+    let split = Split {
+        by: match a.split.as_str() {
+            "frame" => SplitBy::Frame,
+            "job" => SplitBy::Job,
+            s => anyhow::bail!("--split {s}: expected frame or job"),
+        },
+        val_fraction: a.val_fraction,
+        seed: a.seed,
+    };
+    anyhow::ensure!(
+        (0.0..=1.0).contains(&a.val_fraction),
+        "--val-fraction must be in [0, 1]"
+    );
+    let mut req = if let Some(dir) = &a.input {
+        let text = std::fs::read_to_string(dir.join("summary.json"))
+            .with_context(|| format!("{} is not a lidarlabel dataset", dir.display()))?;
+        let s: serde_json::Value = serde_json::from_str(&text)?;
+        let config: lidarlabel_worker::Config = serde_json::from_value(s["config"].clone())?;
+        let frames = s["frames"].as_u64().unwrap_or(0) as u32;
+        let name = dir
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_else(|| "dataset".into());
+        let job = export::JobInput {
+            job: name.clone(),
+            dir: dir.clone(),
+            bag: PathBuf::from(s["bag"].as_str().unwrap_or_default()),
+            config,
+            subsets: split.subsets(&name, frames),
+            frames,
+        };
+        let mut req = export::Request {
+            name: name.clone(),
+            format,
+            jobs: vec![job],
+            reference_camera: None,
+            classes: export::ClassMap::default(),
+            manifest: serde_json::Value::Null,
+        };
+        req.manifest = serde_json::json!({"name": name, "jobs": [{"id": name, "frames": frames, "config": s["config"], "bag": {"path": s["bag"]}}], "classes": export::mcap_class_list(&req)?, "split": split});
+        req
+    } else {
+        let rt = tokio::runtime::Builder::new_multi_thread()
+            .enable_all()
+            .build()?;
+        rt.block_on(async {
+            let settings = ServiceArgs {
+                data: Some(a.data.clone()),
+                ..Default::default()
+            };
+            let (layout, store) =
+                lidarlabel_server::open_data(&service_settings(settings)?).await?;
+            let ds = match (&a.job, &a.dataset) {
+                (Some(job), _) => lidarlabel_server::datasets::Dataset {
+                    id: job.clone(),
+                    name: job.clone(),
+                    jobs: vec![job.clone()],
+                    split: split.clone(),
+                    frames: 0,
+                    train_frames: 0,
+                    val_frames: 0,
+                    formats: vec![],
+                    created_at: String::new(),
+                },
+                (None, Some(d)) => lidarlabel_server::datasets::find(&store, d)
+                    .await?
+                    .with_context(|| format!("no dataset {d} in {}", a.data.display()))?,
+                _ => unreachable!("clap requires a source"),
+            };
+            lidarlabel_server::datasets::request(&store, &layout, &ds, format)
+                .await
+                .map_err(|e| anyhow::anyhow!("{}", e.message))
+        })?
+    };
+    req.reference_camera = a.reference_camera.clone();
+    if let Some(p) = &a.class_map {
+        let text =
+            std::fs::read_to_string(p).with_context(|| format!("class map {}", p.display()))?;
+        req.classes =
+            serde_json::from_str(&text).with_context(|| format!("class map {}", p.display()))?;
+    }
+    if a.out.exists()
+        && std::fs::read_dir(&a.out)
+            .map(|mut d| d.next().is_some())
+            .unwrap_or(true)
+        && !a.overwrite
+    {
+        anyhow::bail!(
+            "{} already exists and is not empty (use --overwrite to replace it)",
+            a.out.display()
+        );
+    }
+    let parent = a
+        .out
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(std::path::Path::new("."));
+    std::fs::create_dir_all(parent)?;
+    let tmp = tempfile::Builder::new()
+        .prefix(".lidarlabel-export-")
+        .tempdir_in(parent)?;
+    let mut sink = export::DirSink {
+        root: tmp.path().to_path_buf(),
+    };
+    let stats = export::export(&req, &mut sink)?;
+    if a.out.exists() {
+        std::fs::remove_dir_all(&a.out)?;
+    }
+    std::fs::rename(tmp.keep(), &a.out)?;
+    println!(
+        "exported {} frames, {} objects, {} files as {} into {}",
+        stats.frames,
+        stats.objects,
+        stats.files,
+        a.format,
+        a.out.display()
+    );
+    Ok(())
+}
+
 fn parse_pair(s: &str) -> Result<(String, String), String> {
     s.split_once('=')
         .map(|(a, b)| (a.to_string(), b.to_string()))
@@ -410,6 +578,7 @@ fn main() -> ExitCode {
         Command::Run(a) => run(*a),
         Command::Serve(a) => service(*a, true),
         Command::Worker(a) => service(*a, false),
+        Command::Export(a) => export_cmd(*a),
         Command::Topics { bag } => topics(bag),
     };
     match r {

@@ -3,6 +3,7 @@
 mod common;
 
 use std::path::{Path, PathBuf};
+use std::process::Command;
 use std::sync::Mutex;
 use std::time::Duration;
 
@@ -719,4 +720,132 @@ fn multipart_upload_as_the_dashboard_sends_it() {
             .json()["id"],
         b["id"]
     );
+}
+
+#[test]
+fn datasets_of_finished_jobs_export_as_streamed_tars() {
+    let _g = serial();
+    let dir = scratch("svc-datasets");
+    let s = serve(&dir.path().join("data"), &["--workers", "1"]);
+    let b = upload(&s, &bag("kitti_dev").join("kitti_dev.mcap"), "dev");
+    let bid = b["id"].as_str().unwrap();
+    let jobs: Vec<String> = (0..2)
+        .map(|i| s.create_job(bid, json!({"denoise": {"k": 2 + i}})))
+        .collect();
+    for j in &jobs {
+        assert_eq!(s.wait_final(j, MIN)["state"], "succeeded");
+    }
+    let queued = s.create_job(bid, json!({"threads": 1}));
+    let r = s.post_json(
+        "/api/v1/datasets",
+        &json!({"name": "early", "jobs": [jobs[0], queued]}),
+    );
+    assert_eq!(r.status, 409, "{}", String::from_utf8_lossy(&r.body));
+    s.wait_final(&queued, MIN);
+    let r = s.post_json("/api/v1/datasets", &json!({"name": "dev", "jobs": jobs, "split": {"by": "frame", "val_fraction": 0.5, "seed": 7}}));
+    assert_eq!(r.status, 201, "{}", String::from_utf8_lossy(&r.body));
+    let ds = r.json();
+    assert_eq!(ds["frames"], 6);
+    assert_eq!(
+        ds["train_frames"].as_u64().unwrap() + ds["val_frames"].as_u64().unwrap(),
+        6
+    );
+    assert_eq!(
+        s.post_json("/api/v1/datasets", &json!({"name": "dev", "jobs": jobs}))
+            .status,
+        409
+    );
+    assert_eq!(
+        s.post_json(
+            "/api/v1/datasets",
+            &json!({"name": "x", "jobs": ["job_nope"]})
+        )
+        .status,
+        404
+    );
+    assert_eq!(
+        s.get("/api/v1/datasets").json()["datasets"]
+            .as_array()
+            .unwrap()
+            .len(),
+        1
+    );
+    assert_eq!(
+        s.get("/api/v1/datasets/dev").json()["id"],
+        ds["id"],
+        "by name as well as by id"
+    );
+    let id = ds["id"].as_str().unwrap();
+    assert_eq!(
+        s.get(&format!("/api/v1/datasets/{id}/export?format=coco"))
+            .status,
+        400
+    );
+    assert_eq!(
+        s.get("/api/v1/datasets/ds_nope/export?format=kitti").status,
+        404
+    );
+
+    for format in ["kitti", "parquet"] {
+        let r = s.get(&format!("/api/v1/datasets/{id}/export?format={format}"));
+        assert_eq!(r.status, 200);
+        let tar = dir.path().join(format!("{format}.tar"));
+        std::fs::write(&tar, &r.body).unwrap();
+        let out = dir.path().join(format);
+        std::fs::create_dir_all(&out).unwrap();
+        assert!(Command::new("tar")
+            .arg("-xf")
+            .arg(&tar)
+            .arg("-C")
+            .arg(&out)
+            .status()
+            .unwrap()
+            .success());
+        let root = out.join(format!("dev-{format}"));
+        if format == "kitti" {
+            let bins = std::fs::read_dir(root.join("training/velodyne"))
+                .unwrap()
+                .count();
+            assert_eq!(bins, 6);
+            let train = std::fs::read_to_string(root.join("ImageSets/train.txt")).unwrap();
+            let val = std::fs::read_to_string(root.join("ImageSets/val.txt")).unwrap();
+            assert_eq!(
+                train.lines().count() as u64,
+                ds["train_frames"].as_u64().unwrap()
+            );
+            assert_eq!(
+                val.lines().count() as u64,
+                ds["val_frames"].as_u64().unwrap()
+            );
+            assert_eq!(
+                std::fs::read_dir(root.join("training/image_2"))
+                    .unwrap()
+                    .count(),
+                6
+            );
+        } else {
+            let m: Value =
+                serde_json::from_str(&std::fs::read_to_string(root.join("dataset.json")).unwrap())
+                    .unwrap();
+            assert_eq!(m["jobs"].as_array().unwrap().len(), 2);
+            assert_eq!(m["jobs"][0]["bag"]["sha256"], b["sha256"]);
+            assert_eq!(m["split"]["seed"], 7);
+            for j in &jobs {
+                let got = root.join(format!("points/job={j}/part-0.parquet"));
+                let dir = s.data.join(format!("jobs/{j}/attempt-1"));
+                assert_eq!(
+                    std::fs::read(got).unwrap(),
+                    std::fs::read(dir.join("points.parquet")).unwrap()
+                );
+            }
+        }
+    }
+    // The same dataset exported twice is the same bytes (the split is seeded).
+    let a = s
+        .get(&format!("/api/v1/datasets/{id}/export?format=openpcdet"))
+        .body;
+    let b2 = s
+        .get(&format!("/api/v1/datasets/{id}/export?format=openpcdet"))
+        .body;
+    assert_eq!(a, b2);
 }

@@ -66,6 +66,12 @@ pub fn router(state: Shared) -> axum::Router {
         .routes(routes!(job_frames))
         .routes(routes!(job_frame))
         .routes(routes!(job_file))
+        .routes(routes!(
+            crate::datasets::create_dataset,
+            crate::datasets::list_datasets
+        ))
+        .routes(routes!(crate::datasets::get_dataset))
+        .routes(routes!(crate::datasets::export_dataset))
         .routes(routes!(events))
         .routes(routes!(healthz))
         .routes(routes!(metrics))

@@ -167,6 +167,24 @@ impl Bag {
         &self.path
     }
 
+    /// The schema (name, encoding, data) and message encoding of a topic, from the summary.
+    pub fn schema_of(&self, topic: &str) -> Option<(String, String, Vec<u8>, String)> {
+        for f in &self.files {
+            if let Some(s) = &f.summary {
+                if let Some(c) = s.channels.values().find(|c| c.topic == topic) {
+                    let sc = c.schema.as_ref()?;
+                    return Some((
+                        sc.name.clone(),
+                        sc.encoding.clone(),
+                        sc.data.to_vec(),
+                        c.message_encoding.clone(),
+                    ));
+                }
+            }
+        }
+        None
+    }
+
     /// Log times of the first and the last message, ns, from the files' summaries.
     pub fn time_range(&self) -> Option<(u64, u64)> {
         let mut range: Option<(u64, u64)> = None;
@@ -245,6 +263,18 @@ impl Bag {
     pub fn read<E: From<BagError>>(
         &self,
         topics: &HashSet<String>,
+        f: impl FnMut(MessageRef<'_>) -> Result<(), E>,
+    ) -> Result<(), E> {
+        self.read_window(topics, 0, u64::MAX, f)
+    }
+
+    /// As [`Bag::read`], only the messages with `first <= log_time <= last`; with a chunk
+    /// index, chunks outside the window are not read at all.
+    pub fn read_window<E: From<BagError>>(
+        &self,
+        topics: &HashSet<String>,
+        first: u64,
+        last: u64,
         mut f: impl FnMut(MessageRef<'_>) -> Result<(), E>,
     ) -> Result<(), E> {
         for file in &self.files {
@@ -265,6 +295,8 @@ impl Bag {
                 Some(summary) if !summary.chunk_indexes.is_empty() => {
                     let opts = IndexedReaderOptions::new()
                         .include_topics(topics.iter().cloned())
+                        .starting_at(first)
+                        .ending_at(last)
                         .with_record_length_limit(file.map.len());
                     let mut reader =
                         IndexedReader::new_with_options(summary, opts).map_err(mcap_err)?;
@@ -305,7 +337,10 @@ impl Bag {
                 _ => {
                     for m in mcap::MessageStream::new(&file.map).map_err(mcap_err)? {
                         let m = m.map_err(mcap_err)?;
-                        if !topics.contains(&m.channel.topic) {
+                        if !topics.contains(&m.channel.topic)
+                            || m.log_time < first
+                            || m.log_time > last
+                        {
                             continue;
                         }
                         check(&m.channel)?;

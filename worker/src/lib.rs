@@ -13,6 +13,7 @@ pub mod config;
 pub mod dataset;
 pub mod denoise;
 pub mod detect;
+pub mod export;
 pub mod fusion;
 pub mod image;
 pub mod jobs;

@@ -1,0 +1,412 @@
+//! Datasets: named sets of succeeded jobs with a reproducible train/val split, exported as a
+//! streamed tar in the formats of `lidarlabel_worker::export`.
+
+use std::io::Write;
+
+use axum::body::{Body, Bytes};
+use axum::extract::{Path, Query, State};
+use axum::http::{header, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+use lidarlabel_worker::export::{self, ClassMap, Format, JobInput, Request, Subset};
+use serde::{Deserialize, Serialize};
+use sqlx::Row;
+use utoipa::{IntoParams, ToSchema};
+
+use crate::api::{new_id, Shared};
+use crate::error::{ApiError, ErrorBody};
+use crate::storage::Layout;
+use crate::store::{now_ms, JobState, Store, StoreError};
+
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Split {
+    /// Split whole jobs or single frames.
+    #[serde(default = "default_by")]
+    pub by: SplitBy,
+    /// Share of frames (or jobs) in `val`, 0..1.
+    #[serde(default = "default_fraction")]
+    pub val_fraction: f64,
+    #[serde(default)]
+    pub seed: u64,
+}
+
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, ToSchema, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum SplitBy {
+    Frame,
+    Job,
+}
+
+fn default_by() -> SplitBy {
+    SplitBy::Frame
+}
+fn default_fraction() -> f64 {
+    0.2
+}
+
+impl Default for Split {
+    fn default() -> Self {
+        Split {
+            by: SplitBy::Frame,
+            val_fraction: 0.2,
+            seed: 0,
+        }
+    }
+}
+
+impl Split {
+    pub fn subsets(&self, job: &str, frames: u32) -> Vec<Subset> {
+        match self.by {
+            SplitBy::Job => {
+                vec![export::split_of(self.seed, job, self.val_fraction); frames as usize]
+            }
+            SplitBy::Frame => (0..frames)
+                .map(|f| export::split_of(self.seed, &format!("{job}/{f}"), self.val_fraction))
+                .collect(),
+        }
+    }
+}
+
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct Dataset {
+    pub id: String,
+    pub name: String,
+    pub jobs: Vec<String>,
+    pub split: Split,
+    pub frames: u64,
+    pub train_frames: u64,
+    pub val_frames: u64,
+    /// Export formats: kitti, openpcdet, parquet, mcap.
+    pub formats: Vec<String>,
+    pub created_at: String,
+}
+
+#[derive(Debug, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct NewDataset {
+    pub name: String,
+    /// Ids of succeeded jobs.
+    pub jobs: Vec<String>,
+    #[serde(default)]
+    pub split: Split,
+}
+
+async fn dataset_from_row(
+    store: &Store,
+    r: &sqlx::sqlite::SqliteRow,
+) -> Result<Dataset, StoreError> {
+    let jobs: Vec<String> = serde_json::from_str(r.get::<&str, _>("jobs")).unwrap_or_default();
+    let split: Split = serde_json::from_str(r.get::<&str, _>("split")).unwrap_or_default();
+    let (mut train, mut val) = (0u64, 0u64);
+    for j in &jobs {
+        let frames = store
+            .job(j)
+            .await?
+            .and_then(|j| j.progress.frames_total)
+            .unwrap_or(0) as u32;
+        for s in split.subsets(j, frames) {
+            match s {
+                Subset::Train => train += 1,
+                Subset::Val => val += 1,
+            }
+        }
+    }
+    let created: i64 = r.get("created_at");
+    Ok(Dataset {
+        id: r.get("id"),
+        name: r.get("name"),
+        jobs,
+        split,
+        frames: train + val,
+        train_frames: train,
+        val_frames: val,
+        formats: ["kitti", "openpcdet", "parquet", "mcap"]
+            .map(String::from)
+            .to_vec(),
+        created_at: time::OffsetDateTime::from_unix_timestamp_nanos(created as i128 * 1_000_000)
+            .ok()
+            .and_then(|t| {
+                t.format(&time::format_description::well_known::Rfc3339)
+                    .ok()
+            })
+            .unwrap_or_default(),
+    })
+}
+
+/// A dataset by id or by name.
+pub async fn find(store: &Store, key: &str) -> Result<Option<Dataset>, StoreError> {
+    let r = sqlx::query("SELECT * FROM datasets WHERE id = ? OR name = ?")
+        .bind(key)
+        .bind(key)
+        .fetch_optional(store.pool())
+        .await?;
+    match r {
+        Some(r) => Ok(Some(dataset_from_row(store, &r).await?)),
+        None => Ok(None),
+    }
+}
+
+pub async fn create(store: &Store, req: NewDataset) -> Result<Dataset, ApiError> {
+    if req.name.trim().is_empty() || req.name.len() > 200 {
+        return Err(ApiError::new(
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid_dataset",
+            "name must be 1 to 200 characters",
+        ));
+    }
+    if req.jobs.is_empty() {
+        return Err(ApiError::new(
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid_dataset",
+            "jobs is empty",
+        ));
+    }
+    if !(0.0..=1.0).contains(&req.split.val_fraction) {
+        return Err(ApiError {
+            status: StatusCode::UNPROCESSABLE_ENTITY,
+            code: "invalid_dataset",
+            message: format!(
+                "split.val_fraction {} is not in [0, 1]",
+                req.split.val_fraction
+            ),
+            field: Some("/split/val_fraction".into()),
+        });
+    }
+    for j in &req.jobs {
+        let job = store
+            .job(j)
+            .await?
+            .ok_or_else(|| ApiError::not_found(format!("no job {j}")))?;
+        if job.state != JobState::Succeeded {
+            return Err(ApiError::new(
+                StatusCode::CONFLICT,
+                "not_finished",
+                format!(
+                    "job {j} is {}; a dataset holds succeeded jobs only",
+                    job.state.as_str()
+                ),
+            ));
+        }
+    }
+    let id = new_id("ds");
+    let r = sqlx::query(
+        "INSERT INTO datasets (id, name, jobs, split, created_at) VALUES (?, ?, ?, ?, ?)",
+    )
+    .bind(&id)
+    .bind(&req.name)
+    .bind(serde_json::to_string(&req.jobs).unwrap_or_default())
+    .bind(serde_json::to_string(&req.split).unwrap_or_default())
+    .bind(now_ms())
+    .execute(store.pool())
+    .await;
+    if let Err(sqlx::Error::Database(e)) = &r {
+        if e.is_unique_violation() {
+            return Err(ApiError::new(
+                StatusCode::CONFLICT,
+                "conflict",
+                format!("a dataset named '{}' exists", req.name),
+            ));
+        }
+    }
+    r.map_err(StoreError::from)?;
+    Ok(find(store, &id)
+        .await?
+        .ok_or_else(|| ApiError::internal("dataset vanished"))?)
+}
+
+/// The export request of a dataset: every job's dataset directory, bag, config and split.
+pub async fn request(
+    store: &Store,
+    layout: &Layout,
+    ds: &Dataset,
+    format: Format,
+) -> Result<Request, ApiError> {
+    let mut jobs = Vec::new();
+    let mut manifest_jobs = Vec::new();
+    for id in &ds.jobs {
+        let job = store
+            .job(id)
+            .await?
+            .ok_or_else(|| ApiError::not_found(format!("dataset job {id} no longer exists")))?;
+        if job.state != JobState::Succeeded {
+            return Err(ApiError::new(
+                StatusCode::CONFLICT,
+                "not_finished",
+                format!("job {id} is {}", job.state.as_str()),
+            ));
+        }
+        let bag = store.bag(&job.bag).await?.ok_or_else(|| {
+            ApiError::new(
+                StatusCode::CONFLICT,
+                "bag_deleted",
+                format!("the bag of job {id} was deleted"),
+            )
+        })?;
+        let dir = job
+            .result_dir
+            .clone()
+            .ok_or_else(|| ApiError::internal(format!("job {id} has no result directory")))?;
+        let frames = job.progress.frames_total.unwrap_or(0) as u32;
+        let config: lidarlabel_worker::Config =
+            serde_json::from_value(job.config.clone()).map_err(ApiError::internal)?;
+        manifest_jobs.push(serde_json::json!({
+            "id": id, "frames": frames, "config": job.config,
+            "bag": {"id": bag.id, "name": bag.name, "sha256": bag.sha256},
+        }));
+        jobs.push(JobInput {
+            job: id.clone(),
+            dir: layout.abs(&dir),
+            bag: layout.abs(&bag.path),
+            config,
+            subsets: ds.split.subsets(id, frames),
+            frames,
+        });
+    }
+    let mut req = Request {
+        name: ds.name.clone(),
+        format,
+        jobs,
+        reference_camera: None,
+        classes: ClassMap::default(),
+        manifest: serde_json::Value::Null,
+    };
+    let classes = tokio::task::block_in_place(|| export::mcap_class_list(&req))
+        .map_err(|e| ApiError::internal(e))?;
+    req.manifest = serde_json::json!({"name": ds.name, "id": ds.id, "jobs": manifest_jobs, "classes": classes, "split": ds.split});
+    Ok(req)
+}
+
+// ---------------------------------------------------------------- routes
+
+#[derive(Serialize, ToSchema)]
+pub struct DatasetList {
+    pub datasets: Vec<Dataset>,
+}
+
+/// Create a dataset from succeeded jobs.
+#[utoipa::path(post, path = "/api/v1/datasets", request_body = NewDataset,
+    responses((status = 201, body = Dataset), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody), (status = 422, body = ErrorBody)), tag = "datasets")]
+pub async fn create_dataset(
+    State(s): State<Shared>,
+    body: Bytes,
+) -> Result<(StatusCode, Json<Dataset>), ApiError> {
+    let req: NewDataset = serde_json::from_slice(&body).map_err(|e| {
+        ApiError::new(
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid_request",
+            format!("dataset request: {e}"),
+        )
+    })?;
+    Ok((StatusCode::CREATED, Json(create(&s.store, req).await?)))
+}
+
+/// All datasets.
+#[utoipa::path(get, path = "/api/v1/datasets", responses((status = 200, body = DatasetList)), tag = "datasets")]
+pub async fn list_datasets(State(s): State<Shared>) -> Result<Json<DatasetList>, ApiError> {
+    let rows = sqlx::query("SELECT * FROM datasets ORDER BY created_at, id")
+        .fetch_all(s.store.pool())
+        .await
+        .map_err(StoreError::from)?;
+    let mut out = Vec::new();
+    for r in &rows {
+        out.push(dataset_from_row(&s.store, r).await?);
+    }
+    Ok(Json(DatasetList { datasets: out }))
+}
+
+/// One dataset, by id or name.
+#[utoipa::path(get, path = "/api/v1/datasets/{id}", params(("id" = String, Path)), responses((status = 200, body = Dataset), (status = 404, body = ErrorBody)), tag = "datasets")]
+pub async fn get_dataset(
+    State(s): State<Shared>,
+    Path(id): Path<String>,
+) -> Result<Json<Dataset>, ApiError> {
+    find(&s.store, &id)
+        .await?
+        .map(Json)
+        .ok_or_else(|| ApiError::not_found(format!("no dataset {id}")))
+}
+
+#[derive(Debug, Deserialize, IntoParams)]
+pub struct ExportQuery {
+    /// kitti, openpcdet, parquet or mcap
+    format: String,
+}
+
+/// A `std::io::Write` that hands full chunks to the HTTP body; it blocks when the client reads
+/// slowly, so the export never runs ahead of the network by more than a few chunks.
+struct ChannelWriter {
+    tx: tokio::sync::mpsc::Sender<Result<Bytes, std::io::Error>>,
+    buf: Vec<u8>,
+}
+
+impl Write for ChannelWriter {
+    fn write(&mut self, data: &[u8]) -> std::io::Result<usize> {
+        self.buf.extend_from_slice(data);
+        if self.buf.len() >= 1 << 16 {
+            self.flush()?;
+        }
+        Ok(data.len())
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        if !self.buf.is_empty() {
+            let chunk = Bytes::from(std::mem::take(&mut self.buf));
+            self.tx.blocking_send(Ok(chunk)).map_err(|_| {
+                std::io::Error::new(std::io::ErrorKind::BrokenPipe, "client went away")
+            })?;
+        }
+        Ok(())
+    }
+}
+
+/// Download a dataset as a .tar in a training format, streamed as it is produced.
+#[utoipa::path(get, path = "/api/v1/datasets/{id}/export", params(("id" = String, Path), ExportQuery),
+    responses((status = 200, content_type = "application/x-tar"), (status = 400, body = ErrorBody), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody)), tag = "datasets")]
+pub async fn export_dataset(
+    State(s): State<Shared>,
+    Path(id): Path<String>,
+    Query(q): Query<ExportQuery>,
+) -> Result<Response, ApiError> {
+    let format: Format = q
+        .format
+        .parse()
+        .map_err(|e: export::ExportError| ApiError::bad_request(e.to_string()))?;
+    let ds = find(&s.store, &id)
+        .await?
+        .ok_or_else(|| ApiError::not_found(format!("no dataset {id}")))?;
+    let req = request(&s.store, &s.layout, &ds, format).await?;
+    let (tx, rx) = tokio::sync::mpsc::channel(8);
+    let prefix = format!("{}-{}", ds.name.replace(['/', '\\', ' '], "_"), q.format);
+    let name = prefix.clone();
+    tokio::task::spawn_blocking(move || {
+        let w = ChannelWriter {
+            tx: tx.clone(),
+            buf: Vec::new(),
+        };
+        let mut sink = export::TarSink::new(w, &prefix);
+        let r = export::export(&req, &mut sink)
+            .and_then(|_| sink.finish())
+            .and_then(|mut w| {
+                w.flush().map_err(|e| export::ExportError::Io {
+                    path: "tar".into(),
+                    message: e.to_string(),
+                })
+            });
+        if let Err(e) = r {
+            tracing::warn!("export of dataset {} failed: {e}", req.name);
+            // The status line is gone already: end the body with an error, so the client sees
+            // a truncated download rather than a tar that looks complete.
+            let _ = tx.blocking_send(Err(std::io::Error::other(e.to_string())));
+        }
+    });
+    let stream = tokio_stream::wrappers::ReceiverStream::new(rx);
+    let disposition = format!("attachment; filename=\"{name}.tar\"");
+    Ok((
+        [
+            (header::CONTENT_TYPE, "application/x-tar".to_string()),
+            (header::CONTENT_DISPOSITION, disposition),
+        ],
+        Body::from_stream(stream),
+    )
+        .into_response())
+}

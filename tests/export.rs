@@ -1,0 +1,335 @@
+//! Exports read back by independent readers: OpenPCDet's KITTI convention written out here,
+//! numpy, pyarrow and rosbags (Python).
+
+mod common;
+
+use std::path::Path;
+use std::process::Command;
+
+use common::{bag, lidarlabel, read_boxes, read_points, scratch, BoxRowT};
+use serde_json::Value;
+
+fn labelled(dir: &Path) {
+    let model = common::shared().join("models/yolox_nano.onnx");
+    let o = lidarlabel(&[
+        "run",
+        bag("kitti_dev").to_str().unwrap(),
+        "--out",
+        dir.to_str().unwrap(),
+        "--model",
+        model.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
+fn export(input: &Path, format: &str, out: &Path) {
+    let o = lidarlabel(&[
+        "export",
+        "--input",
+        input.to_str().unwrap(),
+        "--format",
+        format,
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
+fn python(kind: &str, dir: &Path) -> Value {
+    let o = Command::new("python3")
+        .arg(common::root().join("tests/python/check_export.py"))
+        .arg(kind)
+        .arg(dir)
+        .output()
+        .expect("python3");
+    assert!(
+        o.status.success(),
+        "python check {kind}: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    serde_json::from_slice(&o.stdout).unwrap()
+}
+
+fn calib(path: &Path) -> ([[f64; 3]; 3], [[f64; 4]; 3]) {
+    let text = std::fs::read_to_string(path).unwrap();
+    let get = |k: &str| -> Vec<f64> {
+        text.lines()
+            .find(|l| l.starts_with(&format!("{k}:")))
+            .unwrap()
+            .split_whitespace()
+            .skip(1)
+            .map(|v| v.parse().unwrap())
+            .collect()
+    };
+    let r = get("R0_rect");
+    let t = get("Tr_velo_to_cam");
+    (
+        [[r[0], r[1], r[2]], [r[3], r[4], r[5]], [r[6], r[7], r[8]]],
+        [
+            [t[0], t[1], t[2], t[3]],
+            [t[4], t[5], t[6], t[7]],
+            [t[8], t[9], t[10], t[11]],
+        ],
+    )
+}
+
+/// OpenPCDet's `boxes3d_kitti_camera_to_lidar`: the rect location back to LiDAR through
+/// (R0_rect · Tr_velo_to_cam)⁻¹, z += h/2, heading = -(π/2 + ry). Solved here by hand.
+fn kitti_to_lidar(
+    loc: [f64; 3],
+    hwl: [f64; 3],
+    ry: f64,
+    r0: [[f64; 3]; 3],
+    tr: [[f64; 4]; 3],
+) -> ([f64; 3], [f64; 3], f64) {
+    // M = R0 · R_tr, c = R0 · t_tr; lidar = Mᵀ (rect − c) for a rotation M.
+    let mut m = [[0.0; 3]; 3];
+    let mut c = [0.0; 3];
+    for i in 0..3 {
+        for j in 0..3 {
+            m[i][j] = (0..3).map(|k| r0[i][k] * tr[k][j]).sum();
+        }
+        c[i] = (0..3).map(|k| r0[i][k] * tr[k][3]).sum();
+    }
+    let d = [loc[0] - c[0], loc[1] - c[1], loc[2] - c[2]];
+    let mut p = [0.0; 3];
+    for (j, pj) in p.iter_mut().enumerate() {
+        *pj = (0..3).map(|i| m[i][j] * d[i]).sum();
+    }
+    let [h, w, l] = hwl;
+    p[2] += h / 2.0;
+    (p, [l, w, h], -(std::f64::consts::FRAC_PI_2 + ry))
+}
+
+fn angle_diff(a: f64, b: f64) -> f64 {
+    let d = (a - b).rem_euclid(std::f64::consts::TAU);
+    d.min(std::f64::consts::TAU - d)
+}
+
+#[test]
+fn kitti_export_reads_back_through_openpcdet_s_convention() {
+    let dir = scratch("export-kitti");
+    let ds = dir.path().join("ds");
+    labelled(&ds);
+    let out = dir.path().join("kitti");
+    export(&ds, "kitti", &out);
+    let boxes = read_boxes(&ds);
+    let points = read_points(&ds);
+    let kitti_class = |l: &str| match l {
+        "car" => "Car",
+        "truck" | "bus" => "Truck",
+        _ => panic!("unexpected class {l} in the demo"),
+    };
+    let mut matched = 0;
+    for f in 0..3u32 {
+        let id = format!("{f:06}");
+        let (r0, tr) = calib(&out.join(format!("training/calib/{id}.txt")));
+        let text = std::fs::read_to_string(out.join(format!("training/label_2/{id}.txt"))).unwrap();
+        let ours: Vec<&BoxRowT> = boxes.iter().filter(|b| b.frame == f).collect();
+        let lines: Vec<&str> = text.lines().collect();
+        assert_eq!(lines.len(), ours.len(), "frame {f}");
+        for (line, b) in lines.iter().zip(&ours) {
+            let v: Vec<&str> = line.split_whitespace().collect();
+            assert_eq!(v.len(), 16, "{line}");
+            assert_eq!(v[0], kitti_class(&b.label));
+            let n = |i: usize| v[i].parse::<f64>().unwrap();
+            let (xyz, lwh, heading) =
+                kitti_to_lidar([n(11), n(12), n(13)], [n(8), n(9), n(10)], n(14), r0, tr);
+            for k in 0..3 {
+                assert!((xyz[k] - b.xyz[k] as f64).abs() < 1e-3, "{line} vs {b:?}");
+                assert!((lwh[k] - b.lwh[k] as f64).abs() < 1e-3, "{line} vs {b:?}");
+            }
+            assert!(angle_diff(heading, b.yaw as f64) < 1e-3, "{line} vs {b:?}");
+            // The 2D box is the source box (the reference camera is the only camera).
+            for k in 0..4 {
+                assert!(
+                    (n(4 + k) - b.bbox[k] as f64).abs() <= 0.006,
+                    "{line} vs {b:?}"
+                );
+            }
+            matched += 1;
+        }
+        // The image is the bag's, the calib projects like the KITTI file does.
+        let png =
+            lidarlabel_worker::image::load_file(&out.join(format!("training/image_2/{id}.png")))
+                .unwrap();
+        let orig = lidarlabel_worker::image::load_file(
+            &common::shared().join(format!("data/kitti/training/image_2/{:06}.png", f + 1)),
+        )
+        .unwrap();
+        assert_eq!(png, orig);
+    }
+    assert!(matched > 0);
+    let py = python("kitti", &out);
+    let counts: Vec<u64> = (0..3)
+        .map(|f| points.iter().filter(|p| p.frame == f).count() as u64)
+        .collect();
+    assert_eq!(py["frames"], 3);
+    assert_eq!(py["points"], serde_json::json!(counts));
+    let train = std::fs::read_to_string(out.join("ImageSets/train.txt")).unwrap();
+    let val = std::fs::read_to_string(out.join("ImageSets/val.txt")).unwrap();
+    let mut ids: Vec<&str> = train.lines().chain(val.lines()).collect();
+    ids.sort();
+    assert_eq!(ids, ["000000", "000001", "000002"]);
+}
+
+#[test]
+fn openpcdet_parquet_and_mcap_exports_read_with_numpy_pyarrow_and_rosbags() {
+    let dir = scratch("export-misc");
+    let ds = dir.path().join("ds");
+    labelled(&ds);
+    let points = read_points(&ds);
+    let boxes = read_boxes(&ds);
+
+    let opc = dir.path().join("opc");
+    export(&ds, "openpcdet", &opc);
+    let py = python("openpcdet", &opc);
+    let counts: Vec<u64> = (0..3)
+        .map(|f| points.iter().filter(|p| p.frame == f).count() as u64)
+        .collect();
+    assert_eq!(py["points"], serde_json::json!(counts));
+    let lab = std::fs::read_to_string(opc.join("labels/000002.txt")).unwrap();
+    let f2: Vec<&BoxRowT> = boxes.iter().filter(|b| b.frame == 2).collect();
+    assert_eq!(lab.lines().count(), f2.len());
+    let first: Vec<f32> = lab
+        .lines()
+        .next()
+        .unwrap()
+        .split_whitespace()
+        .take(7)
+        .map(|v| v.parse().unwrap())
+        .collect();
+    assert!((first[0] - f2[0].xyz[0]).abs() < 1e-5 && (first[6] - f2[0].yaw).abs() < 1e-5);
+    assert!(std::fs::read_to_string(opc.join("custom_dataset.yaml"))
+        .unwrap()
+        .contains("CLASS_NAMES"));
+
+    let pq = dir.path().join("pq");
+    export(&ds, "parquet", &pq);
+    let py = python("parquet", &pq);
+    assert_eq!(
+        py["points"]["rows"].as_u64().unwrap() as usize,
+        points.len()
+    );
+    assert_eq!(py["boxes"]["rows"].as_u64().unwrap() as usize, boxes.len());
+    let schema: Vec<(String, String, bool)> = py["points"]["schema"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| {
+            (
+                c[0].as_str().unwrap().into(),
+                c[1].as_str().unwrap().into(),
+                c[2].as_bool().unwrap(),
+            )
+        })
+        .collect();
+    let want = [
+        ("frame", "uint32", false),
+        ("point", "uint32", false),
+        ("x", "float", false),
+        ("y", "float", false),
+        ("z", "float", false),
+        ("intensity", "float", false),
+        ("label", "string", true),
+        ("instance", "uint32", false),
+        ("score", "float", true),
+    ];
+    for (w, g) in want.iter().zip(&schema) {
+        assert_eq!(
+            (w.0, w.1, w.2),
+            (g.0.as_str(), g.1.as_str(), g.2),
+            "{schema:?}"
+        );
+    }
+    assert_eq!(schema.last().unwrap().0, "job", "partitioned by job");
+    assert_eq!(
+        py["manifest"]["classes"],
+        serde_json::json!(["bus", "car", "truck"])
+    );
+
+    let mc = dir.path().join("mcap");
+    export(&ds, "mcap", &mc);
+    let py = python("mcap", &mc);
+    let file = py.as_object().unwrap().values().next().unwrap();
+    let classes = ["bus", "car", "truck"];
+    let frames = file["frames"].as_array().unwrap();
+    assert_eq!(frames.len(), 3);
+    for (f, fr) in frames.iter().enumerate() {
+        let ours: Vec<&common::PointRow> = points.iter().filter(|p| p.frame == f as u32).collect();
+        let label: Vec<u64> = fr["label"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_u64().unwrap())
+            .collect();
+        let inst: Vec<u64> = fr["instance"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_u64().unwrap())
+            .collect();
+        assert_eq!(label.len(), ours.len());
+        for ((p, l), i) in ours.iter().zip(&label).zip(&inst) {
+            let want = p.label.as_deref().map_or(0, |n| {
+                1 + classes.iter().position(|c| *c == n).unwrap() as u64
+            });
+            assert_eq!(*l, want);
+            assert_eq!(*i, p.instance as u64);
+        }
+        assert!(fr["fields"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|n| n == "intensity"));
+    }
+    let cubes: Vec<u64> = file["cubes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_u64().unwrap())
+        .collect();
+    assert_eq!(
+        cubes,
+        (0..3)
+            .map(|f| boxes.iter().filter(|b| b.frame == f).count() as u64)
+            .collect::<Vec<_>>()
+    );
+    let topics = file["topics"].as_array().unwrap();
+    for t in [
+        "/kitti/velo/pointcloud",
+        "/lidarlabel/boxes",
+        "/tf_static",
+        "/kitti/camera_color_left/image_raw",
+    ] {
+        assert!(topics.iter().any(|x| x == t), "{t} in {topics:?}");
+    }
+}
+
+#[test]
+fn export_refuses_unknown_formats_and_missing_inputs() {
+    let dir = scratch("export-bad");
+    let o = lidarlabel(&[
+        "export",
+        "--input",
+        dir.path().to_str().unwrap(),
+        "--format",
+        "kitti",
+        "--out",
+        dir.path().join("o").to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("not a lidarlabel dataset"));
+    let o = lidarlabel(&[
+        "export",
+        "--input",
+        dir.path().to_str().unwrap(),
+        "--format",
+        "coco",
+        "--out",
+        dir.path().join("o").to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("unknown export format 'coco'"));
+    assert!(!dir.path().join("o").exists());
+}

@@ -1,0 +1,216 @@
+//! KITTI object layout: `training/{velodyne,label_2,calib,image_2}/NNNNNN.*` and
+//! `ImageSets/{train,val}.txt`.
+//!
+//! Labels are written as the exact inverse of what OpenPCDet and MMDetection3D do when they
+//! read KITTI (`boxes3d_kitti_camera_to_lidar`: location to LiDAR through the calib, z += h/2,
+//! heading = -(π/2 + rotation_y)), so their readers give back our boxes. The calib file is
+//! that of the reference camera: P0..P3 = its P, R0_rect = I, Tr_velo_to_cam = the LiDAR →
+//! camera transform, so `P2 · R0_rect · Tr_velo_to_cam` projects like the pipeline did.
+
+use std::collections::HashSet;
+use std::fmt::Write as _;
+
+use nalgebra::Point3;
+
+use super::{
+    image_sets, mapped_boxes, numbering, ExportError, FrameReader, JobBag, Request, Sink, Stats,
+};
+use crate::calib::CameraCalib;
+
+fn wrap_pi(mut a: f64) -> f64 {
+    use std::f64::consts::PI;
+    while a >= PI {
+        a -= 2.0 * PI;
+    }
+    while a < -PI {
+        a += 2.0 * PI;
+    }
+    a
+}
+
+fn row34(m: &[[f64; 4]; 3]) -> String {
+    m.iter()
+        .flatten()
+        .map(|v| format!("{v:.12e}"))
+        .collect::<Vec<_>>()
+        .join(" ")
+}
+
+/// The calib file of a reference camera.
+pub fn calib_text(c: &CameraCalib, imu_to_velo: [[f64; 4]; 3]) -> String {
+    let p = &c.model.p;
+    let pm = [
+        [p[0], p[1], p[2], p[3]],
+        [p[4], p[5], p[6], p[7]],
+        [p[8], p[9], p[10], p[11]],
+    ];
+    let r = c.cam_from_lidar.rotation.to_rotation_matrix();
+    let t = c.cam_from_lidar.translation.vector;
+    let tr = [0, 1, 2].map(|i| [r[(i, 0)], r[(i, 1)], r[(i, 2)], t[i]]);
+    let mut s = String::new();
+    for k in ["P0", "P1", "P2", "P3"] {
+        let _ = writeln!(s, "{k}: {}", row34(&pm));
+    }
+    let _ = writeln!(
+        s,
+        "R0_rect: {}",
+        [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0f64]
+            .map(|v| format!("{v:.12e}"))
+            .join(" ")
+    );
+    let _ = writeln!(s, "Tr_velo_to_cam: {}", row34(&tr));
+    let _ = writeln!(s, "Tr_imu_to_velo: {}", row34(&imu_to_velo));
+    s
+}
+
+/// One KITTI label line of a box (LiDAR frame) for the reference camera.
+pub fn label_line(
+    kind: &str,
+    b: &crate::dataset::BoxRow,
+    c: &CameraCalib,
+    ref_camera: &str,
+) -> String {
+    let (x, y, z) = (b.xyz[0] as f64, b.xyz[1] as f64, b.xyz[2] as f64);
+    let [l, w, h] = b.lwh.map(|v| v as f64);
+    let bottom = c.cam_from_lidar * Point3::new(x, y, z - h / 2.0);
+    let ry = wrap_pi(-(b.yaw as f64) - std::f64::consts::FRAC_PI_2);
+    let alpha = wrap_pi(-(-y).atan2(x) + ry);
+    let bbox = if b.camera == ref_camera {
+        b.bbox.map(|v| v as f64)
+    } else {
+        projected_bbox(b, c)
+    };
+    format!(
+        "{kind} 0.00 0 {alpha:.6} {:.2} {:.2} {:.2} {:.2} {h:.6} {w:.6} {l:.6} {:.6} {:.6} {:.6} {ry:.6} {:.4}",
+        bbox[0], bbox[1], bbox[2], bbox[3], bottom.x, bottom.y, bottom.z, b.score
+    )
+}
+
+/// The image rectangle of a box's corners that lie in front of the camera, clipped.
+fn projected_bbox(b: &crate::dataset::BoxRow, c: &CameraCalib) -> [f64; 4] {
+    let (s, co) = (b.yaw as f64).sin_cos();
+    let [l, w, h] = b.lwh.map(|v| v as f64 / 2.0);
+    let mut r = [
+        f64::INFINITY,
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+        f64::NEG_INFINITY,
+    ];
+    for (du, dv, dz) in [
+        (1., 1., 1.),
+        (1., -1., 1.),
+        (-1., 1., 1.),
+        (-1., -1., 1.),
+        (1., 1., -1.),
+        (1., -1., -1.),
+        (-1., 1., -1.),
+        (-1., -1., -1.),
+    ] {
+        let p = [
+            b.xyz[0] as f64 + du * l * co - dv * w * s,
+            b.xyz[1] as f64 + du * l * s + dv * w * co,
+            b.xyz[2] as f64 + dz * h,
+        ];
+        if let Some((uv, _)) = c.project_lidar_point(p, 0.1) {
+            r = [
+                r[0].min(uv[0]),
+                r[1].min(uv[1]),
+                r[2].max(uv[0]),
+                r[3].max(uv[1]),
+            ];
+        }
+    }
+    if !r[0].is_finite() {
+        return [0.0; 4];
+    }
+    let (wi, he) = (c.model.width as f64, c.model.height as f64);
+    [
+        r[0].clamp(0.0, wi),
+        r[1].clamp(0.0, he),
+        r[2].clamp(0.0, wi),
+        r[3].clamp(0.0, he),
+    ]
+}
+
+fn imu_to_velo(jb: &JobBag) -> [[f64; 4]; 3] {
+    let lidar = &jb.plan.lidar_frame_id;
+    match jb.plan.tf.lookup(
+        lidar,
+        "imu_link",
+        jb.plan.frames.first().map(|f| f.stamp_ns).unwrap_or(0),
+    ) {
+        Ok(t) => {
+            let r = t.rotation.to_rotation_matrix();
+            let v = t.translation.vector;
+            [0, 1, 2].map(|i| [r[(i, 0)], r[(i, 1)], r[(i, 2)], v[i]])
+        }
+        Err(_) => [
+            [1.0, 0.0, 0.0, 0.0],
+            [0.0, 1.0, 0.0, 0.0],
+            [0.0, 0.0, 1.0, 0.0],
+        ],
+    }
+}
+
+pub fn export(req: &Request, sink: &mut dyn Sink) -> Result<Stats, ExportError> {
+    let mut stats = Stats::default();
+    let ids = numbering(req);
+    let mut next_id = 0u64;
+    let mut sets = Vec::with_capacity(ids.len());
+    for job in &req.jobs {
+        let jb = JobBag::open(job)?;
+        let cam = jb.camera(&job.job, req.reference_camera.as_deref())?;
+        let cam_name = jb.plan.cameras[cam].name.clone();
+        let imu = imu_to_velo(&jb);
+        let first_id = next_id;
+        let mut reader = FrameReader::open(&job.job, &job.dir)?;
+        while let Some(fd) = reader.next_frame()? {
+            let id = first_id + fd.frame as u64;
+            let calib = jb.calib(&job.job, fd.frame, cam)?;
+            let mut bin = Vec::with_capacity(fd.xyzi.len() * 16);
+            for p in fd.xyzi.iter().filter(|p| p.iter().all(|v| v.is_finite())) {
+                for v in p {
+                    bin.extend_from_slice(&v.to_le_bytes());
+                }
+            }
+            sink.put(&format!("training/velodyne/{id:06}.bin"), &bin)?;
+            let mut labels = String::new();
+            for (kind, b) in mapped_boxes(&req.classes, &fd.boxes) {
+                labels.push_str(&label_line(&kind, b, &calib, &cam_name));
+                labels.push('\n');
+                stats.objects += 1;
+            }
+            sink.put(&format!("training/label_2/{id:06}.txt"), labels.as_bytes())?;
+            sink.put(
+                &format!("training/calib/{id:06}.txt"),
+                calib_text(&calib, imu).as_bytes(),
+            )?;
+            sets.push((
+                id,
+                job.subsets
+                    .get(fd.frame as usize)
+                    .copied()
+                    .unwrap_or(super::Subset::Train),
+            ));
+            stats.frames += 1;
+            stats.files += 3;
+        }
+        let cams: HashSet<usize> = [cam].into();
+        jb.images(&job.job, &cams, |frame, _, img| {
+            let png = super::encode_png(&img)?;
+            sink.put(
+                &format!("training/image_2/{:06}.png", first_id + frame as u64),
+                &png,
+            )?;
+            stats.files += 1;
+            Ok(())
+        })?;
+        next_id += job.frames as u64;
+    }
+    debug_assert!(ids.len() as u64 >= stats.frames);
+    let (train, val) = image_sets(&sets);
+    sink.put("ImageSets/train.txt", train.as_bytes())?;
+    sink.put("ImageSets/val.txt", val.as_bytes())?;
+    stats.files += 2;
+    Ok(stats)
+}

@@ -1,0 +1,463 @@
+//! An MCAP per job for Foxglove Studio and RViz 2: the original clouds with `label` (UINT16:
+//! 0 = unlabelled, else 1 + the index in the dataset's class list, recorded in the file's
+//! metadata) and `instance` (UINT32) fields added, the 3D boxes as
+//! `visualization_msgs/msg/MarkerArray`, the camera images and `/tf_static` as recorded.
+//!
+//! MCAP needs a seekable writer and tar needs each entry's size first, so each job's file is
+//! written to a temporary file and then streamed into the sink.
+
+use std::collections::{BTreeMap, BTreeSet, HashSet};
+
+use serde::Serialize;
+
+use super::{ExportError, FrameReader, JobBag, Request, Sink, Stats};
+use crate::msgs::{self, datatype, types, Header, PointCloud2, PointField, Time};
+
+const MARKER_ARRAY_DEF: &str = include_str!("msgdefs/MarkerArray.msg");
+
+#[derive(Serialize)]
+struct Point {
+    x: f64,
+    y: f64,
+    z: f64,
+}
+#[derive(Serialize)]
+struct Quat {
+    x: f64,
+    y: f64,
+    z: f64,
+    w: f64,
+}
+#[derive(Serialize)]
+struct Pose {
+    position: Point,
+    orientation: Quat,
+}
+#[derive(Serialize)]
+struct Color {
+    r: f32,
+    g: f32,
+    b: f32,
+    a: f32,
+}
+#[derive(Serialize)]
+struct Duration {
+    sec: i32,
+    nanosec: u32,
+}
+#[derive(Serialize)]
+struct Uv {
+    u: f32,
+    v: f32,
+}
+#[derive(Serialize)]
+struct CompressedImage {
+    header: Header,
+    format: String,
+    #[serde(with = "serde_bytes")]
+    data: Vec<u8>,
+}
+#[derive(Serialize)]
+struct MeshFile {
+    filename: String,
+    #[serde(with = "serde_bytes")]
+    data: Vec<u8>,
+}
+/// `visualization_msgs/msg/Marker` (ROS 2 Humble), every field in definition order.
+#[derive(Serialize)]
+struct Marker {
+    header: Header,
+    ns: String,
+    id: i32,
+    #[serde(rename = "type")]
+    kind: i32,
+    action: i32,
+    pose: Pose,
+    scale: Point,
+    color: Color,
+    lifetime: Duration,
+    frame_locked: bool,
+    points: Vec<Point>,
+    colors: Vec<Color>,
+    texture_resource: String,
+    texture: CompressedImage,
+    uv_coordinates: Vec<Uv>,
+    text: String,
+    mesh_resource: String,
+    mesh_file: MeshFile,
+    mesh_use_embedded_materials: bool,
+}
+#[derive(Serialize)]
+struct MarkerArray {
+    markers: Vec<Marker>,
+}
+
+const CUBE: i32 = 1;
+const TEXT_VIEW_FACING: i32 = 9;
+const DELETEALL: i32 = 3;
+
+fn marker(header: &Header, ns: &str, id: i32, kind: i32, action: i32) -> Marker {
+    Marker {
+        header: header.clone(),
+        ns: ns.into(),
+        id,
+        kind,
+        action,
+        pose: Pose {
+            position: Point {
+                x: 0.0,
+                y: 0.0,
+                z: 0.0,
+            },
+            orientation: Quat {
+                x: 0.0,
+                y: 0.0,
+                z: 0.0,
+                w: 1.0,
+            },
+        },
+        scale: Point {
+            x: 1.0,
+            y: 1.0,
+            z: 1.0,
+        },
+        color: Color {
+            r: 1.0,
+            g: 1.0,
+            b: 1.0,
+            a: 1.0,
+        },
+        lifetime: Duration { sec: 0, nanosec: 0 },
+        frame_locked: false,
+        points: Vec::new(),
+        colors: Vec::new(),
+        texture_resource: String::new(),
+        texture: CompressedImage {
+            header: Header::default(),
+            format: String::new(),
+            data: Vec::new(),
+        },
+        uv_coordinates: Vec::new(),
+        text: String::new(),
+        mesh_resource: String::new(),
+        mesh_file: MeshFile {
+            filename: String::new(),
+            data: Vec::new(),
+        },
+        mesh_use_embedded_materials: false,
+    }
+}
+
+fn class_color(i: usize) -> Color {
+    const P: [(f32, f32, f32); 8] = [
+        (0.12, 0.47, 0.71),
+        (1.0, 0.5, 0.05),
+        (0.17, 0.63, 0.17),
+        (0.84, 0.15, 0.16),
+        (0.58, 0.4, 0.74),
+        (0.55, 0.34, 0.29),
+        (0.89, 0.47, 0.76),
+        (0.5, 0.5, 0.5),
+    ];
+    let (r, g, b) = P[i % P.len()];
+    Color { r, g, b, a: 0.5 }
+}
+
+/// The cloud with `label` and `instance` appended to every point (4-byte aligned).
+pub fn labelled_cloud(msg: &PointCloud2, label: &[u16], instance: &[u32]) -> PointCloud2 {
+    let ps = msg.point_step as usize;
+    let lo = ps.div_ceil(4) * 4;
+    let step = lo + 8;
+    let (w, h) = (msg.width as usize, msg.height as usize);
+    let mut data = Vec::with_capacity(w * h * step);
+    let big = msg.is_bigendian;
+    for r in 0..h {
+        let row = &msg.data[r * msg.row_step as usize..];
+        for c in 0..w {
+            let i = r * w + c;
+            data.extend_from_slice(&row[c * ps..(c + 1) * ps]);
+            data.resize(data.len() + (lo - ps), 0);
+            let (l, n) = (
+                label.get(i).copied().unwrap_or(0),
+                instance.get(i).copied().unwrap_or(0),
+            );
+            if big {
+                data.extend_from_slice(&l.to_be_bytes());
+                data.extend_from_slice(&[0, 0]);
+                data.extend_from_slice(&n.to_be_bytes());
+            } else {
+                data.extend_from_slice(&l.to_le_bytes());
+                data.extend_from_slice(&[0, 0]);
+                data.extend_from_slice(&n.to_le_bytes());
+            }
+        }
+    }
+    let mut fields = msg.fields.clone();
+    fields.retain(|f| f.name != "label" && f.name != "instance");
+    fields.push(PointField {
+        name: "label".into(),
+        offset: lo as u32,
+        datatype: datatype::UINT16,
+        count: 1,
+    });
+    fields.push(PointField {
+        name: "instance".into(),
+        offset: lo as u32 + 4,
+        datatype: datatype::UINT32,
+        count: 1,
+    });
+    PointCloud2 {
+        header: msg.header.clone(),
+        height: msg.height,
+        width: msg.width,
+        fields,
+        is_bigendian: big,
+        point_step: step as u32,
+        row_step: (w * step) as u32,
+        data,
+        is_dense: msg.is_dense,
+    }
+}
+
+/// The dataset's class list: every label of every job, sorted.
+pub fn class_list(req: &Request) -> Result<Vec<String>, ExportError> {
+    let mut set = BTreeSet::new();
+    for j in &req.jobs {
+        for b in super::read_boxes(&j.job, &j.dir)? {
+            set.insert(b.label);
+        }
+    }
+    Ok(set.into_iter().collect())
+}
+
+fn mcap_err(e: mcap::McapError) -> ExportError {
+    ExportError::Io {
+        path: "mcap".into(),
+        message: e.to_string(),
+    }
+}
+
+pub fn export(req: &Request, sink: &mut dyn Sink) -> Result<Stats, ExportError> {
+    let classes = class_list(req)?;
+    let class_index: BTreeMap<&str, u16> = classes
+        .iter()
+        .enumerate()
+        .map(|(i, c)| (c.as_str(), i as u16 + 1))
+        .collect();
+    let mut stats = Stats::default();
+    for job in &req.jobs {
+        let jb = JobBag::open(job)?;
+        let tmp = tempfile::NamedTempFile::new().map_err(|e| ExportError::Io {
+            path: "mcap".into(),
+            message: e.to_string(),
+        })?;
+        {
+            let out = std::io::BufWriter::new(tmp.as_file().try_clone().map_err(|e| {
+                ExportError::Io {
+                    path: "mcap".into(),
+                    message: e.to_string(),
+                }
+            })?);
+            let mut w = mcap::WriteOptions::new()
+                .profile("ros2")
+                .library("lidarlabel")
+                .create(out)
+                .map_err(mcap_err)?;
+            let mut meta = BTreeMap::new();
+            meta.insert("classes".to_string(), classes.join(","));
+            meta.insert(
+                "label_field".to_string(),
+                "0 = unlabelled, else 1 + index in classes".to_string(),
+            );
+            meta.insert("job".to_string(), job.job.clone());
+            w.write_metadata(&mcap::records::Metadata {
+                name: "lidarlabel".into(),
+                metadata: meta,
+            })
+            .map_err(mcap_err)?;
+            let lidar = jb.plan.lidar_topic.clone();
+            let mut topics: Vec<String> = vec![lidar.clone()];
+            topics.extend(jb.plan.cameras.iter().map(|c| c.topic.clone()));
+            if jb.bag.schema_of("/tf_static").is_some() {
+                topics.push("/tf_static".into());
+            }
+            let mut channels: BTreeMap<String, u16> = BTreeMap::new();
+            for t in &topics {
+                let Some((name, enc, data, menc)) = jb.bag.schema_of(t) else {
+                    continue;
+                };
+                let sid = w.add_schema(&name, &enc, &data).map_err(mcap_err)?;
+                let mut cm = BTreeMap::new();
+                if *t == lidar {
+                    cm.insert("lidarlabel_classes".to_string(), classes.join(","));
+                }
+                let cid = w.add_channel(sid, t, &menc, &cm).map_err(mcap_err)?;
+                channels.insert(t.clone(), cid);
+            }
+            let msid = w
+                .add_schema(
+                    "visualization_msgs/msg/MarkerArray",
+                    "ros2msg",
+                    MARKER_ARRAY_DEF.as_bytes(),
+                )
+                .map_err(mcap_err)?;
+            let mcid = w
+                .add_channel(msid, "/lidarlabel/boxes", "cdr", &BTreeMap::new())
+                .map_err(mcap_err)?;
+
+            let mut reader = FrameReader::open(&job.job, &job.dir)?;
+            let mut buffered: BTreeMap<u32, super::FrameData> = BTreeMap::new();
+            let mut cloud_no = 0usize;
+            let mut seq = 0u32;
+            let wanted: HashSet<String> = channels.keys().cloned().collect();
+            let mut failure: Option<ExportError> = None;
+            let r = jb.bag.read(&wanted, |m| -> Result<(), crate::Error> {
+                let cid = channels[m.topic];
+                seq += 1;
+                if m.topic != lidar {
+                    let msg = mcap::records::MessageHeader {
+                        channel_id: cid,
+                        sequence: seq,
+                        log_time: m.log_time,
+                        publish_time: m.log_time,
+                    };
+                    if let Err(e) = w.write_to_known_channel(&msg, m.data) {
+                        failure = Some(mcap_err(e));
+                        return Err(crate::Error::Canceled);
+                    }
+                    return Ok(());
+                }
+                let frame = jb.plan.frame_of_cloud[cloud_no];
+                cloud_no += 1;
+                let fd = loop {
+                    if let Some(fd) = buffered.remove(&frame) {
+                        break Some(fd);
+                    }
+                    match reader.next_frame() {
+                        Ok(Some(fd)) => {
+                            buffered.insert(fd.frame, fd);
+                        }
+                        Ok(None) => break None,
+                        Err(e) => {
+                            failure = Some(e);
+                            return Err(crate::Error::Canceled);
+                        }
+                    }
+                };
+                let Some(fd) = fd else {
+                    failure = Some(ExportError::Dataset {
+                        job: job.job.clone(),
+                        message: format!("points.parquet has no frame {frame}"),
+                    });
+                    return Err(crate::Error::Canceled);
+                };
+                let cloud: PointCloud2 =
+                    msgs::decode(types::POINT_CLOUD2, m.data).map_err(|source| {
+                        crate::Error::Decode {
+                            topic: m.topic.into(),
+                            source,
+                        }
+                    })?;
+                let labels: Vec<u16> = fd
+                    .instance
+                    .iter()
+                    .map(|i| {
+                        if *i == 0 {
+                            0
+                        } else {
+                            fd.label_of_instance
+                                .get(i)
+                                .and_then(|l| class_index.get(l.as_str()).copied())
+                                .unwrap_or(0)
+                        }
+                    })
+                    .collect();
+                let out = labelled_cloud(&cloud, &labels, &fd.instance);
+                let bytes = msgs::encode(&out);
+                let header = mcap::records::MessageHeader {
+                    channel_id: cid,
+                    sequence: seq,
+                    log_time: m.log_time,
+                    publish_time: m.log_time,
+                };
+                let header_boxes = mcap::records::MessageHeader {
+                    channel_id: mcid,
+                    sequence: seq,
+                    log_time: m.log_time,
+                    publish_time: m.log_time,
+                };
+                let h = Header {
+                    stamp: Time::from_ns(fd.stamp_ns.max(cloud.header.stamp.to_ns())),
+                    frame_id: cloud.header.frame_id.clone(),
+                };
+                let mut markers = vec![marker(&h, "", 0, CUBE, DELETEALL)];
+                for b in &fd.boxes {
+                    let ci = class_index.get(b.label.as_str()).copied().unwrap_or(0) as usize;
+                    let mut mk = marker(&h, &b.label, b.instance as i32, CUBE, 0);
+                    let half = b.yaw as f64 / 2.0;
+                    mk.pose = Pose {
+                        position: Point {
+                            x: b.xyz[0] as f64,
+                            y: b.xyz[1] as f64,
+                            z: b.xyz[2] as f64,
+                        },
+                        orientation: Quat {
+                            x: 0.0,
+                            y: 0.0,
+                            z: half.sin(),
+                            w: half.cos(),
+                        },
+                    };
+                    mk.scale = Point {
+                        x: b.lwh[0] as f64,
+                        y: b.lwh[1] as f64,
+                        z: b.lwh[2] as f64,
+                    };
+                    mk.color = class_color(ci);
+                    markers.push(mk);
+                    let mut t = marker(
+                        &h,
+                        &format!("{}_text", b.label),
+                        b.instance as i32,
+                        TEXT_VIEW_FACING,
+                        0,
+                    );
+                    t.pose.position = Point {
+                        x: b.xyz[0] as f64,
+                        y: b.xyz[1] as f64,
+                        z: b.xyz[2] as f64 + b.lwh[2] as f64 / 2.0 + 0.3,
+                    };
+                    t.scale = Point {
+                        x: 0.0,
+                        y: 0.0,
+                        z: 0.6,
+                    };
+                    t.text = format!("{} {:.2}", b.label, b.score);
+                    markers.push(t);
+                }
+                let mbytes = msgs::encode(&MarkerArray { markers });
+                let write = w
+                    .write_to_known_channel(&header, &bytes)
+                    .and_then(|_| w.write_to_known_channel(&header_boxes, &mbytes));
+                if let Err(e) = write {
+                    failure = Some(mcap_err(e));
+                    return Err(crate::Error::Canceled);
+                }
+                stats.frames += 1;
+                stats.objects += fd.boxes.len() as u64;
+                Ok(())
+            });
+            if let Some(e) = failure {
+                return Err(e);
+            }
+            r.map_err(|e| ExportError::Pipeline {
+                job: job.job.clone(),
+                source: Box::new(e),
+            })?;
+            w.finish().map_err(mcap_err)?;
+        }
+        sink.put_file(&format!("mcap/{}.mcap", job.job), tmp.path())?;
+        stats.files += 1;
+    }
+    Ok(stats)
+}

@@ -1,0 +1,674 @@
+//! Exports of labelled datasets into the formats training frameworks and viewers read:
+//! KITTI, OpenPCDet's custom format, partitioned Parquet, and an MCAP for Foxglove / RViz 2.
+//!
+//! An export is a sequence of files handed one at a time to a [`Sink`]: a directory for the
+//! CLI, a streamed tar for the service. Frames are read one at a time from the job's
+//! `points.parquet` and its bag, so memory does not grow with the dataset.
+
+mod kitti;
+mod mcap_out;
+mod openpcdet;
+
+use std::collections::{BTreeMap, HashSet};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use arrow_array::{Array, Float32Array, StringArray, UInt32Array};
+use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use serde::{Deserialize, Serialize};
+
+use crate::bag::Bag;
+use crate::calib::CameraCalib;
+use crate::config::Config;
+use crate::image::RgbImage;
+use crate::msgs::{self, types};
+use crate::plan::{plan, Plan};
+
+#[derive(Debug, thiserror::Error)]
+pub enum ExportError {
+    #[error("unknown export format '{0}' (kitti, openpcdet, parquet, mcap)")]
+    UnknownFormat(String),
+    #[error("export {path}: {message}")]
+    Io { path: String, message: String },
+    #[error("reading the dataset of job {job}: {message}")]
+    Dataset { job: String, message: String },
+    #[error("job {job}: {source}")]
+    Pipeline {
+        job: String,
+        #[source]
+        source: Box<crate::Error>,
+    },
+    #[error("job {job} has no camera named '{camera}' (cameras: {cameras})")]
+    NoCamera {
+        job: String,
+        camera: String,
+        cameras: String,
+    },
+    #[error("class map: {0}")]
+    ClassMap(String),
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Format {
+    Kitti,
+    Openpcdet,
+    Parquet,
+    Mcap,
+}
+
+impl std::str::FromStr for Format {
+    type Err = ExportError;
+    fn from_str(s: &str) -> Result<Self, ExportError> {
+        match s {
+            "kitti" => Ok(Format::Kitti),
+            "openpcdet" => Ok(Format::Openpcdet),
+            "parquet" => Ok(Format::Parquet),
+            "mcap" => Ok(Format::Mcap),
+            _ => Err(ExportError::UnknownFormat(s.into())),
+        }
+    }
+}
+
+/// Where export files go.
+pub trait Sink {
+    /// Adds a file of `len` bytes whose content `write` produces.
+    fn put(&mut self, path: &str, data: &[u8]) -> Result<(), ExportError>;
+    /// Adds a file copied from disk (streamed, not read into memory).
+    fn put_file(&mut self, path: &str, src: &Path) -> Result<(), ExportError>;
+}
+
+fn io(path: &str) -> impl Fn(std::io::Error) -> ExportError + '_ {
+    move |e| ExportError::Io {
+        path: path.into(),
+        message: e.to_string(),
+    }
+}
+
+/// Files under a directory.
+pub struct DirSink {
+    pub root: PathBuf,
+}
+
+impl Sink for DirSink {
+    fn put(&mut self, path: &str, data: &[u8]) -> Result<(), ExportError> {
+        let p = self.root.join(path);
+        if let Some(d) = p.parent() {
+            std::fs::create_dir_all(d).map_err(io(path))?;
+        }
+        std::fs::write(&p, data).map_err(io(path))
+    }
+    fn put_file(&mut self, path: &str, src: &Path) -> Result<(), ExportError> {
+        let p = self.root.join(path);
+        if let Some(d) = p.parent() {
+            std::fs::create_dir_all(d).map_err(io(path))?;
+        }
+        std::fs::copy(src, &p).map(|_| ()).map_err(io(path))
+    }
+}
+
+/// A tar stream: each file is appended as it is produced.
+pub struct TarSink<W: Write> {
+    pub builder: tar::Builder<W>,
+    prefix: String,
+}
+
+impl<W: Write> TarSink<W> {
+    pub fn new(w: W, prefix: &str) -> Self {
+        let mut builder = tar::Builder::new(w);
+        builder.mode(tar::HeaderMode::Deterministic);
+        TarSink {
+            builder,
+            prefix: prefix.trim_end_matches('/').to_string(),
+        }
+    }
+    fn name(&self, path: &str) -> String {
+        if self.prefix.is_empty() {
+            path.to_string()
+        } else {
+            format!("{}/{path}", self.prefix)
+        }
+    }
+    pub fn finish(mut self) -> Result<W, ExportError> {
+        self.builder.finish().map_err(io("tar"))?;
+        self.builder.into_inner().map_err(io("tar"))
+    }
+}
+
+impl<W: Write> Sink for TarSink<W> {
+    fn put(&mut self, path: &str, data: &[u8]) -> Result<(), ExportError> {
+        let mut h = tar::Header::new_gnu();
+        h.set_size(data.len() as u64);
+        h.set_mode(0o644);
+        h.set_mtime(0);
+        h.set_entry_type(tar::EntryType::Regular);
+        let name = self.name(path);
+        self.builder
+            .append_data(&mut h, &name, data)
+            .map_err(io(path))
+    }
+    fn put_file(&mut self, path: &str, src: &Path) -> Result<(), ExportError> {
+        let f = std::fs::File::open(src).map_err(io(path))?;
+        let len = f.metadata().map_err(io(path))?.len();
+        let mut h = tar::Header::new_gnu();
+        h.set_size(len);
+        h.set_mode(0o644);
+        h.set_mtime(0);
+        h.set_entry_type(tar::EntryType::Regular);
+        let name = self.name(path);
+        self.builder.append_data(&mut h, &name, f).map_err(io(path))
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Subset {
+    Train,
+    Val,
+}
+
+/// One finished job of a dataset.
+#[derive(Debug, Clone)]
+pub struct JobInput {
+    pub job: String,
+    /// The job's dataset directory (points/boxes/frames.parquet, summary.json).
+    pub dir: PathBuf,
+    pub bag: PathBuf,
+    pub config: Config,
+    /// Subset of each frame (index = frame).
+    pub subsets: Vec<Subset>,
+    /// Frame count of the job.
+    pub frames: u32,
+}
+
+/// COCO → KITTI class names; unmapped classes are dropped unless `keep_unmapped`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ClassMap {
+    pub map: BTreeMap<String, String>,
+    pub keep_unmapped: bool,
+    /// A person whose box centre lies this close (m, bird's-eye view) to a bicycle or
+    /// motorcycle is its rider: the pair is one Cyclist.
+    pub rider_radius: f32,
+}
+
+impl Default for ClassMap {
+    fn default() -> Self {
+        let map = [
+            ("car", "Car"),
+            ("truck", "Truck"),
+            ("bus", "Truck"),
+            ("train", "Tram"),
+            ("person", "Pedestrian"),
+            ("bicycle", "Cyclist"),
+            ("motorcycle", "Cyclist"),
+        ]
+        .into_iter()
+        .map(|(a, b)| (a.to_string(), b.to_string()))
+        .collect();
+        ClassMap {
+            map,
+            keep_unmapped: false,
+            rider_radius: 1.0,
+        }
+    }
+}
+
+/// What to export.
+#[derive(Debug, Clone)]
+pub struct Request {
+    pub name: String,
+    pub format: Format,
+    pub jobs: Vec<JobInput>,
+    /// The camera whose rectified frame KITTI labels use; `None` = each job's first camera.
+    pub reference_camera: Option<String>,
+    pub classes: ClassMap,
+    /// `dataset.json` of the Parquet export (name, jobs, bags, configs, split).
+    pub manifest: serde_json::Value,
+}
+
+/// One frame of a job, as the exporters see it.
+pub struct FrameData {
+    pub frame: u32,
+    pub stamp_ns: i64,
+    pub xyzi: Vec<[f32; 4]>,
+    /// Per point: 0 = none, else the box's instance.
+    pub instance: Vec<u32>,
+    pub label_of_instance: BTreeMap<u32, String>,
+    pub boxes: Vec<crate::dataset::BoxRow>,
+}
+
+/// Reads `points.parquet` and `boxes.parquet` of a job frame by frame.
+pub struct FrameReader {
+    job: String,
+    batches: parquet::arrow::arrow_reader::ParquetRecordBatchReader,
+    pending: Option<FrameData>,
+    boxes: BTreeMap<u32, Vec<crate::dataset::BoxRow>>,
+    done: bool,
+}
+
+fn ds_err(job: &str, e: impl std::fmt::Display) -> ExportError {
+    ExportError::Dataset {
+        job: job.into(),
+        message: e.to_string(),
+    }
+}
+
+pub fn read_boxes(job: &str, dir: &Path) -> Result<Vec<crate::dataset::BoxRow>, ExportError> {
+    let f = std::fs::File::open(dir.join("boxes.parquet")).map_err(|e| ds_err(job, e))?;
+    let reader = ParquetRecordBatchReaderBuilder::try_new(f)
+        .map_err(|e| ds_err(job, e))?
+        .build()
+        .map_err(|e| ds_err(job, e))?;
+    let mut out = Vec::new();
+    for b in reader {
+        let b = b.map_err(|e| ds_err(job, e))?;
+        let c = |n: &str| {
+            b.column_by_name(n)
+                .ok_or_else(|| ds_err(job, format!("boxes.parquet has no column {n}")))
+        };
+        let f32c = |n: &str| -> Result<Float32Array, ExportError> {
+            c(n)?
+                .as_any()
+                .downcast_ref::<Float32Array>()
+                .cloned()
+                .ok_or_else(|| ds_err(job, format!("boxes.parquet column {n} is not float32")))
+        };
+        let u32c = |n: &str| -> Result<UInt32Array, ExportError> {
+            c(n)?
+                .as_any()
+                .downcast_ref::<UInt32Array>()
+                .cloned()
+                .ok_or_else(|| ds_err(job, format!("boxes.parquet column {n} is not uint32")))
+        };
+        let strc = |n: &str| -> Result<StringArray, ExportError> {
+            c(n)?
+                .as_any()
+                .downcast_ref::<StringArray>()
+                .cloned()
+                .ok_or_else(|| ds_err(job, format!("boxes.parquet column {n} is not utf8")))
+        };
+        let (frame, inst, np) = (u32c("frame")?, u32c("instance")?, u32c("num_points")?);
+        let (label, camera) = (strc("label")?, strc("camera")?);
+        let fs: Vec<Float32Array> = [
+            "score", "x", "y", "z", "length", "width", "height", "yaw", "x1", "y1", "x2", "y2",
+        ]
+        .iter()
+        .map(|n| f32c(n))
+        .collect::<Result<_, _>>()?;
+        for i in 0..b.num_rows() {
+            out.push(crate::dataset::BoxRow {
+                frame: frame.value(i),
+                instance: inst.value(i),
+                label: label.value(i).to_string(),
+                score: fs[0].value(i),
+                xyz: [fs[1].value(i), fs[2].value(i), fs[3].value(i)],
+                lwh: [fs[4].value(i), fs[5].value(i), fs[6].value(i)],
+                yaw: fs[7].value(i),
+                num_points: np.value(i),
+                camera: camera.value(i).to_string(),
+                bbox: [
+                    fs[8].value(i),
+                    fs[9].value(i),
+                    fs[10].value(i),
+                    fs[11].value(i),
+                ],
+            });
+        }
+    }
+    Ok(out)
+}
+
+impl FrameReader {
+    pub fn open(job: &str, dir: &Path) -> Result<Self, ExportError> {
+        let mut boxes: BTreeMap<u32, Vec<crate::dataset::BoxRow>> = BTreeMap::new();
+        for b in read_boxes(job, dir)? {
+            boxes.entry(b.frame).or_default().push(b);
+        }
+        let f = std::fs::File::open(dir.join("points.parquet")).map_err(|e| ds_err(job, e))?;
+        let batches = ParquetRecordBatchReaderBuilder::try_new(f)
+            .map_err(|e| ds_err(job, e))?
+            .with_batch_size(65536)
+            .build()
+            .map_err(|e| ds_err(job, e))?;
+        Ok(FrameReader {
+            job: job.into(),
+            batches,
+            pending: None,
+            boxes,
+            done: false,
+        })
+    }
+
+    fn new_frame(&mut self, frame: u32) -> FrameData {
+        let boxes = self.boxes.remove(&frame).unwrap_or_default();
+        FrameData {
+            frame,
+            stamp_ns: 0,
+            xyzi: Vec::new(),
+            instance: Vec::new(),
+            label_of_instance: boxes
+                .iter()
+                .map(|b| (b.instance, b.label.clone()))
+                .collect(),
+            boxes,
+        }
+    }
+
+    /// The next frame, in file order (frames are sorted).
+    pub fn next_frame(&mut self) -> Result<Option<FrameData>, ExportError> {
+        loop {
+            if self.done {
+                return Ok(self.pending.take());
+            }
+            let Some(b) = self.batches.next() else {
+                self.done = true;
+                continue;
+            };
+            let b = b.map_err(|e| ds_err(&self.job, e))?;
+            let job = self.job.clone();
+            let get = |n: &str| {
+                b.column_by_name(n)
+                    .ok_or_else(|| ds_err(&job, format!("points.parquet has no column {n}")))
+            };
+            let frame = get("frame")?
+                .as_any()
+                .downcast_ref::<UInt32Array>()
+                .cloned()
+                .ok_or_else(|| ds_err(&job, "frame is not uint32"))?;
+            let inst = get("instance")?
+                .as_any()
+                .downcast_ref::<UInt32Array>()
+                .cloned()
+                .ok_or_else(|| ds_err(&job, "instance is not uint32"))?;
+            let f = |n: &str| -> Result<Float32Array, ExportError> {
+                get(n)?
+                    .as_any()
+                    .downcast_ref::<Float32Array>()
+                    .cloned()
+                    .ok_or_else(|| ds_err(&job, format!("{n} is not float32")))
+            };
+            let (x, y, z, it) = (f("x")?, f("y")?, f("z")?, f("intensity")?);
+            let mut finished = None;
+            for i in 0..b.num_rows() {
+                let fr = frame.value(i);
+                if self.pending.as_ref().map(|p| p.frame) != Some(fr) {
+                    let next = self.new_frame(fr);
+                    if let Some(prev) = self.pending.replace(next) {
+                        if finished.is_some() {
+                            return Err(ds_err(&self.job, "a batch holds more than two frames' worth of boundaries; frames must be sorted"));
+                        }
+                        finished = Some(prev);
+                    }
+                }
+                let p = self.pending.as_mut().expect("set above");
+                p.xyzi
+                    .push([x.value(i), y.value(i), z.value(i), it.value(i)]);
+                p.instance.push(inst.value(i));
+            }
+            if let Some(done) = finished {
+                return Ok(Some(done));
+            }
+        }
+    }
+}
+
+/// The job's bag, re-planned with its config: calibration and the image of each frame.
+pub struct JobBag {
+    pub bag: Bag,
+    pub plan: Plan,
+}
+
+impl JobBag {
+    pub fn open(job: &JobInput) -> Result<Self, ExportError> {
+        let perr = |e: crate::Error| ExportError::Pipeline {
+            job: job.job.clone(),
+            source: Box::new(e),
+        };
+        let bag = Bag::open(&job.bag).map_err(|e| perr(e.into()))?;
+        let plan = plan(&bag, &job.config).map_err(perr)?;
+        Ok(JobBag { bag, plan })
+    }
+    pub fn camera(&self, job: &str, name: Option<&str>) -> Result<usize, ExportError> {
+        match name {
+            None => Ok(0),
+            Some(n) => self
+                .plan
+                .cameras
+                .iter()
+                .position(|c| c.name == n)
+                .ok_or_else(|| ExportError::NoCamera {
+                    job: job.into(),
+                    camera: n.into(),
+                    cameras: self
+                        .plan
+                        .cameras
+                        .iter()
+                        .map(|c| c.name.as_str())
+                        .collect::<Vec<_>>()
+                        .join(", "),
+                }),
+        }
+    }
+    pub fn calib(&self, job: &str, frame: u32, cam: usize) -> Result<CameraCalib, ExportError> {
+        let stamp = self
+            .plan
+            .frames
+            .get(frame as usize)
+            .map(|f| f.stamp_ns)
+            .unwrap_or(0);
+        let mut c = self
+            .plan
+            .calibs_at(stamp)
+            .map_err(|e| ExportError::Pipeline {
+                job: job.into(),
+                source: Box::new(e),
+            })?;
+        Ok(c.swap_remove(cam))
+    }
+
+    /// Calls `f(frame, camera, image)` for every paired image of the cameras in `cams`, in bag
+    /// order. An image paired to several frames is reported once per frame.
+    pub fn images(
+        &self,
+        job: &str,
+        cams: &HashSet<usize>,
+        mut f: impl FnMut(u32, usize, RgbImage) -> Result<(), ExportError>,
+    ) -> Result<(), ExportError> {
+        let topics: HashSet<String> = cams
+            .iter()
+            .map(|c| self.plan.cameras[*c].topic.clone())
+            .collect();
+        let mut count = vec![0usize; self.plan.cameras.len()];
+        let mut out_err = None;
+        let r = self.bag.read(&topics, |m| -> Result<(), crate::Error> {
+            let Some(c) = self.plan.cameras.iter().position(|c| c.topic == m.topic) else {
+                return Ok(());
+            };
+            let idx = count[c];
+            count[c] += 1;
+            let frames: Vec<u32> = self
+                .plan
+                .frames
+                .iter()
+                .filter(|fp| fp.images[c] == Some(idx))
+                .map(|fp| fp.frame)
+                .collect();
+            if frames.is_empty() {
+                return Ok(());
+            }
+            let img = if self.plan.cameras[c].compressed {
+                let msg: msgs::CompressedImage = msgs::decode(types::COMPRESSED_IMAGE, m.data)
+                    .map_err(|source| crate::Error::Decode {
+                        topic: m.topic.into(),
+                        source,
+                    })?;
+                crate::image::decode_compressed(&msg).map_err(|source| crate::Error::Image {
+                    topic: m.topic.into(),
+                    source,
+                })?
+            } else {
+                let msg: msgs::Image =
+                    msgs::decode(types::IMAGE, m.data).map_err(|source| crate::Error::Decode {
+                        topic: m.topic.into(),
+                        source,
+                    })?;
+                crate::image::decode_raw(&msg).map_err(|source| crate::Error::Image {
+                    topic: m.topic.into(),
+                    source,
+                })?
+            };
+            for fr in frames {
+                if let Err(e) = f(fr, c, img.clone()) {
+                    out_err = Some(e);
+                    return Err(crate::Error::Canceled);
+                }
+            }
+            Ok(())
+        });
+        if let Some(e) = out_err {
+            return Err(e);
+        }
+        r.map_err(|e| ExportError::Pipeline {
+            job: job.into(),
+            source: Box::new(e),
+        })
+    }
+}
+
+pub fn encode_png(img: &RgbImage) -> Result<Vec<u8>, ExportError> {
+    let mut out = Vec::new();
+    let enc = image::codecs::png::PngEncoder::new_with_quality(
+        &mut out,
+        image::codecs::png::CompressionType::Fast,
+        image::codecs::png::FilterType::Adaptive,
+    );
+    image::ImageEncoder::write_image(
+        enc,
+        &img.data,
+        img.width,
+        img.height,
+        image::ExtendedColorType::Rgb8,
+    )
+    .map_err(|e| ExportError::Io {
+        path: "png".into(),
+        message: e.to_string(),
+    })?;
+    Ok(out)
+}
+
+/// Statistics of a finished export.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct Stats {
+    pub files: u64,
+    pub frames: u64,
+    pub objects: u64,
+}
+
+/// The dataset's class list (every label of every job, sorted), as the MCAP export records it.
+pub fn mcap_class_list(req: &Request) -> Result<Vec<String>, ExportError> {
+    mcap_out::class_list(req)
+}
+
+/// Writes the export into `sink`.
+pub fn export(req: &Request, sink: &mut dyn Sink) -> Result<Stats, ExportError> {
+    match req.format {
+        Format::Kitti => kitti::export(req, sink),
+        Format::Openpcdet => openpcdet::export(req, sink),
+        Format::Parquet => export_parquet(req, sink),
+        Format::Mcap => mcap_out::export(req, sink),
+    }
+}
+
+/// The contract's tables of every job, partitioned by job (`points/job=ID/part-0.parquet`, ...),
+/// copied as written, and `dataset.json`.
+fn export_parquet(req: &Request, sink: &mut dyn Sink) -> Result<Stats, ExportError> {
+    let mut stats = Stats::default();
+    for j in &req.jobs {
+        for t in ["points", "boxes", "frames"] {
+            sink.put_file(
+                &format!("{t}/job={}/part-0.parquet", j.job),
+                &j.dir.join(format!("{t}.parquet")),
+            )?;
+            stats.files += 1;
+        }
+        stats.frames += j.frames as u64;
+    }
+    let manifest = serde_json::to_vec_pretty(&req.manifest).map_err(|e| ExportError::Io {
+        path: "dataset.json".into(),
+        message: e.to_string(),
+    })?;
+    sink.put("dataset.json", &manifest)?;
+    stats.files += 1;
+    Ok(stats)
+}
+
+/// Boxes of a frame after the class map: (KITTI/OpenPCDet class, box), riders merged into
+/// their bicycle or motorcycle.
+pub fn mapped_boxes<'a>(
+    classes: &ClassMap,
+    boxes: &'a [crate::dataset::BoxRow],
+) -> Vec<(String, &'a crate::dataset::BoxRow)> {
+    let two_wheel = |l: &str| l == "bicycle" || l == "motorcycle";
+    let near_bike = |b: &crate::dataset::BoxRow| {
+        boxes.iter().any(|o| {
+            two_wheel(&o.label)
+                && (o.xyz[0] - b.xyz[0]).hypot(o.xyz[1] - b.xyz[1]) <= classes.rider_radius
+        })
+    };
+    boxes
+        .iter()
+        .filter(|b| !(b.label == "person" && near_bike(b)))
+        .filter_map(|b| match classes.map.get(&b.label) {
+            Some(k) => Some((k.clone(), b)),
+            None if classes.keep_unmapped => Some((b.label.clone(), b)),
+            None => None,
+        })
+        .collect()
+}
+
+/// Frame ids of an export: jobs in order, frames in order, numbered from 0.
+pub fn numbering(req: &Request) -> Vec<(usize, u32, Subset)> {
+    let mut out = Vec::new();
+    for (ji, j) in req.jobs.iter().enumerate() {
+        for f in 0..j.frames {
+            out.push((
+                ji,
+                f,
+                j.subsets.get(f as usize).copied().unwrap_or(Subset::Train),
+            ));
+        }
+    }
+    out
+}
+
+/// `ImageSets/train.txt` and `val.txt` contents for ids `NNNNNN`.
+pub fn image_sets(ids: &[(u64, Subset)]) -> (String, String) {
+    let mut train = String::new();
+    let mut val = String::new();
+    for (id, s) in ids {
+        let line = format!("{id:06}\n");
+        match s {
+            Subset::Train => train.push_str(&line),
+            Subset::Val => val.push_str(&line),
+        }
+    }
+    (train, val)
+}
+
+/// Deterministic split: a frame (or a whole job) is in `val` when the SplitMix64 hash of
+/// (seed, key) falls below the fraction.
+pub fn split_of(seed: u64, key: &str, val_fraction: f64) -> Subset {
+    let mut h = seed ^ 0x9E37_79B9_7F4A_7C15;
+    for b in key.bytes() {
+        h = (h ^ b as u64).wrapping_mul(0x100_0000_01B3);
+    }
+    h = (h ^ (h >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    h = (h ^ (h >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    h ^= h >> 31;
+    if ((h >> 11) as f64 / (1u64 << 53) as f64) < val_fraction {
+        Subset::Val
+    } else {
+        Subset::Train
+    }
+}
