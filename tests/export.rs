@@ -295,6 +295,19 @@ fn openpcdet_parquet_and_mcap_exports_read_with_numpy_pyarrow_and_rosbags() {
             .map(|f| boxes.iter().filter(|b| b.frame == f).count() as u64)
             .collect::<Vec<_>>()
     );
+    // Each frame's 2D boxes, as vision_msgs/Detection2DArray on the camera's topic.
+    let dets = file["detections"].as_array().unwrap();
+    assert_eq!(dets.len(), 3);
+    for (f, d) in dets.iter().enumerate() {
+        let ours: Vec<&BoxRowT> = boxes.iter().filter(|b| b.frame == f as u32).collect();
+        let d = d.as_array().unwrap();
+        assert_eq!(d.len(), ours.len());
+        for (x, b) in d.iter().zip(ours) {
+            assert_eq!(x[0], b.label.as_str());
+            assert!((x[1].as_f64().unwrap() - (b.bbox[0] + b.bbox[2]) as f64 / 2.0).abs() < 1e-3);
+            assert!((x[3].as_f64().unwrap() - (b.bbox[2] - b.bbox[0]) as f64).abs() < 1e-3);
+        }
+    }
     let topics = file["topics"].as_array().unwrap();
     for t in [
         "/kitti/velo/pointcloud",

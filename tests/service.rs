@@ -849,3 +849,51 @@ fn datasets_of_finished_jobs_export_as_streamed_tars() {
         .body;
     assert_eq!(a, b2);
 }
+
+#[test]
+fn settings_come_from_flags_then_environment_then_the_settings_file() {
+    let _g = serial();
+    let dir = scratch("svc-settings");
+    let file = dir.path().join("settings.toml");
+    std::fs::write(
+        &file,
+        "workers = 0\nmax_upload_bytes = 1000\nmax_attempts = 5\n",
+    )
+    .unwrap();
+    let s = serve(
+        &dir.path().join("data"),
+        &["--settings", file.to_str().unwrap()],
+    );
+    // The file's limit applies...
+    assert_eq!(s.put_bytes("/api/v1/bags", &[0u8; 5000]).status, 413);
+    let b = s.get("/healthz");
+    assert_eq!(b.status, 200);
+    drop(s);
+    // ...and a flag wins over it.
+    let s = serve(
+        &dir.path().join("data2"),
+        &[
+            "--settings",
+            file.to_str().unwrap(),
+            "--max-upload-bytes",
+            "20000000",
+        ],
+    );
+    let b = upload(&s, &bag("kitti_dev").join("kitti_dev.mcap"), "dev");
+    let id = s.create_job(b["id"].as_str().unwrap(), json!({}));
+    assert_eq!(s.job(&id)["max_attempts"], 5, "from the file");
+    std::fs::write(&file, "workers = 0\nbogus = 1\n").unwrap();
+    let o = common::lidarlabel(&[
+        "serve",
+        "--settings",
+        file.to_str().unwrap(),
+        "--listen",
+        "127.0.0.1:0",
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("bogus"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+}

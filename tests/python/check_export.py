@@ -48,6 +48,7 @@ def mcap(d):
     for f in sorted(glob.glob(os.path.join(d, "mcap/*.mcap"))):
         frames = []
         markers = []
+        dets = []
         with AnyReader([Path(f)]) as r:
             for conn, ts, raw in r.messages():
                 msg = r.deserialize(raw, conn.msgtype)
@@ -59,10 +60,12 @@ def mcap(d):
                     label = data[:, off["label"]:off["label"] + 2].copy().view("<u2").ravel()
                     inst = data[:, off["instance"]:off["instance"] + 4].copy().view("<u4").ravel()
                     frames.append({"fields": names, "points": int(n), "label": label.tolist(), "instance": inst.tolist()})
+                elif conn.msgtype == "vision_msgs/msg/Detection2DArray":
+                    dets.append([[d.results[0].hypothesis.class_id, d.bbox.center.position.x, d.bbox.center.position.y, d.bbox.size_x, d.bbox.size_y] for d in msg.detections])
                 elif conn.msgtype == "visualization_msgs/msg/MarkerArray":
                     markers.append(sum(1 for m in msg.markers if m.type == 1 and m.action == 0))
             topics = sorted(c.topic for c in r.connections)
-        out[os.path.basename(f)] = {"frames": frames, "cubes": markers, "topics": topics}
+        out[os.path.basename(f)] = {"frames": frames, "cubes": markers, "topics": topics, "detections": dets}
     return out
 
 

@@ -1,7 +1,9 @@
 //! An MCAP per job for Foxglove Studio and RViz 2: the original clouds with `label` (UINT16:
 //! 0 = unlabelled, else 1 + the index in the dataset's class list, recorded in the file's
 //! metadata) and `instance` (UINT32) fields added, the 3D boxes as
-//! `visualization_msgs/msg/MarkerArray`, the camera images and `/tf_static` as recorded.
+//! `visualization_msgs/msg/MarkerArray`, each camera's 2D boxes as
+//! `vision_msgs/msg/Detection2DArray` stamped like its image, the camera images and
+//! `/tf_static` as recorded.
 //!
 //! MCAP needs a seekable writer and tar needs each entry's size first, so each job's file is
 //! written to a temporary file and then streamed into the sink.
@@ -14,6 +16,7 @@ use super::{ExportError, FrameReader, JobBag, Request, Sink, Stats};
 use crate::msgs::{self, datatype, types, Header, PointCloud2, PointField, Time};
 
 const MARKER_ARRAY_DEF: &str = include_str!("msgdefs/MarkerArray.msg");
+const DETECTION2D_ARRAY_DEF: &str = include_str!("msgdefs/Detection2DArray.msg");
 
 #[derive(Serialize)]
 struct Point {
@@ -90,6 +93,113 @@ struct Marker {
 #[derive(Serialize)]
 struct MarkerArray {
     markers: Vec<Marker>,
+}
+
+#[derive(Serialize)]
+struct Hypothesis {
+    class_id: String,
+    score: f64,
+}
+/// A fixed `float64[36]` (serde derives arrays up to 32 only): a CDR array, no length prefix.
+struct Covariance([f64; 36]);
+
+impl Serialize for Covariance {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        use serde::ser::SerializeTuple;
+        let mut t = s.serialize_tuple(36)?;
+        for v in &self.0 {
+            t.serialize_element(v)?;
+        }
+        t.end()
+    }
+}
+
+#[derive(Serialize)]
+struct PoseWithCovariance {
+    pose: Pose,
+    covariance: Covariance,
+}
+#[derive(Serialize)]
+struct HypothesisWithPose {
+    hypothesis: Hypothesis,
+    pose: PoseWithCovariance,
+}
+#[derive(Serialize)]
+struct Point2D {
+    x: f64,
+    y: f64,
+}
+#[derive(Serialize)]
+struct Pose2D {
+    position: Point2D,
+    theta: f64,
+}
+#[derive(Serialize)]
+struct BoundingBox2D {
+    center: Pose2D,
+    size_x: f64,
+    size_y: f64,
+}
+/// `vision_msgs/msg/Detection2D` (vision_msgs 4.x), fields in definition order.
+#[derive(Serialize)]
+struct Detection2D {
+    header: Header,
+    results: Vec<HypothesisWithPose>,
+    bbox: BoundingBox2D,
+    id: String,
+}
+#[derive(Serialize)]
+struct Detection2DArray {
+    header: Header,
+    detections: Vec<Detection2D>,
+}
+
+/// The 2D boxes of a frame that came from one camera, stamped like its image.
+fn detections(header: Header, boxes: &[&crate::dataset::BoxRow]) -> Detection2DArray {
+    let detections = boxes
+        .iter()
+        .map(|b| {
+            let (cx, cy) = (
+                (b.bbox[0] + b.bbox[2]) as f64 / 2.0,
+                (b.bbox[1] + b.bbox[3]) as f64 / 2.0,
+            );
+            Detection2D {
+                header: header.clone(),
+                results: vec![HypothesisWithPose {
+                    hypothesis: Hypothesis {
+                        class_id: b.label.clone(),
+                        score: b.score as f64,
+                    },
+                    pose: PoseWithCovariance {
+                        pose: Pose {
+                            position: Point {
+                                x: 0.0,
+                                y: 0.0,
+                                z: 0.0,
+                            },
+                            orientation: Quat {
+                                x: 0.0,
+                                y: 0.0,
+                                z: 0.0,
+                                w: 1.0,
+                            },
+                        },
+                        covariance: Covariance([0.0; 36]),
+                    },
+                }],
+                bbox: BoundingBox2D {
+                    center: Pose2D {
+                        position: Point2D { x: cx, y: cy },
+                        theta: 0.0,
+                    },
+                    size_x: (b.bbox[2] - b.bbox[0]) as f64,
+                    size_y: (b.bbox[3] - b.bbox[1]) as f64,
+                },
+                id: b.instance.to_string(),
+            }
+        })
+        .collect();
+    Detection2DArray { header, detections }
 }
 
 const CUBE: i32 = 1;
@@ -304,6 +414,21 @@ pub fn export(req: &Request, sink: &mut dyn Sink) -> Result<Stats, ExportError> 
             let mcid = w
                 .add_channel(msid, "/lidarlabel/boxes", "cdr", &BTreeMap::new())
                 .map_err(mcap_err)?;
+            let dsid = w
+                .add_schema(
+                    "vision_msgs/msg/Detection2DArray",
+                    "ros2msg",
+                    DETECTION2D_ARRAY_DEF.as_bytes(),
+                )
+                .map_err(mcap_err)?;
+            let mut det_channels = Vec::new();
+            for c in &jb.plan.cameras {
+                let topic = format!("/lidarlabel/{}/detections", c.name.trim_start_matches('/'));
+                det_channels.push(
+                    w.add_channel(dsid, &topic, "cdr", &BTreeMap::new())
+                        .map_err(mcap_err)?,
+                );
+            }
 
             let mut reader = FrameReader::open(&job.job, &job.dir)?;
             let mut buffered: BTreeMap<u32, super::FrameData> = BTreeMap::new();
@@ -436,9 +561,30 @@ pub fn export(req: &Request, sink: &mut dyn Sink) -> Result<Stats, ExportError> 
                     markers.push(t);
                 }
                 let mbytes = msgs::encode(&MarkerArray { markers });
-                let write = w
+                let mut write = w
                     .write_to_known_channel(&header, &bytes)
                     .and_then(|_| w.write_to_known_channel(&header_boxes, &mbytes));
+                let fp = &jb.plan.frames[frame as usize];
+                for (ci, cam) in jb.plan.cameras.iter().enumerate() {
+                    let Some(img) = fp.images[ci] else { continue };
+                    let stamp = cam.stamps[img];
+                    let mine: Vec<&crate::dataset::BoxRow> =
+                        fd.boxes.iter().filter(|b| b.camera == cam.name).collect();
+                    let arr = detections(
+                        Header {
+                            stamp: Time::from_ns(stamp),
+                            frame_id: cam.frame_id.clone(),
+                        },
+                        &mine,
+                    );
+                    let dh = mcap::records::MessageHeader {
+                        channel_id: det_channels[ci],
+                        sequence: seq,
+                        log_time: stamp.max(0) as u64,
+                        publish_time: stamp.max(0) as u64,
+                    };
+                    write = write.and_then(|_| w.write_to_known_channel(&dh, &msgs::encode(&arr)));
+                }
                 if let Err(e) = write {
                     failure = Some(mcap_err(e));
                     return Err(crate::Error::Canceled);

@@ -7,7 +7,7 @@
 
 mod kitti;
 mod mcap_out;
-mod openpcdet;
+pub(crate) mod openpcdet;
 
 use std::collections::{BTreeMap, HashSet};
 use std::io::Write;
@@ -670,5 +670,83 @@ pub fn split_of(seed: u64, key: &str, val_fraction: f64) -> Subset {
         Subset::Val
     } else {
         Subset::Train
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::dataset::BoxRow;
+
+    fn b(label: &str, x: f32, instance: u32) -> BoxRow {
+        BoxRow {
+            frame: 0,
+            instance,
+            label: label.into(),
+            score: 0.9,
+            xyz: [x, 0.0, 0.0],
+            lwh: [1.0; 3],
+            yaw: 0.0,
+            num_points: 5,
+            camera: "c".into(),
+            bbox: [0.0, 0.0, 1.0, 1.0],
+        }
+    }
+
+    #[test]
+    fn coco_names_map_to_kitti_and_a_rider_joins_its_bicycle() {
+        let boxes = vec![
+            b("car", 10.0, 1),
+            b("bicycle", 20.0, 2),
+            b("person", 20.4, 3),
+            b("person", 30.0, 4),
+            b("dog", 5.0, 5),
+        ];
+        let m = mapped_boxes(&ClassMap::default(), &boxes);
+        let got: Vec<(String, u32)> = m.iter().map(|(k, b)| (k.clone(), b.instance)).collect();
+        assert_eq!(
+            got,
+            vec![
+                ("Car".into(), 1),
+                ("Cyclist".into(), 2),
+                ("Pedestrian".into(), 4)
+            ]
+        );
+        let keep = ClassMap {
+            keep_unmapped: true,
+            ..ClassMap::default()
+        };
+        assert!(mapped_boxes(&keep, &boxes).iter().any(|(k, _)| k == "dog"));
+    }
+
+    #[test]
+    fn splits_are_seeded_and_near_the_asked_fraction() {
+        let n = 2000;
+        let val = (0..n)
+            .filter(|i| split_of(7, &format!("job/{i}"), 0.2) == Subset::Val)
+            .count();
+        assert!((300..500).contains(&val), "{val}");
+        let again = (0..n)
+            .filter(|i| split_of(7, &format!("job/{i}"), 0.2) == Subset::Val)
+            .count();
+        assert_eq!(val, again);
+        assert_ne!(
+            val,
+            (0..n)
+                .filter(|i| split_of(8, &format!("job/{i}"), 0.2) == Subset::Val)
+                .count()
+        );
+        assert!((0..100).all(|i| split_of(1, &i.to_string(), 0.0) == Subset::Train));
+    }
+
+    #[test]
+    fn npy_header_is_what_numpy_writes() {
+        let npy = openpcdet::npy_f32_n4(&[[1.0, 2.0, 3.0, 4.0]]);
+        assert_eq!(&npy[..8], b"\x93NUMPY\x01\x00");
+        let hlen = u16::from_le_bytes([npy[8], npy[9]]) as usize;
+        assert_eq!((10 + hlen) % 64, 0);
+        let header = std::str::from_utf8(&npy[10..10 + hlen]).unwrap();
+        assert!(header.starts_with("{'descr': '<f4', 'fortran_order': False, 'shape': (1, 4), }"));
+        assert_eq!(npy.len(), 10 + hlen + 16);
     }
 }
