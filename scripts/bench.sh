@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Benchmarks: end-to-end frames/s on kitti_raw_seq20 (release build, best and median of
-# RUNS runs, time per stage) and the criterion benchmark of the per-frame 3D work.
+# RUNS runs, time per stage), the criterion benchmark of the per-frame 3D work and that of the
+# dashboard's frame view (a 120k-point frame).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ./scripts/setup.sh
@@ -27,3 +28,4 @@ for k in ["read_s", "decode_s", "detect_s", "project_s", "denoise_s", "boxes_s",
 print(f"  | plan + session start (once) | {statistics.median(r['stage_seconds']['plan_s'] for r in rs)*1000:.0f} ms |")
 PY
 cargo bench -p lidarlabel-worker --bench frame3d -- --noplot 2>/dev/null | grep -E '^[a-z].*|time:'
+cargo bench -p lidarlabel-worker --bench frame_view -- --noplot 2>/dev/null | grep -E '^[a-z].*|time:'

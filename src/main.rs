@@ -325,6 +325,13 @@ fn export_cmd(a: ExportArgs) -> Result<()> {
             };
             let (layout, store) =
                 lidarlabel_server::open_data(&service_settings(settings)?).await?;
+            if let Some(job) = &a.job {
+                anyhow::ensure!(
+                    store.job(job).await?.is_some(),
+                    "no job {job} in {}",
+                    a.data.display()
+                );
+            }
             let ds = match (&a.job, &a.dataset) {
                 (Some(job), _) => lidarlabel_server::datasets::Dataset {
                     id: job.clone(),

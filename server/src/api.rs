@@ -75,6 +75,7 @@ pub fn router(state: Shared) -> axum::Router {
         .routes(routes!(events))
         .routes(routes!(healthz))
         .routes(routes!(metrics))
+        .merge(crate::dashboard::router())
         .split_for_parts();
     let api = Arc::new(api);
     router
@@ -316,6 +317,8 @@ async fn create_job(
             s.limits.max_queued_jobs,
         )
         .await?;
+    // Announced at once: a worker may claim the job before the watcher's next look.
+    let _ = s.events.send(job.clone());
     Ok((StatusCode::CREATED, Json(job)))
 }
 
@@ -389,13 +392,17 @@ async fn cancel_job(
     State(s): State<Shared>,
     Path(id): Path<String>,
 ) -> Result<Json<Job>, ApiError> {
-    Ok(Json(s.store.cancel(&id).await?))
+    let job = s.store.cancel(&id).await?;
+    let _ = s.events.send(job.clone());
+    Ok(Json(job))
 }
 
 /// Queue a failed or canceled job again.
 #[utoipa::path(post, path = "/api/v1/jobs/{id}/retry", params(("id" = String, Path)), responses((status = 200, body = Job), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody)), tag = "jobs")]
 async fn retry_job(State(s): State<Shared>, Path(id): Path<String>) -> Result<Json<Job>, ApiError> {
-    Ok(Json(s.store.retry(&id).await?))
+    let job = s.store.retry(&id).await?;
+    let _ = s.events.send(job.clone());
+    Ok(Json(job))
 }
 
 // ---------------------------------------------------------------- results

@@ -210,9 +210,9 @@ pub async fn create(store: &Store, req: NewDataset) -> Result<Dataset, ApiError>
         }
     }
     r.map_err(StoreError::from)?;
-    Ok(find(store, &id)
+    find(store, &id)
         .await?
-        .ok_or_else(|| ApiError::internal("dataset vanished"))?)
+        .ok_or_else(|| ApiError::internal("dataset vanished"))
 }
 
 /// The export request of a dataset: every job's dataset directory, bag, config and split.
@@ -272,7 +272,7 @@ pub async fn request(
         manifest: serde_json::Value::Null,
     };
     let classes = tokio::task::block_in_place(|| export::mcap_class_list(&req))
-        .map_err(|e| ApiError::internal(e))?;
+        .map_err(ApiError::internal)?;
     req.manifest = serde_json::json!({"name": ds.name, "id": ds.id, "jobs": manifest_jobs, "classes": classes, "split": ds.split});
     Ok(req)
 }

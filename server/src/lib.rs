@@ -4,6 +4,7 @@
 
 pub mod api;
 pub mod config_check;
+pub mod dashboard;
 pub mod datasets;
 pub mod error;
 pub mod queue;

@@ -20,6 +20,7 @@ pub mod jobs;
 pub mod msgs;
 pub mod pipeline;
 pub mod plan;
+pub mod view;
 
 pub use config::Config;
 pub use pipeline::{run, FrameReport, Progress, RunOptions, Summary};

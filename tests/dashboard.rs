@@ -1,0 +1,425 @@
+//! The web dashboard in a real browser: headless Chromium (Debian's package) driven by
+//! playwright-core (`tests/browser/dashboard.mjs`) against the real `lidarlabel serve`, on the
+//! real bags. The browser uploads kitti_dev through the form and walks every page; this test
+//! then checks what it measured on screen against the job's Parquet files. Screenshots of each
+//! page are left in `target/dashboard-screenshots/`.
+//!
+//! Needs /usr/bin/chromium and tests/browser/node_modules (`scripts/setup-browser.sh`, which
+//! `scripts/test.sh` runs); without them the test fails and says so.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::Arc;
+use std::time::Duration;
+
+use common::service::serve;
+use common::{bag, kitti_velodyne, read_boxes, read_frames, root, scratch, KittiCalib};
+use serde_json::{json, Value};
+
+/// A topic name no ROS tool would allow, and a config value no user should type; the
+/// dashboard must show both as text.
+const MARKUP_TOPIC: &str =
+    "/kitti/<script>window.__xss=1</script><img src=x onerror=\"window.__xss=2\">/image_raw";
+const MARKUP_LIDAR: &str = "<img src=x onerror=\"window.__xss=3\"><script>window.__xss=4</script>";
+
+fn chromium() -> PathBuf {
+    PathBuf::from(std::env::var("CHROMIUM").unwrap_or_else(|_| "/usr/bin/chromium".into()))
+}
+
+/// kitti_dev.mcap with the camera's image topic renamed.
+fn with_renamed_topic(src: &Path, dst: &Path, from: &str, to: &str) {
+    let data = std::fs::read(src).unwrap();
+    let mut w =
+        mcap::Writer::new(std::io::BufWriter::new(std::fs::File::create(dst).unwrap())).unwrap();
+    let mut renamed: Option<Arc<mcap::Channel>> = None;
+    for m in mcap::MessageStream::new(&data).unwrap() {
+        let mut m = m.unwrap();
+        if m.channel.topic == from {
+            let ch = renamed
+                .get_or_insert_with(|| {
+                    let mut c = (*m.channel).clone();
+                    c.topic = to.to_string();
+                    Arc::new(c)
+                })
+                .clone();
+            m.channel = ch;
+        }
+        w.write(&m).unwrap();
+    }
+    w.finish().unwrap();
+}
+
+fn within(a: f64, b: f64, tol: f64) -> bool {
+    (a - b).abs() <= tol
+}
+
+#[test]
+fn the_dashboard_in_a_real_browser() {
+    let chromium = chromium();
+    assert!(
+        chromium.exists(),
+        "Chromium is not installed at {}: the dashboard test needs a real browser. Run scripts/setup-browser.sh (apt-get install chromium), or set CHROMIUM to a Chromium binary.",
+        chromium.display()
+    );
+    let browser_dir = root().join("tests/browser");
+    assert!(
+        browser_dir.join("node_modules/playwright-core").exists(),
+        "playwright-core is not installed in {}: run scripts/setup-browser.sh (npm ci there).",
+        browser_dir.display()
+    );
+    let node = Command::new("node").arg("--version").output();
+    assert!(
+        node.as_ref().is_ok_and(|o| o.status.success()),
+        "node is not installed: the dashboard test drives Chromium from Node.js 20 or newer"
+    );
+
+    let dir = scratch("dashboard");
+    let s = serve(&dir.path().join("data"), &["--workers", "1"]);
+
+    // A bag without calibration: its job fails, and the jobs page must show why.
+    let r = s.upload_file(
+        &bag("kitti_dev_nocalib").join("kitti_dev_nocalib.mcap"),
+        "nocalib",
+    );
+    assert_eq!(r.status, 201, "{}", String::from_utf8_lossy(&r.body));
+    let nocalib = s.create_job(r.json()["id"].as_str().unwrap(), json!({}));
+    // A bag with markup in a topic name, and a job whose config names a LiDAR topic that is
+    // markup too: the job fails with an error that quotes it.
+    let markup_bag = dir.path().join("markup.mcap");
+    with_renamed_topic(
+        &bag("kitti_dev").join("kitti_dev.mcap"),
+        &markup_bag,
+        "/kitti/camera_color_left/image_raw",
+        MARKUP_TOPIC,
+    );
+    let r = s.upload_file(&markup_bag, "markup");
+    assert_eq!(r.status, 201, "{}", String::from_utf8_lossy(&r.body));
+    let b = r.json();
+    assert!(b["topics"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .any(|t| t["name"] == MARKUP_TOPIC));
+    let markup_job = s.create_job(b["id"].as_str().unwrap(), json!({ "lidar": MARKUP_LIDAR }));
+    let j = s.wait_final(&nocalib, Duration::from_secs(120));
+    assert_eq!(j["state"], "failed", "{j}");
+    let nocalib_error = j["error"].as_str().unwrap().to_string();
+    assert!(nocalib_error.contains("CameraInfo"), "{nocalib_error}");
+    let j = s.wait_final(&markup_job, Duration::from_secs(120));
+    assert_eq!(j["state"], "failed", "{j}");
+    assert!(j["error"].as_str().unwrap().contains(MARKUP_LIDAR), "{j}");
+
+    // The browser.
+    let artefacts = root().join("target/dashboard-screenshots");
+    let _ = std::fs::remove_dir_all(&artefacts);
+    std::fs::create_dir_all(&artefacts).unwrap();
+    let out = Command::new("node")
+        .arg(browser_dir.join("dashboard.mjs"))
+        .arg(&s.base)
+        .arg(&artefacts)
+        .current_dir(root())
+        .env("CHROMIUM", &chromium)
+        .env("KITTI_DEV", bag("kitti_dev"))
+        .output()
+        .expect("run node tests/browser/dashboard.mjs");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    println!("{stdout}");
+    eprintln!("{}", String::from_utf8_lossy(&out.stderr));
+    std::fs::write(artefacts.join("browser.log"), stdout.as_bytes()).unwrap();
+    assert!(
+        out.status.success(),
+        "the browser run failed ({}); see the checks above and the screenshots in {}",
+        out.status,
+        artefacts.display()
+    );
+    let res: Value =
+        serde_json::from_slice(&std::fs::read(artefacts.join("results.json")).unwrap()).unwrap();
+    let failed: Vec<&Value> = res["checks"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|c| c["ok"] != true)
+        .collect();
+    assert!(failed.is_empty(), "failed checks: {failed:?}");
+    for name in [
+        "the job's progress bar moved to done by itself",
+        "the page was not reloaded",
+        "→ steps to frame 1",
+        "no request left this server",
+    ] {
+        assert!(
+            res["checks"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .any(|c| c["name"] == name && c["ok"] == true),
+            "check '{name}' did not run"
+        );
+    }
+    for png in [
+        "upload-empty",
+        "jobs",
+        "job",
+        "frame-0",
+        "frame-1",
+        "datasets",
+    ] {
+        assert!(
+            artefacts.join(format!("{png}.png")).exists(),
+            "no screenshot {png}.png"
+        );
+    }
+
+    // Both failed jobs showed their errors in full, markup as text.
+    let shown: Vec<(&str, &str)> = res["failed"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|f| (f["id"].as_str().unwrap(), f["shown"].as_str().unwrap()))
+        .collect();
+    assert!(
+        shown.contains(&(nocalib.as_str(), nocalib_error.as_str())),
+        "{shown:?}"
+    );
+    assert!(shown
+        .iter()
+        .any(|(id, text)| *id == markup_job && text.contains(MARKUP_LIDAR)));
+
+    // What the browser drew, against the job's Parquet files.
+    let job = res["job"].as_str().unwrap();
+    assert_eq!(s.job(job)["state"], "succeeded");
+    let ds = dir.path().join("dataset");
+    s.download_dataset(job, &ds);
+    let boxes = read_boxes(&ds);
+    let frames = read_frames(&ds);
+    assert_eq!(frames.len(), 3, "kitti_dev has three sweeps");
+
+    // Figures 13 and 14: one point per frame, at the frame's values.
+    let plot = |key: &str| -> Vec<(i64, Option<f64>)> {
+        res["plots"][key]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|p| (p["frame"].as_i64().unwrap(), p["value"].as_f64()))
+            .collect()
+    };
+    let (with, without, removed) = (plot("with"), plot("without"), plot("removed"));
+    for (i, &(f, _, _, labelled, rem)) in frames.iter().enumerate() {
+        assert_eq!(with[i], (f as i64, Some(labelled as f64)), "with denoising");
+        assert_eq!(
+            without[i],
+            (f as i64, Some((labelled + rem) as f64)),
+            "without denoising"
+        );
+        let share = 100.0 * rem as f64 / (labelled + rem) as f64;
+        assert!(
+            removed[i].0 == f as i64 && within(removed[i].1.unwrap(), share, 1e-6),
+            "removed share of frame {f}: {:?} vs {share}",
+            removed[i]
+        );
+    }
+    assert_eq!(with.len(), frames.len());
+
+    // Frame 0: each 2D box of boxes.parquet where the browser drew it (image pixels, 2 px),
+    // and one box from above per 3D box, at its centre.
+    let f0: Vec<_> = boxes.iter().filter(|b| b.frame == 0).collect();
+    assert!(!f0.is_empty(), "frame 0 has boxes");
+    let cameras = res["frame0"]["cameras"].as_array().unwrap();
+    let drawn: usize = cameras
+        .iter()
+        .map(|c| c["boxes"].as_array().unwrap().len())
+        .sum();
+    assert_eq!(drawn, f0.len(), "one drawn 2D box per box of frame 0");
+    for b in &f0 {
+        let cam = cameras
+            .iter()
+            .find(|c| c["name"] == b.camera.as_str())
+            .unwrap_or_else(|| panic!("no camera view {}", b.camera));
+        let d = cam["boxes"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|d| d["instance"] == b.instance)
+            .unwrap_or_else(|| panic!("box {} not drawn", b.instance));
+        assert_eq!(d["label"], b.label.as_str());
+        for (k, want) in ["x1", "y1", "x2", "y2"].iter().zip(b.bbox) {
+            let got = d[*k].as_f64().unwrap();
+            assert!(
+                within(got, want as f64, 2.0),
+                "box {} {k}: drawn at {got:.2} px, boxes.parquet says {want:.2}",
+                b.instance
+            );
+        }
+    }
+    let bev = res["frame0"]["bev"]["boxes"].as_array().unwrap();
+    assert_eq!(bev.len(), f0.len(), "one box from above per 3D box");
+    for b in &f0 {
+        let d = bev
+            .iter()
+            .find(|d| d["instance"] == b.instance)
+            .unwrap_or_else(|| panic!("3D box {} not drawn from above", b.instance));
+        let (x, y) = (d["x"].as_f64().unwrap(), d["y"].as_f64().unwrap());
+        assert!(
+            within(x, b.xyz[0] as f64, 0.25) && within(y, b.xyz[1] as f64, 0.25),
+            "3D box {} drawn at ({x:.2}, {y:.2}), boxes.parquet says ({}, {})",
+            b.instance,
+            b.xyz[0],
+            b.xyz[1]
+        );
+        assert_eq!(d["heading"], true);
+    }
+    // Stepping to the next frame drew frame 1's boxes.
+    assert_eq!(res["frame1"]["frame"], 1);
+    let f1 = boxes.iter().filter(|b| b.frame == 1).count();
+    assert_eq!(res["frame1"]["bev"]["boxes"].as_array().unwrap().len(), f1);
+    // A 120k-point frame shows in well under a second.
+    for f in ["frame0", "frame1"] {
+        let ms = res[f]["renderMs"].as_f64().unwrap();
+        assert!(ms < 1000.0, "{f} took {ms} ms to draw");
+        println!("{f}: drawn in {ms:.0} ms");
+    }
+}
+
+/// The frame viewer's endpoints, without a browser, against KITTI itself: frame 0 of
+/// kitti_dev is KITTI object 000001, so its projected points are the KITTI calibration's and
+/// its image is image_2/000001.png.
+#[test]
+fn the_frame_view_is_kitti_000001_projected() {
+    let dir = scratch("frame-view");
+    let s = serve(&dir.path().join("data"), &["--workers", "1"]);
+    let r = s.upload_file(&bag("kitti_dev").join("kitti_dev.mcap"), "dev");
+    assert_eq!(r.status, 201);
+    let bag_id = r.json()["id"].as_str().unwrap().to_string();
+    let job = s.create_job(&bag_id, json!({}));
+    assert_eq!(
+        s.wait_final(&job, Duration::from_secs(120))["state"],
+        "succeeded"
+    );
+    let ds = dir.path().join("dataset");
+    s.download_dataset(&job, &ds);
+    let frames = read_frames(&ds);
+    let boxes = read_boxes(&ds);
+
+    let r = s.get(&format!("/api/v1/jobs/{job}/frames/0/view"));
+    assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
+    let v = r.json();
+    assert_eq!(v["frames"], 3);
+    assert_eq!(v["num_points"], 120_268);
+    assert_eq!(v["num_labelled"], frames[0].3);
+    let cam = &v["cameras"][0];
+    assert_eq!(cam["name"], "camera_color_left");
+    assert_eq!(
+        (cam["width"].as_u64(), cam["height"].as_u64()),
+        (Some(1242), Some(375))
+    );
+
+    // Every point KITTI's P2 · R0_rect · Tr_velo_to_cam puts in the image, in point order,
+    // at its pixel (the view rounds to 0.1 px).
+    let calib = KittiCalib::load("000001");
+    let want: Vec<(f64, f64)> = kitti_velodyne("000001")
+        .iter()
+        .filter_map(|p| {
+            let [u, v, w] = calib.project([p[0] as f64, p[1] as f64, p[2] as f64]);
+            let (u, v) = (u / w, v / w);
+            (w > 0.0 && (0.0..1242.0).contains(&u) && (0.0..375.0).contains(&v)).then_some((u, v))
+        })
+        .collect();
+    assert_eq!(want.len(), 18_630, "the shared facts' count for 000001");
+    let pts = &cam["points"];
+    assert_eq!(pts["count"], 18_630);
+    let (us, vs) = (pts["u"].as_array().unwrap(), pts["v"].as_array().unwrap());
+    for (i, (u, v)) in want.iter().enumerate() {
+        let (gu, gv) = (us[i].as_f64().unwrap(), vs[i].as_f64().unwrap());
+        assert!(
+            within(gu, *u, 0.06) && within(gv, *v, 0.06),
+            "point {i}: view ({gu}, {gv}), KITTI ({u:.3}, {v:.3})"
+        );
+    }
+    // From above: every labelled point is there, the rest thinned.
+    let labels = v["bev"]["label"].as_array().unwrap();
+    let labelled = labels.iter().filter(|l| l.as_u64() != Some(0)).count();
+    assert_eq!(
+        labelled as u32, frames[0].3,
+        "every labelled point from above"
+    );
+    assert_eq!(v["bev"]["total"], 120_268);
+    assert!(v["bev"]["count"].as_u64().unwrap() < 120_268);
+    let all = s
+        .get(&format!("/api/v1/jobs/{job}/frames/0/view?bev_cell=0"))
+        .json();
+    assert_eq!(all["bev"]["count"], 120_268, "bev_cell=0 keeps every point");
+    // The frame's boxes are boxes.parquet's.
+    let f0: Vec<_> = boxes.iter().filter(|b| b.frame == 0).collect();
+    let vb = v["boxes"].as_array().unwrap();
+    assert_eq!(vb.len(), f0.len());
+    for (a, b) in vb.iter().zip(&f0) {
+        assert_eq!(a["instance"], b.instance);
+        assert!(within(a["x1"].as_f64().unwrap(), b.bbox[0] as f64, 1e-4));
+        assert!(within(a["x"].as_f64().unwrap(), b.xyz[0] as f64, 1e-4));
+    }
+
+    // The camera image is KITTI's image_2/000001.png, pixel for pixel.
+    let url = cam["image"].as_str().unwrap();
+    let r = s.get(url);
+    assert_eq!(r.status, 200);
+    let png =
+        lidarlabel_worker::image::decode_compressed(&lidarlabel_worker::msgs::CompressedImage {
+            header: Default::default(),
+            format: "png".into(),
+            data: r.body,
+        })
+        .unwrap();
+    let kitti = lidarlabel_worker::image::load_file(
+        &common::shared().join("data/kitti/training/image_2/000001.png"),
+    )
+    .unwrap();
+    assert!(png == kitti, "the served image is not image_2/000001.png");
+
+    // Bad requests are JSON errors with the right status.
+    assert_eq!(
+        s.get(&format!("/api/v1/jobs/{job}/frames/3/view")).status,
+        404
+    );
+    assert_eq!(
+        s.get(&format!("/api/v1/jobs/{job}/frames/x/view")).status,
+        400
+    );
+    assert_eq!(
+        s.get(&format!("/api/v1/jobs/{job}/frames/0/cameras/1/image.png"))
+            .status,
+        404
+    );
+    assert_eq!(s.get("/api/v1/jobs/job_none/frames/0/view").status, 404);
+    let r = s.get(&format!("/api/v1/jobs/{job}/frames/0/view?bev_cell=-1"));
+    assert_eq!(r.status, 400);
+    assert!(r.json()["error"]["message"].as_str().is_some());
+
+    // With the bag deleted the labels still show; the images are gone (410).
+    assert_eq!(s.delete(&format!("/api/v1/bags/{bag_id}")).status, 204);
+    let restarted = s;
+    let v = restarted
+        .get(&format!("/api/v1/jobs/{job}/frames/1/view"))
+        .json();
+    assert_eq!(v["cameras"].as_array().unwrap().len(), 0);
+    let why = v["cameras_unavailable"].as_str().unwrap();
+    assert!(why.contains("was deleted"), "{why}");
+    assert_eq!(v["bev"]["total"], frames[1].2);
+    let r = restarted.get(&format!("/api/v1/jobs/{job}/frames/1/cameras/0/image.png"));
+    assert_eq!(r.status, 410, "{}", String::from_utf8_lossy(&r.body));
+
+    // The page and its assets come from the binary, with a strict policy.
+    let page = ureq::get(&restarted.url("/")).call().unwrap();
+    assert!(page
+        .header("content-security-policy")
+        .unwrap()
+        .contains("default-src 'self'"));
+    assert!(page.into_string().unwrap().contains("/assets/js/app.js"));
+    assert_eq!(restarted.get("/assets/js/frame.js").status, 200);
+    assert_eq!(
+        restarted.get("/assets/config.schema.json").json()["type"],
+        "object"
+    );
+    assert_eq!(restarted.get("/assets/nope.js").status, 404);
+}
