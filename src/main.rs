@@ -1,6 +1,5 @@
 //! `lidarlabel`: the command line of the labelling pipeline.
 
-
 use std::path::PathBuf;
 use std::process::ExitCode;
 
