@@ -1,8 +1,11 @@
 #!/usr/bin/env bash
-# Fetches ONNX Runtime 1.32.0 (the shared library inside the pinned PyPI wheel) into .ort/.
-# Nothing downloads at build time; this is the one step that fetches anything.
+# Fetches ONNX Runtime 1.32.0 (the shared library inside the pinned PyPI wheel) into .ort/,
+# and the pinned Python tools of ../shared/tools (the quality tests write a KITTI bag with
+# them). Nothing downloads at build time; this is the one step that fetches anything.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+# Quiet, and a no-op when everything pinned is there already.
+python3 -m pip install -q --disable-pip-version-check --root-user-action=ignore -r ../shared/tools/requirements.txt
 want=1.32.0
 if [ -f .ort/libonnxruntime.so ] && [ "$(cat .ort/VERSION 2>/dev/null)" = "$want" ]; then
   exit 0

@@ -1,5 +1,7 @@
 //! `lidarlabel`: the command line of the labelling pipeline.
 
+mod eval_cmd;
+
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -28,6 +30,8 @@ enum Command {
     Serve(Box<ServiceArgs>),
     /// Run workers on a data directory shared with `serve` (any number of processes).
     Worker(Box<ServiceArgs>),
+    /// Score a dataset against KITTI or nuScenes ground truth (optionally labelling a bag first).
+    Eval(Box<eval_cmd::EvalArgs>),
     /// Export a job, a dataset, or a `run` output directory as KITTI, OpenPCDet, Parquet or MCAP.
     Export(Box<ExportArgs>),
     /// List the topics of a bag with their types and message counts.
@@ -41,6 +45,9 @@ enum Command {
 enum DenoiseArg {
     None,
     Kmeans,
+    Ground,
+    Cluster,
+    Geometric,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -84,12 +91,19 @@ struct RunArgs {
     /// The paper's large-box filter: drop 2D boxes covering more than this share of the image
     #[arg(long)]
     max_box_fraction: Option<f32>,
-    /// Denoising of the frustum points
+    /// Denoising of the frustum points (default geometric)
     #[arg(long, value_enum)]
     denoise: Option<DenoiseArg>,
     /// k of k-means
     #[arg(long)]
     k: Option<usize>,
+    /// Take the 2D boxes from files instead of the detector: kitti-label2:DIR (DIR/label_2/<id>.txt;
+    /// sweep i takes the i-th id of --frames or of the bag's kitti_frame_ids)
+    #[arg(long)]
+    detections: Option<String>,
+    /// KITTI ids of the sweeps, comma separated (with --detections)
+    #[arg(long, value_delimiter = ',')]
+    frames: Option<Vec<String>>,
     /// Largest sweep–image stamp difference, ms
     #[arg(long)]
     sync_tolerance_ms: Option<f64>,
@@ -443,10 +457,20 @@ fn config_from(args: &RunArgs) -> Result<Config> {
         cfg.denoise.method = match m {
             DenoiseArg::None => DenoiseMethod::None,
             DenoiseArg::Kmeans => DenoiseMethod::Kmeans,
+            DenoiseArg::Ground => DenoiseMethod::Ground,
+            DenoiseArg::Cluster => DenoiseMethod::Cluster,
+            DenoiseArg::Geometric => DenoiseMethod::Geometric,
         };
     }
     if let Some(k) = args.k {
         cfg.denoise.k = k;
+    }
+    if let Some(d) = &args.detections {
+        let mut det = lidarlabel_worker::config::DetectionsConfig::parse_flag(d)?;
+        if let Some(f) = &args.frames {
+            det.frames = f.clone();
+        }
+        cfg.detections = Some(det);
     }
     if let Some(t) = args.sync_tolerance_ms {
         cfg.sync.tolerance_ms = t;
@@ -584,6 +608,7 @@ fn main() -> ExitCode {
         Command::Run(a) => run(*a),
         Command::Serve(a) => service(*a, true),
         Command::Worker(a) => service(*a, false),
+        Command::Eval(a) => eval_cmd::run(*a),
         Command::Export(a) => export_cmd(*a),
         Command::Topics { bag } => topics(bag),
     };

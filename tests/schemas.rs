@@ -109,6 +109,6 @@ fn written_files_have_the_schema() {
         let kv = b.metadata().file_metadata().key_value_metadata().unwrap();
         let get = |k: &str| kv.iter().find(|e| e.key == k).and_then(|e| e.value.clone());
         assert_eq!(get("lidar_frame_id").as_deref(), Some("velo_link"));
-        assert!(get("method").unwrap().contains("kmeans"));
+        assert!(get("method").unwrap().contains("geometric"));
     }
 }

@@ -471,6 +471,16 @@ fn bad_uploads_and_configs_are_4xx_and_leave_nothing() {
         )
         .json();
     assert_eq!(r["error"]["field"], "/denoise/method");
+    let r = s
+        .post_json(
+            "/api/v1/jobs",
+            &json!({"bag": bid, "config": {"detections": {"kitti_label2": "/etc"}}}),
+        )
+        .json();
+    assert_eq!(
+        r["error"]["field"], "/detections",
+        "server files are not for remote clients: {r}"
+    );
     check(
         s.post_json("/api/v1/jobs", &json!({"bag": "bag_missing", "config": {}})),
         404,

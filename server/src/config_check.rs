@@ -21,6 +21,11 @@ fn validator() -> &'static jsonschema::Validator {
 
 /// Checks a submitted config; the error names the first offending field as a JSON pointer.
 pub fn check(value: &serde_json::Value) -> Result<Config, ApiError> {
+    // Ground-truth boxes from files name a path on the server: a command-line evaluation
+    // setting, not something a remote client may point at.
+    if value.get("detections").is_some_and(|d| !d.is_null()) {
+        return Err(ApiError::invalid_config(Some("/detections".into()), "/detections: reading 2D boxes from server files is available on the command line (lidarlabel run --detections), not through the API"));
+    }
     if let Some(e) = validator().iter_errors(value).next() {
         let mut field = e.instance_path.to_string();
         if let ValidationErrorKind::AdditionalProperties { unexpected } = &e.kind {

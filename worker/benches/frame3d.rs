@@ -1,5 +1,7 @@
 //! Per-frame 3D work on KITTI 000001 (120,268 points) with the 2D boxes held fixed: projection,
-//! frustums, denoising and box fitting, without decoding or detection.
+//! frustums, denoising and box fitting, without decoding or detection; for the default
+//! method also on 000003, whose car 13 m ahead (680 points) is the densest object of the
+//! shared frames.
 //!
 //! `cargo bench -p lidarlabel-worker --bench frame3d`
 
@@ -19,28 +21,28 @@ fn shared() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared")
 }
 
-/// Frame 000001 of the demo bag and its calibration.
-fn frame() -> (Cloud, lidarlabel_worker::calib::CameraCalib) {
+/// Frame `index` of the demo bag (000001, 000002, 000003) and its calibration.
+fn frame(index: usize) -> (Cloud, lidarlabel_worker::calib::CameraCalib) {
     let bag = Bag::open(&shared().join("bags/kitti_dev")).unwrap();
     let p = plan(&bag, &Config::default()).unwrap();
-    let mut cloud = None;
+    let mut clouds = Vec::new();
     let topics: HashSet<String> = [p.lidar_topic.clone()].into();
     bag.read(&topics, |m| -> Result<(), BagError> {
-        if cloud.is_none() {
-            let msg: PointCloud2 = decode(types::POINT_CLOUD2, m.data).unwrap();
-            cloud = Some(decode_cloud(&msg).unwrap());
-        }
+        let msg: PointCloud2 = decode(types::POINT_CLOUD2, m.data).unwrap();
+        clouds.push(decode_cloud(&msg).unwrap());
         Ok(())
     })
     .unwrap();
-    let calib = p.calibs_at(p.frames[0].stamp_ns).unwrap().remove(0);
-    (cloud.unwrap(), calib)
+    let calib = p.calibs_at(p.frames[index].stamp_ns).unwrap().remove(0);
+    (clouds.swap_remove(index), calib)
 }
 
-/// The ground-truth 2D boxes of 000001 (Truck, Car, Cyclist) as detections of their COCO class.
-fn boxes() -> Vec<Detection> {
+/// The ground-truth 2D boxes of a frame (000001: Truck, Car, Cyclist) as detections of their
+/// COCO class.
+fn boxes(id: &str) -> Vec<Detection> {
     let text =
-        std::fs::read_to_string(shared().join("data/kitti/training/label_2/000001.txt")).unwrap();
+        std::fs::read_to_string(shared().join(format!("data/kitti/training/label_2/{id}.txt")))
+            .unwrap();
     text.lines()
         .filter_map(|l| {
             let f: Vec<&str> = l.split_whitespace().collect();
@@ -61,15 +63,20 @@ fn boxes() -> Vec<Detection> {
 }
 
 fn bench(c: &mut Criterion) {
-    let (cloud, calib) = frame();
-    let dets = boxes();
+    let (cloud, calib) = frame(0);
+    let dets = boxes("000001");
     assert_eq!(cloud.len(), 120_268);
     assert_eq!(dets.len(), 3);
     let cfg = Config::default();
     c.bench_function("project 120k points", |b| {
         b.iter(|| project(&cloud.xyz, &calib, cfg.fusion.min_depth))
     });
-    for method in [DenoiseMethod::None, DenoiseMethod::Kmeans] {
+    let names: Vec<String> = COCO_CLASSES.iter().map(|c| c.to_string()).collect();
+    for method in [
+        DenoiseMethod::None,
+        DenoiseMethod::Kmeans,
+        DenoiseMethod::Geometric,
+    ] {
         let mut dn = cfg.denoise.clone();
         dn.method = method;
         let views = [CameraView {
@@ -78,9 +85,20 @@ fn bench(c: &mut Criterion) {
             detections: &dets,
         }];
         c.bench_function(&format!("frame 3D work, denoise {method:?}"), |b| {
-            b.iter(|| label_frame(&cloud.xyz, &views, &cfg.fusion, &dn))
+            b.iter(|| label_frame(&cloud.xyz, &views, &cfg.fusion, &dn, &names))
         });
     }
+    let (cloud, calib) = frame(2);
+    let dets = boxes("000003");
+    assert_eq!(dets.len(), 1);
+    let views = [CameraView {
+        camera: 0,
+        calib: &calib,
+        detections: &dets,
+    }];
+    c.bench_function("frame 3D work on 000003, denoise Geometric", |b| {
+        b.iter(|| label_frame(&cloud.xyz, &views, &cfg.fusion, &cfg.denoise, &names))
+    });
 }
 
 criterion_group! {

@@ -130,6 +130,209 @@ pub fn fit_box(points: &[[f32; 3]]) -> Box3d {
     }
 }
 
+/// Typical extents of a class (length ≥ width, height), m.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SizePrior {
+    pub length: f32,
+    pub width: f32,
+    pub height: f32,
+}
+
+/// The size prior of a COCO class name; `None` for classes without one.
+///
+/// Each is the mean of the KITTI mean size of the class (as Frustum PointNets tabulates it:
+/// Car 3.88 × 1.63 × 1.53, Truck 10.14 × 2.59 × 3.25, Pedestrian 0.84 × 0.66 × 1.76, Cyclist
+/// 1.76 × 0.60 × 1.74, Tram 16.17 × 2.53 × 3.53) and of the nuScenes one (mmdetection3d: car
+/// 4.63 × 1.97 × 1.74, truck 6.93 × 2.51 × 2.84, pedestrian 0.73 × 0.67 × 1.77, bicycle 1.68
+/// × 0.60 × 1.29); bus and motorcycle have only nuScenes means (11.19 × 2.94 × 3.47, 2.11 ×
+/// 0.77 × 1.47), train only the KITTI tram. Taking the middle favours neither dataset.
+pub fn size_prior(class: &str) -> Option<SizePrior> {
+    let p = |length, width, height| {
+        Some(SizePrior {
+            length,
+            width,
+            height,
+        })
+    };
+    match class {
+        "car" => p(4.26, 1.80, 1.63),
+        "truck" => p(8.53, 2.55, 3.05),
+        "bus" => p(11.19, 2.94, 3.47),
+        "train" => p(16.17, 2.53, 3.53),
+        "person" => p(0.79, 0.66, 1.77),
+        "bicycle" => p(1.72, 0.60, 1.52),
+        "motorcycle" => p(2.11, 0.77, 1.47),
+        _ => None,
+    }
+}
+
+/// The heading search of [`fit_lshape`]: the rectangle orientation, in [0, π/2), whose
+/// sensor-facing edges the points hug most tightly (the variance criterion of Zhang et al.,
+/// "Efficient L-shape fitting for vehicle detection using laser scanners", 2017). Returns
+/// the angle and the rectangle's extents `[c1 min, c1 max, c2 min, c2 max]` along it and
+/// across it.
+pub fn lshape_orientation(xy: &[[f32; 2]], steps: usize) -> (f32, [f32; 4]) {
+    let steps = steps.max(1);
+    let step = std::f32::consts::FRAC_PI_2 / steps as f32;
+    let mut scratch = (vec![0f32; xy.len()], vec![0f32; xy.len()]);
+    // An exhaustive search: the criterion is not smooth enough for coarse-to-fine (a 3°
+    // grid refined at 0.5° moved boxes of the shared frames by several degrees).
+    let mut best = (f32::NEG_INFINITY, 0.0f32, [0f32; 4]);
+    for k in 0..steps {
+        let theta = k as f32 * step;
+        let (score, ext) = variance_score(xy, theta, &mut scratch);
+        if score > best.0 {
+            best = (score, theta, ext);
+        }
+    }
+    (best.1, best.2)
+}
+
+/// The variance criterion of one heading: minus the summed variances of the points'
+/// distances to the sensor-facing edge each is nearer to; and the rectangle's extents.
+fn variance_score(
+    xy: &[[f32; 2]],
+    theta: f32,
+    scratch: &mut (Vec<f32>, Vec<f32>),
+) -> (f32, [f32; 4]) {
+    let (c1, c2) = (&mut scratch.0, &mut scratch.1);
+    let (s, c) = theta.sin_cos();
+    let (mut a0, mut a1, mut b0, mut b1) = (
+        f32::INFINITY,
+        f32::NEG_INFINITY,
+        f32::INFINITY,
+        f32::NEG_INFINITY,
+    );
+    for (i, p) in xy.iter().enumerate() {
+        c1[i] = p[0] * c + p[1] * s;
+        c2[i] = -p[0] * s + p[1] * c;
+        a0 = a0.min(c1[i]);
+        a1 = a1.max(c1[i]);
+        b0 = b0.min(c2[i]);
+        b1 = b1.max(c2[i]);
+    }
+    // The visible edge of each axis is the one facing the sensor (at the origin). Each point
+    // belongs to the visible edge it is nearer to; the criterion is how tightly the points hug
+    // their edges: the variance of their distances (Zhang et al.'s variance criterion, which
+    // they found the most robust of their three).
+    let (lo1, lo2) = (a0.abs() <= a1.abs(), b0.abs() <= b1.abs());
+    let (mut s1, mut q1, mut n1, mut s2, mut q2, mut n2) = (0f32, 0f32, 0f32, 0f32, 0f32, 0f32);
+    for i in 0..xy.len() {
+        let d1 = if lo1 { c1[i] - a0 } else { a1 - c1[i] };
+        let d2 = if lo2 { c2[i] - b0 } else { b1 - c2[i] };
+        if d1 < d2 {
+            s1 += d1;
+            q1 += d1 * d1;
+            n1 += 1.0;
+        } else {
+            s2 += d2;
+            q2 += d2 * d2;
+            n2 += 1.0;
+        }
+    }
+    let var = |s: f32, q: f32, n: f32| {
+        if n > 0.0 {
+            (q / n - (s / n).powi(2)).max(0.0)
+        } else {
+            0.0
+        }
+    };
+    (-(var(s1, q1, n1) + var(s2, q2, n2)), [a0, a1, b0, b1])
+}
+
+/// Grows the extent `[lo, hi]` (coordinates along one box axis; the sensor is at `s`) to
+/// `want`, away from the sensor: the near face is seen, the far one is not.
+fn grow(lo: f32, hi: f32, s: f32, want: f32) -> (f32, f32) {
+    if hi - lo >= want {
+        return (lo, hi);
+    }
+    if s <= lo {
+        (lo, lo + want)
+    } else if s >= hi {
+        (hi - want, hi)
+    } else {
+        // Seen face-on across this axis: both ends may be cut, grow both.
+        let m = (lo + hi) / 2.0;
+        (m - want / 2.0, m + want / 2.0)
+    }
+}
+
+/// Fits a box to an object's points (LiDAR frame, sensor at the origin): L-shape heading,
+/// extents grown to the class prior away from the sensor, bottom on the local ground
+/// `ground_z` (`None` = the lowest point).
+pub fn fit_lshape(points: &[[f32; 3]], prior: Option<SizePrior>, ground_z: Option<f32>) -> Box3d {
+    if points.len() < 2 {
+        return fit_box(points);
+    }
+    let xy: Vec<[f32; 2]> = points.iter().map(|p| [p[0], p[1]]).collect();
+    // The heading from at most `ORIENTATION_POINTS` of them (every k-th: points come ring by
+    // ring, so a stride keeps every ring), the extents from all.
+    const ORIENTATION_POINTS: usize = 256;
+    let stride = xy.len().div_ceil(ORIENTATION_POINTS).max(1);
+    let sample: Vec<[f32; 2]> = xy.iter().step_by(stride).copied().collect();
+    let (theta, _) = lshape_orientation(&sample, 90);
+    let mut scratch = (vec![0.0; xy.len()], vec![0.0; xy.len()]);
+    let (_, [a0, a1, b0, b1]) = variance_score(&xy, theta, &mut scratch);
+    let (s, c) = theta.sin_cos();
+    let (e1, e2) = (a1 - a0, b1 - b0);
+    let n = points.len() as f32;
+    let centroid = xy
+        .iter()
+        .fold([0f32; 2], |m, p| [m[0] + p[0] / n, m[1] + p[1] / n]);
+    let ray = centroid[1].atan2(centroid[0]);
+    // Which axis is the length: the clearly longer visible edge; when neither edge is longer
+    // than the class is wide, the view is end-on or partial and the heading is the axis
+    // nearer the viewing ray.
+    let along1 = match prior {
+        Some(p) if e1.max(e2) <= p.width * 1.2 => {
+            let d1 = crate::boxfit::angle_diff_half_pi(theta, ray);
+            d1 <= std::f32::consts::FRAC_PI_4
+        }
+        _ => e1 >= e2,
+    };
+    // Extents in the (axis 1, axis 2) frame; the sensor sits at (0, 0).
+    let (mut r1, mut r2) = ((a0, a1), (b0, b1));
+    if let Some(p) = prior {
+        let (want1, want2) = if along1 {
+            (p.length, p.width)
+        } else {
+            (p.width, p.length)
+        };
+        r1 = grow(a0, a1, 0.0, want1);
+        r2 = grow(b0, b1, 0.0, want2);
+    }
+    let (m1, m2) = ((r1.0 + r1.1) / 2.0, (r2.0 + r2.1) / 2.0);
+    let centre = [m1 * c - m2 * s, m1 * s + m2 * c];
+    let (length, width, yaw) = if along1 {
+        (r1.1 - r1.0, r2.1 - r2.0, theta)
+    } else {
+        (
+            r2.1 - r2.0,
+            r1.1 - r1.0,
+            theta + std::f32::consts::FRAC_PI_2,
+        )
+    };
+    let ztop = points
+        .iter()
+        .map(|p| p[2])
+        .fold(f32::NEG_INFINITY, f32::max);
+    let zlow = points.iter().map(|p| p[2]).fold(f32::INFINITY, f32::min);
+    let bottom = ground_z.map(|g| g.min(zlow)).unwrap_or(zlow);
+    Box3d {
+        center: [centre[0], centre[1], (bottom + ztop) / 2.0],
+        length: length.max(MIN_EXTENT),
+        width: width.max(MIN_EXTENT),
+        height: (ztop - bottom).max(MIN_EXTENT),
+        yaw: wrap_half_pi(yaw as f64) as f32,
+    }
+}
+
+/// |a − b| for undirected axes, in [0, π/2].
+pub fn angle_diff_half_pi(a: f32, b: f32) -> f32 {
+    let d = (a - b).rem_euclid(std::f32::consts::PI);
+    d.min(std::f32::consts::PI - d)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -155,6 +358,82 @@ mod tests {
         assert!((b.yaw as f64 - yaw).abs() < 1e-4, "{b:?}");
         assert!((b.center[0] - 5.0).abs() < 1e-3 && (b.center[1] - 3.0).abs() < 1e-3);
         assert!((b.height - 1.0).abs() < 1e-6 && (b.center[2] - 0.5).abs() < 1e-6);
+    }
+
+    /// The outline of a 4.2 m × 1.8 m car at `centre`, heading `yaw`: the faces a sensor at
+    /// the origin sees (its points nearer than the centre).
+    fn visible_outline(centre: [f32; 2], yaw: f32) -> Vec<[f32; 3]> {
+        let (s, c) = yaw.sin_cos();
+        let mut pts = Vec::new();
+        for i in 0..=42 {
+            for &(u, v) in &[
+                (i as f32 * 0.1 - 2.1, -0.9),
+                (i as f32 * 0.1 - 2.1, 0.9),
+                (-2.1, i as f32 * 1.8 / 42.0 - 0.9),
+                (2.1, i as f32 * 1.8 / 42.0 - 0.9),
+            ] {
+                let p = [centre[0] + u * c - v * s, centre[1] + u * s + v * c];
+                // A point on a face turned away from the sensor is hidden.
+                let (nu, nv) = if v.abs() == 0.9 {
+                    (0.0, v.signum())
+                } else {
+                    (u.signum(), 0.0)
+                };
+                let n = [nu * c - nv * s, nu * s + nv * c];
+                if n[0] * p[0] + n[1] * p[1] < 0.0 {
+                    for z in [-1.2, -0.8] {
+                        pts.push([p[0], p[1], z]);
+                    }
+                }
+            }
+        }
+        pts
+    }
+
+    #[test]
+    fn an_l_shaped_view_gives_the_heading_and_the_box() {
+        let yaw = 25f32.to_radians();
+        let pts = visible_outline([15.0, 4.0], yaw);
+        let b = fit_lshape(&pts, size_prior("car"), Some(-1.7));
+        assert!(
+            angle_diff_half_pi(b.yaw, yaw) < 1.5f32.to_radians(),
+            "{b:?}"
+        );
+        assert!(
+            (b.length - 4.2).abs() < 0.1 && (b.width - 1.8).abs() < 0.1,
+            "{b:?}"
+        );
+        assert!(
+            (b.center[0] - 15.0).abs() < 0.1 && (b.center[1] - 4.0).abs() < 0.1,
+            "{b:?}"
+        );
+        // Bottom on the ground, top at the highest point.
+        assert!((b.center[2] - b.height / 2.0 + 1.7).abs() < 1e-5, "{b:?}");
+        assert!((b.center[2] + b.height / 2.0 + 0.8).abs() < 1e-5, "{b:?}");
+    }
+
+    #[test]
+    fn a_rear_view_grows_to_the_prior_away_from_the_sensor() {
+        // Only the rear face of a car straight ahead, 1.7 m wide at x = 20 m.
+        let pts: Vec<[f32; 3]> = (0..=17)
+            .flat_map(|i| {
+                [
+                    [20.0, i as f32 * 0.1 - 0.85, -1.0],
+                    [20.0, i as f32 * 0.1 - 0.85, -0.6],
+                ]
+            })
+            .collect();
+        let prior = size_prior("car").unwrap();
+        let b = fit_lshape(&pts, Some(prior), None);
+        // Heading along the viewing ray, length grown behind the seen face.
+        assert!(angle_diff_half_pi(b.yaw, 0.0) < 1e-3, "{b:?}");
+        assert!((b.length - prior.length).abs() < 1e-4, "{b:?}");
+        assert!(
+            (b.center[0] - (20.0 + prior.length / 2.0)).abs() < 1e-3,
+            "{b:?}"
+        );
+        assert!((b.width - prior.width).abs() < 1e-4, "{b:?}");
+        assert!(b.center[1].abs() < 1e-3, "{b:?}");
     }
 
     #[test]

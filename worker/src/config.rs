@@ -21,6 +21,37 @@ pub struct Config {
     pub denoise: DenoiseConfig,
     /// Worker threads for decode/detect/fuse; 0 = one per core.
     pub threads: usize,
+    /// 2D boxes from files instead of the detector (`None` = run the detector).
+    pub detections: Option<DetectionsConfig>,
+}
+
+/// Ground-truth 2D boxes in place of the detector, so that the 3D step can be measured on
+/// its own: `kitti-label2:DIR` on the command line.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DetectionsConfig {
+    /// A KITTI object folder with `label_2/ID.txt`; its boxes, score 1, go to the first
+    /// camera (KITTI camera 2).
+    pub kitti_label2: PathBuf,
+    /// KITTI id of each sweep, in order; empty = the bag's `kitti_frame_ids` metadata.
+    #[serde(default)]
+    pub frames: Vec<String>,
+}
+
+impl DetectionsConfig {
+    /// Parses the command-line form `kitti-label2:DIR`.
+    pub fn parse_flag(s: &str) -> Result<Self, ConfigError> {
+        match s.split_once(':') {
+            Some(("kitti-label2", dir)) if !dir.is_empty() => Ok(DetectionsConfig {
+                kitti_label2: PathBuf::from(dir),
+                frames: Vec::new(),
+            }),
+            _ => Err(ConfigError::Invalid {
+                field: "detections".into(),
+                message: format!("'{s}' is not kitti-label2:DIR"),
+            }),
+        }
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -117,6 +148,50 @@ pub enum DenoiseMethod {
     None,
     /// The paper's method: k-means on the frustum points, keep the largest cluster.
     Kmeans,
+    /// Ground removal only: every frustum point above the local ground.
+    Ground,
+    /// Ground removal, then the range-adaptive Euclidean cluster that best explains the 2D
+    /// box; boxes as `kmeans` (minimum-area rectangle).
+    Cluster,
+    /// `cluster`, with overlapping boxes resolved front to back and L-shape boxes grown to
+    /// class size priors, standing on the local ground.
+    Geometric,
+}
+
+impl DenoiseMethod {
+    pub const ALL: [DenoiseMethod; 5] = [
+        DenoiseMethod::None,
+        DenoiseMethod::Kmeans,
+        DenoiseMethod::Ground,
+        DenoiseMethod::Cluster,
+        DenoiseMethod::Geometric,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            DenoiseMethod::None => "none",
+            DenoiseMethod::Kmeans => "kmeans",
+            DenoiseMethod::Ground => "ground",
+            DenoiseMethod::Cluster => "cluster",
+            DenoiseMethod::Geometric => "geometric",
+        }
+    }
+}
+
+impl std::str::FromStr for DenoiseMethod {
+    type Err = ConfigError;
+    fn from_str(s: &str) -> Result<Self, ConfigError> {
+        DenoiseMethod::ALL
+            .into_iter()
+            .find(|m| m.name() == s)
+            .ok_or_else(|| ConfigError::Invalid {
+                field: "denoise.method".into(),
+                message: format!(
+                    "'{s}' is not one of {}",
+                    DenoiseMethod::ALL.map(|m| m.name()).join(", ")
+                ),
+            })
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -125,18 +200,45 @@ pub struct DenoiseConfig {
     pub method: DenoiseMethod,
     /// k of k-means.
     pub k: usize,
-    /// Seed of k-means++ initialisation.
+    /// Seed of k-means++ initialisation (and of the ground RANSAC).
     pub seed: u64,
     pub max_iterations: usize,
+    /// Points less than this above the local ground are ground, m.
+    pub ground_threshold: f32,
+    /// Clustering radius near the sensor, m.
+    pub cluster_radius: f32,
+    /// Growth of the clustering radius with range, m per m.
+    pub cluster_radius_per_m: f32,
+    /// The clustering also sees the points just outside the 2D box, this share of its
+    /// size on every side: the background runs on past the box, the object does not.
+    pub box_margin: f32,
+    /// Smallest cluster (points inside the 2D box) that can be an object.
+    pub min_points: usize,
+    /// Clusters this close to the object join it (nearest first, while the whole fits the
+    /// class size prior), m.
+    pub merge_gap: f32,
+    /// ... when at least this share of their points is inside the 2D box.
+    pub merge_inside: f32,
+    /// Under the object's footprint, points this far above the local ground are the
+    /// object's (tyres, sills), m; below `ground_threshold` elsewhere they are ground.
+    pub object_ground_threshold: f32,
 }
 
 impl Default for DenoiseConfig {
     fn default() -> Self {
         DenoiseConfig {
-            method: DenoiseMethod::Kmeans,
+            method: DenoiseMethod::Geometric,
             k: 2,
             seed: 0x5eed,
             max_iterations: 100,
+            ground_threshold: 0.2,
+            cluster_radius: 0.3,
+            cluster_radius_per_m: 0.015,
+            box_margin: 0.2,
+            min_points: 3,
+            merge_gap: 1.0,
+            merge_inside: 0.5,
+            object_ground_threshold: 0.05,
         }
     }
 }
@@ -253,6 +355,38 @@ impl Config {
         }
         if self.denoise.max_iterations == 0 {
             return bad("denoise.max_iterations", "must be at least 1".into());
+        }
+        let dn = &self.denoise;
+        for (field, v, lo, hi) in [
+            ("denoise.ground_threshold", dn.ground_threshold, 0.0, 2.0),
+            ("denoise.cluster_radius", dn.cluster_radius, 0.01, 5.0),
+            (
+                "denoise.cluster_radius_per_m",
+                dn.cluster_radius_per_m,
+                0.0,
+                0.5,
+            ),
+            ("denoise.box_margin", dn.box_margin, 0.0, 1.0),
+            ("denoise.merge_gap", dn.merge_gap, 0.0, 5.0),
+            ("denoise.merge_inside", dn.merge_inside, 0.0, 1.0),
+            (
+                "denoise.object_ground_threshold",
+                dn.object_ground_threshold,
+                -1.0,
+                2.0,
+            ),
+        ] {
+            if !(v >= lo && v <= hi) {
+                return bad(field, format!("{v} is not in [{lo}, {hi}]"));
+            }
+        }
+        if dn.min_points == 0 {
+            return bad("denoise.min_points", "must be at least 1".into());
+        }
+        if let Some(d) = &self.detections {
+            if d.kitti_label2.as_os_str().is_empty() {
+                return bad("detections.kitti_label2", "is empty".into());
+            }
         }
         if self.threads > 256 {
             return bad("threads", format!("{} is more than 256", self.threads));

@@ -1,18 +1,12 @@
 //! Denoising of a box's frustum points: which of the points behind a 2D box are the object.
 
+use crate::boxfit::{convex_hull, min_area_rect, Box3d, SizePrior};
+use crate::cluster::{euclidean, Radius};
 use crate::config::{DenoiseConfig, DenoiseMethod};
 
-/// SplitMix64: a tiny, well-known generator, enough for reproducible k-means++ seeding.
-struct SplitMix64(u64);
+use crate::ground::SplitMix64;
 
 impl SplitMix64 {
-    fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
     /// Uniform in [0, 1).
     fn next_f64(&mut self) -> f64 {
         (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
@@ -91,10 +85,15 @@ pub fn kmeans(points: &[[f32; 3]], k: usize, seed: u64, max_iterations: usize) -
     assign
 }
 
-/// Indices (into `points`) of the frustum points kept as the object.
+/// Indices (into `points`) of the frustum points kept as the object, for the methods that
+/// look at one frustum alone (`none`, `kmeans`); the others need the scene (see
+/// [`crate::fusion`]) and keep every point here.
 pub fn denoise(points: &[[f32; 3]], cfg: &DenoiseConfig) -> Vec<usize> {
     match cfg.method {
-        DenoiseMethod::None => (0..points.len()).collect(),
+        DenoiseMethod::None
+        | DenoiseMethod::Ground
+        | DenoiseMethod::Cluster
+        | DenoiseMethod::Geometric => (0..points.len()).collect(),
         DenoiseMethod::Kmeans => {
             let assign = kmeans(points, cfg.k, cfg.seed, cfg.max_iterations);
             let k = cfg.k.min(points.len()).max(1);
@@ -116,9 +115,435 @@ pub fn denoise(points: &[[f32; 3]], cfg: &DenoiseConfig) -> Vec<usize> {
     }
 }
 
+/// What a group of points (a cluster, or an object already labelled) looks like from the
+/// camera of a 2D box.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Explanation {
+    /// Points inside the box.
+    pub inside: usize,
+    /// All points of the group (inside the box, in the margin, or for a labelled object
+    /// anywhere).
+    pub total: usize,
+    /// Pixel extents of the points inside the box.
+    pub u: [f32; 2],
+    pub v: [f32; 2],
+    /// Sum of the camera depths of the points inside the box.
+    pub depth_sum: f32,
+}
+
+impl Explanation {
+    pub fn empty() -> Self {
+        Explanation {
+            inside: 0,
+            total: 0,
+            u: [f32::INFINITY, f32::NEG_INFINITY],
+            v: [f32::INFINITY, f32::NEG_INFINITY],
+            depth_sum: 0.0,
+        }
+    }
+
+    pub fn add(&mut self, in_box: bool, uv: [f32; 2], depth: f32) {
+        self.total += 1;
+        if in_box {
+            self.inside += 1;
+            self.u = [self.u[0].min(uv[0]), self.u[1].max(uv[0])];
+            self.v = [self.v[0].min(uv[1]), self.v[1].max(uv[1])];
+            self.depth_sum += depth;
+        }
+    }
+
+    pub fn depth(&self) -> f32 {
+        self.depth_sum / self.inside.max(1) as f32
+    }
+
+    /// How well the group explains the box: its projection covers the box (width × height
+    /// of the pixel extent of its points inside, relative to the box), few of its points fall
+    /// outside the box (the background runs on past the box, the object does not), and it is
+    /// not much farther than `expected_depth`, the depth at which the class's typical height
+    /// fills the box (occlusion and truncation only shrink a box, so an object may be nearer
+    /// than that, but hardly much farther).
+    pub fn score(&self, bbox: &[f32; 4], expected_depth: Option<f32>) -> f32 {
+        if self.inside == 0 {
+            return 0.0;
+        }
+        let (bw, bh) = ((bbox[2] - bbox[0]).max(1.0), (bbox[3] - bbox[1]).max(1.0));
+        let cover =
+            ((self.u[1] - self.u[0]) / bw).min(1.0) * ((self.v[1] - self.v[0]) / bh).min(1.0);
+        let frac = self.inside as f32 / self.total.max(1) as f32;
+        let plausible =
+            expected_depth.map_or(1.0, |e| ((2.0 - self.depth() / e) / 0.6).clamp(0.0, 1.0));
+        cover * frac * plausible
+    }
+}
+
+/// The cluster that best explains a 2D box ([`Explanation::score`]), among the clusters of
+/// the context points (the points in the box and in a margin around it) as the camera sees
+/// them. Of two clusters that explain it equally, the nearer wins: the object is in front
+/// of what it hides. Returns the cluster and its score; `None` when no cluster has
+/// `min_points` inside the box and a positive score.
+pub fn best_cluster(
+    groups: &[Explanation],
+    bbox: &[f32; 4],
+    min_points: usize,
+    expected_depth: Option<f32>,
+) -> Option<(u32, f32)> {
+    let mut best: Option<(f32, f32, u32)> = None;
+    for (c, g) in groups.iter().enumerate() {
+        if g.inside < min_points.max(1) {
+            continue;
+        }
+        let score = g.score(bbox, expected_depth);
+        let d = g.depth();
+        let better = match best {
+            None => true,
+            Some((s, r, _)) => score > s * 1.0001 || (score >= s * 0.9999 && d < r),
+        };
+        if better && score > 0.0 {
+            best = Some((score, d, c as u32));
+        }
+    }
+    best.map(|b| (b.2, b.0))
+}
+
+/// A box's context points: everything whose pixel is in the 2D box or the margin around it.
+pub struct ContextPoints<'a> {
+    pub xyz: &'a [[f32; 3]],
+    pub uv: &'a [[f32; 2]],
+    pub in_box: &'a [bool],
+    /// Height above the local ground (`f32::INFINITY` without a ground model).
+    pub height: &'a [f32],
+    /// Depth in the camera, m.
+    pub depth: &'a [f32],
+    /// Where the class's typical height would fill the box: `f_y · height / box height`.
+    pub expected_depth: Option<f32>,
+}
+
+/// An object already labelled (by a box in front) that shows in this box.
+pub struct Seed {
+    /// The caller's name for the object.
+    pub object: usize,
+    /// How it explains this box (its total = all its points).
+    pub explanation: Explanation,
+    /// All its points.
+    pub points: Vec<[f32; 3]>,
+}
+
+/// What [`object_points`] found.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Found {
+    /// Context points (indices, all inside the 2D box) of the object.
+    pub points: Vec<usize>,
+    /// When the box is a second detection of a labelled object: that object
+    /// ([`Seed::object`]). `points` are then what the box adds to it.
+    pub extends: Option<usize>,
+}
+
+/// The object's points among a box's context points, for `cluster` and `geometric`:
+///
+/// 1. the points at least `ground_threshold` above the local ground are clustered
+///    ([`euclidean`], range-adaptive radius);
+/// 2. the cluster that best explains the box is the object ([`best_cluster`]), unless an
+///    object already labelled (`seeds`) explains it at least as well: then the box is a
+///    second detection of that one, which grows instead;
+/// 3. other clusters join the object, nearest first, while they are mostly inside the box,
+///    within `merge_gap` of it, and the whole still fits the class size prior (grown by a
+///    quarter): a LiDAR sees a car as bands of rings with gaps where glass and dark paint
+///    return nothing, and a fixed radius that bridged those gaps would also bridge the car
+///    to what stands behind it.
+///
+/// `None` when nothing explains the box.
+pub fn object_points(
+    ctx: &ContextPoints<'_>,
+    bbox: &[f32; 4],
+    prior: Option<SizePrior>,
+    cfg: &DenoiseConfig,
+    seeds: &[Seed],
+) -> Option<Found> {
+    let above: Vec<usize> = (0..ctx.xyz.len())
+        .filter(|&i| ctx.height[i] >= cfg.ground_threshold)
+        .collect();
+    let mut pts: Vec<[f32; 3]> = above.iter().map(|&i| ctx.xyz[i]).collect();
+    let uv: Vec<[f32; 2]> = above.iter().map(|&i| ctx.uv[i]).collect();
+    let mut inb: Vec<bool> = above.iter().map(|&i| ctx.in_box[i]).collect();
+    let depth: Vec<f32> = above.iter().map(|&i| ctx.depth[i]).collect();
+    let radius = Radius {
+        min: cfg.cluster_radius,
+        per_m: cfg.cluster_radius_per_m,
+        max: cfg.cluster_radius.max(2.0),
+    };
+    let (mut cl, mut nc) = euclidean(&pts, &radius);
+    let mut groups = vec![Explanation::empty(); nc];
+    for (i, &c) in cl.iter().enumerate() {
+        groups[c as usize].add(inb[i], uv[i], depth[i]);
+    }
+    let best = best_cluster(&groups, bbox, cfg.min_points, ctx.expected_depth);
+    let best_seed = seeds
+        .iter()
+        .enumerate()
+        .map(|(k, s)| (k, s.explanation.score(bbox, ctx.expected_depth)))
+        .filter(|s| s.1 > 0.0)
+        .max_by(|a, b| a.1.total_cmp(&b.1));
+    let free_points = pts.len();
+    let (best, seed) = match (best, best_seed) {
+        (None, None) => return None,
+        (Some((b, s)), Some((_, t))) if t < s => (b, None),
+        (Some((b, _)), None) => (b, None),
+        (_, Some((k, _))) => {
+            // The seed becomes one more cluster, the object to grow; its points are
+            // outside the box for the merge rules and never returned.
+            pts.extend_from_slice(&seeds[k].points);
+            inb.resize(pts.len(), false);
+            cl.resize(pts.len(), nc as u32);
+            nc += 1;
+            (nc as u32 - 1, Some(seeds[k].object))
+        }
+    };
+    let mut members: Vec<Vec<usize>> = vec![Vec::new(); nc];
+    for (j, &c) in cl.iter().enumerate() {
+        members[c as usize].push(j);
+    }
+    let bounds: Vec<Aabb> = members.iter().map(|m| Aabb::of(&pts, m)).collect();
+    let gap = cfg.merge_gap;
+    // Candidates: mostly inside the box. `dist[c]` is the squared distance from cluster c to
+    // the object so far (∞ beyond the gap), kept up to date as clusters join.
+    let candidate: Vec<bool> = members
+        .iter()
+        .enumerate()
+        .map(|(c, m)| {
+            let inside = m.iter().filter(|&&j| inb[j]).count();
+            c != best as usize
+                && !m.is_empty()
+                && inside as f32 >= cfg.merge_inside * m.len() as f32
+        })
+        .collect();
+    // The best cluster may hold thousands of points: sorted by x, each candidate compares
+    // with the slice of it that its x extent reaches.
+    let mut by_x: Vec<usize> = members[best as usize].clone();
+    by_x.sort_unstable_by(|&a, &b| pts[a][0].total_cmp(&pts[b][0]));
+    let xs: Vec<f32> = by_x.iter().map(|&j| pts[j][0]).collect();
+    let mut dist: Vec<f32> = (0..nc)
+        .map(|c| {
+            if !(candidate[c] && gap > 0.0) {
+                return f32::INFINITY;
+            }
+            let b = &bounds[c];
+            let from = xs.partition_point(|&x| x < b.lo[0] - gap);
+            let to = xs.partition_point(|&x| x <= b.hi[0] + gap);
+            gap2_between(
+                &pts,
+                &members[c],
+                b,
+                &by_x[from..to],
+                &bounds[best as usize],
+                gap,
+            )
+        })
+        .collect();
+    let mut object: Vec<usize> = members[best as usize].clone();
+    let mut object_bounds = bounds[best as usize];
+    // The object's ground-plane hull, kept up to date, so that the prior test of a candidate
+    // looks at the hull and the candidate, not at every point again.
+    let xy = |j: usize| [pts[j][0] as f64, pts[j][1] as f64];
+    let mut hull: Vec<[f64; 2]> = convex_hull(&object.iter().map(|&j| xy(j)).collect::<Vec<_>>());
+    let mut done = vec![false; nc];
+    done[best as usize] = true;
+    // The nearest candidate within the gap, until none is left.
+    while let Some(c) = (0..nc)
+        .filter(|&c| candidate[c] && !done[c] && dist[c].is_finite())
+        .min_by(|&a, &b| dist[a].total_cmp(&dist[b]))
+    {
+        done[c] = true;
+        let mut bounds_with = object_bounds;
+        bounds_with.extend(&bounds[c]);
+        let union: Vec<[f64; 2]> = hull
+            .iter()
+            .copied()
+            .chain(members[c].iter().map(|&j| xy(j)))
+            .collect();
+        let union = convex_hull(&union);
+        if let Some(p) = prior {
+            let (_, l, w, _) = min_area_rect(&union);
+            if l as f32 > 1.25 * p.length || w as f32 > 1.25 * p.width {
+                continue;
+            }
+        }
+        hull = union;
+        object.extend_from_slice(&members[c]);
+        object_bounds = bounds_with;
+        for o in 0..nc {
+            if candidate[o] && !done[o] {
+                let d = gap2_between(&pts, &members[o], &bounds[o], &members[c], &bounds[c], gap);
+                dist[o] = dist[o].min(d);
+            }
+        }
+    }
+    let mut points: Vec<usize> = object
+        .into_iter()
+        .filter(|&j| j < free_points && inb[j])
+        .map(|j| above[j])
+        .collect();
+    points.sort_unstable();
+    Some(Found {
+        points,
+        extends: seed,
+    })
+}
+
+/// An axis-aligned bounding box.
+#[derive(Debug, Clone, Copy)]
+struct Aabb {
+    lo: [f32; 3],
+    hi: [f32; 3],
+}
+
+impl Aabb {
+    fn of(pts: &[[f32; 3]], members: &[usize]) -> Aabb {
+        let mut b = Aabb {
+            lo: [f32::INFINITY; 3],
+            hi: [f32::NEG_INFINITY; 3],
+        };
+        for &j in members {
+            b.extend(&Aabb {
+                lo: pts[j],
+                hi: pts[j],
+            });
+        }
+        b
+    }
+    fn extend(&mut self, o: &Aabb) {
+        for a in 0..3 {
+            self.lo[a] = self.lo[a].min(o.lo[a]);
+            self.hi[a] = self.hi[a].max(o.hi[a]);
+        }
+    }
+    /// Whether two boxes come within `gap` of each other on every axis.
+    fn near_box(&self, o: &Aabb, gap: f32) -> bool {
+        (0..3).all(|a| o.lo[a] <= self.hi[a] + gap && o.hi[a] >= self.lo[a] - gap)
+    }
+    /// Whether `p` is within `gap` of the box on every axis.
+    fn near(&self, p: &[f32; 3], gap: f32) -> bool {
+        (0..3).all(|a| p[a] >= self.lo[a] - gap && p[a] <= self.hi[a] + gap)
+    }
+}
+
+/// The smallest squared distance between two clusters, or ∞ when it exceeds `gap` (then only
+/// the points of each within `gap` of the other's bounding box are compared, often none).
+fn gap2_between(pts: &[[f32; 3]], a: &[usize], ba: &Aabb, b: &[usize], bb: &Aabb, gap: f32) -> f32 {
+    if !ba.near_box(bb, gap) {
+        return f32::INFINITY;
+    }
+    let na: Vec<&[f32; 3]> = a
+        .iter()
+        .map(|&j| &pts[j])
+        .filter(|p| bb.near(p, gap))
+        .collect();
+    if na.is_empty() {
+        return f32::INFINITY;
+    }
+    let nb: Vec<&[f32; 3]> = b
+        .iter()
+        .map(|&j| &pts[j])
+        .filter(|p| ba.near(p, gap))
+        .collect();
+    let mut best = gap * gap;
+    let mut found = false;
+    for p in &na {
+        for q in &nb {
+            let d2 = (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2);
+            if d2 <= best {
+                best = d2;
+                found = true;
+            }
+        }
+    }
+    if found {
+        best
+    } else {
+        f32::INFINITY
+    }
+}
+
+/// Whether a point lies in a box's ground-plane footprint.
+pub fn in_footprint(b: &Box3d, p: &[f32; 3]) -> bool {
+    let (s, c) = b.yaw.sin_cos();
+    let (dx, dy) = (p[0] - b.center[0], p[1] - b.center[1]);
+    (dx * c + dy * s).abs() <= b.length / 2.0 && (-dx * s + dy * c).abs() <= b.width / 2.0
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A camera at the LiDAR origin looking along +x (pixel u = 500 − 500 y/x, v = 300 −
+    /// 500 z/x): enough to place points in a 2D box.
+    fn pixel(p: &[f32; 3]) -> [f32; 2] {
+        [500.0 - 500.0 * p[1] / p[0], 300.0 - 500.0 * p[2] / p[0]]
+    }
+
+    #[test]
+    fn the_object_is_the_cluster_that_explains_the_box_with_its_fragments() {
+        let mut pts: Vec<[f32; 3]> = Vec::new();
+        // A car's rear at 20 m, 1.6 m wide, in two bands of rings 0.5 m apart in height
+        // (a rear window returns nothing): two clusters at the clustering radius.
+        for i in 0..=16 {
+            let y = -0.8 + i as f32 * 0.1;
+            for z in [-1.2, -1.1, -1.0] {
+                pts.push([20.0, y, z]);
+            }
+            pts.push([20.3, y, -0.5]);
+        }
+        let car = pts.len();
+        // A wall 3 m behind, far wider than the box.
+        for i in 0..=80 {
+            for z in [-1.0, -0.5, 0.0, 0.5] {
+                pts.push([23.0, -4.0 + i as f32 * 0.1, z]);
+            }
+        }
+        let bbox = [480.0, 295.0, 520.0, 335.0];
+        let uv: Vec<[f32; 2]> = pts.iter().map(pixel).collect();
+        let in_box: Vec<bool> = uv
+            .iter()
+            .map(|p| p[0] >= bbox[0] && p[0] <= bbox[2] && p[1] >= bbox[1] && p[1] <= bbox[3])
+            .collect();
+        let height: Vec<f32> = pts.iter().map(|p| p[2] + 1.7).collect();
+        let depth: Vec<f32> = pts.iter().map(|p| p[0]).collect();
+        let ctx = ContextPoints {
+            xyz: &pts,
+            uv: &uv,
+            in_box: &in_box,
+            height: &height,
+            depth: &depth,
+            expected_depth: Some(500.0 * 1.63 / 40.0),
+        };
+        let cfg = DenoiseConfig::default();
+        let prior = crate::boxfit::size_prior("car");
+        let found = object_points(&ctx, &bbox, prior, &cfg, &[]).unwrap();
+        let want: Vec<usize> = (0..car).filter(|&i| in_box[i]).collect();
+        assert_eq!(found.points, want);
+        assert_eq!(found.extends, None);
+        // Without merging, only one band.
+        let no_merge = DenoiseConfig {
+            merge_gap: 0.0,
+            ..cfg.clone()
+        };
+        let found = object_points(&ctx, &bbox, prior, &no_merge, &[]).unwrap();
+        assert!(found.points.len() < want.len() && found.points.iter().all(|&i| i < car));
+        // An object already labelled that explains the box better takes it: this box only
+        // adds to it.
+        let seed = Seed {
+            object: 7,
+            explanation: Explanation {
+                inside: 100,
+                total: 100,
+                u: [bbox[0], bbox[2]],
+                v: [bbox[1], bbox[3]],
+                depth_sum: 100.0 * 20.0,
+            },
+            points: vec![[20.0, 0.0, -1.3]],
+        };
+        let found = object_points(&ctx, &bbox, prior, &cfg, &[seed]).unwrap();
+        assert_eq!(found.extends, Some(7));
+    }
 
     #[test]
     fn kmeans_separates_two_blobs_and_keeps_the_larger() {
@@ -129,7 +554,10 @@ mod tests {
         for i in 0..12 {
             pts.push([25.0 + (i % 3) as f32 * 0.1, 2.0, (i / 3) as f32 * 0.1]);
         }
-        let cfg = DenoiseConfig::default();
+        let cfg = DenoiseConfig {
+            method: DenoiseMethod::Kmeans,
+            ..DenoiseConfig::default()
+        };
         let kept = denoise(&pts, &cfg);
         assert_eq!(kept, (0..30).collect::<Vec<_>>());
         // Same seed, same answer.

@@ -15,9 +15,10 @@ use crate::bag::Bag;
 use crate::cloud::{decode_cloud, Cloud};
 use crate::config::Config;
 use crate::dataset::{BoxRow, DatasetWriter, FrameRow};
-use crate::detect::{Detection, Detector};
+use crate::detect::{Detection, Detector, COCO_CLASSES};
 use crate::fusion::{label_frame, CameraView, FrameLabels};
 use crate::image::{decode_compressed, decode_raw};
+use crate::kitti::Label2Boxes;
 use crate::msgs::{self, types, CompressedImage, Image, PointCloud2};
 use crate::plan::{plan, Plan};
 use crate::Error;
@@ -255,7 +256,9 @@ fn process(
     job: FrameJob,
     plan: &Plan,
     cfg: &Config,
-    detector: &mut Detector,
+    detector: &mut Option<Detector>,
+    label2: Option<&Label2Boxes>,
+    class_names: &[String],
 ) -> Result<FrameResult, Error> {
     let t0 = Instant::now();
     let msg: PointCloud2 =
@@ -308,7 +311,12 @@ fn process(
                         cam.topic, img.width, img.height, cam.model.width, cam.model.height
                     )));
                 }
-                dets.push(detector.detect(img)?);
+                // Ground-truth 2D boxes (kitti-label2) replace the detector.
+                match (label2, detector.as_mut()) {
+                    (Some(l), _) => dets.push(l.frame(job.frame, class_names)?),
+                    (None, Some(d)) => dets.push(d.detect(img)?),
+                    (None, None) => return Err(Error::Thread("no detector".into())),
+                }
             }
         }
     }
@@ -325,7 +333,7 @@ fn process(
             detections: d,
         })
         .collect();
-    let labels = label_frame(&cloud.xyz, &views, &cfg.fusion, &cfg.denoise);
+    let labels = label_frame(&cloud.xyz, &views, &cfg.fusion, &cfg.denoise, class_names);
     Ok(FrameResult {
         frame: job.frame,
         cloud,
@@ -357,8 +365,10 @@ pub fn run(
     // ONNX sessions take a while to build: build them, one per worker, while the bag is
     // indexed. They exist before any frame is processed, so a missing runtime or model fails
     // the run at once.
+    // With ground-truth 2D boxes no detector runs, so no session is built.
+    let sessions = if cfg.detections.is_some() { 0 } else { threads };
     let (plan, detectors) = std::thread::scope(|s| {
-        let builders: Vec<_> = (0..threads)
+        let builders: Vec<_> = (0..sessions)
             .map(|_| s.spawn(|| Detector::new(&cfg.detector, opts.runtime.as_deref())))
             .collect();
         let plan = plan(&bag, cfg);
@@ -372,14 +382,37 @@ pub fn run(
             .collect();
         (plan, detectors)
     });
-    let mut detectors = detectors?;
+    let detectors = detectors?;
     let plan = plan?;
+    let label2 = match &cfg.detections {
+        Some(d) => {
+            if plan.cameras.len() != 1 {
+                return Err(Error::Config(crate::config::ConfigError::Invalid {
+                    field: "detections".into(),
+                    message: format!(
+                        "kitti-label2 boxes belong to one camera (KITTI camera 2) but the run has {}; choose it with cameras / --camera",
+                        plan.cameras.len()
+                    ),
+                }));
+            }
+            Some(Label2Boxes::new(d, &bag.custom_data, plan.frames.len())?)
+        }
+        None => None,
+    };
+    let mut detectors: Vec<Option<Detector>> = if label2.is_some() {
+        (0..threads).map(|_| None).collect()
+    } else {
+        detectors.into_iter().map(Some).collect()
+    };
     let plan_s = wall.elapsed().as_secs_f64();
     let total = plan.frames.len();
     progress.started(total);
     detectors.truncate(total.max(1));
     let threads = detectors.len();
-    let class_names: Vec<String> = detectors[0].class_names().to_vec();
+    let class_names: Vec<String> = match detectors.first() {
+        Some(Some(d)) => d.class_names().to_vec(),
+        _ => COCO_CLASSES.iter().map(|c| c.to_string()).collect(),
+    };
     let camera_names: Vec<String> = plan.cameras.iter().map(|c| c.name.clone()).collect();
 
     // The config as recorded: file paths made absolute, so the run repeats from anywhere.
@@ -395,6 +428,7 @@ pub fn run(
     {
         recorded.detector.class_names = Some(p);
     }
+    recorded.detections = label2.as_ref().map(Label2Boxes::recorded);
     let method = serde_json::to_string(&cfg.denoise).unwrap_or_default();
     let mut writer = DatasetWriter::create(
         out,
@@ -452,12 +486,13 @@ pub fn run(
         let mut workers = Vec::new();
         for mut det in detectors.drain(..) {
             let (rx, tx, plan, abort) = (job_rx.clone(), res_tx.clone(), &plan, &abort);
+            let (label2, class_names) = (label2.as_ref(), &class_names);
             workers.push(s.spawn(move || {
                 for job in rx.iter() {
                     if abort.is_set() {
                         break;
                     }
-                    let r = process(job, plan, cfg, &mut det);
+                    let r = process(job, plan, cfg, &mut det, label2, class_names);
                     let failed = r.is_err();
                     if tx.send(r).is_err() || failed {
                         abort.set();
