@@ -450,6 +450,12 @@ impl Store {
         Ok(r.as_ref().map(job_from_row))
     }
 
+    async fn job_or_not_found(&self, id: &str) -> Result<Job, StoreError> {
+        self.job(id)
+            .await?
+            .ok_or_else(|| StoreError::NotFound(format!("no job {id}")))
+    }
+
     /// Jobs, newest first; with the total count for paging.
     pub async fn jobs(
         &self,
@@ -512,19 +518,14 @@ impl Store {
                 .execute(&self.pool)
                 .await?;
             if r.rows_affected() == 0 {
-                let job = self
-                    .job(id)
-                    .await?
-                    .ok_or_else(|| StoreError::NotFound(format!("no job {id}")))?;
+                let job = self.job_or_not_found(id).await?;
                 return Err(StoreError::Conflict(format!(
                     "job {id} is {} and cannot be canceled",
                     job.state.as_str()
                 )));
             }
         }
-        self.job(id)
-            .await?
-            .ok_or_else(|| StoreError::NotFound(format!("no job {id}")))
+        self.job_or_not_found(id).await
     }
 
     /// A failed or canceled job goes back to the queue with a fresh set of attempts.
@@ -535,18 +536,13 @@ impl Store {
             .execute(&self.pool)
             .await?;
         if r.rows_affected() == 0 {
-            let job = self
-                .job(id)
-                .await?
-                .ok_or_else(|| StoreError::NotFound(format!("no job {id}")))?;
+            let job = self.job_or_not_found(id).await?;
             return Err(StoreError::Conflict(format!(
                 "job {id} is {}; only failed or canceled jobs can be retried",
                 job.state.as_str()
             )));
         }
-        self.job(id)
-            .await?
-            .ok_or_else(|| StoreError::NotFound(format!("no job {id}")))
+        self.job_or_not_found(id).await
     }
 
     /// Deletes a job that is not running, with its results.

@@ -36,6 +36,24 @@ struct Pose {
     position: Point,
     orientation: Quat,
 }
+
+impl Pose {
+    fn identity() -> Pose {
+        Pose {
+            position: Point {
+                x: 0.0,
+                y: 0.0,
+                z: 0.0,
+            },
+            orientation: Quat {
+                x: 0.0,
+                y: 0.0,
+                z: 0.0,
+                w: 1.0,
+            },
+        }
+    }
+}
 #[derive(Serialize)]
 struct Color {
     r: f32,
@@ -171,19 +189,7 @@ fn detections(header: Header, boxes: &[&crate::dataset::BoxRow]) -> Detection2DA
                         score: b.score as f64,
                     },
                     pose: PoseWithCovariance {
-                        pose: Pose {
-                            position: Point {
-                                x: 0.0,
-                                y: 0.0,
-                                z: 0.0,
-                            },
-                            orientation: Quat {
-                                x: 0.0,
-                                y: 0.0,
-                                z: 0.0,
-                                w: 1.0,
-                            },
-                        },
+                        pose: Pose::identity(),
                         covariance: Covariance([0.0; 36]),
                     },
                 }],
@@ -213,19 +219,7 @@ fn marker(header: &Header, ns: &str, id: i32, kind: i32, action: i32) -> Marker 
         id,
         kind,
         action,
-        pose: Pose {
-            position: Point {
-                x: 0.0,
-                y: 0.0,
-                z: 0.0,
-            },
-            orientation: Quat {
-                x: 0.0,
-                y: 0.0,
-                z: 0.0,
-                w: 1.0,
-            },
-        },
+        pose: Pose::identity(),
         scale: Point {
             x: 1.0,
             y: 1.0,
