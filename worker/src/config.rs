@@ -133,11 +133,18 @@ pub fn default_model_path() -> PathBuf {
 pub struct FusionConfig {
     /// Points nearer than this to the camera plane (m) are not projected.
     pub min_depth: f64,
+    /// Objects of different cameras whose points come this close (m) are one object seen
+    /// twice, when their union still fits the class (see `fusion::merge_across_cameras`);
+    /// 0 = never merge.
+    pub merge_distance: f32,
 }
 
 impl Default for FusionConfig {
     fn default() -> Self {
-        FusionConfig { min_depth: 0.1 }
+        FusionConfig {
+            min_depth: 0.1,
+            merge_distance: 0.5,
+        }
     }
 }
 
@@ -349,6 +356,10 @@ impl Config {
                 "fusion.min_depth",
                 format!("{} is not a non-negative number", self.fusion.min_depth),
             );
+        }
+        let md = self.fusion.merge_distance;
+        if !(0.0..=10.0).contains(&md) {
+            return bad("fusion.merge_distance", format!("{md} is not in 0..=10 m"));
         }
         if self.denoise.k == 0 || self.denoise.k > 64 {
             return bad("denoise.k", format!("{} is not in 1..=64", self.denoise.k));

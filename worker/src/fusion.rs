@@ -4,7 +4,7 @@
 //! Everything here is a pure function over in-memory data: the cloud, the calibration and
 //! the detections in, per-point instances and boxes out.
 
-use std::collections::HashSet;
+use std::collections::{HashMap, HashSet};
 use std::time::{Duration, Instant};
 
 use crate::boxfit::{fit_box, fit_lshape, size_prior, Box3d};
@@ -147,6 +147,11 @@ pub struct FusionTimings {
 /// nearer object occludes what is behind it, so a point both could explain is far more
 /// likely on the front one. `ground`, `cluster` and `geometric` first fit the ground of the
 /// whole sweep; `geometric` resolves the boxes front to back (see [`label_scene`]).
+///
+/// Every method ends with the same rule for overlapping cameras: the objects two cameras
+/// made of one thing are merged into one instance with one box when their points form one
+/// cluster and their union still fits the class ([`merge_groups`]); otherwise they stay
+/// apart and the points both claimed went to the nearer one, as within one camera.
 pub fn label_frame(
     xyz: &[[f32; 3]],
     views: &[CameraView<'_>],
@@ -155,7 +160,9 @@ pub fn label_frame(
     class_names: &[String],
 ) -> FrameLabels {
     match dn.method {
-        DenoiseMethod::None | DenoiseMethod::Kmeans => label_per_frustum(xyz, views, fusion, dn),
+        DenoiseMethod::None | DenoiseMethod::Kmeans => {
+            label_per_frustum(xyz, views, fusion, dn, class_names)
+        }
         DenoiseMethod::Ground | DenoiseMethod::Cluster | DenoiseMethod::Geometric => {
             label_scene(xyz, views, fusion, dn, class_names)
         }
@@ -218,6 +225,7 @@ fn label_per_frustum(
     views: &[CameraView<'_>],
     fusion: &FusionConfig,
     dn: &DenoiseConfig,
+    class_names: &[String],
 ) -> FrameLabels {
     let n = xyz.len();
     let mut timings = FusionTimings::default();
@@ -251,7 +259,8 @@ fn label_per_frustum(
             claims.push((kept, vi, di));
         }
     }
-    let (instance, members, owners) = resolve_by_range(xyz, views, claims);
+    let resolved = resolve_by_range(xyz, views, claims);
+    let (instance, members, owners, _) = merge_resolved(xyz, views, fusion, class_names, resolved);
     timings.denoise = t1.elapsed();
 
     let t2 = Instant::now();
@@ -578,10 +587,36 @@ fn label_scene(
     let t2 = Instant::now();
     let instances: Vec<Instance>;
     let instance = if geometric {
-        instances = objects
+        let boxes: Vec<Box3d> = objects.iter().map(|o| o.box3d).collect();
+        let members = objects.into_iter().map(|o| (o.points, (o.view, o.det)));
+        let (members, owners): (Vec<_>, Vec<_>) = members.unzip();
+        let (instance, members, owners, groups) =
+            merge_resolved(xyz, views, fusion, class_names, (instance, members, owners));
+        instances = members
             .iter()
+            .zip(&owners)
+            .zip(&groups)
             .enumerate()
-            .map(|(k, o)| instance_of(k, views, o.view, o.det, o.box3d, o.points.len()))
+            .map(|(k, ((pts, &(vi, di)), group))| {
+                let box3d = match group.as_slice() {
+                    [one] => boxes[*one],
+                    // Seen by several cameras: one box over all its points, down to the
+                    // lowest (each part's box was lowered to its own lowest point).
+                    _ => {
+                        let mut b = fit(pts, vi, di);
+                        let bottom = b.center[2] - b.height / 2.0;
+                        let low = pts
+                            .iter()
+                            .map(|&i| xyz[i as usize][2])
+                            .fold(bottom, f32::min);
+                        let top = bottom + b.height;
+                        b.center[2] = (low + top) / 2.0;
+                        b.height = top - low;
+                        b
+                    }
+                };
+                instance_of(k, views, vi, di, box3d, pts.len())
+            })
             .collect();
         instance
     } else {
@@ -590,7 +625,9 @@ fn label_scene(
             .into_iter()
             .map(|o| (o.points, o.view, o.det))
             .collect();
-        let (instance, members, owners) = resolve_by_range(xyz, views, claims);
+        let resolved = resolve_by_range(xyz, views, claims);
+        let (instance, members, owners, _) =
+            merge_resolved(xyz, views, fusion, class_names, resolved);
         instances = members
             .iter()
             .zip(&owners)
@@ -604,4 +641,482 @@ fn label_scene(
     };
     timings.boxes = t2.elapsed() + box_time;
     finish(instance, instances, &candidate, timings)
+}
+
+/// Road vehicles: a detector often calls one vehicle `car` in one view and `truck` in the
+/// other, so these merge with each other across cameras.
+fn vehicle(name: &str) -> bool {
+    matches!(name, "car" | "truck" | "bus")
+}
+
+/// Applies the cross-camera merge rule ([`merge_groups`]) to resolved claims: instance ids
+/// are renumbered in the order of each group's first member, and each group is led by its
+/// highest-scoring detection. Also returns, per merged object, the indices of the objects
+/// it was made of.
+fn merge_resolved(
+    xyz: &[[f32; 3]],
+    views: &[CameraView<'_>],
+    fusion: &FusionConfig,
+    class_names: &[String],
+    (mut instance, members, owners): Resolved,
+) -> (
+    Vec<u32>,
+    Vec<Vec<u32>>,
+    Vec<(usize, usize)>,
+    Vec<Vec<usize>>,
+) {
+    let groups = merge_groups(xyz, views, fusion, class_names, &members, &owners);
+    if groups.len() == members.len() {
+        let singles = (0..members.len()).map(|k| vec![k]).collect();
+        return (instance, members, owners, singles);
+    }
+    let score = |(vi, di): (usize, usize)| views[vi].detections[di].score;
+    let mut new_members = Vec::with_capacity(groups.len());
+    let mut new_owners = Vec::with_capacity(groups.len());
+    for (g, group) in groups.iter().enumerate() {
+        let mut pts: Vec<u32> = group
+            .iter()
+            .flat_map(|&k| members[k].iter().copied())
+            .collect();
+        pts.sort_unstable();
+        pts.dedup();
+        for &i in &pts {
+            instance[i as usize] = g as u32 + 1;
+        }
+        let lead = group
+            .iter()
+            .map(|&k| owners[k])
+            .max_by(|a, b| score(*a).total_cmp(&score(*b)))
+            .expect("a group has a member");
+        new_members.push(pts);
+        new_owners.push(lead);
+    }
+    (instance, new_members, new_owners, groups)
+}
+
+/// The rule for one object seen by several cameras, given the objects each camera's boxes
+/// made (after points claimed twice went to the nearer object). Two objects from
+/// **different** cameras are one object when
+/// 1. their classes agree (the same class, or both road vehicles),
+/// 2. their points form one cluster: a point of one lies within `fusion.merge_distance` of
+///    a point of the other, and
+/// 3. the union still fits the leading class: its fitted box is at most 1.25 × the class's
+///    prior length and 1.5 × its prior width (plus the merge distance), or, for a class with
+///    no size prior, the two footprints overlap.
+///
+/// Otherwise they stay two objects. The rule is transitive (an object seen by three cameras
+/// becomes one); objects of the same camera never merge here: one camera's boxes are
+/// resolved by the denoising already. Returns the groups in the order of their first member.
+fn merge_groups(
+    xyz: &[[f32; 3]],
+    views: &[CameraView<'_>],
+    fusion: &FusionConfig,
+    class_names: &[String],
+    members: &[Vec<u32>],
+    owners: &[(usize, usize)],
+) -> Vec<Vec<usize>> {
+    let n = members.len();
+    let md = fusion.merge_distance;
+    let singles = || (0..n).map(|k| vec![k]).collect();
+    if md <= 0.0 || n < 2 {
+        return singles();
+    }
+    let det = |k: usize| &views[owners[k].0].detections[owners[k].1];
+    let camera = |k: usize| views[owners[k].0].camera;
+    let names = |k: usize| det(k).class_id;
+    let bounds: Vec<([f32; 3], [f32; 3])> = members
+        .iter()
+        .map(|m| {
+            m.iter().fold(
+                ([f32::INFINITY; 3], [f32::NEG_INFINITY; 3]),
+                |(lo, hi), &i| {
+                    let p = xyz[i as usize];
+                    (
+                        [lo[0].min(p[0]), lo[1].min(p[1]), lo[2].min(p[2])],
+                        [hi[0].max(p[0]), hi[1].max(p[1]), hi[2].max(p[2])],
+                    )
+                },
+            )
+        })
+        .collect();
+    let near = |a: usize, b: usize| {
+        let ((la, ha), (lb, hb)) = (bounds[a], bounds[b]);
+        (0..3).all(|d| la[d] <= hb[d] + md && lb[d] <= ha[d] + md)
+    };
+    let mut pairs = Vec::new();
+    for a in 0..n {
+        for b in a + 1..n {
+            if camera(a) != camera(b) && !members[a].is_empty() && near(a, b) {
+                pairs.push((a, b));
+            }
+        }
+    }
+    if pairs.is_empty() {
+        return singles();
+    }
+    let cell = |p: [f32; 3]| {
+        [
+            (p[0] / md).floor() as i32,
+            (p[1] / md).floor() as i32,
+            (p[2] / md).floor() as i32,
+        ]
+    };
+    let mut grids: HashMap<usize, HashMap<[i32; 3], Vec<u32>>> = HashMap::new();
+    let mut touching = |a: usize, b: usize| {
+        // Look up the smaller object's points in a grid of the larger.
+        let (small, large) = if members[a].len() <= members[b].len() {
+            (a, b)
+        } else {
+            (b, a)
+        };
+        let grid = grids.entry(large).or_insert_with(|| {
+            let mut g: HashMap<[i32; 3], Vec<u32>> = HashMap::new();
+            for &i in &members[large] {
+                g.entry(cell(xyz[i as usize])).or_default().push(i);
+            }
+            g
+        });
+        let md2 = md * md;
+        members[small].iter().any(|&i| {
+            let p = xyz[i as usize];
+            let c = cell(p);
+            (-1..=1).any(|dx| {
+                (-1..=1).any(|dy| {
+                    (-1..=1).any(|dz| {
+                        grid.get(&[c[0] + dx, c[1] + dy, c[2] + dz])
+                            .is_some_and(|v| {
+                                v.iter().any(|&j| {
+                                    let q = xyz[j as usize];
+                                    let d = [p[0] - q[0], p[1] - q[1], p[2] - q[2]];
+                                    d[0] * d[0] + d[1] * d[1] + d[2] * d[2] <= md2
+                                })
+                            })
+                    })
+                })
+            })
+        })
+    };
+    // Union-find over the objects; a group keeps its members and its leader.
+    let mut parent: Vec<usize> = (0..n).collect();
+    fn root(parent: &mut [usize], mut k: usize) -> usize {
+        while parent[k] != k {
+            parent[k] = parent[parent[k]];
+            k = parent[k];
+        }
+        k
+    }
+    let mut group: Vec<Vec<usize>> = (0..n).map(|k| vec![k]).collect();
+    let mut leader: Vec<usize> = (0..n).collect();
+    let class_name = |k: usize| class_names.get(names(k)).map(|s| s.as_str());
+    for (a, b) in pairs {
+        let (ra, rb) = (root(&mut parent, a), root(&mut parent, b));
+        if ra == rb {
+            continue;
+        }
+        let (la, lb) = (leader[ra], leader[rb]);
+        let compatible = names(la) == names(lb)
+            || matches!((class_name(la), class_name(lb)), (Some(x), Some(y)) if vehicle(x) && vehicle(y));
+        // Cameras of one group may not repeat: a camera's own objects stay apart.
+        let cams_a: HashSet<usize> = group[ra].iter().map(|&k| camera(k)).collect();
+        if !compatible || group[rb].iter().any(|&k| cams_a.contains(&camera(k))) {
+            continue;
+        }
+        if !touching(a, b) {
+            continue;
+        }
+        let lead = if det(la).score >= det(lb).score {
+            la
+        } else {
+            lb
+        };
+        let fits = match class_name(lead).and_then(size_prior) {
+            Some(prior) => {
+                let pts: Vec<[f32; 3]> = group[ra]
+                    .iter()
+                    .chain(&group[rb])
+                    .flat_map(|&k| members[k].iter().map(|&i| xyz[i as usize]))
+                    .collect();
+                let b = fit_box(&pts);
+                b.length <= 1.25 * prior.length + md && b.width <= 1.5 * prior.width + md
+            }
+            None => {
+                let foot = |g: &[usize]| {
+                    g.iter().fold(
+                        [
+                            f32::INFINITY,
+                            f32::INFINITY,
+                            f32::NEG_INFINITY,
+                            f32::NEG_INFINITY,
+                        ],
+                        |f, &k| {
+                            let (lo, hi) = bounds[k];
+                            [
+                                f[0].min(lo[0]),
+                                f[1].min(lo[1]),
+                                f[2].max(hi[0]),
+                                f[3].max(hi[1]),
+                            ]
+                        },
+                    )
+                };
+                let (fa, fb) = (foot(&group[ra]), foot(&group[rb]));
+                fa[0] <= fb[2] && fb[0] <= fa[2] && fa[1] <= fb[3] && fb[1] <= fa[3]
+            }
+        };
+        if !fits {
+            continue;
+        }
+        let (keep, gone) = (ra.min(rb), ra.max(rb));
+        parent[gone] = keep;
+        let moved = std::mem::take(&mut group[gone]);
+        group[keep].extend(moved);
+        group[keep].sort_unstable();
+        leader[keep] = lead;
+    }
+    group.into_iter().filter(|g| !g.is_empty()).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::msgs::{CameraInfo, Header, RegionOfInterest};
+    use nalgebra::Isometry3;
+
+    fn calib() -> CameraCalib {
+        let info = CameraInfo {
+            header: Header::default(),
+            height: 100,
+            width: 100,
+            distortion_model: "plumb_bob".into(),
+            d: vec![0.0; 5],
+            k: [50.0, 0.0, 50.0, 0.0, 50.0, 50.0, 0.0, 0.0, 1.0],
+            r: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+            p: [
+                50.0, 0.0, 50.0, 0.0, 0.0, 50.0, 50.0, 0.0, 0.0, 0.0, 1.0, 0.0,
+            ],
+            binning_x: 0,
+            binning_y: 0,
+            roi: RegionOfInterest::default(),
+        };
+        CameraCalib {
+            model: crate::calib::CameraModel::from_camera_info("c", &info).unwrap(),
+            cam_from_lidar: Isometry3::identity(),
+        }
+    }
+
+    /// A block of points every 0.2 m over `[x0, x1] × [y0, y1] × [0, 1.4]`.
+    fn block(xyz: &mut Vec<[f32; 3]>, x: [f32; 2], y: [f32; 2]) -> Vec<u32> {
+        let mut idx = Vec::new();
+        let steps = |a: f32, b: f32| ((b - a) / 0.2).round() as i32;
+        for i in 0..=steps(x[0], x[1]) {
+            for j in 0..=steps(y[0], y[1]) {
+                for k in 0..=7 {
+                    idx.push(xyz.len() as u32);
+                    xyz.push([x[0] + 0.2 * i as f32, y[0] + 0.2 * j as f32, 0.2 * k as f32]);
+                }
+            }
+        }
+        idx
+    }
+
+    fn det(class_id: usize, score: f32) -> Detection {
+        Detection {
+            class_id,
+            score,
+            bbox: [0.0, 0.0, 10.0, 10.0],
+        }
+    }
+
+    fn names() -> Vec<String> {
+        ["person", "car", "truck", "chair"]
+            .iter()
+            .map(|s| s.to_string())
+            .collect()
+    }
+
+    #[test]
+    fn one_car_seen_by_two_cameras_becomes_one_object() {
+        let c = calib();
+        let (d0, d1) = ([det(1, 0.9)], [det(2, 0.6)]);
+        let views = [
+            CameraView {
+                camera: 0,
+                calib: &c,
+                detections: &d0,
+            },
+            CameraView {
+                camera: 1,
+                calib: &c,
+                detections: &d1,
+            },
+        ];
+        let mut xyz = Vec::new();
+        // Front and back half of a 4.2 m car, 0.2 m apart: one cluster.
+        let front = block(&mut xyz, [10.0, 12.0], [0.0, 1.8]);
+        let back = block(&mut xyz, [12.2, 14.2], [0.0, 1.8]);
+        let fusion = FusionConfig::default();
+        let groups = merge_groups(
+            &xyz,
+            &views,
+            &fusion,
+            &names(),
+            &[front.clone(), back.clone()],
+            &[(0, 0), (1, 0)],
+        );
+        assert_eq!(groups, vec![vec![0, 1]]);
+
+        let mut instance = vec![0u32; xyz.len()];
+        front.iter().for_each(|&i| instance[i as usize] = 1);
+        back.iter().for_each(|&i| instance[i as usize] = 2);
+        let (instance, members, owners, groups) = merge_resolved(
+            &xyz,
+            &views,
+            &fusion,
+            &names(),
+            (
+                instance,
+                vec![front.clone(), back.clone()],
+                vec![(0, 0), (1, 0)],
+            ),
+        );
+        assert_eq!(members.len(), 1);
+        assert_eq!(members[0].len(), front.len() + back.len());
+        assert!(instance.iter().all(|&i| i == 1));
+        // The higher-scoring detection (car, camera 0) leads.
+        assert_eq!(owners, vec![(0, 0)]);
+        assert_eq!(groups, vec![vec![0, 1]]);
+
+        // Switched off, they stay two.
+        let off = FusionConfig {
+            merge_distance: 0.0,
+            ..fusion
+        };
+        let groups = merge_groups(
+            &xyz,
+            &views,
+            &off,
+            &names(),
+            &[front, back],
+            &[(0, 0), (1, 0)],
+        );
+        assert_eq!(groups.len(), 2);
+    }
+
+    #[test]
+    fn objects_stay_apart_when_far_too_big_same_camera_or_other_class() {
+        let c = calib();
+        let (d0, d1) = ([det(1, 0.9), det(1, 0.8)], [det(1, 0.7), det(0, 0.7)]);
+        let views = [
+            CameraView {
+                camera: 0,
+                calib: &c,
+                detections: &d0,
+            },
+            CameraView {
+                camera: 1,
+                calib: &c,
+                detections: &d1,
+            },
+        ];
+        let fusion = FusionConfig::default();
+        let mut xyz = Vec::new();
+        let a = block(&mut xyz, [10.0, 14.0], [0.0, 1.8]);
+        // 1 m away: two cars.
+        let far = block(&mut xyz, [15.0, 19.0], [0.0, 1.8]);
+        let g = merge_groups(
+            &xyz,
+            &views,
+            &fusion,
+            &names(),
+            &[a.clone(), far],
+            &[(0, 0), (1, 0)],
+        );
+        assert_eq!(g.len(), 2, "1 m apart");
+        // Bumper to bumper: touching, but 8.4 m long is no car.
+        let behind = block(&mut xyz, [14.2, 18.4], [0.0, 1.8]);
+        let g = merge_groups(
+            &xyz,
+            &views,
+            &fusion,
+            &names(),
+            &[a.clone(), behind.clone()],
+            &[(0, 0), (1, 0)],
+        );
+        assert_eq!(g.len(), 2, "two cars in a row");
+        // Same camera: never merged here.
+        let half = block(&mut xyz, [14.2, 15.0], [0.0, 1.8]);
+        let g = merge_groups(
+            &xyz,
+            &views,
+            &fusion,
+            &names(),
+            &[a.clone(), half.clone()],
+            &[(0, 0), (0, 1)],
+        );
+        assert_eq!(g.len(), 2, "one camera");
+        // A person next to a car.
+        let g = merge_groups(
+            &xyz,
+            &views,
+            &fusion,
+            &names(),
+            &[a, half],
+            &[(0, 0), (1, 1)],
+        );
+        assert_eq!(g.len(), 2, "other class");
+    }
+
+    #[test]
+    fn vehicles_merge_across_class_names_and_classes_without_prior_need_overlap() {
+        let c = calib();
+        let (d0, d1) = ([det(1, 0.9), det(3, 0.9)], [det(2, 0.5), det(3, 0.8)]);
+        let views = [
+            CameraView {
+                camera: 0,
+                calib: &c,
+                detections: &d0,
+            },
+            CameraView {
+                camera: 1,
+                calib: &c,
+                detections: &d1,
+            },
+        ];
+        let fusion = FusionConfig::default();
+        let mut xyz = Vec::new();
+        let car = block(&mut xyz, [10.0, 12.0], [0.0, 1.8]);
+        let truck = block(&mut xyz, [12.2, 14.2], [0.0, 1.8]);
+        let g = merge_groups(
+            &xyz,
+            &views,
+            &fusion,
+            &names(),
+            &[car, truck],
+            &[(0, 0), (1, 0)],
+        );
+        assert_eq!(g, vec![vec![0, 1]], "car + truck halves");
+        // Chairs (no size prior) side by side: touching but not overlapping → two.
+        let c1 = block(&mut xyz, [30.0, 30.4], [0.0, 0.4]);
+        let c2 = block(&mut xyz, [30.6, 31.0], [0.0, 0.4]);
+        let g = merge_groups(
+            &xyz,
+            &views,
+            &fusion,
+            &names(),
+            &[c1.clone(), c2],
+            &[(0, 1), (1, 1)],
+        );
+        assert_eq!(g.len(), 2);
+        // Overlapping footprints → one chair.
+        let c3 = block(&mut xyz, [30.2, 30.6], [0.2, 0.6]);
+        let g = merge_groups(
+            &xyz,
+            &views,
+            &fusion,
+            &names(),
+            &[c1, c3],
+            &[(0, 1), (1, 1)],
+        );
+        assert_eq!(g, vec![vec![0, 1]]);
+    }
 }
