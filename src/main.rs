@@ -34,6 +34,8 @@ enum Command {
     Eval(Box<eval_cmd::EvalArgs>),
     /// Export a job, a dataset, or a `run` output directory as KITTI, OpenPCDet, Parquet or MCAP.
     Export(Box<ExportArgs>),
+    /// API tokens of a data directory: create (shown once), list, revoke.
+    Token(Box<TokenArgs>),
     /// List the topics of a bag with their types and message counts.
     Topics {
         /// rosbag2 directory or .mcap file
@@ -162,6 +164,16 @@ struct ServiceArgs {
     /// libonnxruntime.so [default: $ORT_DYLIB_PATH, then .ort/]
     #[arg(long, env = "LIDARLABEL_ORT_LIB")]
     ort_lib: Option<PathBuf>,
+    // Access (see `lidarlabel token`). Off loopback, tokens are always required.
+    /// Require API tokens on loopback too
+    #[arg(long, env = "LIDARLABEL_REQUIRE_TOKENS")]
+    require_tokens: bool,
+    /// While tokens are required, answer GET requests (lists, jobs, results, events) without one
+    #[arg(long, env = "LIDARLABEL_PUBLIC_READ")]
+    public_read: bool,
+    /// Serve a non-loopback address without any authentication (trusted networks only)
+    #[arg(long, env = "LIDARLABEL_INSECURE_NO_AUTH")]
+    insecure_no_auth: bool,
     /// A TOML file with any of these settings
     #[arg(long, env = "LIDARLABEL_SETTINGS")]
     #[serde(skip)]
@@ -224,6 +236,9 @@ fn service_settings(a: ServiceArgs) -> Result<lidarlabel_server::Settings> {
         ort_lib: a.ort_lib.or(file.ort_lib),
         // Absolute, so worker processes started elsewhere find the same file.
         default_model: Some(std::fs::canonicalize(&model).unwrap_or(model)),
+        require_tokens: a.require_tokens || file.require_tokens,
+        public_read: a.public_read || file.public_read,
+        insecure_no_auth: a.insecure_no_auth || file.insecure_no_auth,
     })
 }
 
@@ -238,6 +253,99 @@ fn service(args: ServiceArgs, serve: bool) -> Result<()> {
         } else {
             lidarlabel_server::work(settings).await
         }
+    })
+}
+
+#[derive(clap::Args)]
+struct TokenArgs {
+    /// The service's data directory
+    #[arg(
+        long = "data",
+        env = "LIDARLABEL_DATA",
+        default_value = "lidarlabel-data",
+        global = true
+    )]
+    data: PathBuf,
+    #[command(subcommand)]
+    action: TokenAction,
+}
+
+#[derive(Subcommand)]
+enum TokenAction {
+    /// Create a token and print it on stdout: it is shown only now (the database keeps its hash)
+    Create {
+        /// read: GET endpoints, events and the dashboard's views; admin: everything
+        #[arg(long, default_value = "read", value_parser = ["read", "admin"])]
+        scope: String,
+        /// What the token is for (shown by `token list`)
+        #[arg(long, default_value = "")]
+        name: String,
+    },
+    /// List the tokens (ids, names, scopes, dates; never the tokens themselves)
+    List,
+    /// Revoke a token by id: the next request that carries it is refused
+    Revoke {
+        /// The token's id (tok_..., from `token list`)
+        id: String,
+    },
+}
+
+fn token_cmd(a: TokenArgs) -> Result<()> {
+    use lidarlabel_server::auth;
+    let settings = service_settings(ServiceArgs {
+        data: Some(a.data.clone()),
+        ..Default::default()
+    })?;
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()?;
+    rt.block_on(async {
+        let (_, store) = lidarlabel_server::open_data(&settings).await?;
+        let pool = store.pool();
+        match a.action {
+            TokenAction::Create { scope, name } => {
+                let scope: auth::Scope = scope.parse().map_err(anyhow::Error::msg)?;
+                let (t, secret) = auth::create(pool, scope, &name).await?;
+                eprintln!(
+                    "created {} token {}{} in {}; it is shown only this once:",
+                    t.scope.as_str(),
+                    t.id,
+                    if name.is_empty() {
+                        String::new()
+                    } else {
+                        format!(" ({name})")
+                    },
+                    a.data.display()
+                );
+                println!("{secret}");
+            }
+            TokenAction::List => {
+                let tokens = auth::list(pool).await?;
+                println!(
+                    "{:<18} {:<6} {:<26} {:<26} NAME",
+                    "ID", "SCOPE", "CREATED", "REVOKED"
+                );
+                for t in tokens {
+                    println!(
+                        "{:<18} {:<6} {:<26} {:<26} {}",
+                        t.id,
+                        t.scope.as_str(),
+                        lidarlabel_server::store::rfc3339(t.created_at),
+                        t.revoked_at
+                            .map_or("-".into(), lidarlabel_server::store::rfc3339),
+                        t.name
+                    );
+                }
+            }
+            TokenAction::Revoke { id } => {
+                if auth::revoke(pool, &id).await? {
+                    eprintln!("revoked {id}");
+                } else {
+                    eprintln!("{id} was already revoked");
+                }
+            }
+        }
+        anyhow::Ok(())
     })
 }
 
@@ -610,6 +718,7 @@ fn main() -> ExitCode {
         Command::Worker(a) => service(*a, false),
         Command::Eval(a) => eval_cmd::run(*a),
         Command::Export(a) => export_cmd(*a),
+        Command::Token(a) => token_cmd(*a),
         Command::Topics { bag } => topics(bag),
     };
     match r {

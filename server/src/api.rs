@@ -31,6 +31,8 @@ pub struct AppState {
     pub events: broadcast::Sender<Job>,
     pub upload_bytes: AtomicU64,
     pub uploads_total: AtomicU64,
+    /// Who may do what (auth.rs), checked by the outermost layer of [`router`].
+    pub auth: crate::auth::Policy,
 }
 
 #[derive(Debug, Clone)]
@@ -77,6 +79,8 @@ pub fn router(state: Shared) -> axum::Router {
         .routes(routes!(metrics))
         .merge(crate::dashboard::router())
         .split_for_parts();
+    let mut api = api;
+    crate::auth::document(&mut api);
     let api = Arc::new(api);
     router
         .route(
@@ -88,6 +92,11 @@ pub fn router(state: Shared) -> axum::Router {
         )
         // Uploads are streamed and limited by `max_upload_bytes`, not by axum's buffer limit.
         .layer(axum::extract::DefaultBodyLimit::disable())
+        // Outermost: a request without the right token is answered before its body is read.
+        .layer(axum::middleware::from_fn_with_state(
+            state.clone(),
+            crate::auth::layer,
+        ))
         .with_state(state)
 }
 

@@ -3,6 +3,7 @@
 //! the pipeline wrote.
 
 pub mod api;
+pub mod auth;
 pub mod config_check;
 pub mod dashboard;
 pub mod datasets;
@@ -40,6 +41,11 @@ pub struct Settings {
     pub heartbeat: Duration,
     pub ort_lib: Option<PathBuf>,
     pub default_model: Option<PathBuf>,
+    // Access (auth.rs): tokens are on off loopback unless `insecure_no_auth`, and wherever
+    // `require_tokens`; `public_read` opens GET requests while they are on.
+    pub require_tokens: bool,
+    pub public_read: bool,
+    pub insecure_no_auth: bool,
 }
 
 /// An opened data directory: layout and store, with crash leftovers cleared.
@@ -137,7 +143,14 @@ pub async fn shutdown_signal() {
 
 /// Runs the API server (and its in-process workers) until SIGTERM or Ctrl-C.
 pub async fn serve(settings: Settings) -> anyhow::Result<()> {
+    let auth = auth::Policy::resolve(
+        settings.listen,
+        settings.require_tokens,
+        settings.public_read,
+        settings.insecure_no_auth,
+    )?;
     let (layout, store) = open_data(&settings).await?;
+    auth::check_startup(store.pool(), auth, settings.listen, &settings.data_dir).await?;
     layout.clear_tmp()?;
     remove_orphans(&layout, &store).await?;
     let (events, _) = tokio::sync::broadcast::channel(1024);
@@ -156,6 +169,7 @@ pub async fn serve(settings: Settings) -> anyhow::Result<()> {
         events,
         upload_bytes: AtomicU64::new(0),
         uploads_total: AtomicU64::new(0),
+        auth,
     });
     tokio::spawn(api::watch_jobs(state.clone()));
     // Leases of jobs whose worker died are returned even when no worker is claiming.
