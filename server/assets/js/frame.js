@@ -2,7 +2,7 @@
 // projected onto it, coloured by label (unlabelled points faint), and the sweep from above
 // with the 3D boxes and their heading. ← → step through frames, Home / End jump.
 
-import { api } from "./api.js";
+import { api, loadImage } from "./api.js";
 import { classColor, UNLABELLED, UNLABELLED_BEV } from "./colors.js";
 import { clear, fmtInt, fmtNum, h, s, shortId } from "./dom.js";
 
@@ -56,7 +56,7 @@ function cameraPanel(view, cam, boxes, loads) {
         }, { once: true });
       }),
     );
-    img.src = cam.image;
+    loadImage(img, cam.image);
     wrap.append(img);
   } else {
     wrap.append(h("div", { class: "cam-image no-image" }, "no image within the sync tolerance"));
