@@ -265,7 +265,7 @@ fn tokens_gate_writes_and_reads_and_revocation_is_immediate() {
             }
             let bytes = std::fs::read(e.path()).unwrap();
             assert!(
-                !bytes.windows(64).any(|w| w == secret[4..].as_bytes()),
+                !bytes.windows(64).any(|w| w == &secret.as_bytes()[4..]),
                 "{name} holds a token in plain text"
             );
         }
