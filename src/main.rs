@@ -162,6 +162,30 @@ struct ServiceArgs {
     /// libonnxruntime.so [default: $ORT_DYLIB_PATH, then .ort/]
     #[arg(long, env = "LIDARLABEL_ORT_LIB")]
     ort_lib: Option<PathBuf>,
+    /// Uploads in progress at once; more are refused with 503 and Retry-After [default: 4]
+    #[arg(long, env = "LIDARLABEL_MAX_CONCURRENT_UPLOADS")]
+    max_concurrent_uploads: Option<usize>,
+    /// Time a request other than an upload may take until its response starts, seconds
+    /// (event streams and downloads then stream on) [default: 60]
+    #[arg(long, env = "LIDARLABEL_REQUEST_TIMEOUT_SECS")]
+    request_timeout_secs: Option<f64>,
+    /// Time an upload's body may send nothing before it is refused with 408, seconds [default: 60]
+    #[arg(long, env = "LIDARLABEL_UPLOAD_IDLE_TIMEOUT_SECS")]
+    upload_idle_timeout_secs: Option<f64>,
+    /// Free space of the data directory's disk that uploads may not take, bytes; an upload that
+    /// does not fit is refused with 507 [default: 1073741824 = 1 GiB]
+    #[arg(long, env = "LIDARLABEL_DISK_RESERVE_BYTES")]
+    disk_reserve_bytes: Option<u64>,
+    /// Wall time a job may run before it fails, seconds; 0 = no limit [default: 86400]
+    #[arg(long, env = "LIDARLABEL_JOB_TIME_BUDGET_SECS")]
+    job_time_budget_secs: Option<f64>,
+    /// Resident memory of the worker process a job may reach before it fails, MB (10^6 bytes);
+    /// 0 = no limit [default: 3/4 of the physical memory]
+    #[arg(long, env = "LIDARLABEL_JOB_MEMORY_BUDGET_MB")]
+    job_memory_budget_mb: Option<u64>,
+    /// worker only: hard cap on the process's address space (RLIMIT_AS), MB; 0 = none [default: 0]
+    #[arg(long, env = "LIDARLABEL_ADDRESS_SPACE_LIMIT_MB")]
+    address_space_limit_mb: Option<u64>,
     /// A TOML file with any of these settings
     #[arg(long, env = "LIDARLABEL_SETTINGS")]
     #[serde(skip)]
@@ -198,6 +222,46 @@ fn service_settings(a: ServiceArgs) -> Result<lidarlabel_server::Settings> {
         .model
         .or(file.model)
         .unwrap_or_else(lidarlabel_worker::config::default_model_path);
+    let secs = |v: Option<f64>, default: f64, what: &str| -> Result<std::time::Duration> {
+        let v = v.unwrap_or(default);
+        anyhow::ensure!(
+            v >= 0.0 && v.is_finite(),
+            "{what} must be a number of seconds >= 0"
+        );
+        Ok(std::time::Duration::from_secs_f64(v))
+    };
+    let max_concurrent_uploads = a
+        .max_concurrent_uploads
+        .or(file.max_concurrent_uploads)
+        .unwrap_or(4);
+    anyhow::ensure!(
+        max_concurrent_uploads >= 1,
+        "max-concurrent-uploads must be at least 1"
+    );
+    let request_timeout = secs(
+        a.request_timeout_secs.or(file.request_timeout_secs),
+        60.0,
+        "request-timeout-secs",
+    )?;
+    let upload_idle_timeout = secs(
+        a.upload_idle_timeout_secs.or(file.upload_idle_timeout_secs),
+        60.0,
+        "upload-idle-timeout-secs",
+    )?;
+    let job_time = secs(
+        a.job_time_budget_secs.or(file.job_time_budget_secs),
+        86_400.0,
+        "job-time-budget-secs",
+    )?;
+    let job_memory_mb = a
+        .job_memory_budget_mb
+        .or(file.job_memory_budget_mb)
+        .or_else(|| physical_memory_bytes().map(|b| b / 4 * 3 / 1_000_000))
+        .unwrap_or(0);
+    let address_space_mb = a
+        .address_space_limit_mb
+        .or(file.address_space_limit_mb)
+        .unwrap_or(0);
     Ok(lidarlabel_server::Settings {
         listen: a
             .listen
@@ -224,7 +288,28 @@ fn service_settings(a: ServiceArgs) -> Result<lidarlabel_server::Settings> {
         ort_lib: a.ort_lib.or(file.ort_lib),
         // Absolute, so worker processes started elsewhere find the same file.
         default_model: Some(std::fs::canonicalize(&model).unwrap_or(model)),
+        max_concurrent_uploads,
+        request_timeout,
+        upload_idle_timeout,
+        disk_reserve_bytes: a
+            .disk_reserve_bytes
+            .or(file.disk_reserve_bytes)
+            .unwrap_or(1 << 30),
+        job_budget: lidarlabel_worker::jobs::Budget {
+            time: (!job_time.is_zero()).then_some(job_time),
+            memory: (job_memory_mb > 0).then(|| job_memory_mb.saturating_mul(1_000_000)),
+        },
+        worker_address_space_bytes: (address_space_mb > 0)
+            .then(|| address_space_mb.saturating_mul(1_000_000)),
     })
+}
+
+/// MemTotal of /proc/meminfo, for the default memory budget.
+fn physical_memory_bytes() -> Option<u64> {
+    let info = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = info.lines().find(|l| l.starts_with("MemTotal:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
 }
 
 fn service(args: ServiceArgs, serve: bool) -> Result<()> {

@@ -39,7 +39,18 @@ pub struct Limits {
     pub archive: ArchiveLimits,
     pub max_attempts: i64,
     pub max_queued_jobs: i64,
+    /// Permits of the uploads in progress; none left = 503 with Retry-After.
+    pub uploads: Arc<tokio::sync::Semaphore>,
+    pub max_concurrent_uploads: usize,
+    /// Longest a request other than an upload may take to produce its response.
+    pub request_timeout: Duration,
+    /// Longest an upload's body may send nothing.
+    pub upload_idle_timeout: Duration,
+    pub disk: storage::DiskGuard,
 }
+
+/// Largest body of a request that is not an upload (job requests, dataset definitions).
+pub const MAX_REQUEST_BODY: usize = 4 << 20;
 
 pub type Shared = Arc<AppState>;
 
@@ -86,9 +97,65 @@ pub fn router(state: Shared) -> axum::Router {
                 async move { Json(api.as_ref().clone()) }
             }),
         )
-        // Uploads are streamed and limited by `max_upload_bytes`, not by axum's buffer limit.
+        // Uploads are streamed and limited by `max_upload_bytes`, not by axum's buffer limit;
+        // every other body is bounded by `bound_requests`.
         .layer(axum::extract::DefaultBodyLimit::disable())
+        .layer(axum::middleware::from_fn_with_state(
+            state.clone(),
+            bound_requests,
+        ))
         .with_state(state)
+}
+
+fn is_upload(req: &Request) -> bool {
+    req.uri().path() == "/api/v1/bags"
+        && matches!(
+            *req.method(),
+            axum::http::Method::PUT | axum::http::Method::POST
+        )
+}
+
+fn content_length(headers: &HeaderMap) -> Option<u64> {
+    headers
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse().ok())
+}
+
+/// Requests other than uploads get a total time limit and a bounded body. Uploads have their
+/// own limits (size, disk, idle body) in `upload`, since a big one legitimately takes long.
+/// The limit covers the time until the response starts, so streamed bodies (the event stream,
+/// downloads, exports) are not cut.
+async fn bound_requests(
+    State(s): State<Shared>,
+    req: Request,
+    next: axum::middleware::Next,
+) -> Response {
+    if is_upload(&req) {
+        return next.run(req).await;
+    }
+    if content_length(req.headers()).is_some_and(|n| n > MAX_REQUEST_BODY as u64) {
+        return ApiError::new(
+            StatusCode::PAYLOAD_TOO_LARGE,
+            "too_large",
+            format!("request bodies are limited to {MAX_REQUEST_BODY} bytes (bags go to PUT /api/v1/bags)"),
+        )
+        .into_response();
+    }
+    let req = req.map(|b| Body::new(http_body_util::Limited::new(b, MAX_REQUEST_BODY)));
+    let limit = s.limits.request_timeout;
+    match tokio::time::timeout(limit, next.run(req)).await {
+        Ok(r) => r,
+        Err(_) => ApiError::new(
+            StatusCode::REQUEST_TIMEOUT,
+            "timeout",
+            format!(
+                "the request took longer than {} s (--request-timeout-secs)",
+                limit.as_secs_f64()
+            ),
+        )
+        .into_response(),
+    }
 }
 
 // ---------------------------------------------------------------- bags
@@ -103,7 +170,7 @@ pub struct UploadQuery {
 /// directory packed as .tar, .tar.gz or .zip. Streamed to disk; the same bytes twice give the
 /// same bag.
 #[utoipa::path(put, path = "/api/v1/bags", params(UploadQuery), request_body(content = Vec<u8>, content_type = "application/octet-stream"),
-    responses((status = 201, body = Bag, description = "stored"), (status = 200, body = Bag, description = "already stored"), (status = 400, body = ErrorBody), (status = 413, body = ErrorBody), (status = 415, body = ErrorBody), (status = 422, body = ErrorBody)), tag = "bags")]
+    responses((status = 201, body = Bag, description = "stored"), (status = 200, body = Bag, description = "already stored"), (status = 400, body = ErrorBody), (status = 408, body = ErrorBody, description = "the body sent nothing for the idle timeout"), (status = 413, body = ErrorBody), (status = 415, body = ErrorBody), (status = 422, body = ErrorBody), (status = 503, body = ErrorBody, description = "too many uploads in progress; see Retry-After"), (status = 507, body = ErrorBody, description = "not enough free disk space")), tag = "bags")]
 async fn upload_bag_put(
     State(s): State<Shared>,
     Query(q): Query<UploadQuery>,
@@ -115,7 +182,7 @@ async fn upload_bag_put(
 /// Upload a bag: the raw body as with PUT, or a multipart form with one file field (what the
 /// dashboard sends).
 #[utoipa::path(post, path = "/api/v1/bags", params(UploadQuery), request_body(content = Vec<u8>, content_type = "application/octet-stream"),
-    responses((status = 201, body = Bag), (status = 200, body = Bag), (status = 400, body = ErrorBody), (status = 413, body = ErrorBody), (status = 415, body = ErrorBody), (status = 422, body = ErrorBody)), tag = "bags")]
+    responses((status = 201, body = Bag), (status = 200, body = Bag), (status = 400, body = ErrorBody), (status = 408, body = ErrorBody, description = "the body sent nothing for the idle timeout"), (status = 413, body = ErrorBody), (status = 415, body = ErrorBody), (status = 422, body = ErrorBody), (status = 503, body = ErrorBody, description = "too many uploads in progress; see Retry-After"), (status = 507, body = ErrorBody, description = "not enough free disk space")), tag = "bags")]
 async fn upload_bag_post(
     State(s): State<Shared>,
     Query(q): Query<UploadQuery>,
@@ -130,16 +197,44 @@ async fn upload(s: Shared, q: UploadQuery, req: Request) -> Result<Response, Api
         .get(header::CONTENT_TYPE)
         .and_then(|v| v.to_str().ok())
         .is_some_and(|v| v.starts_with("multipart/form-data"));
-    let mut rx = Receiver::new(&s.layout, s.limits.max_upload_bytes).await?;
+    let declared = content_length(req.headers());
+    // Refused before anything is written: too many uploads at once, a declared size over the
+    // limit (multipart framing adds a little, so only raw bodies), or not enough disk.
+    let permit = match s.limits.uploads.clone().try_acquire_owned() {
+        Ok(p) => p,
+        Err(_) => {
+            let e = ApiError::new(
+                StatusCode::SERVICE_UNAVAILABLE,
+                "too_many_uploads",
+                format!(
+                    "{} uploads are in progress, the limit (--max-concurrent-uploads); try again shortly",
+                    s.limits.max_concurrent_uploads
+                ),
+            );
+            return Ok(refuse(req, ([(header::RETRY_AFTER, "5")], e).into_response()).await);
+        }
+    };
+    if !multipart && declared.is_some_and(|n| n > s.limits.max_upload_bytes) {
+        let e = ApiError::from(storage::UploadError::TooLarge {
+            limit: s.limits.max_upload_bytes,
+        });
+        return Ok(refuse(req, e.into_response()).await);
+    }
+    if let Err(e) = s.limits.disk.admit(declared.unwrap_or(0)) {
+        return Ok(refuse(req, ApiError::from(e).into_response()).await);
+    }
+    let idle = s.limits.upload_idle_timeout;
+    let idle_err = || ApiError::from(storage::UploadError::IdleTimeout(idle.as_secs()));
+    let mut rx = Receiver::new(&s.layout, s.limits.max_upload_bytes, s.limits.disk.clone()).await?;
     let mut name = q.name.clone();
     if multipart {
         let mut mp = Multipart::from_request(req, &())
             .await
             .map_err(|e| ApiError::bad_request(e.to_string()))?;
         let mut got_file = false;
-        while let Some(mut field) = mp
-            .next_field()
+        while let Some(mut field) = tokio::time::timeout(idle, mp.next_field())
             .await
+            .map_err(|_| idle_err())?
             .map_err(|e| ApiError::bad_request(e.to_string()))?
         {
             if field.file_name().is_none() && got_file {
@@ -150,16 +245,16 @@ async fn upload(s: Shared, q: UploadQuery, req: Request) -> Result<Response, Api
                     name = Some(f.to_string());
                 }
             } else if field.name() == Some("name") {
-                let text = field
-                    .text()
+                let text = tokio::time::timeout(idle, field.text())
                     .await
+                    .map_err(|_| idle_err())?
                     .map_err(|e| ApiError::bad_request(e.to_string()))?;
                 name.get_or_insert(text);
                 continue;
             }
-            while let Some(chunk) = field
-                .chunk()
+            while let Some(chunk) = tokio::time::timeout(idle, field.chunk())
                 .await
+                .map_err(|_| idle_err())?
                 .map_err(|e| ApiError::bad_request(e.to_string()))?
             {
                 rx.push(&chunk).await?;
@@ -170,7 +265,11 @@ async fn upload(s: Shared, q: UploadQuery, req: Request) -> Result<Response, Api
         }
     } else {
         let mut body = req.into_body().into_data_stream();
-        while let Some(chunk) = body.next().await {
+        // A body that stalls is cut after `idle` without data; a slow but steady one is not.
+        while let Some(chunk) = tokio::time::timeout(idle, body.next())
+            .await
+            .map_err(|_| idle_err())?
+        {
             let chunk =
                 chunk.map_err(|e| ApiError::from(storage::UploadError::Body(e.to_string())))?;
             s.upload_bytes
@@ -181,6 +280,8 @@ async fn upload(s: Shared, q: UploadQuery, req: Request) -> Result<Response, Api
             }
         }
     }
+    // Held until the bag is stored: unpacking and hashing are part of the upload's cost.
+    let _permit = permit;
     let received = rx.finish().await?;
     s.uploads_total.fetch_add(1, Ordering::Relaxed);
     if let Some(b) = s.store.bag_by_sha(&received.sha256).await? {
@@ -197,7 +298,10 @@ async fn upload(s: Shared, q: UploadQuery, req: Request) -> Result<Response, Api
     let id = new_id("bag");
     let dir_rel = format!("bags/{id}");
     let staged = prepared.staged.keep();
-    std::fs::rename(&staged, s.layout.abs(&dir_rel)).map_err(ApiError::internal)?;
+    if let Err(e) = storage::place(&s.layout, &staged, &dir_rel) {
+        let _ = std::fs::remove_dir_all(&staged);
+        return Err(ApiError::internal(e));
+    }
     let rel_path = format!("{dir_rel}/{}", prepared.root_rel.display());
     let new = NewBag {
         id: id.clone(),
@@ -221,6 +325,21 @@ async fn upload(s: Shared, q: UploadQuery, req: Request) -> Result<Response, Api
             Err(e.into())
         }
     }
+}
+
+/// A refusal sent before the body was read. A client that waits for `100 Continue` gets it at
+/// once and never sends the body; any other client's body is drained first (bounded), so that
+/// it reads the refusal instead of a broken pipe.
+async fn refuse(req: Request, resp: Response) -> Response {
+    let waits = req
+        .headers()
+        .get(header::EXPECT)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| v.eq_ignore_ascii_case("100-continue"));
+    if !waits {
+        drain(&mut req.into_body().into_data_stream()).await;
+    }
+    resp
 }
 
 /// Reads and drops the rest of a refused body (bounded), so that a client which sends the

@@ -101,6 +101,10 @@ impl From<UploadError> for ApiError {
             }
             Bag(_) => (StatusCode::UNPROCESSABLE_ENTITY, "invalid_bag"),
             Body(_) => (StatusCode::BAD_REQUEST, "bad_body"),
+            InsufficientStorage { .. } | DiskFull { .. } => {
+                (StatusCode::INSUFFICIENT_STORAGE, "insufficient_storage")
+            }
+            IdleTimeout(_) => (StatusCode::REQUEST_TIMEOUT, "timeout"),
             Io(_) => return ApiError::internal(e),
         };
         ApiError::new(status, code, e.to_string())

@@ -40,6 +40,17 @@ pub struct Settings {
     pub heartbeat: Duration,
     pub ort_lib: Option<PathBuf>,
     pub default_model: Option<PathBuf>,
+    // Resource limits: uploads, requests, disk, and each job's budget.
+    pub max_concurrent_uploads: usize,
+    /// Total time of a request other than an upload, until its response starts.
+    pub request_timeout: Duration,
+    /// Longest an upload's body may send nothing.
+    pub upload_idle_timeout: Duration,
+    /// Free bytes of the data directory's disk that an upload may not take.
+    pub disk_reserve_bytes: u64,
+    pub job_budget: lidarlabel_worker::jobs::Budget,
+    /// RLIMIT_AS of a `worker` process: a hard backstop behind the memory budget.
+    pub worker_address_space_bytes: Option<u64>,
 }
 
 /// An opened data directory: layout and store, with crash leftovers cleared.
@@ -75,6 +86,36 @@ async fn remove_orphans(layout: &Layout, store: &Store) -> anyhow::Result<()> {
             let _ = std::fs::remove_dir_all(e.path());
         }
     }
+    // A job in a final state keeps only its dataset: attempts of killed workers and their
+    // half-written temporary directories are removed. Queued and running jobs are left to
+    // their workers (which may live in other processes).
+    for (id, keep) in store.finished_job_dirs().await? {
+        let Ok(entries) = std::fs::read_dir(layout.abs(&format!("jobs/{id}"))) else {
+            continue;
+        };
+        for e in entries.flatten() {
+            let rel = format!("jobs/{id}/{}", e.file_name().to_string_lossy());
+            if keep.as_deref() != Some(rel.as_str()) {
+                tracing::info!("removing leftover {rel}");
+                let _ = std::fs::remove_dir_all(e.path());
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Caps this process's address space, so that a job whose memory runs away between two
+/// budget checks fails its allocations (and the process, whose job's lease then lapses)
+/// instead of taking the machine down.
+fn limit_address_space(bytes: u64) -> anyhow::Result<()> {
+    let lim = libc::rlimit {
+        rlim_cur: bytes as libc::rlim_t,
+        rlim_max: bytes as libc::rlim_t,
+    };
+    // SAFETY: a plain syscall on a valid, initialised struct.
+    if unsafe { libc::setrlimit(libc::RLIMIT_AS, &lim) } != 0 {
+        return Err(std::io::Error::last_os_error()).context("setrlimit(RLIMIT_AS)");
+    }
     Ok(())
 }
 
@@ -96,6 +137,7 @@ pub fn spawn_workers(
         runtime: settings.ort_lib.clone(),
         heartbeat: settings.heartbeat,
         idle: Duration::from_millis(200),
+        budget: settings.job_budget,
     };
     let host = std::process::id();
     (0..settings.workers)
@@ -152,6 +194,14 @@ pub async fn serve(settings: Settings) -> anyhow::Result<()> {
             },
             max_attempts: settings.max_attempts,
             max_queued_jobs: settings.max_queued_jobs,
+            uploads: Arc::new(tokio::sync::Semaphore::new(settings.max_concurrent_uploads)),
+            max_concurrent_uploads: settings.max_concurrent_uploads,
+            request_timeout: settings.request_timeout,
+            upload_idle_timeout: settings.upload_idle_timeout,
+            disk: storage::DiskGuard {
+                dir: layout.root.clone(),
+                reserve: settings.disk_reserve_bytes,
+            },
         },
         events,
         upload_bytes: AtomicU64::new(0),
@@ -196,6 +246,9 @@ pub async fn serve(settings: Settings) -> anyhow::Result<()> {
 
 /// Runs worker threads on a data directory until SIGTERM or Ctrl-C.
 pub async fn work(settings: Settings) -> anyhow::Result<()> {
+    if let Some(bytes) = settings.worker_address_space_bytes {
+        limit_address_space(bytes)?;
+    }
     let (layout, store) = open_data(&settings).await?;
     let shutdown = Arc::new(AtomicBool::new(false));
     let workers = spawn_workers(&settings, &layout, &store, shutdown.clone());

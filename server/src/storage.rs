@@ -40,6 +40,16 @@ pub enum UploadError {
     Bag(String),
     #[error("upload interrupted: {0}")]
     Body(String),
+    #[error("not enough free disk space for the upload: it needs {needed} bytes, {free} bytes are free and {reserve} bytes are kept in reserve (--disk-reserve-bytes); nothing was stored")]
+    InsufficientStorage {
+        needed: u64,
+        free: u64,
+        reserve: u64,
+    },
+    #[error("free disk space fell to {free} bytes during the upload, below the reserve of {reserve} bytes (--disk-reserve-bytes); nothing was stored")]
+    DiskFull { free: u64, reserve: u64 },
+    #[error("the upload sent nothing for {0} s (--upload-idle-timeout-secs); nothing was stored")]
+    IdleTimeout(u64),
     #[error("storage: {0}")]
     Io(#[from] std::io::Error),
 }
@@ -84,6 +94,35 @@ impl Layout {
     }
 }
 
+/// Flushes a directory's entries, so that a rename into it survives a power cut.
+pub fn sync_dir(dir: &Path) -> std::io::Result<()> {
+    std::fs::File::open(dir)?.sync_all()
+}
+
+/// Flushes every file and directory under `dir` (a staged bag is a few files at most).
+fn sync_tree(dir: &Path) -> std::io::Result<()> {
+    for e in std::fs::read_dir(dir)? {
+        let e = e?;
+        let ft = e.file_type()?;
+        if ft.is_dir() {
+            sync_tree(&e.path())?;
+        } else if ft.is_file() {
+            std::fs::File::open(e.path())?.sync_all()?;
+        }
+    }
+    sync_dir(dir)
+}
+
+/// Moves a staged bag to `DATA/<dir_rel>` durably: its files first, then the rename, then the
+/// directory that now names it. The database row is written only after this, so a crash
+/// leaves at worst an unrecorded directory, which the next start removes.
+pub fn place(layout: &Layout, staged: &Path, dir_rel: &str) -> std::io::Result<()> {
+    sync_tree(staged)?;
+    let dest = layout.abs(dir_rel);
+    std::fs::rename(staged, &dest)?;
+    sync_dir(dest.parent().unwrap_or(&layout.root))
+}
+
 /// A finished, hashed upload in `DATA/tmp`, deleted on drop unless moved into place.
 pub struct Received {
     pub file: tempfile::TempPath,
@@ -91,17 +130,79 @@ pub struct Received {
     pub sha256: String,
 }
 
-/// Streams chunks into a temporary file, hashing them, refusing more than `limit` bytes.
+/// Free space of the filesystem holding a directory, as an unprivileged process may use it.
+pub fn free_bytes(dir: &Path) -> std::io::Result<u64> {
+    use std::os::unix::ffi::OsStrExt;
+    let c = std::ffi::CString::new(dir.as_os_str().as_bytes())
+        .map_err(|e| std::io::Error::new(std::io::ErrorKind::InvalidInput, e))?;
+    let mut st = std::mem::MaybeUninit::<libc::statvfs>::uninit();
+    // SAFETY: `c` is a NUL-terminated path and `st` is a valid out-pointer; statvfs fills it
+    // completely when it returns 0.
+    let rc = unsafe { libc::statvfs(c.as_ptr(), st.as_mut_ptr()) };
+    if rc != 0 {
+        return Err(std::io::Error::last_os_error());
+    }
+    // SAFETY: initialised by the successful call above.
+    let st = unsafe { st.assume_init() };
+    #[allow(clippy::unnecessary_cast)] // the field types differ between platforms
+    Ok((st.f_bavail as u64).saturating_mul(st.f_frsize as u64))
+}
+
+/// Keeps `reserve` bytes of the data directory's filesystem free, so that a big upload
+/// cannot starve the database (which needs room to commit) or the job outputs.
+#[derive(Debug, Clone)]
+pub struct DiskGuard {
+    pub dir: PathBuf,
+    pub reserve: u64,
+}
+
+impl DiskGuard {
+    /// Refuses an upload of `needed` bytes unless it fits above the reserve.
+    pub fn admit(&self, needed: u64) -> Result<(), UploadError> {
+        let free = free_bytes(&self.dir)?;
+        if free < needed.saturating_add(self.reserve) {
+            return Err(UploadError::InsufficientStorage {
+                needed,
+                free,
+                reserve: self.reserve,
+            });
+        }
+        Ok(())
+    }
+    /// Fails once the free space is below the reserve (others write to the same disk).
+    pub fn still_free(&self) -> Result<(), UploadError> {
+        let free = free_bytes(&self.dir)?;
+        if free < self.reserve {
+            return Err(UploadError::DiskFull {
+                free,
+                reserve: self.reserve,
+            });
+        }
+        Ok(())
+    }
+}
+
+/// How many bytes are written between two looks at the free space.
+const DISK_CHECK_EVERY: u64 = 8 << 20;
+
+/// Streams chunks into a temporary file, hashing them, refusing more than `limit` bytes, and
+/// stopping when the disk's free space falls below the guard's reserve.
 pub struct Receiver {
     file: tokio::fs::File,
     path: tempfile::TempPath,
     hasher: Sha256,
     size: u64,
     limit: u64,
+    disk: DiskGuard,
+    next_check: u64,
 }
 
 impl Receiver {
-    pub async fn new(layout: &Layout, limit: u64) -> Result<Receiver, UploadError> {
+    pub async fn new(
+        layout: &Layout,
+        limit: u64,
+        disk: DiskGuard,
+    ) -> Result<Receiver, UploadError> {
         let tmp = tempfile::Builder::new()
             .prefix("upload-")
             .suffix(".part")
@@ -113,12 +214,18 @@ impl Receiver {
             hasher: Sha256::new(),
             size: 0,
             limit,
+            disk,
+            next_check: 0,
         })
     }
     pub async fn push(&mut self, chunk: &[u8]) -> Result<(), UploadError> {
         self.size += chunk.len() as u64;
         if self.size > self.limit {
             return Err(UploadError::TooLarge { limit: self.limit });
+        }
+        if self.size >= self.next_check {
+            self.disk.still_free()?;
+            self.next_check = self.size + DISK_CHECK_EVERY;
         }
         self.hasher.update(chunk);
         self.file.write_all(chunk).await?;
@@ -390,4 +497,77 @@ pub fn prepare(
         topics,
         time_range,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn free_bytes_is_the_filesystem_s() {
+        let dir = tempfile::tempdir().unwrap();
+        let free = free_bytes(dir.path()).unwrap();
+        assert!(free > 0);
+        // A file of 4 MB, synced, takes about that much of it (other writers aside).
+        let after = {
+            let f = std::fs::File::create(dir.path().join("x")).unwrap();
+            std::io::Write::write_all(&mut &f, &vec![7u8; 4 << 20]).unwrap();
+            f.sync_all().unwrap();
+            free_bytes(dir.path()).unwrap()
+        };
+        assert!(after < free, "{after} >= {free}");
+        assert!(free_bytes(&dir.path().join("missing")).is_err());
+    }
+
+    #[tokio::test]
+    async fn an_upload_stops_when_the_disk_falls_below_the_reserve_and_leaves_nothing() {
+        let dir = tempfile::tempdir().unwrap();
+        let layout = Layout::new(dir.path()).unwrap();
+        let guard = DiskGuard {
+            dir: dir.path().to_path_buf(),
+            reserve: 0,
+        };
+        assert!(guard.admit(1 << 20).is_ok());
+        let mut rx = Receiver::new(&layout, u64::MAX, guard).await.unwrap();
+        let chunk = vec![1u8; 1 << 20];
+        for _ in 0..9 {
+            rx.push(&chunk).await.unwrap();
+        }
+        assert_eq!(std::fs::read_dir(layout.tmp()).unwrap().count(), 1);
+        // Someone else fills the disk: seen at the next look (every 8 MB written).
+        rx.disk.reserve = u64::MAX;
+        let mut err = None;
+        for _ in 0..9 {
+            if let Err(e) = rx.push(&chunk).await {
+                err = Some(e);
+                break;
+            }
+        }
+        let err = err.expect("the upload went on with the disk below the reserve");
+        assert!(
+            matches!(
+                err,
+                UploadError::DiskFull {
+                    reserve: u64::MAX,
+                    ..
+                }
+            ),
+            "{err}"
+        );
+        assert!(err.to_string().contains("nothing was stored"));
+        drop(rx);
+        assert_eq!(std::fs::read_dir(layout.tmp()).unwrap().count(), 0);
+        let refused = DiskGuard {
+            dir: dir.path().to_path_buf(),
+            reserve: u64::MAX / 2,
+        }
+        .admit(10);
+        assert!(
+            matches!(
+                refused,
+                Err(UploadError::InsufficientStorage { needed: 10, .. })
+            ),
+            "{refused:?}"
+        );
+    }
 }

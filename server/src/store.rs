@@ -502,6 +502,16 @@ impl Store {
             .await?)
     }
 
+    /// Jobs in a final state with the dataset directory each keeps (succeeded ones only).
+    pub async fn finished_job_dirs(&self) -> Result<Vec<(String, Option<String>)>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT id, CASE WHEN state = 'succeeded' THEN result_dir END AS keep FROM jobs WHERE state IN ('succeeded', 'failed', 'canceled')",
+        )
+        .fetch_all(&self.pool)
+        .await?;
+        Ok(rows.iter().map(|r| (r.get("id"), r.get("keep"))).collect())
+    }
+
     /// Queued → canceled at once; running → asked to stop between two frames.
     pub async fn cancel(&self, id: &str) -> Result<Job, StoreError> {
         let now = now_ms();

@@ -370,6 +370,9 @@ impl DatasetWriter {
                 .and_then(|f| f.sync_all())
                 .map_err(|e| out_err(tmp.path(), e))?;
         }
+        // The files' names too: a power cut after the rename must not leave the dataset's
+        // directory without them.
+        sync_dir(tmp.path()).map_err(|e| out_err(tmp.path(), e))?;
         // Move the old dataset aside first, so a failed rename leaves it intact.
         let mut old = None;
         if self.out.exists() {
@@ -400,7 +403,17 @@ impl DatasetWriter {
             }
             return Err(out_err(&self.out, e));
         }
+        // The rename itself is durable only once the directory holding it is flushed.
+        let parent = match self.out.parent() {
+            Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+            _ => PathBuf::from("."),
+        };
+        sync_dir(&parent).map_err(|e| out_err(&parent, e))?;
         drop(old);
         Ok(self.out.clone())
     }
+}
+
+fn sync_dir(dir: &Path) -> std::io::Result<()> {
+    File::open(dir)?.sync_all()
 }

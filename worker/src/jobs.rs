@@ -73,6 +73,8 @@ pub struct WorkerOptions {
     pub heartbeat: Duration,
     /// Time between claims when the queue is empty.
     pub idle: Duration,
+    /// What one job may use before it is failed.
+    pub budget: Budget,
 }
 
 impl Default for WorkerOptions {
@@ -81,8 +83,48 @@ impl Default for WorkerOptions {
             runtime: None,
             heartbeat: Duration::from_secs(2),
             idle: Duration::from_millis(250),
+            budget: Budget::default(),
         }
     }
+}
+
+/// Limits on one job: wall time since it was claimed, and the resident memory of the worker
+/// process (with several worker threads in one process, the memory of them all).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Budget {
+    pub time: Option<Duration>,
+    /// Bytes of resident memory.
+    pub memory: Option<u64>,
+}
+
+impl Budget {
+    /// Why a job that started at `started` is over its budget, if it is.
+    pub fn exceeded(&self, started: Instant) -> Option<String> {
+        if let Some(t) = self.time {
+            if started.elapsed() > t {
+                return Some(format!("exceeded time budget of {} s", t.as_secs_f64()));
+            }
+        }
+        if let Some(m) = self.memory {
+            if let Some(rss) = rss_bytes().filter(|&r| r > m) {
+                return Some(format!(
+                    "exceeded memory budget of {} MB (RSS {} MB)",
+                    m / 1_000_000,
+                    rss.div_ceil(1_000_000)
+                ));
+            }
+        }
+        None
+    }
+}
+
+/// The resident set size of this process. `VmRSS` of /proc/self/status is in kB, so no page
+/// size has to be known (statm counts pages). None where /proc is not there.
+pub fn rss_bytes() -> Option<u64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmRSS:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
 }
 
 /// Why a run stopped early.
@@ -91,6 +133,8 @@ enum Stop {
     Cancel,
     Lost,
     Shutdown,
+    /// Over its time or memory budget; the job has been failed with the reason.
+    Budget,
 }
 
 struct JobProgress<'a> {
@@ -101,11 +145,36 @@ struct JobProgress<'a> {
     stop: Mutex<Option<Stop>>,
     frames: Mutex<Vec<FrameReport>>,
     started: Instant,
+    budget: Budget,
 }
 
 impl JobProgress<'_> {
     fn stop_with(&self, s: Stop) -> bool {
         self.stop.lock().map(|mut g| *g.get_or_insert(s)).ok();
+        false
+    }
+    /// Fails the job at once when it is over budget, from whichever thread notices first:
+    /// the pipeline between two frames, or the watchdog while a frame takes long. The run
+    /// itself stops at its next frame.
+    fn within_budget(&self) -> bool {
+        let Some(reason) = self.budget.exceeded(self.started) else {
+            return true;
+        };
+        let first = self
+            .stop
+            .lock()
+            .map(|mut g| {
+                let first = g.is_none();
+                g.get_or_insert(Stop::Budget);
+                first
+            })
+            .unwrap_or(false);
+        if first {
+            tracing::warn!("failed: {reason}");
+            if let Err(e) = self.queue.fail(self.claim, self.worker, &reason) {
+                tracing::warn!("could not record the failure: {e}");
+            }
+        }
         false
     }
     fn control(&self, c: Result<Control, QueueError>) -> bool {
@@ -129,6 +198,9 @@ impl Progress for JobProgress<'_> {
         }
         if self.shutdown.load(Ordering::SeqCst) {
             return self.stop_with(Stop::Shutdown);
+        }
+        if !self.within_budget() {
+            return false;
         }
         if let Ok(g) = self.stop.lock() {
             if g.is_some() {
@@ -162,6 +234,7 @@ pub fn run_claim(
         stop: Mutex::new(None),
         frames: Mutex::new(Vec::new()),
         started: Instant::now(),
+        budget: opts.budget,
     };
     let done = AtomicBool::new(false);
     let result = std::thread::scope(|s| {
@@ -169,6 +242,11 @@ pub fn run_claim(
             let mut last = Instant::now();
             while !done.load(Ordering::SeqCst) {
                 std::thread::sleep(Duration::from_millis(50));
+                // The watchdog: a single frame can be long (or hang), and memory can grow
+                // within one.
+                if !progress.within_budget() {
+                    break;
+                }
                 if last.elapsed() >= opts.heartbeat {
                     last = Instant::now();
                     if !progress.control(queue.heartbeat(claim, worker)) {
@@ -193,6 +271,11 @@ pub fn run_claim(
     });
     let stop = progress.stop.lock().ok().and_then(|g| *g);
     match (result, stop) {
+        (_, Some(Stop::Budget)) => {
+            // Failed with the reason when it was noticed; whatever the run wrote is dropped.
+            let _ = std::fs::remove_dir_all(&claim.out_dir);
+            Ok(())
+        }
         (Ok(summary), _) => {
             let frames = progress.frames.into_inner().unwrap_or_default();
             let boxes = frames
@@ -247,5 +330,48 @@ pub fn work(queue: &dyn JobQueue, worker: &str, shutdown: &AtomicBool, opts: &Wo
                 std::thread::sleep(opts.idle * 4);
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn budgets_name_what_was_exceeded() {
+        let started = Instant::now() - Duration::from_millis(2500);
+        let none = Budget::default();
+        assert_eq!(none.exceeded(started), None);
+        let time = Budget {
+            time: Some(Duration::from_secs(2)),
+            memory: None,
+        };
+        assert_eq!(
+            time.exceeded(started).as_deref(),
+            Some("exceeded time budget of 2 s")
+        );
+        assert_eq!(time.exceeded(Instant::now()), None);
+        let rss = rss_bytes().expect("/proc/self/status");
+        // A test binary with its allocator and threads is more than a megabyte resident.
+        assert!(rss > 1_000_000, "{rss}");
+        let memory = Budget {
+            time: None,
+            memory: Some(1_000_000),
+        };
+        let reason = memory.exceeded(Instant::now()).unwrap();
+        let named: u64 = reason
+            .strip_prefix("exceeded memory budget of 1 MB (RSS ")
+            .and_then(|r| r.strip_suffix(" MB)"))
+            .and_then(|n| n.parse().ok())
+            .unwrap_or_else(|| panic!("{reason}"));
+        assert!(
+            named.abs_diff(rss.div_ceil(1_000_000)) <= 2,
+            "{reason} vs {rss}"
+        );
+        let roomy = Budget {
+            time: None,
+            memory: Some(rss * 100),
+        };
+        assert_eq!(roomy.exceeded(Instant::now()), None);
     }
 }
