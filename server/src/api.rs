@@ -135,12 +135,12 @@ async fn bound_requests(
         return next.run(req).await;
     }
     if content_length(req.headers()).is_some_and(|n| n > MAX_REQUEST_BODY as u64) {
-        return ApiError::new(
+        let e = ApiError::new(
             StatusCode::PAYLOAD_TOO_LARGE,
             "too_large",
             format!("request bodies are limited to {MAX_REQUEST_BODY} bytes (bags go to PUT /api/v1/bags)"),
-        )
-        .into_response();
+        );
+        return refuse(req, e.into_response()).await;
     }
     let req = req.map(|b| Body::new(http_body_util::Limited::new(b, MAX_REQUEST_BODY)));
     let limit = s.limits.request_timeout;
