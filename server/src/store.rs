@@ -320,6 +320,13 @@ impl Store {
         &self.pool
     }
 
+    /// A transaction that takes the write lock at its start. A deferred one that reads and
+    /// then writes fails at once with "database is locked" (SQLITE_BUSY, no busy wait) when
+    /// another connection wrote after its read: found by tests/crash.rs under load.
+    async fn write_tx(&self) -> Result<sqlx::Transaction<'static, sqlx::Sqlite>, StoreError> {
+        Ok(self.pool.begin_with("BEGIN IMMEDIATE").await?)
+    }
+
     // ---- bags ----
 
     pub async fn insert_bag(&self, b: &NewBag) -> Result<Bag, StoreError> {
@@ -373,7 +380,7 @@ impl Store {
 
     /// Deletes a bag's record unless a queued or running job uses it. Returns its path.
     pub async fn delete_bag(&self, id: &str) -> Result<String, StoreError> {
-        let mut tx = self.pool.begin().await?;
+        let mut tx = self.write_tx().await?;
         let path: Option<String> = sqlx::query_scalar("SELECT path FROM bags WHERE id = ?")
             .bind(id)
             .fetch_optional(&mut *tx)
@@ -411,7 +418,7 @@ impl Store {
         max_queued: i64,
     ) -> Result<Job, StoreError> {
         let now = now_ms();
-        let mut tx = self.pool.begin().await?;
+        let mut tx = self.write_tx().await?;
         let exists: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM bags WHERE id = ?")
             .bind(bag)
             .fetch_one(&mut *tx)
@@ -557,7 +564,7 @@ impl Store {
 
     /// Deletes a job that is not running, with its results.
     pub async fn delete_job(&self, id: &str) -> Result<(), StoreError> {
-        let mut tx = self.pool.begin().await?;
+        let mut tx = self.write_tx().await?;
         let state: Option<String> = sqlx::query_scalar("SELECT state FROM jobs WHERE id = ?")
             .bind(id)
             .fetch_optional(&mut *tx)
@@ -590,7 +597,7 @@ impl Store {
     /// Running jobs whose lease lapsed go back to the queue, or fail once out of attempts.
     pub async fn requeue_expired(&self) -> Result<u64, StoreError> {
         let now = now_ms();
-        let mut tx = self.pool.begin().await?;
+        let mut tx = self.write_tx().await?;
         let failed = sqlx::query("UPDATE jobs SET state = 'failed', error = 'the worker stopped responding (lease expired) on attempt ' || attempts || ' of ' || max_attempts, worker = NULL, lease_until = NULL, finished_at = ?, updated_at = ? WHERE state = 'running' AND lease_until < ? AND attempts >= max_attempts")
             .bind(now)
             .bind(now)
@@ -700,7 +707,7 @@ impl Store {
         r: &JobResult,
     ) -> Result<bool, StoreError> {
         let now = now_ms();
-        let mut tx = self.pool.begin().await?;
+        let mut tx = self.write_tx().await?;
         let fps = r.summary["frames_per_second"].as_f64();
         let total = r.summary["frames"].as_i64();
         let updated = sqlx::query("UPDATE jobs SET state = 'succeeded', worker = NULL, lease_until = NULL, summary = ?, result_dir = ?, error = NULL, frames_done = COALESCE(?, frames_done), frames_total = ?, frames_per_second = ?, finished_at = ?, updated_at = ? WHERE id = ? AND worker = ? AND attempts = ? AND state = 'running'")
