@@ -5,7 +5,7 @@
 //! every succeeded job's dataset is whole and equals an uninterrupted run's.
 //!
 //! Seeded: the seed is printed; `LIDARLABEL_CRASH_SEED=N` replays a run and
-//! `LIDARLABEL_CRASH_ITERATIONS=N` sets its length (default 6; `scripts/kill-loop.sh N`).
+//! `LIDARLABEL_CRASH_ITERATIONS=N` sets its length (default 8; `scripts/kill-loop.sh N`).
 
 mod common;
 
@@ -260,7 +260,7 @@ fn kill_9_at_random_moments_loses_nothing_and_half_stores_nothing() {
     let iterations: usize = std::env::var("LIDARLABEL_CRASH_ITERATIONS")
         .ok()
         .and_then(|s| s.parse().ok())
-        .unwrap_or(6);
+        .unwrap_or(8);
     eprintln!("crash seed {seed} (replay: LIDARLABEL_CRASH_SEED={seed}), {iterations} iterations");
     let mut rng = Rng(seed);
     let dir = scratch("crash");
