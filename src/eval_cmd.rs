@@ -39,6 +39,9 @@ pub struct EvalArgs {
     /// With --bag: YOLOX ONNX model
     #[arg(long, requires = "bag")]
     model: Option<PathBuf>,
+    /// With --bag: calibration overriding the bag's, [IMAGE_TOPIC=]FILE (as `run --calibration`)
+    #[arg(long = "calibration", requires = "bag")]
+    calibration: Vec<String>,
     /// With --bag: libonnxruntime.so
     #[arg(long, env = "LIDARLABEL_ORT_LIB")]
     ort_lib: Option<PathBuf>,
@@ -149,6 +152,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
         if let Some(m) = &args.model {
             cfg.detector.model = m.clone();
         }
+        crate::add_calibration(&mut cfg, &args.calibration);
         cfg.validate()?;
         let opts = RunOptions {
             runtime: args.ort_lib.clone(),

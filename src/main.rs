@@ -107,6 +107,16 @@ struct RunArgs {
     /// Largest sweep–image stamp difference, ms
     #[arg(long)]
     sync_tolerance_ms: Option<f64>,
+    /// Calibration overriding the bag's: [IMAGE_TOPIC=]FILE, a JSON/YAML calibration
+    /// (schemas/calibration.schema.json), a KITTI calib.txt or a ROS camera_info YAML (repeatable)
+    #[arg(long = "calibration")]
+    calibration: Vec<String>,
+    /// Rectify every camera's image before detection (config: camera_options)
+    #[arg(long)]
+    rectify: bool,
+    /// Time offset added to an image topic's stamps before pairing, IMAGE_TOPIC=MS (repeatable)
+    #[arg(long = "time-offset-ms", value_parser = parse_offset)]
+    time_offset_ms: Vec<(String, f64)>,
     /// Worker threads (0 = one per core)
     #[arg(long)]
     threads: Option<usize>,
@@ -419,6 +429,29 @@ fn parse_pair(s: &str) -> Result<(String, String), String> {
         .ok_or_else(|| format!("expected IMAGE_TOPIC=INFO_TOPIC, got '{s}'"))
 }
 
+fn parse_offset(s: &str) -> Result<(String, f64), String> {
+    let (t, v) = s
+        .split_once('=')
+        .ok_or_else(|| format!("expected IMAGE_TOPIC=MS, got '{s}'"))?;
+    let v: f64 = v
+        .parse()
+        .map_err(|_| format!("'{v}' is not a number of milliseconds"))?;
+    Ok((t.to_string(), v))
+}
+
+/// `--calibration` flags into the config (files in order, after any of the config file).
+pub(crate) fn add_calibration(cfg: &mut Config, flags: &[String]) {
+    if flags.is_empty() {
+        return;
+    }
+    let c = cfg.calibration.get_or_insert_with(Default::default);
+    c.files.extend(
+        flags
+            .iter()
+            .map(|f| lidarlabel_worker::config::CalibrationFileRef::parse_flag(f)),
+    );
+}
+
 fn config_from(args: &RunArgs) -> Result<Config> {
     let mut cfg = match &args.config {
         Some(p) => Config::from_file(p)?,
@@ -478,6 +511,17 @@ fn config_from(args: &RunArgs) -> Result<Config> {
     if let Some(t) = args.threads {
         cfg.threads = t;
     }
+    add_calibration(&mut cfg, &args.calibration);
+    if args.rectify {
+        cfg.camera_options.entry("*".into()).or_default().mode =
+            lidarlabel_worker::config::CameraMode::Rectified;
+    }
+    for (topic, ms) in &args.time_offset_ms {
+        cfg.camera_options
+            .entry(topic.clone())
+            .or_default()
+            .time_offset_ms = *ms;
+    }
     cfg.validate()?;
     Ok(cfg)
 }
@@ -511,6 +555,10 @@ fn print_summary(s: &Summary) {
         println!(
             "  camera     {} {}x{} ({}): {} frames matched, {} unmatched, {} detections, mean skew {:.1} ms",
             c.name, c.width, c.height, c.topic, c.frames_matched, c.frames_unmatched, c.detections, c.mean_skew_ms
+        );
+        println!(
+            "             {:?} mode, max skew {:.1} ms (offset {:.1} ms), calibration {}",
+            c.mode, c.max_skew_ms, c.time_offset_ms, c.calibration_source
         );
     }
     println!(

@@ -26,6 +26,14 @@ pub fn check(value: &serde_json::Value) -> Result<Config, ApiError> {
     if value.get("detections").is_some_and(|d| !d.is_null()) {
         return Err(ApiError::invalid_config(Some("/detections".into()), "/detections: reading 2D boxes from server files is available on the command line (lidarlabel run --detections), not through the API"));
     }
+    // Calibration files are server paths too; a job gives its calibration inline.
+    if value
+        .pointer("/calibration/files")
+        .and_then(|f| f.as_array())
+        .is_some_and(|f| !f.is_empty())
+    {
+        return Err(ApiError::invalid_config(Some("/calibration/files".into()), "/calibration/files: reading calibration files on the server is available on the command line (lidarlabel run --calibration); give the cameras inline in /calibration/cameras"));
+    }
     if let Some(e) = validator().iter_errors(value).next() {
         let mut field = e.instance_path.to_string();
         if let ValidationErrorKind::AdditionalProperties { unexpected } = &e.kind {

@@ -176,8 +176,163 @@ impl TfTree {
 #[serde(tag = "model", content = "coefficients", rename_all = "snake_case")]
 pub enum Distortion {
     None,
-    /// k1, k2, p1, p2, k3
+    /// k1, k2, p1, p2, k3 (OpenCV's five-coefficient model, ROS `plumb_bob`).
     PlumbBob([f64; 5]),
+    /// k1, k2, p1, p2, k3, k4, k5, k6 (OpenCV's rational model, ROS `rational_polynomial`).
+    RationalPolynomial([f64; 8]),
+    /// k1, k2, k3, k4 (OpenCV's fisheye model, ROS `equidistant`).
+    Equidistant([f64; 4]),
+}
+
+/// The distortion model names a calibration may give.
+pub const DISTORTION_MODELS: [&str; 4] =
+    ["plumb_bob", "rational_polynomial", "equidistant", "none"];
+
+/// A calibration value that is wrong, with the field it is in (`K`, `D`, `P`, ...).
+#[derive(Debug, Clone, PartialEq)]
+pub struct FieldError {
+    pub field: &'static str,
+    pub message: String,
+}
+
+fn field_err(field: &'static str, message: impl Into<String>) -> FieldError {
+    FieldError {
+        field,
+        message: message.into(),
+    }
+}
+
+impl Distortion {
+    /// The model of a calibration's `distortion_model` and `D`; all-zero coefficients are
+    /// an ideal lens, whatever the model.
+    pub fn from_coefficients(model: &str, d: &[f64]) -> Result<Distortion, FieldError> {
+        if let Some(v) = d.iter().find(|v| !v.is_finite()) {
+            return Err(field_err("D", format!("holds a non-finite value ({v})")));
+        }
+        // Drivers without a lens model publish an empty name and no coefficients.
+        if model.is_empty() && d.iter().all(|v| *v == 0.0) {
+            return Ok(Distortion::None);
+        }
+        if !DISTORTION_MODELS.contains(&model) {
+            return Err(field_err(
+                "distortion_model",
+                format!(
+                    "'{model}' is not a supported distortion model ({})",
+                    DISTORTION_MODELS.join(", ")
+                ),
+            ));
+        }
+        if d.iter().all(|v| *v == 0.0) {
+            return Ok(Distortion::None);
+        }
+        // Fewer coefficients than the model has are the leading ones (OpenCV accepts 4, 5,
+        // 8 for the polynomial models); more than it has would be silently ignored terms.
+        let take = |n: usize, min: usize| -> Result<Vec<f64>, FieldError> {
+            if d.len() < min || d.len() > n {
+                return Err(field_err(
+                    "D",
+                    format!(
+                        "{model} takes {} coefficients, got {}",
+                        if min == n {
+                            n.to_string()
+                        } else {
+                            format!("{min} to {n}")
+                        },
+                        d.len()
+                    ),
+                ));
+            }
+            let mut c = d.to_vec();
+            c.resize(n, 0.0);
+            Ok(c)
+        };
+        Ok(match model {
+            "plumb_bob" => {
+                let c = take(5, 4)?;
+                Distortion::PlumbBob([c[0], c[1], c[2], c[3], c[4]])
+            }
+            "rational_polynomial" => {
+                // Ten or more (thin prism, tilt) are OpenCV's further models, not this one.
+                let c = take(8, 4)?;
+                let mut a = [0.0; 8];
+                a.copy_from_slice(&c);
+                Distortion::RationalPolynomial(a)
+            }
+            "equidistant" => {
+                let c = take(4, 4)?;
+                Distortion::Equidistant([c[0], c[1], c[2], c[3]])
+            }
+            _ => {
+                return Err(field_err(
+                    "D",
+                    format!("distortion_model none with non-zero coefficients {d:?}"),
+                ))
+            }
+        })
+    }
+
+    /// Normalised image coordinates (x/z, y/z) → distorted normalised coordinates; `None` at
+    /// a pole of the rational model.
+    #[inline]
+    pub fn apply(&self, x: f64, y: f64) -> Option<(f64, f64)> {
+        match *self {
+            Distortion::None => Some((x, y)),
+            Distortion::PlumbBob([k1, k2, p1, p2, k3]) => {
+                let r2 = x * x + y * y;
+                let radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3));
+                Some(tangential(x, y, r2, radial, p1, p2))
+            }
+            Distortion::RationalPolynomial([k1, k2, p1, p2, k3, k4, k5, k6]) => {
+                let r2 = x * x + y * y;
+                let num = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3));
+                let den = 1.0 + r2 * (k4 + r2 * (k5 + r2 * k6));
+                if den.abs() < 1e-12 {
+                    return None;
+                }
+                Some(tangential(x, y, r2, num / den, p1, p2))
+            }
+            Distortion::Equidistant([k1, k2, k3, k4]) => {
+                let r = (x * x + y * y).sqrt();
+                if r < 1e-12 {
+                    return Some((x, y));
+                }
+                let th = r.atan();
+                let t2 = th * th;
+                let thd = th * (1.0 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))));
+                let s = thd / r;
+                Some((x * s, y * s))
+            }
+        }
+    }
+
+    /// The distorted radius of an undistorted normalised radius `r` (tangential terms aside):
+    /// what must keep growing with `r` for the model to be one-to-one.
+    fn radius(&self, r: f64) -> f64 {
+        match self {
+            Distortion::Equidistant(_) => {
+                let (x, _) = self.apply(r, 0.0).unwrap_or((f64::NAN, 0.0));
+                x
+            }
+            _ => {
+                let (x, _) = self.apply(r, 0.0).unwrap_or((f64::NAN, 0.0));
+                // Tangential terms at y = 0 add p2·3r²; take them out.
+                let p2 = match self {
+                    Distortion::PlumbBob(c) => c[3],
+                    Distortion::RationalPolynomial(c) => c[3],
+                    _ => 0.0,
+                };
+                x - 3.0 * p2 * r * r
+            }
+        }
+    }
+}
+
+#[inline]
+fn tangential(x: f64, y: f64, r2: f64, radial: f64, p1: f64, p2: f64) -> (f64, f64) {
+    (
+        x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x),
+        y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y,
+    )
 }
 
 /// Intrinsics of one camera.
@@ -187,6 +342,8 @@ pub struct CameraModel {
     pub height: u32,
     /// 3×3 camera matrix K (row-major).
     pub k: [f64; 9],
+    /// 3×3 rectification rotation R (row-major): raw optical frame → rectified frame.
+    pub r: [f64; 9],
     /// 3×4 projection matrix P (row-major), used for rectified images.
     pub p: [f64; 12],
     pub distortion: Distortion,
@@ -198,95 +355,163 @@ pub struct CameraModel {
     max_r2: f64,
 }
 
+/// Checks that a row-major 3×3 matrix is a rotation (calibration files are rounded, so
+/// orthonormal to 1e-3); the message says what is wrong.
+pub fn check_rotation(r: &[f64; 9]) -> Result<(), String> {
+    let m = nalgebra::Matrix3::from_row_slice(r);
+    let det = m.determinant();
+    if det.abs() < 1e-6 {
+        return Err(format!(
+            "rotation is not invertible (determinant {det:.3e})"
+        ));
+    }
+    let err = (m.transpose() * m - nalgebra::Matrix3::identity())
+        .abs()
+        .max();
+    if err > 1e-3 || det < 0.0 {
+        return Err(format!(
+            "rotation is not orthonormal (|RᵀR − I| = {err:.3e}, determinant {det:.4})"
+        ));
+    }
+    Ok(())
+}
+
+/// The nearest rotation to a rounded calibration matrix (polar decomposition by SVD), as a
+/// unit quaternion; `check_rotation` first.
+pub fn nearest_rotation(r: &[f64; 9]) -> UnitQuaternion<f64> {
+    let m = nalgebra::Matrix3::from_row_slice(r);
+    let svd = m.svd(true, true);
+    let (u, vt) = (svd.u.expect("asked for"), svd.v_t.expect("asked for"));
+    let mut q = u * vt;
+    if q.determinant() < 0.0 {
+        q = u * nalgebra::Matrix3::from_diagonal(&nalgebra::Vector3::new(1.0, 1.0, -1.0)) * vt;
+    }
+    UnitQuaternion::from_rotation_matrix(&nalgebra::Rotation3::from_matrix_unchecked(q))
+}
+
+const IDENTITY3: [f64; 9] = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0];
+
 impl CameraModel {
     pub fn from_camera_info(camera: &str, info: &CameraInfo) -> Result<Self, CalibError> {
-        let bad = |reason: String| CalibError::BadCameraInfo {
+        CameraModel::new(
+            info.width,
+            info.height,
+            info.k,
+            &info.d,
+            &info.distortion_model,
+            info.r,
+            info.p,
+        )
+        .map_err(|e| CalibError::BadCameraInfo {
             camera: camera.into(),
-            reason,
-        };
-        if info.width == 0 || info.height == 0 {
-            return Err(bad(format!(
-                "image size {}x{} is empty",
-                info.width, info.height
-            )));
+            reason: format!("{}: {}", e.field, e.message),
+        })
+    }
+
+    /// A camera from its calibration values, checked: the error names the field. A zero P
+    /// (or R) means none was given: P = [K | 0], R = I.
+    pub fn new(
+        width: u32,
+        height: u32,
+        k: [f64; 9],
+        d: &[f64],
+        distortion_model: &str,
+        r: [f64; 9],
+        p: [f64; 12],
+    ) -> Result<Self, FieldError> {
+        if width == 0 || height == 0 {
+            return Err(field_err(
+                if width == 0 { "width" } else { "height" },
+                format!("image size {width}x{height} is empty"),
+            ));
         }
-        if info
-            .k
-            .iter()
-            .chain(info.p.iter())
-            .chain(info.d.iter())
-            .any(|v| !v.is_finite())
-        {
-            return Err(bad("K, P or D holds a non-finite value".into()));
-        }
-        let d_nonzero = info.d.iter().any(|v| *v != 0.0);
-        let distortion = if !d_nonzero {
-            Distortion::None
-        } else {
-            match info.distortion_model.as_str() {
-                "plumb_bob" | "rational_polynomial" if info.d.len() >= 4 => {
-                    if info.distortion_model == "rational_polynomial"
-                        && info.d.iter().skip(5).any(|v| *v != 0.0)
-                    {
-                        return Err(bad(
-                            "rational_polynomial with k4..k6 is not supported yet".into(),
-                        ));
-                    }
-                    let mut c = [0.0; 5];
-                    for (i, v) in info.d.iter().take(5).enumerate() {
-                        c[i] = *v;
-                    }
-                    Distortion::PlumbBob(c)
-                }
-                m => {
-                    return Err(bad(format!(
-                        "distortion_model '{m}' with {} coefficients is not supported (supported: plumb_bob)",
-                        info.d.len()
-                    )))
-                }
+        for (field, vals) in [("K", &k[..]), ("R", &r[..]), ("P", &p[..])] {
+            if let Some(v) = vals.iter().find(|v| !v.is_finite()) {
+                return Err(field_err(field, format!("holds a non-finite value ({v})")));
             }
-        };
-        let (fx, fy) = (info.k[0], info.k[4]);
-        let p_valid = info.p[0] != 0.0 && info.p[5] != 0.0 && info.p[10] != 0.0;
-        if distortion == Distortion::None && !p_valid && (fx == 0.0 || fy == 0.0) {
-            return Err(bad("both K and P are empty".into()));
         }
-        if distortion != Distortion::None && (fx == 0.0 || fy == 0.0) {
-            return Err(bad("K has a zero focal length".into()));
+        let distortion = Distortion::from_coefficients(distortion_model, d)?;
+        let (fx, fy) = (k[0], k[4]);
+        let p_valid = p[0] != 0.0 && p[5] != 0.0 && p[10] != 0.0;
+        let k_valid = fx != 0.0 && fy != 0.0 && k[8] != 0.0;
+        // Raw images project through K; rectified ones through P, which falls back to K.
+        if (distortion != Distortion::None || !p_valid) && !k_valid {
+            return Err(field_err(
+                "K",
+                format!(
+                    "has a zero focal length (fx {fx}, fy {fy}, K[2][2] {})",
+                    k[8]
+                ),
+            ));
         }
-        let p = if p_valid {
-            info.p
+        if p.iter().any(|v| *v != 0.0) && !p_valid {
+            return Err(field_err(
+                "P",
+                "has a zero focal length (P[0][0], P[1][1] or P[2][2] is 0)",
+            ));
+        }
+        let r = if r.iter().all(|v| *v == 0.0) {
+            IDENTITY3
         } else {
-            let k = info.k;
+            check_rotation(&r).map_err(|m| field_err("R", m))?;
+            r
+        };
+        let p = if p_valid {
+            p
+        } else {
             [
                 k[0], k[1], k[2], 0.0, k[3], k[4], k[5], 0.0, k[6], k[7], k[8], 0.0,
             ]
         };
         let mut m = CameraModel {
-            width: info.width,
-            height: info.height,
-            k: info.k,
+            width,
+            height,
+            k,
+            r,
             p,
             distortion,
-            distortion_model: info.distortion_model.clone(),
-            d: info.d.clone(),
+            distortion_model: distortion_model.to_string(),
+            d: d.to_vec(),
             max_r2: f64::INFINITY,
         };
         if m.distortion != Distortion::None {
-            let (cx, cy) = (info.k[2], info.k[5]);
-            let corners = [
-                (0.0, 0.0),
-                (m.width as f64, 0.0),
-                (0.0, m.height as f64),
-                (m.width as f64, m.height as f64),
-            ];
-            let r2 = corners
-                .iter()
-                .map(|(u, v)| ((u - cx) / fx).powi(2) + ((v - cy) / fy).powi(2))
-                .fold(0.0, f64::max);
-            m.max_r2 = r2 * 2.0;
+            m.max_r2 = m.trusted_r2();
         }
         Ok(m)
+    }
+
+    /// How far out the lens model is trusted: to twice the squared normalised radius of
+    /// the image corners (polynomials are fitted inside the image), and never past the
+    /// radius where the distorted radius stops growing (there the model folds back).
+    fn trusted_r2(&self) -> f64 {
+        let (fx, fy, cx, cy) = (self.k[0], self.k[4], self.k[2], self.k[5]);
+        let (w, h) = (self.width as f64, self.height as f64);
+        let corner_r2 = [(0.0, 0.0), (w, 0.0), (0.0, h), (w, h)]
+            .iter()
+            .map(|(u, v)| ((u - cx) / fx).powi(2) + ((v - cy) / fy).powi(2))
+            .fold(0.0, f64::max);
+        let mut limit = match self.distortion {
+            // The corners' distorted radius is an angle for a fisheye lens; allow half as
+            // much again, and stay in front of the camera.
+            Distortion::Equidistant(_) => (1.5 * corner_r2.sqrt())
+                .min(89f64.to_radians())
+                .tan()
+                .powi(2),
+            _ => corner_r2 * 2.0,
+        };
+        let r_max = limit.sqrt();
+        let steps = 2000;
+        let mut prev = 0.0;
+        for i in 1..=steps {
+            let r = r_max * i as f64 / steps as f64;
+            let rd = self.distortion.radius(r);
+            if !(rd > prev) {
+                limit = (r_max * (i - 1) as f64 / steps as f64).powi(2);
+                break;
+            }
+            prev = rd;
+        }
+        limit
     }
 
     /// Projects a point in the camera's optical frame (x right, y down, z forward) to pixels.
@@ -301,18 +526,51 @@ impl CameraModel {
                 let v = (m[4] * p[0] + m[5] * p[1] + m[6] * p[2] + m[7]) / w;
                 Some([u, v])
             }
-            Distortion::PlumbBob([k1, k2, p1, p2, k3]) => {
+            d => {
                 let (x, y) = (p[0] / p[2], p[1] / p[2]);
-                let r2 = x * x + y * y;
-                if r2 > self.max_r2 {
+                if x * x + y * y > self.max_r2 {
                     return None;
                 }
-                let radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3));
-                let xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x);
-                let yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y;
-                let k = &self.k;
-                Some([k[0] * xd + k[1] * yd + k[2], k[4] * yd + k[5]])
+                let (xd, yd) = d.apply(x, y)?;
+                Some(self.pixel_of_normalised(xd, yd))
             }
+        }
+    }
+
+    /// K applied to distorted normalised coordinates.
+    #[inline]
+    pub fn pixel_of_normalised(&self, xd: f64, yd: f64) -> [f64; 2] {
+        let k = &self.k;
+        [k[0] * xd + k[1] * yd + k[2], k[4] * yd + k[5]]
+    }
+
+    /// Whether normalised coordinates are inside the region the lens model is trusted.
+    #[inline]
+    pub fn trusted(&self, x: f64, y: f64) -> bool {
+        x * x + y * y <= self.max_r2
+    }
+
+    /// The model of this camera's rectified image: no distortion, projection P · [R | 0]
+    /// from the raw optical frame (R takes it into the rectified frame, P projects there).
+    pub fn rectified(&self) -> CameraModel {
+        let (p, r) = (&self.p, &self.r);
+        let mut q = [0.0; 12];
+        for i in 0..3 {
+            for j in 0..3 {
+                q[i * 4 + j] = (0..3).map(|l| p[i * 4 + l] * r[l * 3 + j]).sum();
+            }
+            q[i * 4 + 3] = p[i * 4 + 3];
+        }
+        CameraModel {
+            width: self.width,
+            height: self.height,
+            k: [p[0], p[1], p[2], p[4], p[5], p[6], p[8], p[9], p[10]],
+            r: IDENTITY3,
+            p: q,
+            distortion: Distortion::None,
+            distortion_model: "plumb_bob".into(),
+            d: vec![0.0; 5],
+            max_r2: f64::INFINITY,
         }
     }
 
@@ -516,5 +774,155 @@ mod tests {
         assert!((u - (k[0] * xd + k[2])).abs() < 1e-9 && (v - (k[4] * yd + k[5])).abs() < 1e-9);
         // Far outside the field of view the polynomial is not trusted.
         assert!(m.project([50.0, 0.0, 1.0]).is_none());
+    }
+    fn model(w: u32, h: u32, k: [f64; 9], d: &[f64], name: &str) -> CameraModel {
+        CameraModel::new(w, h, k, d, name, [0.0; 9], [0.0; 12]).unwrap()
+    }
+
+    #[test]
+    fn rational_polynomial_follows_the_opencv_equations() {
+        // A Luxonis OAK-D colour preview (250x250) as its ROS driver publishes it.
+        let k = [
+            196.50531005859375,
+            0.0,
+            126.86713409423828,
+            0.0,
+            196.50531005859375,
+            125.84786987304688,
+            0.0,
+            0.0,
+            1.0,
+        ];
+        let d = [
+            -4.860828876495361,
+            17.2819766998291,
+            0.00020376102474983782,
+            0.0010251018684357405,
+            -25.172250747680664,
+            -4.943647384643555,
+            17.51442527770996,
+            -25.290760040283203,
+        ];
+        let m = model(250, 250, k, &d, "rational_polynomial");
+        assert_eq!(m.distortion, Distortion::RationalPolynomial(d));
+        let [k1, k2, p1, p2, k3, k4, k5, k6] = d;
+        for (x, y) in [(0.3, -0.2), (-0.5, 0.4), (0.05, 0.6)] {
+            let r2: f64 = x * x + y * y;
+            let radial = (1.0 + k1 * r2 + k2 * r2 * r2 + k3 * r2 * r2 * r2)
+                / (1.0 + k4 * r2 + k5 * r2 * r2 + k6 * r2 * r2 * r2);
+            let xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x);
+            let yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y;
+            let [u, v] = m.project([x * 4.0, y * 4.0, 4.0]).unwrap();
+            assert!((u - (k[0] * xd + k[2])).abs() < 1e-9, "{x} {y}: {u}");
+            assert!((v - (k[4] * yd + k[5])).abs() < 1e-9, "{x} {y}: {v}");
+        }
+        assert!(m.project([40.0, 0.0, 1.0]).is_none());
+    }
+
+    #[test]
+    fn equidistant_follows_the_opencv_fisheye_equations() {
+        // A Kalibr calibration of a 752x480 global-shutter camera (EuRoC-style rig), in
+        // OpenCV's fisheye (equidistant) model.
+        let (fx, fy, cx, cy) = (
+            461.487246372674,
+            460.1113992557959,
+            356.39105303227853,
+            231.15719697054647,
+        );
+        let k = [fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0];
+        let d = [
+            -0.0016509958435871643,
+            0.02437222940989351,
+            -0.03582816956989852,
+            0.019860839087717054,
+        ];
+        let m = model(752, 480, k, &d, "equidistant");
+        assert_eq!(m.distortion, Distortion::Equidistant(d));
+        for (x, y) in [(0.3, -0.2), (-0.7, 0.4), (0.0, 0.0), (1.2, 0.5)] {
+            let r: f64 = (x * x + y * y as f64).sqrt();
+            let th = r.atan();
+            let thd = th
+                * (1.0
+                    + d[0] * th.powi(2)
+                    + d[1] * th.powi(4)
+                    + d[2] * th.powi(6)
+                    + d[3] * th.powi(8));
+            let s = if r > 0.0 { thd / r } else { 1.0 };
+            let [u, v] = m.project([x * 3.0, y * 3.0, 3.0]).unwrap();
+            assert!((u - (fx * x * s + cx)).abs() < 1e-9, "{x} {y}: {u}");
+            assert!((v - (fy * y * s + cy)).abs() < 1e-9, "{x} {y}: {v}");
+        }
+    }
+
+    #[test]
+    fn bad_models_name_the_field() {
+        let k = [500.0, 0.0, 320.0, 0.0, 500.0, 240.0, 0.0, 0.0, 1.0];
+        let e =
+            CameraModel::new(640, 480, k, &[0.1; 5], "kannala", [0.0; 9], [0.0; 12]).unwrap_err();
+        assert_eq!(e.field, "distortion_model");
+        assert!(e.message.contains("'kannala'"), "{}", e.message);
+        let e =
+            CameraModel::new(640, 480, k, &[0.1; 6], "plumb_bob", [0.0; 9], [0.0; 12]).unwrap_err();
+        assert_eq!(
+            (e.field, e.message.as_str()),
+            ("D", "plumb_bob takes 4 to 5 coefficients, got 6")
+        );
+        let e = CameraModel::new(640, 480, k, &[0.1; 5], "equidistant", [0.0; 9], [0.0; 12])
+            .unwrap_err();
+        assert_eq!(e.field, "D");
+        let mut z = k;
+        z[0] = 0.0;
+        let e =
+            CameraModel::new(640, 480, z, &[0.1; 5], "plumb_bob", [0.0; 9], [0.0; 12]).unwrap_err();
+        assert_eq!(e.field, "K");
+        assert!(e.message.contains("zero focal length"));
+        let mut n = k;
+        n[4] = f64::NAN;
+        assert_eq!(
+            CameraModel::new(640, 480, n, &[0.0; 5], "plumb_bob", [0.0; 9], [0.0; 12])
+                .unwrap_err()
+                .field,
+            "K"
+        );
+        let e = CameraModel::new(
+            640,
+            480,
+            k,
+            &[f64::INFINITY, 0.0, 0.0, 0.0, 0.0],
+            "plumb_bob",
+            [0.0; 9],
+            [0.0; 12],
+        )
+        .unwrap_err();
+        assert_eq!(e.field, "D");
+        // A singular R (rank 2), and a shear.
+        let r = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0];
+        let e = CameraModel::new(640, 480, k, &[0.0; 5], "plumb_bob", r, [0.0; 12]).unwrap_err();
+        assert_eq!(e.field, "R");
+        assert!(e.message.contains("not invertible"), "{}", e.message);
+        let r = [1.0, 0.2, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0];
+        let e = CameraModel::new(640, 480, k, &[0.0; 5], "plumb_bob", r, [0.0; 12]).unwrap_err();
+        assert!(e.message.contains("not orthonormal"), "{}", e.message);
+        // Through CameraInfo the camera is named too.
+        let info = CameraInfo {
+            header: Header::default(),
+            height: 480,
+            width: 640,
+            distortion_model: "plumb_bob".into(),
+            d: vec![0.1, 0.0, 0.0, 0.0, 0.0],
+            k: z,
+            r: [0.0; 9],
+            p: [0.0; 12],
+            binning_x: 0,
+            binning_y: 0,
+            roi: Default::default(),
+        };
+        let e = CameraModel::from_camera_info("front", &info)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.starts_with("camera_info of front: K: has a zero focal length"),
+            "{e}"
+        );
     }
 }

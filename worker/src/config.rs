@@ -23,6 +23,75 @@ pub struct Config {
     pub threads: usize,
     /// 2D boxes from files instead of the detector (`None` = run the detector).
     pub detections: Option<DetectionsConfig>,
+    /// Calibration overriding (or supplying) the bag's CameraInfo and TF.
+    pub calibration: Option<CalibrationConfig>,
+    /// Per image topic (`*` = every camera without its own entry): raw or rectified
+    /// detection, and a time offset.
+    pub camera_options: BTreeMap<String, CameraOptions>,
+}
+
+/// Calibration from files (`--calibration [TOPIC=]FILE`) and inline (the job API's form,
+/// `schemas/calibration.schema.json`); inline cameras override files, a later file an earlier.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CalibrationConfig {
+    pub files: Vec<CalibrationFileRef>,
+    pub cameras: Vec<crate::calib_file::CameraCalibration>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CalibrationFileRef {
+    /// JSON/YAML calibration, KITTI calib.txt or ROS camera_info YAML (told apart by content).
+    pub path: PathBuf,
+    /// The image topic a one-camera file applies to; needed when the run has several.
+    #[serde(default)]
+    pub topic: Option<String>,
+}
+
+impl CalibrationFileRef {
+    /// Parses the command-line form `[TOPIC=]FILE` (topics start with `/`).
+    pub fn parse_flag(s: &str) -> CalibrationFileRef {
+        match s.split_once('=') {
+            Some((t, f)) if t.starts_with('/') && !f.is_empty() => CalibrationFileRef {
+                path: PathBuf::from(f),
+                topic: Some(t.into()),
+            },
+            _ => CalibrationFileRef {
+                path: PathBuf::from(s),
+                topic: None,
+            },
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CameraMode {
+    /// Detect on the image as recorded; project through the lens model.
+    #[default]
+    Raw,
+    /// Undistort (and rectify with R, P) first; project with the rectified intrinsics.
+    Rectified,
+}
+
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CameraOptions {
+    pub mode: CameraMode,
+    /// Added to the image header stamps before pairing with sweeps, ms.
+    pub time_offset_ms: f64,
+}
+
+impl Config {
+    /// The options of an image topic: its own entry, else `*`, else the defaults.
+    pub fn camera_options_for(&self, topic: &str) -> CameraOptions {
+        self.camera_options
+            .get(topic)
+            .or_else(|| self.camera_options.get("*"))
+            .cloned()
+            .unwrap_or_default()
+    }
 }
 
 /// Ground-truth 2D boxes in place of the detector, so that the 3D step can be measured on
@@ -99,6 +168,9 @@ pub struct DetectorConfig {
     /// The paper's large-box filter: drop boxes covering more than this share of the image
     /// (the paper used 0.25). `None` = off.
     pub max_box_area_fraction: Option<f32>,
+    /// The large-box filter on rectified views: drop boxes with more than this share of
+    /// their pixels on the black border. `None` = off.
+    pub max_border_fraction: Option<f32>,
     /// ONNX Runtime intra-op threads per session; 0 = 1 (we parallelise across frames).
     pub intra_threads: usize,
 }
@@ -118,6 +190,7 @@ impl Default for DetectorConfig {
             tile_aspect: 2.0,
             tile_overlap: 0.2,
             max_box_area_fraction: None,
+            max_border_fraction: Some(0.5),
             intra_threads: 0,
         }
     }
@@ -330,6 +403,35 @@ impl Config {
                     "detector.max_box_area_fraction",
                     format!("{f} is not in (0, 1]"),
                 );
+            }
+        }
+        if let Some(f) = d.max_border_fraction {
+            if !(0.0..=1.0).contains(&f) {
+                return bad(
+                    "detector.max_border_fraction",
+                    format!("{f} is not in [0, 1]"),
+                );
+            }
+        }
+        for (topic, o) in &self.camera_options {
+            if !(o.time_offset_ms.is_finite() && o.time_offset_ms.abs() <= 3.6e6) {
+                return bad(
+                    &format!("camera_options.{topic}.time_offset_ms"),
+                    format!("{} is not a number within ±1 h", o.time_offset_ms),
+                );
+            }
+        }
+        if let Some(c) = &self.calibration {
+            for (i, cam) in c.cameras.iter().enumerate() {
+                cam.resolve().map_err(|e| ConfigError::Invalid {
+                    field: format!("calibration.cameras.{i}.{}", e.field),
+                    message: e.message,
+                })?;
+            }
+            for (i, f) in c.files.iter().enumerate() {
+                if f.path.as_os_str().is_empty() {
+                    return bad(&format!("calibration.files.{i}.path"), "is empty".into());
+                }
             }
         }
         if d.classes.is_empty() {

@@ -8,6 +8,7 @@
 pub mod bag;
 pub mod boxfit;
 pub mod calib;
+pub mod calib_file;
 pub mod cloud;
 pub mod cluster;
 pub mod config;
@@ -24,6 +25,7 @@ pub mod kitti;
 pub mod msgs;
 pub mod pipeline;
 pub mod plan;
+pub mod rectify;
 pub mod view;
 
 pub use config::Config;
@@ -55,6 +57,8 @@ pub enum Error {
     },
     #[error(transparent)]
     Calib(#[from] calib::CalibError),
+    #[error(transparent)]
+    CalibFile(#[from] calib_file::CalibFileError),
     #[error(transparent)]
     Detect(#[from] detect::DetectError),
     #[error(transparent)]

@@ -21,6 +21,7 @@ use crate::image::{decode_compressed, decode_raw};
 use crate::kitti::Label2Boxes;
 use crate::msgs::{self, types, CompressedImage, Image, PointCloud2};
 use crate::plan::{plan, Plan};
+use crate::rectify::{large_box_filter, Rectifier};
 use crate::Error;
 
 /// What a run needs besides the config.
@@ -82,11 +83,17 @@ pub struct CameraSummary {
     pub height: u32,
     pub distortion: crate::calib::Distortion,
     pub calibration_source: String,
+    /// `raw` (detect on the recorded image) or `rectified` (detect on the undistorted one).
+    pub mode: crate::config::CameraMode,
+    /// Added to the image stamps before pairing, ms.
+    pub time_offset_ms: f64,
     pub frames_matched: u32,
     pub frames_unmatched: u32,
     pub detections: u64,
-    /// Mean |image stamp − sweep stamp| over matched frames, ms.
+    /// Mean |image stamp + offset − sweep stamp| over matched frames, ms.
     pub mean_skew_ms: f64,
+    /// Largest |image stamp + offset − sweep stamp| over matched frames, ms.
+    pub max_skew_ms: f64,
 }
 
 /// The one-screen result of a run, also written as `summary.json`.
@@ -259,6 +266,7 @@ fn process(
     detector: &mut Option<Detector>,
     label2: Option<&Label2Boxes>,
     class_names: &[String],
+    rectifiers: &[Option<Rectifier>],
 ) -> Result<FrameResult, Error> {
     let t0 = Instant::now();
     let msg: PointCloud2 =
@@ -296,6 +304,14 @@ fn process(
             }
         });
     }
+    // Rectified cameras: the detector sees the undistorted image, and its boxes are in it.
+    for (img, r) in images.iter_mut().zip(rectifiers) {
+        if let (Some(i), Some(r)) = (img.as_mut(), r) {
+            if i.width == r.width && i.height == r.height {
+                *i = r.apply(i);
+            }
+        }
+    }
     let decode = t0.elapsed();
 
     let t1 = Instant::now();
@@ -316,6 +332,16 @@ fn process(
                     (Some(l), _) => dets.push(l.frame(job.frame, class_names)?),
                     (None, Some(d)) => dets.push(d.detect(img)?),
                     (None, None) => return Err(Error::Thread("no detector".into())),
+                }
+                let border = rectifiers[c].as_ref().zip(cfg.detector.max_border_fraction);
+                if let Some(d) = dets.last_mut() {
+                    large_box_filter(
+                        d,
+                        img.width,
+                        img.height,
+                        cfg.detector.max_box_area_fraction,
+                        border,
+                    );
                 }
             }
         }
@@ -414,6 +440,22 @@ pub fn run(
         _ => COCO_CLASSES.iter().map(|c| c.to_string()).collect(),
     };
     let camera_names: Vec<String> = plan.cameras.iter().map(|c| c.name.clone()).collect();
+    // One remap table per rectified camera, shared by the workers.
+    let rectifiers: Vec<Option<Rectifier>> = plan
+        .cameras
+        .iter()
+        .map(|c| match c.mode {
+            crate::config::CameraMode::Raw => Ok(None),
+            crate::config::CameraMode::Rectified => {
+                Rectifier::new(&c.raw_model).map(Some).ok_or_else(|| {
+                    Error::Topics(format!(
+                        "{}: P · R is not invertible, the image cannot be rectified",
+                        c.topic
+                    ))
+                })
+            }
+        })
+        .collect::<Result<_, Error>>()?;
 
     // The config as recorded: file paths made absolute, so the run repeats from anywhere.
     let mut recorded = cfg.clone();
@@ -462,11 +504,14 @@ pub fn run(
             width: c.model.width,
             height: c.model.height,
             distortion: c.model.distortion.clone(),
-            calibration_source: format!("bag: {} + TF", c.info_topic),
+            calibration_source: c.calibration_source.clone(),
+            mode: c.mode,
+            time_offset_ms: c.time_offset_ns as f64 / 1e6,
             frames_matched: 0,
             frames_unmatched: 0,
             detections: 0,
             mean_skew_ms: 0.0,
+            max_skew_ms: 0.0,
         })
         .collect();
     let mut agg = (0u64, 0u64, 0u64, 0u64);
@@ -486,13 +531,13 @@ pub fn run(
         let mut workers = Vec::new();
         for mut det in detectors.drain(..) {
             let (rx, tx, plan, abort) = (job_rx.clone(), res_tx.clone(), &plan, &abort);
-            let (label2, class_names) = (label2.as_ref(), &class_names);
+            let (label2, class_names, rectifiers) = (label2.as_ref(), &class_names, &rectifiers);
             workers.push(s.spawn(move || {
                 for job in rx.iter() {
                     if abort.is_set() {
                         break;
                     }
-                    let r = process(job, plan, cfg, &mut det, label2, class_names);
+                    let r = process(job, plan, cfg, &mut det, label2, class_names, rectifiers);
                     let failed = r.is_err();
                     if tx.send(r).is_err() || failed {
                         abort.set();
@@ -546,8 +591,11 @@ pub fn run(
                     match img {
                         Some(i) => {
                             cs.frames_matched += 1;
-                            cs.mean_skew_ms +=
-                                (plan.cameras[c].stamps[*i] - fp.stamp_ns).abs() as f64 / 1e6;
+                            let skew = (plan.cameras[c].pairing_stamp(*i) - fp.stamp_ns).abs()
+                                as f64
+                                / 1e6;
+                            cs.mean_skew_ms += skew;
+                            cs.max_skew_ms = cs.max_skew_ms.max(skew);
                         }
                         None => cs.frames_unmatched += 1,
                     }

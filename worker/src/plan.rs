@@ -3,9 +3,13 @@
 
 use std::collections::{BTreeMap, HashSet};
 
+use nalgebra::Isometry3;
+use serde::Deserialize;
+
 use crate::bag::{Bag, TopicInfo};
 use crate::calib::{CameraCalib, CameraModel, TfTree};
-use crate::config::Config;
+use crate::calib_file::{self, Entry, RunCamera};
+use crate::config::{CameraMode, Config};
 use crate::msgs::{self, types, CameraInfo, HeaderOnly, TFMessage};
 use crate::Error;
 
@@ -18,9 +22,36 @@ pub struct CameraPlan {
     pub info_topic: String,
     pub frame_id: String,
     pub compressed: bool,
+    /// The model points are projected with: the lens as recorded in raw mode, the
+    /// rectified pinhole in rectified mode.
     pub model: CameraModel,
-    /// Header stamps of the images, in bag order.
+    /// The lens as calibrated (K, D, R, P), what rectification undoes.
+    pub raw_model: CameraModel,
+    pub mode: CameraMode,
+    /// Added to the header stamps before pairing, ns.
+    pub time_offset_ns: i64,
+    /// LiDAR → camera from a calibration file; `None` = the bag's TF.
+    pub cam_from_lidar: Option<Isometry3<f64>>,
+    /// Where the calibration came from: `bag: TOPIC + TF`, `file: PATH (kind)`, `inline: ...`.
+    pub calibration_source: String,
+    /// Header stamps of the images, in bag order (without the time offset).
     pub stamps: Vec<i64>,
+}
+
+impl CameraPlan {
+    /// The stamp an image pairs with sweeps by: header stamp + the camera's time offset.
+    pub fn pairing_stamp(&self, image: usize) -> i64 {
+        self.stamps[image] + self.time_offset_ns
+    }
+}
+
+/// Sizes of an Image message, read with its header (the pixels are not decoded).
+#[derive(Deserialize)]
+struct ImageSize {
+    #[allow(dead_code)]
+    header: msgs::Header,
+    height: u32,
+    width: u32,
 }
 
 /// One sweep of the run.
@@ -81,9 +112,12 @@ impl Plan {
             .map(|c| {
                 Ok(CameraCalib {
                     model: c.model.clone(),
-                    cam_from_lidar: self
-                        .tf
-                        .lookup(&c.frame_id, &self.lidar_frame_id, stamp_ns)?,
+                    cam_from_lidar: match c.cam_from_lidar {
+                        Some(t) => t,
+                        None => self
+                            .tf
+                            .lookup(&c.frame_id, &self.lidar_frame_id, stamp_ns)?,
+                    },
                 })
             })
             .collect()
@@ -152,9 +186,41 @@ pub fn plan(bag: &Bag, cfg: &Config) -> Result<Plan, Error> {
             list(&topics)
         )));
     }
+    // Calibration files and inline cameras, each given to its camera.
+    let mut entries: Vec<Entry> = Vec::new();
+    if let Some(c) = &cfg.calibration {
+        for f in &c.files {
+            entries.extend(calib_file::load_file(&f.path, f.topic.as_deref())?);
+        }
+        let doc = calib_file::CalibrationDoc {
+            cameras: c.cameras.clone(),
+        };
+        entries.extend(
+            calib_file::doc_entries(&doc, None, "inline:").map_err(|(i, e)| {
+                calib_file::CalibFileError::Invalid {
+                    origin: "inline".into(),
+                    field: format!("cameras[{i}].{}", e.field),
+                    message: e.message,
+                }
+            })?,
+        );
+    }
+    let run_cams: Vec<RunCamera<'_>> = camera_topics
+        .iter()
+        .map(|t| RunCamera {
+            topic: &t.name,
+            frame_id: "",
+        })
+        .collect();
+    let mut from_file = calib_file::assign(entries, &run_cams)?;
+
     let infos = of_type(&[types::CAMERA_INFO]);
     let mut info_topics = Vec::new();
-    for cam in &camera_topics {
+    for (ci, cam) in camera_topics.iter().enumerate() {
+        if from_file[ci].is_some() {
+            info_topics.push(String::new());
+            continue;
+        }
         let want = cfg
             .camera_info
             .get(&cam.name)
@@ -183,7 +249,7 @@ pub fn plan(bag: &Bag, cfg: &Config) -> Result<Plan, Error> {
     let mut wanted: HashSet<String> = HashSet::new();
     wanted.insert(lidar_topic.clone());
     wanted.extend(camera_topics.iter().map(|t| t.name.clone()));
-    wanted.extend(info_topics.iter().cloned());
+    wanted.extend(info_topics.iter().filter(|t| !t.is_empty()).cloned());
     for t in ["/tf", "/tf_static"] {
         if topics
             .iter()
@@ -201,6 +267,12 @@ pub fn plan(bag: &Bag, cfg: &Config) -> Result<Plan, Error> {
     let mut lidar_frame_id = None;
     let mut img_stamps: Vec<Vec<i64>> = vec![Vec::new(); camera_topics.len()];
     let mut img_frame: Vec<Option<String>> = vec![None; camera_topics.len()];
+    // The first image's size, for calibrations that give none (KITTI calib.txt).
+    let mut img_size: Vec<Option<(u32, u32)>> = vec![None; camera_topics.len()];
+    let need_size: Vec<bool> = from_file
+        .iter()
+        .map(|e| e.as_ref().is_some_and(|e| e.size_from_image))
+        .collect();
     let mut cam_info: BTreeMap<String, CameraInfo> = BTreeMap::new();
     let mut tf = TfTree::default();
     bag.read(&wanted, |m| -> Result<(), Error> {
@@ -213,6 +285,26 @@ pub fn plan(bag: &Bag, cfg: &Config) -> Result<Plan, Error> {
             let h: HeaderOnly = msgs::decode(types::IMAGE, m.data).map_err(decode_err(m.topic))?;
             img_stamps[ci].push(h.header.stamp.to_ns());
             img_frame[ci].get_or_insert(h.header.frame_id);
+            if need_size[ci] && img_size[ci].is_none() {
+                img_size[ci] = Some(if m.type_name == types::COMPRESSED_IMAGE {
+                    let c: msgs::CompressedImage = msgs::decode(types::COMPRESSED_IMAGE, m.data)
+                        .map_err(decode_err(m.topic))?;
+                    image::ImageReader::new(std::io::Cursor::new(&c.data[..]))
+                        .with_guessed_format()
+                        .ok()
+                        .and_then(|r| r.into_dimensions().ok())
+                        .ok_or_else(|| {
+                            Error::Topics(format!(
+                                "{}: cannot read the image size of the first image",
+                                m.topic
+                            ))
+                        })?
+                } else {
+                    let s: ImageSize =
+                        msgs::decode(types::IMAGE, m.data).map_err(decode_err(m.topic))?;
+                    (s.width, s.height)
+                });
+            }
         } else if m.type_name == types::CAMERA_INFO {
             if !cam_info.contains_key(m.topic) {
                 let info: CameraInfo =
@@ -231,23 +323,59 @@ pub fn plan(bag: &Bag, cfg: &Config) -> Result<Plan, Error> {
 
     let mut cameras = Vec::new();
     for (ci, cam) in camera_topics.iter().enumerate() {
-        let info = cam_info.get(&info_topics[ci]).ok_or_else(|| {
-            Error::Topics(format!(
-                "CameraInfo topic {} has no messages",
-                info_topics[ci]
-            ))
-        })?;
+        let entry = from_file[ci].take();
+        let info = match &entry {
+            Some(_) => None,
+            None => Some(cam_info.get(&info_topics[ci]).ok_or_else(|| {
+                Error::Topics(format!(
+                    "CameraInfo topic {} has no messages",
+                    info_topics[ci]
+                ))
+            })?),
+        };
         let frame_id = img_frame[ci]
             .clone()
             .filter(|f| !f.is_empty())
-            .or_else(|| Some(info.header.frame_id.clone()).filter(|f| !f.is_empty()))
+            .or_else(|| {
+                info.map(|i| i.header.frame_id.clone())
+                    .filter(|f| !f.is_empty())
+            })
             .unwrap_or_default();
         let name = if frame_id.is_empty() {
             cam.name.clone()
         } else {
             frame_id.clone()
         };
-        let model = CameraModel::from_camera_info(&name, info)?;
+        let (raw_model, cam_from_lidar, calibration_source) = match (entry, info) {
+            (Some(mut e), _) => {
+                if e.size_from_image {
+                    let Some((w, h)) = img_size[ci] else {
+                        return Err(Error::Topics(format!(
+                            "{}: the calibration ({}) gives no image size and the topic has no image",
+                            cam.name, e.source
+                        )));
+                    };
+                    e.model.width = w;
+                    e.model.height = h;
+                }
+                (e.model, e.cam_from_lidar, e.source)
+            }
+            (None, info) => {
+                let Some(info) = info else {
+                    return Err(Error::Topics(format!("{}: no calibration", cam.name)));
+                };
+                (
+                    CameraModel::from_camera_info(&name, info)?,
+                    None,
+                    format!("bag: {} + TF", info_topics[ci]),
+                )
+            }
+        };
+        let opts = cfg.camera_options_for(&cam.name);
+        let model = match opts.mode {
+            CameraMode::Raw => raw_model.clone(),
+            CameraMode::Rectified => raw_model.rectified(),
+        };
         cameras.push(CameraPlan {
             name,
             topic: cam.name.clone(),
@@ -255,6 +383,11 @@ pub fn plan(bag: &Bag, cfg: &Config) -> Result<Plan, Error> {
             frame_id,
             compressed: cam.type_name == types::COMPRESSED_IMAGE,
             model,
+            raw_model,
+            mode: opts.mode,
+            time_offset_ns: (opts.time_offset_ms * 1e6).round() as i64,
+            cam_from_lidar,
+            calibration_source,
             stamps: std::mem::take(&mut img_stamps[ci]),
         });
     }
@@ -268,11 +401,18 @@ pub fn plan(bag: &Bag, cfg: &Config) -> Result<Plan, Error> {
     let sorted_imgs: Vec<Vec<(i64, usize)>> = cameras
         .iter()
         .map(|c| {
-            let mut v: Vec<(i64, usize)> = c.stamps.iter().copied().zip(0..).collect();
+            let mut v: Vec<(i64, usize)> = c
+                .stamps
+                .iter()
+                .map(|s| s + c.time_offset_ns)
+                .zip(0..)
+                .collect();
             v.sort();
             v
         })
         .collect();
+    // Each camera pairs on its own: a sweep whose nearest image of one camera is beyond
+    // the tolerance goes without that camera only.
     let mut frames = Vec::with_capacity(order.len());
     for (f, &ci) in order.iter().enumerate() {
         frame_of_cloud[ci] = f as u32;
