@@ -211,9 +211,9 @@ mod tests {
                 "{p:?}: raw {a:?}, rectified {b:?} maps to {back:?}"
             );
         }
-        // Barrel distortion pulls the raw corners in: the rectified corners have no source.
-        assert!(r.raw_of(0.0, 0.0).is_none());
-        assert!(r.border_pixels() > 0);
+        // Barrel distortion: the rectified corners sample inside the raw image, so with
+        // P = K the rectified view has no black border (the raw image's rim is cut instead).
+        assert!(r.raw_of(0.0, 0.0).is_some_and(|[x, y]| x > 0.0 && y > 0.0));
     }
 
     #[test]
