@@ -463,6 +463,13 @@ fn a_bag_without_calibration_plus_a_file_gives_the_dataset_of_the_bag_with_it() 
     );
     let src = s["cameras"][0]["calibration_source"].as_str().unwrap();
     assert!(src.ends_with("calib_kitti.txt (KITTI calib.txt)"), "{src}");
+    let recorded = s["config"]["calibration"]["files"][0]["path"]
+        .as_str()
+        .unwrap();
+    assert!(
+        Path::new(recorded).is_absolute() && recorded.ends_with("calib_kitti.txt"),
+        "{recorded}"
+    );
     assert_eq!(s["cameras"][0]["width"], 1242);
     assert_eq!(s["cameras"][0]["height"], 375);
     assert_same_dataset(&base, &out);
@@ -495,7 +502,7 @@ fn a_bag_without_calibration_plus_a_file_gives_the_dataset_of_the_bag_with_it() 
     };
     let yaml = format!(
         "cameras:\n  - width: 1242\n    height: 375\n    K:\n{}\n    lidar_to_camera:\n      matrix:\n{}\n",
-        rows(&k, 3).replace("      -", "      -"),
+        rows(&k, 3),
         rows(&t, 4).replace("      -", "        -")
     );
     let f = write(dir.path(), "calib.yaml", &yaml);

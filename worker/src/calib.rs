@@ -505,7 +505,7 @@ impl CameraModel {
         for i in 1..=steps {
             let r = r_max * i as f64 / steps as f64;
             let rd = self.distortion.radius(r);
-            if !(rd > prev) {
+            if rd.is_nan() || rd <= prev {
                 limit = (r_max * (i - 1) as f64 / steps as f64).powi(2);
                 break;
             }
@@ -839,7 +839,7 @@ mod tests {
         let m = model(752, 480, k, &d, "equidistant");
         assert_eq!(m.distortion, Distortion::Equidistant(d));
         for (x, y) in [(0.3, -0.2), (-0.7, 0.4), (0.0, 0.0), (1.2, 0.5)] {
-            let r: f64 = (x * x + y * y as f64).sqrt();
+            let r = f64::hypot(x, y);
             let th = r.atan();
             let thd = th
                 * (1.0

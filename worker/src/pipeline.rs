@@ -471,6 +471,13 @@ pub fn run(
         recorded.detector.class_names = Some(p);
     }
     recorded.detections = label2.as_ref().map(Label2Boxes::recorded);
+    if let Some(c) = recorded.calibration.as_mut() {
+        for f in &mut c.files {
+            if let Ok(p) = std::fs::canonicalize(&f.path) {
+                f.path = p;
+            }
+        }
+    }
     let method = serde_json::to_string(&cfg.denoise).unwrap_or_default();
     let mut writer = DatasetWriter::create(
         out,
