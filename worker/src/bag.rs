@@ -1,8 +1,17 @@
-//! Bag access: a rosbag2 directory (metadata.yaml + MCAP files) or a bare `.mcap`.
+//! Bag access: a rosbag2 directory (metadata.yaml + MCAP or SQLite3 files, possibly split over
+//! several), a bare `.mcap`, `.db3` or ROS 1 `.bag`, or a directory of such files. Formats are
+//! recognised by their content (magic bytes), never by file names.
 //!
-//! Files are memory-mapped, so the resident memory is bounded by the chunks being decoded,
-//! not by the bag. With a summary section messages come in log-time order through the
-//! chunk index; without one (an unindexed or streamed file) in file order.
+//! MCAP and ROS 1 files are memory-mapped, so the resident memory is bounded by the chunks
+//! being decoded, not by the bag. MCAP: with a summary section messages come in log-time order
+//! through the chunk index; without one (an unindexed or streamed file) in file order. ROS 1:
+//! see [`crate::ros1`]; SQLite3: see [`crate::db3`].
+//!
+//! Every message reaches the rest of the crate as the same types: ROS 1 messages of the types
+//! the pipeline reads (PointCloud2, Image, CompressedImage, CameraInfo, TFMessage) are
+//! re-encoded as CDR here and named as in ROS 2 (`sensor_msgs/msg/PointCloud2`); other ROS 1
+//! messages keep their ROS 1 type name and payload, marked [`Wire::Ros1`] in
+//! [`MessageRef::wire`], for [`crate::msgs::decode_wire`].
 
 use std::collections::{BTreeMap, HashMap, HashSet};
 use std::path::{Path, PathBuf};
@@ -10,6 +19,10 @@ use std::sync::Arc;
 
 use mcap::sans_io::indexed_reader::{IndexedReadEvent, IndexedReader, IndexedReaderOptions};
 use memmap2::Mmap;
+
+use crate::msgs::{self, DecodeError};
+pub use crate::wire::Wire;
+use crate::{db3, ros1};
 
 #[derive(Debug, thiserror::Error)]
 pub enum BagError {
@@ -20,13 +33,24 @@ pub enum BagError {
         source: std::io::Error,
     },
     #[error(
-        "{path} is not a bag: expected a rosbag2 directory with metadata.yaml or an .mcap file"
+        "{path} is not a bag: expected MCAP, ROS 1 bag 2.0 or SQLite3 (rosbag2) content, or a \
+         directory of them (with or without metadata.yaml)"
     )]
     NotABag { path: PathBuf },
     #[error("cannot read rosbag2 metadata {path}: {message}")]
     Metadata { path: PathBuf, message: String },
-    #[error("bag storage '{0}' is not supported (supported: mcap)")]
+    #[error("bag storage '{0}' is not supported (supported: mcap, sqlite3)")]
     UnsupportedStorage(String),
+    #[error("{path} is not a valid ROS 1 bag: {message}")]
+    Ros1 { path: PathBuf, message: String },
+    #[error("{path} is not a readable rosbag2 SQLite3 file: {message}")]
+    Sqlite { path: PathBuf, message: String },
+    #[error("{topic}: {source}")]
+    Transcode {
+        topic: String,
+        #[source]
+        source: DecodeError,
+    },
     #[error("{path} is not a valid MCAP file: {source}")]
     Mcap {
         path: PathBuf,
@@ -52,12 +76,63 @@ pub struct MessageRef<'a> {
     pub type_name: &'a str,
     pub log_time: u64,
     pub data: &'a [u8],
+    /// How `data` is serialized: CDR for every type the pipeline reads, whatever the bag.
+    pub wire: Wire,
+}
+
+/// What a file is, from its first bytes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FileKind {
+    Mcap,
+    Ros1,
+    Sqlite3,
+}
+
+impl FileKind {
+    /// Recognises a bag file by its magic bytes.
+    pub fn sniff(head: &[u8]) -> Option<FileKind> {
+        if head.starts_with(mcap::MAGIC) {
+            Some(FileKind::Mcap)
+        } else if head.starts_with(ros1::MAGIC) {
+            Some(FileKind::Ros1)
+        } else if head.starts_with(db3::MAGIC) {
+            Some(FileKind::Sqlite3)
+        } else {
+            None
+        }
+    }
+
+    /// The kind of the file at `path`, `None` for anything else (or a file too short).
+    pub fn of(path: &Path) -> std::io::Result<Option<FileKind>> {
+        use std::io::Read;
+        let mut head = [0u8; 16];
+        let mut f = std::fs::File::open(path)?;
+        let mut n = 0;
+        while n < head.len() {
+            let k = f.read(&mut head[n..])?;
+            if k == 0 {
+                break;
+            }
+            n += k;
+        }
+        Ok(FileKind::sniff(&head[..n]))
+    }
+}
+
+struct McapFile {
+    map: Mmap,
+    summary: Option<mcap::Summary>,
+}
+
+enum Storage {
+    Mcap(McapFile),
+    Ros1(ros1::Ros1Bag),
+    Db3(db3::Db3),
 }
 
 struct BagFile {
     path: PathBuf,
-    map: Mmap,
-    summary: Option<mcap::Summary>,
+    storage: Storage,
 }
 
 /// An opened bag.
@@ -103,28 +178,50 @@ impl Bag {
                         message: e.to_string(),
                     })?;
                 let info = md.rosbag2_bagfile_information;
-                if !info.storage_identifier.is_empty() && info.storage_identifier != "mcap" {
-                    return Err(BagError::UnsupportedStorage(info.storage_identifier));
-                }
+                let ext = match info.storage_identifier.as_str() {
+                    "" | "mcap" => "mcap",
+                    "sqlite3" => "db3",
+                    other => return Err(BagError::UnsupportedStorage(other.to_string())),
+                };
                 if info.relative_file_paths.is_empty() {
                     return Err(BagError::Metadata {
                         path: md_path,
                         message: "relative_file_paths is empty".into(),
                     });
                 }
-                let files = info
-                    .relative_file_paths
-                    .iter()
-                    .map(|rel| path.join(rel))
-                    .collect::<Vec<_>>();
+                let mut files = Vec::with_capacity(info.relative_file_paths.len());
+                for rel in &info.relative_file_paths {
+                    let rp = Path::new(rel);
+                    if rp.is_absolute()
+                        || rp
+                            .components()
+                            .any(|c| matches!(c, std::path::Component::ParentDir))
+                    {
+                        return Err(BagError::Metadata {
+                            path: md_path,
+                            message: format!("relative_file_paths entry '{rel}' leaves the bag"),
+                        });
+                    }
+                    let p = path.join(rp);
+                    // Early rosbag2 versions listed the files without their extension.
+                    let with_ext = p.with_extension(ext);
+                    files.push(if !p.exists() && with_ext.exists() {
+                        with_ext
+                    } else {
+                        p
+                    });
+                }
                 (files, info.custom_data.unwrap_or_default())
             } else {
-                // A directory of MCAP files without metadata: take them in name order.
-                let mut files = std::fs::read_dir(path)
-                    .map_err(io_err(path))?
-                    .filter_map(|e| e.ok().map(|e| e.path()))
-                    .filter(|p| p.extension().is_some_and(|e| e == "mcap"))
-                    .collect::<Vec<_>>();
+                // A directory of bag files without metadata: those whose content is a bag, in
+                // name order.
+                let mut files = Vec::new();
+                for e in std::fs::read_dir(path).map_err(io_err(path))? {
+                    let p = e.map_err(io_err(path))?.path();
+                    if p.is_file() && FileKind::of(&p).map_err(io_err(&p))?.is_some() {
+                        files.push(p);
+                    }
+                }
                 files.sort();
                 if files.is_empty() {
                     return Err(BagError::NotABag {
@@ -139,22 +236,24 @@ impl Bag {
 
         let mut out = Vec::with_capacity(files.len());
         for f in files {
-            let file = std::fs::File::open(&f).map_err(io_err(&f))?;
-            // SAFETY: the map is read-only; a bag changed under us can give wrong bytes,
-            // which the MCAP reader treats as corrupt input (CRCs, bounds), not UB in our code.
-            let map = unsafe { Mmap::map(&file) }.map_err(io_err(&f))?;
-            if !map.starts_with(mcap::MAGIC) {
-                return Err(BagError::NotABag { path: f });
-            }
-            let summary = mcap::Summary::read(&map).map_err(|source| BagError::Mcap {
-                path: f.clone(),
-                source,
-            })?;
-            out.push(BagFile {
-                path: f,
-                map,
-                summary,
-            });
+            let storage = match FileKind::of(&f).map_err(io_err(&f))? {
+                None => return Err(BagError::NotABag { path: f }),
+                Some(FileKind::Ros1) => Storage::Ros1(ros1::Ros1Bag::open(&f)?),
+                Some(FileKind::Sqlite3) => Storage::Db3(db3::Db3::open(&f)?),
+                Some(FileKind::Mcap) => {
+                    let file = std::fs::File::open(&f).map_err(io_err(&f))?;
+                    // SAFETY: the map is read-only; a bag changed under us can give wrong
+                    // bytes, which the MCAP reader treats as corrupt input (CRCs, bounds),
+                    // not UB in our code.
+                    let map = unsafe { Mmap::map(&file) }.map_err(io_err(&f))?;
+                    let summary = mcap::Summary::read(&map).map_err(|source| BagError::Mcap {
+                        path: f.clone(),
+                        source,
+                    })?;
+                    Storage::Mcap(McapFile { map, summary })
+                }
+            };
+            out.push(BagFile { path: f, storage });
         }
         Ok(Bag {
             path: path.to_path_buf(),
@@ -167,33 +266,69 @@ impl Bag {
         &self.path
     }
 
-    /// The schema (name, encoding, data) and message encoding of a topic, from the summary.
+    /// The schema (name, encoding, data) and message encoding of a topic: an MCAP file's own,
+    /// else for the types the pipeline reads (which every backend hands out as CDR) their
+    /// ROS 2 definition.
     pub fn schema_of(&self, topic: &str) -> Option<(String, String, Vec<u8>, String)> {
+        let known = |type_name: String| {
+            let def = msgs::ros2_definition(&type_name)?;
+            Some((
+                type_name,
+                "ros2msg".to_string(),
+                def.as_bytes().to_vec(),
+                "cdr".to_string(),
+            ))
+        };
         for f in &self.files {
-            if let Some(s) = &f.summary {
-                if let Some(c) = s.channels.values().find(|c| c.topic == topic) {
-                    let sc = c.schema.as_ref()?;
-                    return Some((
-                        sc.name.clone(),
-                        sc.encoding.clone(),
-                        sc.data.to_vec(),
-                        c.message_encoding.clone(),
-                    ));
+            match &f.storage {
+                Storage::Mcap(m) => {
+                    if let Some(s) = &m.summary {
+                        if let Some(c) = s.channels.values().find(|c| c.topic == topic) {
+                            let sc = c.schema.as_ref()?;
+                            if c.message_encoding == "ros1" {
+                                return known(msgs::ros2_type_name(&sc.name));
+                            }
+                            return Some((
+                                sc.name.clone(),
+                                sc.encoding.clone(),
+                                sc.data.to_vec(),
+                                c.message_encoding.clone(),
+                            ));
+                        }
+                    }
+                }
+                Storage::Ros1(b) => {
+                    if let Some(c) = b.connection_of(topic) {
+                        return known(msgs::ros2_type_name(&c.ros1_type));
+                    }
+                }
+                Storage::Db3(d) => {
+                    if let Some(t) = d.topic_named(topic) {
+                        return known(t.type_name.clone());
+                    }
                 }
             }
         }
         None
     }
 
-    /// Log times of the first and the last message, ns, from the files' summaries.
+    /// Log times of the first and the last message, ns, from the files' summaries (MCAP),
+    /// indexes (ROS 1) or tables (SQLite3).
     pub fn time_range(&self) -> Option<(u64, u64)> {
         let mut range: Option<(u64, u64)> = None;
         for f in &self.files {
-            let s = f.summary.as_ref()?.stats.as_ref()?;
-            if s.message_count == 0 {
-                continue;
-            }
-            let (a, b) = (s.message_start_time, s.message_end_time);
+            let r = match &f.storage {
+                Storage::Mcap(m) => {
+                    let s = m.summary.as_ref()?.stats.as_ref()?;
+                    if s.message_count == 0 {
+                        continue;
+                    }
+                    Some((s.message_start_time, s.message_end_time))
+                }
+                Storage::Ros1(b) => b.time_range(),
+                Storage::Db3(d) => d.time_range(),
+            };
+            let Some((a, b)) = r else { continue };
             range = Some(match range {
                 None => (a, b),
                 Some((x, y)) => (x.min(a), y.max(b)),
@@ -205,8 +340,31 @@ impl Bag {
     /// Topics with their types and message counts, in name order.
     pub fn topics(&self) -> Result<Vec<TopicInfo>, BagError> {
         let mut topics: BTreeMap<String, TopicInfo> = BTreeMap::new();
+        let mut add = |name: &str, type_name: String, n: u64| {
+            let t = topics.entry(name.to_string()).or_insert_with(|| TopicInfo {
+                name: name.to_string(),
+                type_name,
+                count: 0,
+            });
+            t.count += n;
+        };
         for f in &self.files {
-            let counted = f.summary.as_ref().and_then(|s| {
+            let m = match &f.storage {
+                Storage::Mcap(m) => m,
+                Storage::Ros1(b) => {
+                    for (topic, ros1_type, n) in b.topics() {
+                        add(&topic, ros1_type_name(&ros1_type), n);
+                    }
+                    continue;
+                }
+                Storage::Db3(d) => {
+                    for (t, n) in d.topics()? {
+                        add(&t.name, t.type_name, n);
+                    }
+                    continue;
+                }
+            };
+            let counted = m.summary.as_ref().and_then(|s| {
                 let stats = s.stats.as_ref()?;
                 Some(
                     s.channels
@@ -227,33 +385,26 @@ impl Bag {
                 None => {
                     let mut by_id: HashMap<u16, (Arc<mcap::Channel<'static>>, u64)> =
                         HashMap::new();
-                    for m in mcap::MessageStream::new(&f.map).map_err(|source| BagError::Mcap {
-                        path: f.path.clone(),
-                        source,
-                    })? {
-                        let m = m.map_err(|source| BagError::Mcap {
+                    for msg in
+                        mcap::MessageStream::new(&m.map).map_err(|source| BagError::Mcap {
+                            path: f.path.clone(),
+                            source,
+                        })?
+                    {
+                        let msg = msg.map_err(|source| BagError::Mcap {
                             path: f.path.clone(),
                             source,
                         })?;
                         by_id
-                            .entry(m.channel.id)
-                            .or_insert((m.channel.clone(), 0))
+                            .entry(msg.channel.id)
+                            .or_insert((msg.channel.clone(), 0))
                             .1 += 1;
                     }
                     by_id.into_values().collect()
                 }
             };
             for (c, n) in counted {
-                let t = topics.entry(c.topic.clone()).or_insert_with(|| TopicInfo {
-                    name: c.topic.clone(),
-                    type_name: c
-                        .schema
-                        .as_ref()
-                        .map(|s| s.name.clone())
-                        .unwrap_or_default(),
-                    count: 0,
-                });
-                t.count += n;
+                add(&c.topic, mcap_type_name(&c), n);
             }
         }
         Ok(topics.into_values().collect())
@@ -278,88 +429,160 @@ impl Bag {
         mut f: impl FnMut(MessageRef<'_>) -> Result<(), E>,
     ) -> Result<(), E> {
         for file in &self.files {
-            let mcap_err = |source| BagError::Mcap {
-                path: file.path.clone(),
-                source,
-            };
-            let check = |c: &mcap::Channel<'_>| -> Result<(), BagError> {
-                if c.message_encoding != "cdr" {
-                    return Err(BagError::Encoding {
-                        topic: c.topic.clone(),
-                        encoding: c.message_encoding.clone(),
-                    });
-                }
-                Ok(())
-            };
-            match &file.summary {
-                Some(summary) if !summary.chunk_indexes.is_empty() => {
-                    let opts = IndexedReaderOptions::new()
-                        .include_topics(topics.iter().cloned())
-                        .starting_at(first)
-                        .ending_at(last)
-                        .with_record_length_limit(file.map.len());
-                    let mut reader =
-                        IndexedReader::new_with_options(summary, opts).map_err(mcap_err)?;
-                    while let Some(event) = reader.next_event() {
-                        match event.map_err(mcap_err)? {
-                            IndexedReadEvent::ReadChunkRequest { offset, length } => {
-                                let start = offset as usize;
-                                let end =
-                                    start.checked_add(length).filter(|&e| e <= file.map.len());
-                                let Some(end) = end else {
-                                    return Err(mcap_err(mcap::McapError::BadIndex).into());
-                                };
-                                reader
-                                    .insert_chunk_record_data(offset, &file.map[start..end])
-                                    .map_err(mcap_err)?;
-                            }
-                            IndexedReadEvent::Message { header, data } => {
-                                let Some(c) = summary.channels.get(&header.channel_id) else {
-                                    return Err(mcap_err(mcap::McapError::UnknownChannel(
-                                        header.sequence,
-                                        header.channel_id,
-                                    ))
-                                    .into());
-                                };
-                                check(c)?;
-                                let type_name =
-                                    c.schema.as_ref().map(|s| s.name.as_str()).unwrap_or("");
-                                f(MessageRef {
-                                    topic: &c.topic,
-                                    type_name,
-                                    log_time: header.log_time,
-                                    data,
-                                })?;
-                            }
+            match &file.storage {
+                Storage::Mcap(m) => read_mcap(&file.path, m, topics, first, last, &mut f)?,
+                Storage::Ros1(b) => b.read(topics, first, last, |c, log_time, data| {
+                    emit_ros1(&c.topic, &c.ros1_type, log_time, data, &mut f)
+                })?,
+                Storage::Db3(d) => d.read(topics, first, last, |t, log_time, data| {
+                    if t.serialization_format != "cdr" {
+                        return Err(BagError::Encoding {
+                            topic: t.name.clone(),
+                            encoding: t.serialization_format.clone(),
                         }
+                        .into());
                     }
-                }
-                _ => {
-                    for m in mcap::MessageStream::new(&file.map).map_err(mcap_err)? {
-                        let m = m.map_err(mcap_err)?;
-                        if !topics.contains(&m.channel.topic)
-                            || m.log_time < first
-                            || m.log_time > last
-                        {
-                            continue;
-                        }
-                        check(&m.channel)?;
-                        let type_name = m
-                            .channel
-                            .schema
-                            .as_ref()
-                            .map(|s| s.name.as_str())
-                            .unwrap_or("");
-                        f(MessageRef {
-                            topic: &m.channel.topic,
-                            type_name,
-                            log_time: m.log_time,
-                            data: &m.data,
-                        })?;
-                    }
-                }
+                    f(MessageRef {
+                        topic: &t.name,
+                        type_name: &t.type_name,
+                        log_time,
+                        data,
+                        wire: Wire::Cdr,
+                    })
+                })?,
             }
         }
         Ok(())
     }
+}
+
+/// The name a ROS 1 type is handed out under: the ROS 2 name for the types that are
+/// re-encoded as CDR, the ROS 1 name for the others (whose payload stays ROS 1).
+fn ros1_type_name(ros1_type: &str) -> String {
+    let ros2 = msgs::ros2_type_name(ros1_type);
+    if msgs::ros2_definition(&ros2).is_some() {
+        ros2
+    } else {
+        ros1_type.to_string()
+    }
+}
+
+fn mcap_type_name(c: &mcap::Channel<'_>) -> String {
+    let name = c.schema.as_ref().map(|s| s.name.as_str()).unwrap_or("");
+    if c.message_encoding == "ros1" {
+        ros1_type_name(name)
+    } else {
+        name.to_string()
+    }
+}
+
+/// Hands a ROS 1 message on: re-encoded as CDR for the types the pipeline reads, as it is
+/// (with its ROS 1 type name) for the others.
+fn emit_ros1<E: From<BagError>>(
+    topic: &str,
+    ros1_type: &str,
+    log_time: u64,
+    data: &[u8],
+    f: &mut impl FnMut(MessageRef<'_>) -> Result<(), E>,
+) -> Result<(), E> {
+    let ros2 = msgs::ros2_type_name(ros1_type);
+    match msgs::ros1_to_cdr(&ros2, data) {
+        Some(cdr) => {
+            let cdr = cdr.map_err(|source| BagError::Transcode {
+                topic: topic.to_string(),
+                source,
+            })?;
+            f(MessageRef {
+                topic,
+                type_name: &ros2,
+                log_time,
+                data: &cdr,
+                wire: Wire::Cdr,
+            })
+        }
+        None => f(MessageRef {
+            topic,
+            type_name: ros1_type,
+            log_time,
+            data,
+            wire: Wire::Ros1,
+        }),
+    }
+}
+
+fn read_mcap<E: From<BagError>>(
+    path: &Path,
+    file: &McapFile,
+    topics: &HashSet<String>,
+    first: u64,
+    last: u64,
+    f: &mut impl FnMut(MessageRef<'_>) -> Result<(), E>,
+) -> Result<(), E> {
+    let mcap_err = |source| BagError::Mcap {
+        path: path.to_path_buf(),
+        source,
+    };
+    let mut emit = |c: &mcap::Channel<'_>, log_time: u64, data: &[u8]| -> Result<(), E> {
+        let type_name = c.schema.as_ref().map(|s| s.name.as_str()).unwrap_or("");
+        match c.message_encoding.as_str() {
+            "cdr" => f(MessageRef {
+                topic: &c.topic,
+                type_name,
+                log_time,
+                data,
+                wire: Wire::Cdr,
+            }),
+            // MCAP's ros1 profile (e.g. a ROS 1 bag converted by `mcap convert`).
+            "ros1" => emit_ros1(&c.topic, type_name, log_time, data, f),
+            other => Err(BagError::Encoding {
+                topic: c.topic.clone(),
+                encoding: other.to_string(),
+            }
+            .into()),
+        }
+    };
+    match &file.summary {
+        Some(summary) if !summary.chunk_indexes.is_empty() => {
+            let opts = IndexedReaderOptions::new()
+                .include_topics(topics.iter().cloned())
+                .starting_at(first)
+                .ending_at(last)
+                .with_record_length_limit(file.map.len());
+            let mut reader = IndexedReader::new_with_options(summary, opts).map_err(mcap_err)?;
+            while let Some(event) = reader.next_event() {
+                match event.map_err(mcap_err)? {
+                    IndexedReadEvent::ReadChunkRequest { offset, length } => {
+                        let start = offset as usize;
+                        let end = start.checked_add(length).filter(|&e| e <= file.map.len());
+                        let Some(end) = end else {
+                            return Err(mcap_err(mcap::McapError::BadIndex).into());
+                        };
+                        reader
+                            .insert_chunk_record_data(offset, &file.map[start..end])
+                            .map_err(mcap_err)?;
+                    }
+                    IndexedReadEvent::Message { header, data } => {
+                        let Some(c) = summary.channels.get(&header.channel_id) else {
+                            return Err(mcap_err(mcap::McapError::UnknownChannel(
+                                header.sequence,
+                                header.channel_id,
+                            ))
+                            .into());
+                        };
+                        emit(c, header.log_time, data)?;
+                    }
+                }
+            }
+        }
+        _ => {
+            for m in mcap::MessageStream::new(&file.map).map_err(mcap_err)? {
+                let m = m.map_err(mcap_err)?;
+                if !topics.contains(&m.channel.topic) || m.log_time < first || m.log_time > last {
+                    continue;
+                }
+                emit(&m.channel, m.log_time, &m.data)?;
+            }
+        }
+    }
+    Ok(())
 }

@@ -12,6 +12,7 @@ pub mod cloud;
 pub mod cluster;
 pub mod config;
 pub mod dataset;
+pub mod db3;
 pub mod denoise;
 pub mod detect;
 pub mod eval;
@@ -24,7 +25,9 @@ pub mod kitti;
 pub mod msgs;
 pub mod pipeline;
 pub mod plan;
+pub mod ros1;
 pub mod view;
+pub mod wire;
 
 pub use config::Config;
 pub use pipeline::{run, FrameReport, Progress, RunOptions, Summary};

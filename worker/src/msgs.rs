@@ -1,9 +1,12 @@
-//! ROS 2 message types the pipeline reads, as serde structs decoded from CDR.
+//! ROS 2 message types the pipeline reads, as serde structs decoded from CDR (or from ROS 1
+//! serialization, which has the same field order) by the bounded deserializer of [`crate::wire`].
 //!
 //! Only the fields we need are declared where a message ends in fields we ignore;
 //! serde stops reading once the struct is complete, so trailing bytes are fine.
 
 use serde::{Deserialize, Serialize};
+
+use crate::wire::{Wire, WireError};
 
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
 pub struct Time {
@@ -165,23 +168,74 @@ pub mod types {
     pub const TF_MESSAGE: &str = "tf2_msgs/msg/TFMessage";
 }
 
-/// Errors decoding a CDR payload.
+/// The ROS 2 name of a ROS 1 message type (`sensor_msgs/PointCloud2` →
+/// `sensor_msgs/msg/PointCloud2`); names that already have a `msg` part are returned as they are.
+pub fn ros2_type_name(ros1: &str) -> String {
+    match ros1.split_once('/') {
+        Some((pkg, name)) if !name.contains('/') => format!("{pkg}/msg/{name}"),
+        _ => ros1.to_string(),
+    }
+}
+
+/// The ROS 2 (Humble) `ros2msg` definition of the message types the pipeline reads, as MCAP
+/// schemas carry them (dependencies after `===` lines), for bags that store none.
+pub fn ros2_definition(type_name: &str) -> Option<&'static str> {
+    Some(match type_name {
+        types::POINT_CLOUD2 => include_str!("msgdefs/PointCloud2.msg"),
+        types::IMAGE => include_str!("msgdefs/Image.msg"),
+        types::COMPRESSED_IMAGE => include_str!("msgdefs/CompressedImage.msg"),
+        types::CAMERA_INFO => include_str!("msgdefs/CameraInfo.msg"),
+        types::TF_MESSAGE => include_str!("msgdefs/TFMessage.msg"),
+        _ => return None,
+    })
+}
+
+/// Re-encodes a ROS 1 message of a type the pipeline reads (by its ROS 2 name) as
+/// little-endian CDR, so every later stage sees one format; `None` for other types.
+pub fn ros1_to_cdr(type_name: &str, bytes: &[u8]) -> Option<Result<Vec<u8>, DecodeError>> {
+    fn go<T: serde::de::DeserializeOwned + Serialize>(
+        type_name: &'static str,
+        bytes: &[u8],
+    ) -> Result<Vec<u8>, DecodeError> {
+        let m: T = decode_wire(Wire::Ros1, type_name, bytes)?;
+        Ok(encode(&m))
+    }
+    Some(match type_name {
+        types::POINT_CLOUD2 => go::<PointCloud2>(types::POINT_CLOUD2, bytes),
+        types::IMAGE => go::<Image>(types::IMAGE, bytes),
+        types::COMPRESSED_IMAGE => go::<CompressedImage>(types::COMPRESSED_IMAGE, bytes),
+        types::CAMERA_INFO => go::<CameraInfo>(types::CAMERA_INFO, bytes),
+        types::TF_MESSAGE => go::<TFMessage>(types::TF_MESSAGE, bytes),
+        _ => return None,
+    })
+}
+
+/// Errors decoding a message payload.
 #[derive(Debug, thiserror::Error)]
 #[error("cannot decode {type_name} message: {source}")]
 pub struct DecodeError {
     pub type_name: &'static str,
     #[source]
-    pub source: cdr::Error,
+    pub source: WireError,
 }
 
-/// Decodes a CDR-encapsulated ROS 2 message. The size limit is the payload length, so a
-/// length prefix that points past the end fails instead of reading on.
+/// Decodes a CDR-encapsulated ROS 2 message. Every length prefix is checked against the
+/// bytes left before anything is allocated (see [`crate::wire`]).
 pub fn decode<'de, T: Deserialize<'de>>(
     type_name: &'static str,
-    bytes: &[u8],
+    bytes: &'de [u8],
 ) -> Result<T, DecodeError> {
-    cdr::deserialize_from(bytes, cdr::Bounded(bytes.len() as u64))
-        .map_err(|source| DecodeError { type_name, source })
+    decode_wire(Wire::Cdr, type_name, bytes)
+}
+
+/// As [`decode`], for a payload of either wire format ([`crate::bag::MessageRef::wire`]).
+/// In ROS 1 mode a struct named `Header` reads the ROS 1 header (its `seq` skipped).
+pub fn decode_wire<'de, T: Deserialize<'de>>(
+    wire: Wire,
+    type_name: &'static str,
+    bytes: &'de [u8],
+) -> Result<T, DecodeError> {
+    crate::wire::from_bytes(wire, bytes).map_err(|source| DecodeError { type_name, source })
 }
 
 /// Encodes a message as little-endian CDR with its encapsulation header (for tests and exports).
