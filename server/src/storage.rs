@@ -23,7 +23,7 @@ pub enum UploadError {
     #[error("the upload exceeds the limit of {limit} bytes")]
     TooLarge { limit: u64 },
     #[error(
-        "not a bag: expected an MCAP file, or a rosbag2 directory packed as .tar, .tar.gz or .zip"
+        "not a bag: expected an MCAP file, a ROS 1 bag, a rosbag2 SQLite3 file, or a rosbag2 directory packed as .tar, .tar.gz or .zip"
     )]
     UnknownFormat,
     #[error("unsafe archive entry '{0}': absolute paths, '..' and links are refused")]
@@ -34,7 +34,7 @@ pub enum UploadError {
     UnpackedTooLarge(u64),
     #[error("bad archive: {0}")]
     Archive(String),
-    #[error("the archive holds no bag (no metadata.yaml and no .mcap file)")]
+    #[error("the archive holds no bag (no metadata.yaml and no MCAP, ROS 1 or SQLite3 file)")]
     NoBagInArchive,
     #[error("invalid bag: {0}")]
     Bag(String),
@@ -141,6 +141,10 @@ impl Receiver {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Format {
     Mcap,
+    /// A ROS 1 bag (format 2.0).
+    Ros1,
+    /// A bare rosbag2 SQLite3 file.
+    Sqlite3,
     Tar,
     TarGz,
     Zip,
@@ -150,6 +154,8 @@ impl Format {
     pub fn as_str(self) -> &'static str {
         match self {
             Format::Mcap => "mcap",
+            Format::Ros1 => "ros1",
+            Format::Sqlite3 => "sqlite3",
             Format::Tar => "tar",
             Format::TarGz => "tar.gz",
             Format::Zip => "zip",
@@ -170,9 +176,14 @@ pub fn sniff(path: &Path) -> Result<Format, UploadError> {
         n += k;
     }
     let head = &head[..n];
-    if head.starts_with(b"\x89MCAP") {
-        Ok(Format::Mcap)
-    } else if head.starts_with(&[0x1f, 0x8b]) {
+    use lidarlabel_worker::bag::FileKind;
+    match FileKind::sniff(head) {
+        Some(FileKind::Mcap) => return Ok(Format::Mcap),
+        Some(FileKind::Ros1) => return Ok(Format::Ros1),
+        Some(FileKind::Sqlite3) => return Ok(Format::Sqlite3),
+        None => {}
+    }
+    if head.starts_with(&[0x1f, 0x8b]) {
         Ok(Format::TarGz)
     } else if head.starts_with(b"PK\x03\x04") {
         Ok(Format::Zip)
@@ -286,8 +297,8 @@ fn unpack_zip(path: &Path, dest: &Path, lim: ArchiveLimits) -> Result<(), Upload
     Ok(())
 }
 
-/// The bag inside an unpacked tree: the directory holding metadata.yaml, else the one
-/// .mcap file, else the one directory of .mcap files.
+/// The bag inside an unpacked tree: the directory holding metadata.yaml, else the one bag
+/// file (MCAP, ROS 1 or SQLite3, recognised by content), else the one directory of them.
 fn find_bag_root(dir: &Path) -> Result<PathBuf, UploadError> {
     let mut metas = Vec::new();
     let mut mcaps = Vec::new();
@@ -302,7 +313,7 @@ fn find_bag_root(dir: &Path) -> Result<PathBuf, UploadError> {
             } else if ft.is_file() {
                 if p.file_name().is_some_and(|n| n == "metadata.yaml") {
                     metas.push(d.clone());
-                } else if p.extension().is_some_and(|x| x == "mcap") {
+                } else if lidarlabel_worker::bag::FileKind::of(&p)?.is_some() {
                     mcaps.push(p);
                 }
             }
@@ -340,11 +351,16 @@ pub fn prepare(
         .prefix("bag-")
         .tempdir_in(layout.tmp())?;
     let root_rel = match format {
-        Format::Mcap => {
+        Format::Mcap | Format::Ros1 | Format::Sqlite3 => {
             // Same filesystem: a rename, not a second copy of a large bag. The upload's temp
             // path is then gone, which its drop tolerates.
-            std::fs::rename(&upload.file, staged.path().join("bag.mcap"))?;
-            PathBuf::from("bag.mcap")
+            let name = match format {
+                Format::Ros1 => "bag.bag",
+                Format::Sqlite3 => "bag.db3",
+                _ => "bag.mcap",
+            };
+            std::fs::rename(&upload.file, staged.path().join(name))?;
+            PathBuf::from(name)
         }
         Format::Tar => {
             unpack_tar(std::fs::File::open(&upload.file)?, staged.path(), lim)?;
