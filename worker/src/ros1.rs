@@ -428,12 +428,11 @@ impl Ros1Bag {
                         .into());
                 }
                 let data = chunk_data(&r).map_err(|e| self.err(e))?;
-                let msgs: Vec<Msg> = scan_chunk(&data, &mut conns)
+                let mut msgs: Vec<Msg> = scan_chunk(&data, &mut conns)
                     .map_err(|e| self.err(e))?
                     .into_iter()
                     .filter(|m| wanted.contains(&m.conn) && m.time >= first && m.time <= last)
                     .collect();
-                let mut msgs = msgs;
                 // Stable: equal times keep their record order.
                 msgs.sort_by_key(|m| m.time);
                 if !msgs.is_empty() {
