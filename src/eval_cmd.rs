@@ -153,6 +153,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
         let opts = RunOptions {
             runtime: args.ort_lib.clone(),
             overwrite: args.overwrite,
+            ..Default::default()
         };
         lidarlabel_worker::run(bag, &pred, &cfg, &opts, &lidarlabel_worker::pipeline::Quiet)
             .with_context(|| format!("labelling {}", bag.display()))?;

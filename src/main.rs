@@ -8,7 +8,7 @@ use std::process::ExitCode;
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
-use lidarlabel_worker::config::{DenoiseMethod, Tiling};
+use lidarlabel_worker::config::{DenoiseMethod, DetectorFamily, Tiling};
 use lidarlabel_worker::{Config, Progress, RunOptions, Summary};
 
 #[derive(Parser)]
@@ -57,6 +57,15 @@ enum TilingArg {
     Off,
 }
 
+#[derive(Clone, Copy, ValueEnum)]
+enum FamilyArg {
+    Auto,
+    Yolox,
+    Yolov3,
+    Yolov5,
+    Yolov8,
+}
+
 #[derive(clap::Args)]
 struct RunArgs {
     /// rosbag2 directory (metadata.yaml + .mcap files) or a bare .mcap file
@@ -76,7 +85,7 @@ struct RunArgs {
     /// CameraInfo topic for an image topic, as IMAGE_TOPIC=INFO_TOPIC (repeatable)
     #[arg(long = "camera-info", value_parser = parse_pair)]
     camera_info: Vec<(String, String)>,
-    /// YOLOX ONNX model
+    /// Detector ONNX model (YOLOX, YOLOv3/v5 heads or the YOLOv8/YOLO11 layout)
     #[arg(long)]
     model: Option<PathBuf>,
     /// Detection score threshold
@@ -97,10 +106,20 @@ struct RunArgs {
     /// k of k-means
     #[arg(long)]
     k: Option<usize>,
-    /// Take the 2D boxes from files instead of the detector: kitti-label2:DIR (DIR/label_2/<id>.txt;
-    /// sweep i takes the i-th id of --frames or of the bag's kitti_frame_ids)
+    /// Take the 2D boxes from elsewhere instead of the detector: kitti-label2:DIR (DIR/label_2/<id>.txt;
+    /// sweep i takes the i-th id of --frames or of the bag's kitti_frame_ids), file:PATH (a
+    /// sidecar .json/.parquet, as --write-detections writes it), topics (the bag's
+    /// Detection2DArray topics, paired with the cameras by frame_id) or
+    /// topics:IMAGE_TOPIC=DETECTION_TOPIC,...
     #[arg(long)]
     detections: Option<String>,
+    /// Also write every 2D box of the run to this sidecar file (.json or .parquet), to replace
+    /// the detector later with --detections file:PATH
+    #[arg(long)]
+    write_detections: Option<PathBuf>,
+    /// Detector output layout (default auto: recognised from the model's output shapes)
+    #[arg(long, value_enum)]
+    family: Option<FamilyArg>,
     /// KITTI ids of the sweeps, comma separated (with --detections)
     #[arg(long, value_delimiter = ',')]
     frames: Option<Vec<String>>,
@@ -437,6 +456,15 @@ fn config_from(args: &RunArgs) -> Result<Config> {
     if let Some(m) = &args.model {
         d.model = m.clone();
     }
+    if let Some(f) = args.family {
+        d.family = match f {
+            FamilyArg::Auto => DetectorFamily::Auto,
+            FamilyArg::Yolox => DetectorFamily::Yolox,
+            FamilyArg::Yolov3 => DetectorFamily::Yolov3,
+            FamilyArg::Yolov5 => DetectorFamily::Yolov5,
+            FamilyArg::Yolov8 => DetectorFamily::Yolov8,
+        };
+    }
     if let Some(t) = args.score_threshold {
         d.score_threshold = t;
     }
@@ -575,6 +603,7 @@ fn run(args: RunArgs) -> Result<()> {
     let opts = RunOptions {
         runtime: args.ort_lib.clone(),
         overwrite: args.overwrite,
+        write_detections: args.write_detections.clone(),
     };
     let res = lidarlabel_worker::run(&args.bag, &args.out, &cfg, &opts, &bar);
     bar.0.finish_and_clear();

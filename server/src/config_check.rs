@@ -21,10 +21,16 @@ fn validator() -> &'static jsonschema::Validator {
 
 /// Checks a submitted config; the error names the first offending field as a JSON pointer.
 pub fn check(value: &serde_json::Value) -> Result<Config, ApiError> {
-    // Ground-truth boxes from files name a path on the server: a command-line evaluation
-    // setting, not something a remote client may point at.
-    if value.get("detections").is_some_and(|d| !d.is_null()) {
-        return Err(ApiError::invalid_config(Some("/detections".into()), "/detections: reading 2D boxes from server files is available on the command line (lidarlabel run --detections), not through the API"));
+    // Boxes from files (kitti_label2, file) name a path on the server: a command-line
+    // setting, not something a remote client may point at. The bag's own Detection2DArray
+    // topics (`topics`) are safe.
+    if let Some(d) = value.get("detections").and_then(|d| d.as_object()) {
+        if let Some(k) = ["kitti_label2", "file"]
+            .iter()
+            .find(|k| d.contains_key(**k))
+        {
+            return Err(ApiError::invalid_config(Some("/detections".into()), format!("/detections/{k}: reading 2D boxes from server files is available on the command line (lidarlabel run --detections), not through the API; detections.topics (the bag's Detection2DArray topics) is")));
+        }
     }
     if let Some(e) = validator().iter_errors(value).next() {
         let mut field = e.instance_path.to_string();

@@ -25,32 +25,77 @@ pub struct Config {
     pub detections: Option<DetectionsConfig>,
 }
 
-/// Ground-truth 2D boxes in place of the detector, so that the 3D step can be measured on
-/// its own: `kitti-label2:DIR` on the command line.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// 2D boxes from elsewhere in place of the detector (exactly one source): ground truth
+/// (`kitti-label2:DIR`, so that the 3D step can be measured on its own), a sidecar file of a
+/// detector run (`file:PATH`, see `schemas/detections.schema.json`) or the bag's own
+/// `vision_msgs/msg/Detection2DArray` topics (`topics`). Paths name local files, so the
+/// service accepts only `topics` in a job config.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct DetectionsConfig {
     /// A KITTI object folder with `label_2/ID.txt`; its boxes, score 1, go to the first
     /// camera (KITTI camera 2).
-    pub kitti_label2: PathBuf,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub kitti_label2: Option<PathBuf>,
     /// KITTI id of each sweep, in order; empty = the bag's `kitti_frame_ids` metadata.
-    #[serde(default)]
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub frames: Vec<String>,
+    /// A sidecar file of 2D boxes per image stamp: JSON (`.json`) or Parquet (`.parquet`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub file: Option<PathBuf>,
+    /// `Detection2DArray` topic per camera (image topic or camera name → topic); an empty map
+    /// pairs each camera with the topic whose messages carry its image `frame_id`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub topics: Option<BTreeMap<String, String>>,
 }
 
 impl DetectionsConfig {
-    /// Parses the command-line form `kitti-label2:DIR`.
+    /// Parses the command-line form: `kitti-label2:DIR`, `file:PATH`, `topics` or
+    /// `topics:IMAGE_TOPIC=DETECTION_TOPIC,...`.
     pub fn parse_flag(s: &str) -> Result<Self, ConfigError> {
+        let bad = || ConfigError::Invalid {
+            field: "detections".into(),
+            message: format!(
+                "'{s}' is not kitti-label2:DIR, file:PATH, topics or topics:IMAGE=DETECTIONS,..."
+            ),
+        };
+        if s == "topics" {
+            return Ok(DetectionsConfig {
+                topics: Some(BTreeMap::new()),
+                ..Default::default()
+            });
+        }
         match s.split_once(':') {
             Some(("kitti-label2", dir)) if !dir.is_empty() => Ok(DetectionsConfig {
-                kitti_label2: PathBuf::from(dir),
-                frames: Vec::new(),
+                kitti_label2: Some(PathBuf::from(dir)),
+                ..Default::default()
             }),
-            _ => Err(ConfigError::Invalid {
-                field: "detections".into(),
-                message: format!("'{s}' is not kitti-label2:DIR"),
+            Some(("file", path)) if !path.is_empty() => Ok(DetectionsConfig {
+                file: Some(PathBuf::from(path)),
+                ..Default::default()
             }),
+            Some(("topics", pairs)) if !pairs.is_empty() => {
+                let mut map = BTreeMap::new();
+                for p in pairs.split(',') {
+                    match p.split_once('=') {
+                        Some((i, d)) if !i.is_empty() && !d.is_empty() => {
+                            map.insert(i.to_string(), d.to_string());
+                        }
+                        _ => return Err(bad()),
+                    }
+                }
+                Ok(DetectionsConfig {
+                    topics: Some(map),
+                    ..Default::default()
+                })
+            }
+            _ => Err(bad()),
         }
+    }
+
+    /// Whether the boxes come from local files (refused in job configs of the service).
+    pub fn reads_files(&self) -> bool {
+        self.kitti_label2.is_some() || self.file.is_some()
     }
 }
 
@@ -76,12 +121,35 @@ pub enum Tiling {
     Off,
 }
 
+/// The output layout (and preprocessing) of a detector model.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DetectorFamily {
+    /// Recognised from the model's output shapes.
+    Auto,
+    /// `[1, grid cells, 5 + classes]`, boxes not decoded, scores sigmoid-ed in the graph.
+    Yolox,
+    /// Darknet heads `[1, anchors × (5 + classes), H, W]` of raw logits.
+    Yolov3,
+    /// Ultralytics YOLOv5: the exported `[1, 3 × grid cells, 5 + classes]` (decoded) or raw
+    /// heads as `yolov3` with YOLOv5's box decoding.
+    Yolov5,
+    /// Ultralytics YOLOv8 / YOLO11: `[1, 4 + classes, N]`, no objectness.
+    Yolov8,
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct DetectorConfig {
-    /// YOLOX ONNX model file.
+    /// ONNX model file.
     pub model: PathBuf,
-    /// Class names, one per line, in model order.
+    /// Output layout; `auto` recognises it from the output shapes.
+    pub family: DetectorFamily,
+    /// Anchors (w, h in input pixels) of each output of an anchor-based model, in the
+    /// model's output order; `None` = the defaults of the family.
+    pub anchors: Option<Vec<Vec<[f32; 2]>>>,
+    /// Class names, one per line, in model order; `None` = the model's `names` metadata,
+    /// else the 80 COCO names.
     pub class_names: Option<PathBuf>,
     /// Network input side, pixels.
     pub input_size: u32,
@@ -107,6 +175,8 @@ impl Default for DetectorConfig {
     fn default() -> Self {
         DetectorConfig {
             model: default_model_path(),
+            family: DetectorFamily::Auto,
+            anchors: None,
             class_names: None,
             input_size: 416,
             score_threshold: 0.3,
@@ -383,9 +453,50 @@ impl Config {
         if dn.min_points == 0 {
             return bad("denoise.min_points", "must be at least 1".into());
         }
+        if let Some(anchors) = &d.anchors {
+            if anchors.is_empty() || anchors.iter().any(|h| h.is_empty()) {
+                return bad(
+                    "detector.anchors",
+                    "needs at least one (w, h) pair per output".into(),
+                );
+            }
+            if let Some(a) = anchors
+                .iter()
+                .flatten()
+                .find(|a| !(a[0] > 0.0 && a[1] > 0.0 && a[0].is_finite() && a[1].is_finite()))
+            {
+                return bad(
+                    "detector.anchors",
+                    format!("{a:?} is not a positive finite size"),
+                );
+            }
+        }
         if let Some(d) = &self.detections {
-            if d.kitti_label2.as_os_str().is_empty() {
+            let sources = [
+                d.kitti_label2.is_some(),
+                d.file.is_some(),
+                d.topics.is_some(),
+            ];
+            if sources.iter().filter(|s| **s).count() != 1 {
+                return bad(
+                    "detections",
+                    "needs exactly one of kitti_label2, file and topics".into(),
+                );
+            }
+            if d.kitti_label2
+                .as_ref()
+                .is_some_and(|p| p.as_os_str().is_empty())
+            {
                 return bad("detections.kitti_label2", "is empty".into());
+            }
+            if d.file.as_ref().is_some_and(|p| p.as_os_str().is_empty()) {
+                return bad("detections.file", "is empty".into());
+            }
+            if !d.frames.is_empty() && d.kitti_label2.is_none() {
+                return bad(
+                    "detections.frames",
+                    "KITTI ids belong to kitti_label2 boxes only".into(),
+                );
             }
         }
         if self.threads > 256 {

@@ -1,4 +1,5 @@
-//! 2D detection: YOLOX through ONNX Runtime, with the exact letterbox of `shared/models/MODELS.md`,
+//! 2D detection through ONNX Runtime: YOLOX, darknet/Ultralytics anchor heads (YOLOv3, YOLOv5)
+//! and the anchor-free YOLOv8/YOLO11 layout, each with its own exact letterbox (`shared/models/MODELS.md`),
 //! grid decoding, per-class NMS and tiling of wide images.
 
 use std::path::{Path, PathBuf};
@@ -7,7 +8,7 @@ use std::sync::OnceLock;
 use ort::session::Session;
 use ort::value::Tensor;
 
-use crate::config::{DetectorConfig, Tiling};
+use crate::config::{DetectorConfig, DetectorFamily, Tiling};
 use crate::image::RgbImage;
 
 /// A detection in original-image pixels.
@@ -27,7 +28,7 @@ pub enum DetectError {
     RuntimeLoad { path: PathBuf, message: String },
     #[error("cannot load model {path}: {message}")]
     Model { path: PathBuf, message: String },
-    #[error("model {path} does not look like a YOLOX export: {message}")]
+    #[error("model {path}: unsupported layout: {message}")]
     ModelLayout { path: PathBuf, message: String },
     #[error("cannot read class names {path}: {message}")]
     ClassNames { path: PathBuf, message: String },
@@ -243,23 +244,83 @@ pub fn resize_bilinear(img: &RgbImage, src: [u32; 4], nw: u32, nh: u32) -> Vec<u
     out
 }
 
-/// A YOLOX letterbox canvas: RGB bytes `size × size`, the resized content at the top left,
-/// padded with 114; `scale` maps canvas pixels back to source pixels (`src = canvas / scale`).
+/// How a family turns an image into its input tensor (MODELS.md's table).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Preprocess {
+    /// Channel planes in BGR order (YOLOX) rather than RGB.
+    pub bgr: bool,
+    /// Content centred in the canvas (darknet, Ultralytics) rather than at the top left.
+    pub centred: bool,
+    pub pad: u8,
+    /// Values divided by 255 rather than 0..255.
+    pub unit: bool,
+}
+
+impl Preprocess {
+    pub const YOLOX: Preprocess = Preprocess {
+        bgr: true,
+        centred: false,
+        pad: 114,
+        unit: false,
+    };
+    /// Darknet: RGB, centred, pad 128, /255 (MODELS.md's YOLOv3-tiny column).
+    pub const DARKNET: Preprocess = Preprocess {
+        bgr: false,
+        centred: true,
+        pad: 128,
+        unit: true,
+    };
+    /// Ultralytics' `LetterBox`: RGB, centred, pad 114, /255.
+    pub const ULTRALYTICS: Preprocess = Preprocess {
+        bgr: false,
+        centred: true,
+        pad: 114,
+        unit: true,
+    };
+
+    pub fn of(family: DetectorFamily) -> Preprocess {
+        match family {
+            DetectorFamily::Auto | DetectorFamily::Yolox => Preprocess::YOLOX,
+            DetectorFamily::Yolov3 => Preprocess::DARKNET,
+            DetectorFamily::Yolov5 | DetectorFamily::Yolov8 => Preprocess::ULTRALYTICS,
+        }
+    }
+}
+
+/// A letterbox canvas: RGB bytes `size × size`, the resized content at (`dx`, `dy`), padded;
+/// `scale` maps canvas pixels back to source pixels (`src = (canvas - d) / scale`).
 pub struct Letterbox {
     pub rgb: Vec<u8>,
     pub scale: f64,
     pub size: u32,
+    pub dx: u32,
+    pub dy: u32,
 }
 
-pub fn letterbox(img: &RgbImage, region: [u32; 4], size: u32) -> Letterbox {
-    let (w, h) = (region[2], region[3]);
+/// The content size and offset of a `w × h` region in a `size` canvas.
+fn placement(w: u32, h: u32, size: u32, pre: &Preprocess) -> (f64, u32, u32, u32, u32) {
     let r = (size as f64 / w as f64).min(size as f64 / h as f64);
     let nw = ((w as f64 * r).floor() as u32).clamp(1, size);
     let nh = ((h as f64 * r).floor() as u32).clamp(1, size);
+    let (dx, dy) = if pre.centred {
+        ((size - nw) / 2, (size - nh) / 2)
+    } else {
+        (0, 0)
+    };
+    (r, nw, nh, dx, dy)
+}
+
+/// The YOLOX letterbox (top left, pad 114).
+pub fn letterbox(img: &RgbImage, region: [u32; 4], size: u32) -> Letterbox {
+    letterbox_with(img, region, size, &Preprocess::YOLOX)
+}
+
+pub fn letterbox_with(img: &RgbImage, region: [u32; 4], size: u32, pre: &Preprocess) -> Letterbox {
+    let (r, nw, nh, dx, dy) = placement(region[2], region[3], size, pre);
     let resized = resize_bilinear(img, region, nw, nh);
-    let mut rgb = vec![114u8; size as usize * size as usize * 3];
+    let mut rgb = vec![pre.pad; size as usize * size as usize * 3];
     for y in 0..nh as usize {
-        let dst = y * size as usize * 3;
+        let dst = ((y + dy as usize) * size as usize + dx as usize) * 3;
         rgb[dst..dst + nw as usize * 3]
             .copy_from_slice(&resized[y * nw as usize * 3..(y + 1) * nw as usize * 3]);
     }
@@ -267,15 +328,28 @@ pub fn letterbox(img: &RgbImage, region: [u32; 4], size: u32) -> Letterbox {
         rgb,
         scale: r,
         size,
+        dx,
+        dy,
     }
 }
 
 /// Appends a canvas to an NCHW float tensor buffer in the BGR channel order YOLOX expects,
 /// values 0..255 without normalisation.
 pub fn push_bgr_planes(rgb: &[u8], size: u32, out: &mut Vec<f32>) {
+    push_planes(rgb, size, &Preprocess::YOLOX, out)
+}
+
+/// Appends a canvas to an NCHW float tensor buffer as `pre` says.
+pub fn push_planes(rgb: &[u8], size: u32, pre: &Preprocess, out: &mut Vec<f32>) {
     let n = size as usize * size as usize;
-    for c in [2usize, 1, 0] {
-        out.extend((0..n).map(|i| rgb[i * 3 + c] as f32));
+    let order = if pre.bgr { [2usize, 1, 0] } else { [0, 1, 2] };
+    for c in order {
+        if pre.unit {
+            // Division, not multiplication by 1/255: the reference inputs are `x / 255`.
+            out.extend((0..n).map(|i| rgb[i * 3 + c] as f32 / 255.0));
+        } else {
+            out.extend((0..n).map(|i| rgb[i * 3 + c] as f32));
+        }
     }
 }
 
@@ -285,6 +359,25 @@ pub struct Candidate {
     pub class_id: usize,
     pub score: f32,
     pub bbox: [f32; 4],
+}
+
+fn centre_box(cx: f32, cy: f32, w: f32, h: f32) -> [f32; 4] {
+    [cx - w / 2.0, cy - h / 2.0, cx + w / 2.0, cy + h / 2.0]
+}
+
+fn argmax(v: impl Iterator<Item = f32>) -> (usize, f32) {
+    let (mut best_c, mut best) = (0usize, f32::NEG_INFINITY);
+    for (c, p) in v.enumerate() {
+        if p > best {
+            best = p;
+            best_c = c;
+        }
+    }
+    (best_c, best)
+}
+
+fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + (-x).exp())
 }
 
 /// Decodes one image's YOLOX output `[rows, 5 + classes]` (objectness and class scores already
@@ -322,12 +415,441 @@ pub fn decode_yolox(out: &[f32], size: u32, classes: usize, threshold: f32) -> V
                 cands.push(Candidate {
                     class_id: best_c,
                     score,
-                    bbox: [cx - w / 2.0, cy - h / 2.0, cx + w / 2.0, cy + h / 2.0],
+                    bbox: centre_box(cx, cy, w, h),
                 });
             }
         }
     }
     cands
+}
+
+/// Decodes Ultralytics' exported YOLOv5 output `[rows, 5 + classes]`: boxes already decoded
+/// (centre and size in input pixels), objectness and class scores already sigmoid-ed.
+pub fn decode_yolov5_exported(out: &[f32], classes: usize, threshold: f32) -> Vec<Candidate> {
+    let mut cands = Vec::new();
+    for r in out.chunks_exact(5 + classes) {
+        if r[4] <= threshold {
+            continue;
+        }
+        let (c, best) = argmax(r[5..].iter().copied());
+        let score = r[4] * best;
+        if score > threshold {
+            cands.push(Candidate {
+                class_id: c,
+                score,
+                bbox: centre_box(r[0], r[1], r[2], r[3]),
+            });
+        }
+    }
+    cands
+}
+
+/// Decodes the Ultralytics YOLOv8 / YOLO11 layout `[4 + classes, n]` (channel-major): centre
+/// and size in input pixels, then the class scores (sigmoid-ed in the graph), no objectness.
+pub fn decode_yolov8(out: &[f32], classes: usize, n: usize, threshold: f32) -> Vec<Candidate> {
+    let mut cands = Vec::new();
+    if out.len() != (4 + classes) * n {
+        return cands;
+    }
+    let at = |k: usize, i: usize| out[k * n + i];
+    for i in 0..n {
+        let (c, score) = argmax((0..classes).map(|k| at(4 + k, i)));
+        if score > threshold {
+            cands.push(Candidate {
+                class_id: c,
+                score,
+                bbox: centre_box(at(0, i), at(1, i), at(2, i), at(3, i)),
+            });
+        }
+    }
+    cands
+}
+
+/// One output of an anchor-based model: a grid of cells, each predicting one box per anchor.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AnchorHead {
+    pub stride: u32,
+    /// Rows and columns of the grid.
+    pub grid: (usize, usize),
+    /// (w, h) in input pixels.
+    pub anchors: Vec<[f32; 2]>,
+    /// `[1, anchors, H, W, 5 + classes]` (Ultralytics) rather than darknet's
+    /// `[1, anchors × (5 + classes), H, W]`.
+    pub channels_last: bool,
+}
+
+/// Decodes the raw logits of anchor heads (one slice per head): darknet's
+/// `(σ(t) + g) · stride`, `exp(t) · anchor`, or with `yolov5` Ultralytics'
+/// `(2σ(t) − 0.5 + g) · stride`, `(2σ(t))² · anchor`; score = σ(obj) · σ(cls).
+pub fn decode_anchor_heads(
+    outs: &[&[f32]],
+    heads: &[AnchorHead],
+    classes: usize,
+    yolov5: bool,
+    threshold: f32,
+) -> Vec<Candidate> {
+    let per = 5 + classes;
+    let mut cands = Vec::new();
+    for (out, h) in outs.iter().zip(heads) {
+        let (gh, gw) = h.grid;
+        let n = gh * gw;
+        if out.len() != h.anchors.len() * per * n {
+            continue;
+        }
+        let at = |a: usize, k: usize, cell: usize| {
+            if h.channels_last {
+                out[(a * n + cell) * per + k]
+            } else {
+                out[(a * per + k) * n + cell]
+            }
+        };
+        let s = h.stride as f32;
+        for (a, anchor) in h.anchors.iter().enumerate() {
+            for cell in 0..n {
+                let obj = sigmoid(at(a, 4, cell));
+                if obj <= threshold {
+                    continue;
+                }
+                // σ is monotonic: the best logit is the best probability.
+                let (c, logit) = argmax((0..classes).map(|k| at(a, 5 + k, cell)));
+                let score = obj * sigmoid(logit);
+                if score <= threshold {
+                    continue;
+                }
+                let (gx, gy) = ((cell % gw) as f32, (cell / gw) as f32);
+                let (tx, ty, tw, th) = (
+                    at(a, 0, cell),
+                    at(a, 1, cell),
+                    at(a, 2, cell),
+                    at(a, 3, cell),
+                );
+                let (cx, cy, w, hh) = if yolov5 {
+                    (
+                        (sigmoid(tx) * 2.0 - 0.5 + gx) * s,
+                        (sigmoid(ty) * 2.0 - 0.5 + gy) * s,
+                        (sigmoid(tw) * 2.0).powi(2) * anchor[0],
+                        (sigmoid(th) * 2.0).powi(2) * anchor[1],
+                    )
+                } else {
+                    (
+                        (sigmoid(tx) + gx) * s,
+                        (sigmoid(ty) + gy) * s,
+                        tw.exp() * anchor[0],
+                        th.exp() * anchor[1],
+                    )
+                };
+                cands.push(Candidate {
+                    class_id: c,
+                    score,
+                    bbox: centre_box(cx, cy, w, hh),
+                });
+            }
+        }
+    }
+    cands
+}
+
+/// What a model's outputs are, resolved from its family and output shapes.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Head {
+    Yolox {
+        classes: usize,
+    },
+    /// Ultralytics' exported YOLOv5 (boxes decoded in the graph).
+    Yolov5Exported {
+        classes: usize,
+    },
+    Yolov8 {
+        classes: usize,
+        boxes: usize,
+    },
+    /// Raw anchor heads, one per output, in output order.
+    Anchors {
+        yolov5: bool,
+        classes: usize,
+        heads: Vec<AnchorHead>,
+    },
+}
+
+impl Head {
+    pub fn family(&self) -> DetectorFamily {
+        match self {
+            Head::Yolox { .. } => DetectorFamily::Yolox,
+            Head::Yolov5Exported { .. } => DetectorFamily::Yolov5,
+            Head::Yolov8 { .. } => DetectorFamily::Yolov8,
+            Head::Anchors { yolov5: true, .. } => DetectorFamily::Yolov5,
+            Head::Anchors { yolov5: false, .. } => DetectorFamily::Yolov3,
+        }
+    }
+
+    pub fn classes(&self) -> usize {
+        match self {
+            Head::Yolox { classes }
+            | Head::Yolov5Exported { classes }
+            | Head::Yolov8 { classes, .. }
+            | Head::Anchors { classes, .. } => *classes,
+        }
+    }
+
+    /// Candidates of one canvas (its outputs in model order) above `threshold`.
+    pub fn decode(&self, outs: &[&[f32]], size: u32, threshold: f32) -> Vec<Candidate> {
+        match self {
+            Head::Yolox { classes } => {
+                let rows = grid_cells(size) as usize;
+                if outs[0].len() != rows * (5 + classes) {
+                    return Vec::new();
+                }
+                decode_yolox(outs[0], size, *classes, threshold)
+            }
+            Head::Yolov5Exported { classes } => {
+                decode_yolov5_exported(outs[0], *classes, threshold)
+            }
+            Head::Yolov8 { classes, boxes } => decode_yolov8(outs[0], *classes, *boxes, threshold),
+            Head::Anchors {
+                yolov5,
+                classes,
+                heads,
+            } => decode_anchor_heads(outs, heads, *classes, *yolov5, threshold),
+        }
+    }
+}
+
+/// Cells of the stride 8, 16 and 32 grids of a `size` input (3549 for 416).
+pub fn grid_cells(size: u32) -> i64 {
+    [8i64, 16, 32]
+        .iter()
+        .map(|s| (size as i64 / s).pow(2))
+        .sum()
+}
+
+/// The darknet / Ultralytics default anchors of a head, by the number of heads and stride:
+/// YOLOv3-tiny's two heads as MODELS.md gives them (anchors 1, 2, 3 at stride 16), and the
+/// three-head anchors that YOLOv3 and YOLOv5 share.
+pub fn default_anchors(heads: usize, stride: u32) -> Option<Vec<[f32; 2]>> {
+    let a: &[[f32; 2]] = match (heads, stride) {
+        (2, 32) => &[[81.0, 82.0], [135.0, 169.0], [344.0, 319.0]],
+        (2, 16) => &[[23.0, 27.0], [37.0, 58.0], [81.0, 82.0]],
+        (3, 8) => &[[10.0, 13.0], [16.0, 30.0], [33.0, 23.0]],
+        (3, 16) => &[[30.0, 61.0], [62.0, 45.0], [59.0, 119.0]],
+        (3, 32) => &[[116.0, 90.0], [156.0, 198.0], [373.0, 326.0]],
+        _ => return None,
+    };
+    Some(a.to_vec())
+}
+
+/// Resolves what a model's outputs are from the configured family and the output shapes
+/// (batch dimension first, any value). `Auto` decides only where the shapes are unambiguous:
+/// one `[N, 5 + C]` output with N the stride 8/16/32 cells is YOLOX, with 3 × that many it is
+/// an exported YOLOv5, one `[4 + C, N]` output with N those cells is YOLOv8; rank-4 heads are
+/// darknet (YOLOv3) and rank-5 heads Ultralytics (YOLOv5).
+pub fn resolve_head(
+    family: DetectorFamily,
+    size: u32,
+    shapes: &[Vec<i64>],
+    anchors: Option<&[Vec<[f32; 2]>]>,
+) -> Result<Head, String> {
+    use DetectorFamily as F;
+    let grid = grid_cells(size);
+    let single = match shapes {
+        [s] if s.len() == 3 => Some((s[1], s[2])),
+        _ => None,
+    };
+    let heads = !shapes.is_empty() && shapes.iter().all(|s| s.len() == 4 || s.len() == 5);
+    let family = match family {
+        F::Auto => match single {
+            Some((a, b)) if a == grid && b > 5 => F::Yolox,
+            Some((a, b)) if a == 3 * grid && b > 5 => F::Yolov5,
+            Some((a, b)) if b == grid && a > 4 => F::Yolov8,
+            _ if heads && shapes.iter().all(|s| s.len() == 4) => F::Yolov3,
+            _ if heads && shapes.iter().all(|s| s.len() == 5) => F::Yolov5,
+            _ => {
+                return Err(format!(
+                    "cannot tell the detector family from the output shapes {shapes:?} (input {size}); set detector.family"
+                ))
+            }
+        },
+        f => f,
+    };
+    let c = |v: i64, minus: i64| usize::try_from(v - minus).ok().filter(|c| *c > 0);
+    match (family, single) {
+        (F::Yolox, Some((a, b))) if a == grid => match c(b, 5) {
+            Some(classes) => Ok(Head::Yolox { classes }),
+            None => Err(format!("a YOLOX output needs 5 + classes columns, not {b}")),
+        },
+        (F::Yolox, _) => Err(format!(
+            "a YOLOX model has one output [1, {grid}, 5 + classes] for input {size}; this one has {shapes:?}"
+        )),
+        (F::Yolov8, Some((a, b))) if b > 0 => match c(a, 4) {
+            Some(classes) => Ok(Head::Yolov8 {
+                classes,
+                boxes: b as usize,
+            }),
+            None => Err(format!("a YOLOv8 output needs 4 + classes rows, not {a}")),
+        },
+        (F::Yolov8, _) => Err(format!(
+            "a YOLOv8 model has one output [1, 4 + classes, N]; this one has {shapes:?}"
+        )),
+        (F::Yolov5, Some((a, b))) if a > 0 => match c(b, 5) {
+            Some(classes) => Ok(Head::Yolov5Exported { classes }),
+            None => Err(format!("a YOLOv5 output needs 5 + classes columns, not {b}")),
+        },
+        (F::Yolov3 | F::Yolov5, _) if heads => {
+            anchor_heads(family == F::Yolov5, size, shapes, anchors)
+        }
+        (f, _) => Err(format!(
+            "a {f:?} model has anchor heads [1, anchors × (5 + classes), H, W]; this one has outputs {shapes:?}"
+        )),
+    }
+}
+
+fn anchor_heads(
+    yolov5: bool,
+    size: u32,
+    shapes: &[Vec<i64>],
+    anchors: Option<&[Vec<[f32; 2]>]>,
+) -> Result<Head, String> {
+    if let Some(a) = anchors {
+        if a.len() != shapes.len() {
+            return Err(format!(
+                "detector.anchors has {} lists but the model has {} outputs",
+                a.len(),
+                shapes.len()
+            ));
+        }
+    }
+    let mut heads = Vec::new();
+    let mut classes = None;
+    for (i, s) in shapes.iter().enumerate() {
+        let (h, w) = (s[2], s[3]);
+        if h <= 0 || w <= 0 || size as i64 % w != 0 || size as i64 % h != 0 || h != w {
+            return Err(format!(
+                "output {i} {s:?}: a {h}x{w} grid does not divide the {size}x{size} input"
+            ));
+        }
+        let stride = (size as i64 / w) as u32;
+        let list = match anchors {
+            Some(a) => a[i].clone(),
+            None => default_anchors(shapes.len(), stride).ok_or_else(|| {
+                format!(
+                    "no default anchors for {} heads at stride {stride}: set detector.anchors",
+                    shapes.len()
+                )
+            })?,
+        };
+        let na = list.len() as i64;
+        let per = if s.len() == 4 {
+            if s[1] <= 0 || s[1] % na != 0 {
+                return Err(format!(
+                    "output {i} {s:?}: {} channels are not {na} anchors × (5 + classes)",
+                    s[1]
+                ));
+            }
+            s[1] / na
+        } else {
+            if s[1] != na {
+                return Err(format!("output {i} {s:?}: {} anchors, not {na}", s[1]));
+            }
+            s[4]
+        };
+        let k = usize::try_from(per - 5)
+            .ok()
+            .filter(|k| *k > 0)
+            .ok_or_else(|| format!("output {i} {s:?}: no class channels"))?;
+        if classes.is_some_and(|c| c != k) {
+            return Err(format!(
+                "output {i} {s:?}: {k} classes, unlike the other heads"
+            ));
+        }
+        classes = Some(k);
+        heads.push(AnchorHead {
+            stride,
+            grid: (h as usize, w as usize),
+            anchors: list,
+            channels_last: s.len() == 5,
+        });
+    }
+    Ok(Head::Anchors {
+        yolov5,
+        classes: classes.unwrap_or(0),
+        heads,
+    })
+}
+
+/// Class names from a model's `names` metadata as Ultralytics writes it (a Python dict
+/// `{0: 'person', 1: 'bicycle', ...}`) or as a JSON list of strings.
+pub fn parse_names_metadata(s: &str) -> Result<Vec<String>, String> {
+    let s = s.trim();
+    if s.starts_with('[') {
+        return serde_json::from_str::<Vec<String>>(s).map_err(|e| e.to_string());
+    }
+    let body = s
+        .strip_prefix('{')
+        .and_then(|b| b.strip_suffix('}'))
+        .ok_or_else(|| format!("'{s}' is neither {{id: 'name', ...}} nor a JSON list"))?;
+    let mut chars = body.chars().peekable();
+    let mut entries: Vec<(usize, String)> = Vec::new();
+    loop {
+        while chars.peek().is_some_and(|c| c.is_whitespace()) {
+            chars.next();
+        }
+        if chars.peek().is_none() {
+            break;
+        }
+        let mut key = String::new();
+        while let Some(c) = chars.peek().copied().filter(|c| c.is_ascii_digit()) {
+            key.push(c);
+            chars.next();
+        }
+        let id: usize = key.parse().map_err(|_| {
+            format!(
+                "expected a class id at '{}'",
+                chars.clone().collect::<String>()
+            )
+        })?;
+        while chars.peek().is_some_and(|c| c.is_whitespace()) {
+            chars.next();
+        }
+        if chars.next() != Some(':') {
+            return Err(format!("expected ':' after class id {id}"));
+        }
+        while chars.peek().is_some_and(|c| c.is_whitespace()) {
+            chars.next();
+        }
+        let quote = match chars.next() {
+            Some(q @ ('\'' | '"')) => q,
+            _ => return Err(format!("expected a quoted name for class id {id}")),
+        };
+        let mut name = String::new();
+        loop {
+            match chars.next() {
+                Some('\\') => match chars.next() {
+                    Some(c) => name.push(c),
+                    None => return Err(format!("unterminated name of class id {id}")),
+                },
+                Some(c) if c == quote => break,
+                Some(c) => name.push(c),
+                None => return Err(format!("unterminated name of class id {id}")),
+            }
+        }
+        entries.push((id, name));
+        while chars.peek().is_some_and(|c| c.is_whitespace()) {
+            chars.next();
+        }
+        match chars.next() {
+            Some(',') | None => {}
+            Some(c) => return Err(format!("expected ',' after class id {id}, found '{c}'")),
+        }
+    }
+    entries.sort_by_key(|e| e.0);
+    for (i, (id, _)) in entries.iter().enumerate() {
+        if *id != i {
+            return Err(format!(
+                "class ids are not 0..{}: {id} at {i}",
+                entries.len()
+            ));
+        }
+    }
+    Ok(entries.into_iter().map(|e| e.1).collect())
 }
 
 pub fn iou(a: &[f32; 4], b: &[f32; 4]) -> f32 {
@@ -381,14 +903,40 @@ pub fn passes(width: u32, height: u32, cfg: &DetectorConfig) -> Vec<[u32; 4]> {
     out
 }
 
-/// One YOLOX session; not shared between threads (`Session::run` takes `&mut`).
+/// Static dims of an input or output (`-1` where symbolic).
+fn tensor_shape(t: &ort::value::ValueType) -> Option<Vec<i64>> {
+    match t {
+        ort::value::ValueType::Tensor { shape, .. } => Some(shape.iter().copied().collect()),
+        _ => None,
+    }
+}
+
+#[cfg(feature = "cuda")]
+fn with_cuda(
+    mut b: ort::session::builder::SessionBuilder,
+) -> ort::session::builder::SessionBuilder {
+    use ort::ep::ExecutionProvider;
+    match ort::ep::CUDA::default().register(&mut b) {
+        Ok(()) => tracing::info!("ONNX Runtime: CUDA execution provider registered"),
+        Err(e) => {
+            tracing::warn!("ONNX Runtime: no CUDA execution provider ({e}); detecting on the CPU")
+        }
+    }
+    b
+}
+
+/// One detector session; not shared between threads (`Session::run` takes `&mut`).
 pub struct Detector {
     session: Session,
     input: String,
-    output: String,
+    outputs: Vec<String>,
     batch_dynamic: bool,
     cfg: DetectorConfig,
+    head: Head,
+    pre: Preprocess,
     class_names: Vec<String>,
+    /// Where the class names came from: a file, the model's metadata or the COCO default.
+    names_source: String,
     keep: Vec<bool>,
 }
 
@@ -406,16 +954,18 @@ impl Detector {
             });
         }
         let threads = cfg.intra_threads.max(1);
-        let session = Session::builder(env)
+        let builder = Session::builder(env)
             .map_err(model_err)?
             .with_intra_threads(threads)
             .map_err(|e| model_err(e.into()))?
             .with_inter_threads(1)
             .map_err(|e| model_err(e.into()))?
             .with_optimization_level(ort::session::builder::GraphOptimizationLevel::All)
-            .map_err(|e| model_err(e.into()))?
-            .commit_from_file(&cfg.model)
-            .map_err(model_err)?;
+            .map_err(|e| model_err(e.into()))?;
+        #[cfg(feature = "cuda")]
+        let builder = with_cuda(builder);
+        let mut builder = builder;
+        let session = builder.commit_from_file(&cfg.model).map_err(model_err)?;
         let layout = |message: String| DetectError::ModelLayout {
             path: cfg.model.clone(),
             message,
@@ -424,87 +974,187 @@ impl Detector {
             .inputs()
             .first()
             .ok_or_else(|| layout("no inputs".into()))?;
-        let batch_dynamic = match input.dtype() {
-            ort::value::ValueType::Tensor { shape, .. } => {
-                if shape.len() != 4 {
-                    return Err(layout(format!(
-                        "input has shape {shape:?}, expected [N, 3, H, W]"
-                    )));
-                }
-                shape[0] < 0
-            }
-            t => return Err(layout(format!("input is {t:?}, expected a tensor"))),
-        };
+        let shape = tensor_shape(input.dtype())
+            .ok_or_else(|| layout(format!("input is {:?}, expected a tensor", input.dtype())))?;
+        if shape.len() != 4 {
+            return Err(layout(format!(
+                "input has shape {shape:?}, expected [N, 3, H, W]"
+            )));
+        }
+        let size = cfg.input_size as i64;
+        if (shape[2] > 0 && shape[2] != size) || (shape[3] > 0 && shape[3] != size) {
+            return Err(layout(format!(
+                "input is {}x{} but detector.input_size is {size}",
+                shape[3], shape[2]
+            )));
+        }
+        let batch_dynamic = shape[0] < 0;
         let input = input.name().to_string();
-        let output = session
+        let outputs: Vec<String> = session
             .outputs()
-            .first()
-            .ok_or_else(|| layout("no outputs".into()))?
-            .name()
-            .to_string();
-        let class_names: Vec<String> = match &cfg.class_names {
-            Some(p) => std::fs::read_to_string(p)
-                .map_err(|e| DetectError::ClassNames {
-                    path: p.clone(),
-                    message: e.to_string(),
-                })?
-                .lines()
-                .map(|l| l.trim().to_string())
-                .filter(|l| !l.is_empty())
-                .collect(),
-            None => COCO_CLASSES.iter().map(|s| s.to_string()).collect(),
+            .iter()
+            .map(|o| o.name().to_string())
+            .collect();
+        if outputs.is_empty() {
+            return Err(layout("no outputs".into()));
+        }
+        let mut shapes: Vec<Vec<i64>> = session
+            .outputs()
+            .iter()
+            .map(|o| tensor_shape(o.dtype()).unwrap_or_default())
+            .collect();
+        let mut det = Detector {
+            session,
+            input,
+            outputs,
+            batch_dynamic,
+            cfg: cfg.clone(),
+            head: Head::Yolox { classes: 0 },
+            pre: Preprocess::of(cfg.family),
+            class_names: Vec::new(),
+            names_source: String::new(),
+            keep: Vec::new(),
         };
-        let keep = class_names
+        // Symbolic output dims: run one padding canvas and read the real shapes.
+        if shapes
+            .iter()
+            .any(|s| s.len() < 2 || s[1..].iter().any(|d| *d <= 0))
+        {
+            let canvas = vec![det.pre.pad; (cfg.input_size * cfg.input_size * 3) as usize];
+            shapes = det.run_batch(&[&canvas])?.1;
+        }
+        det.head = resolve_head(cfg.family, cfg.input_size, &shapes, cfg.anchors.as_deref())
+            .map_err(layout)?;
+        det.pre = Preprocess::of(det.head.family());
+        let metadata = det.session.metadata().ok().and_then(|m| m.custom("names"));
+        let (class_names, names_source) = match (&cfg.class_names, metadata) {
+            (Some(p), _) => (
+                std::fs::read_to_string(p)
+                    .map_err(|e| DetectError::ClassNames {
+                        path: p.clone(),
+                        message: e.to_string(),
+                    })?
+                    .lines()
+                    .map(|l| l.trim().to_string())
+                    .filter(|l| !l.is_empty())
+                    .collect::<Vec<_>>(),
+                p.display().to_string(),
+            ),
+            (None, Some(m)) => (
+                parse_names_metadata(&m).map_err(|message| DetectError::ClassNames {
+                    path: cfg.model.clone(),
+                    message: format!("metadata 'names': {message}"),
+                })?,
+                format!("{} (metadata)", cfg.model.display()),
+            ),
+            (None, None) => (
+                COCO_CLASSES.iter().map(|s| s.to_string()).collect(),
+                "COCO".to_string(),
+            ),
+        };
+        if class_names.len() != det.head.classes() {
+            return Err(DetectError::ClassNames {
+                path: cfg.class_names.clone().unwrap_or(cfg.model.clone()),
+                message: format!(
+                    "{} class names ({names_source}) but the model predicts {} classes",
+                    class_names.len(),
+                    det.head.classes()
+                ),
+            });
+        }
+        det.keep = class_names
             .iter()
             .map(|n| cfg.classes.contains(n))
             .collect();
-        Ok(Detector {
-            session,
-            input,
-            output,
+        det.class_names = class_names;
+        det.names_source = names_source;
+        tracing::debug!(
+            model = %cfg.model.display(),
+            family = ?det.head.family(),
             batch_dynamic,
-            cfg: cfg.clone(),
-            class_names,
-            keep,
-        })
+            "detector ready"
+        );
+        Ok(det)
     }
 
     pub fn class_names(&self) -> &[String] {
         &self.class_names
     }
 
-    /// Runs the network on canvases (each `size × size` RGB) and returns the raw outputs,
-    /// one `[rows × (5 + classes)]` slice per canvas.
-    pub fn infer(&mut self, canvases: &[&[u8]]) -> Result<Vec<Vec<f32>>, DetectError> {
+    /// Where the class names came from.
+    pub fn class_names_source(&self) -> &str {
+        &self.names_source
+    }
+
+    pub fn head(&self) -> &Head {
+        &self.head
+    }
+
+    pub fn family(&self) -> DetectorFamily {
+        self.head.family()
+    }
+
+    pub fn preprocess(&self) -> Preprocess {
+        self.pre
+    }
+
+    /// Whether the model takes any number of canvases in one call.
+    pub fn batch_dynamic(&self) -> bool {
+        self.batch_dynamic
+    }
+
+    /// One session call on `batch` canvases: per canvas its outputs, and the output shapes.
+    #[allow(clippy::type_complexity)]
+    fn run_batch(
+        &mut self,
+        batch: &[&[u8]],
+    ) -> Result<(Vec<Vec<Vec<f32>>>, Vec<Vec<i64>>), DetectError> {
         let size = self.cfg.input_size;
-        let run = |session: &mut Session, input: &str, output: &str, batch: &[&[u8]]| {
-            let mut buf = Vec::with_capacity(batch.len() * 3 * (size * size) as usize);
-            for c in batch {
-                push_bgr_planes(c, size, &mut buf);
-            }
-            let shape = [batch.len(), 3, size as usize, size as usize];
-            let tensor =
-                Tensor::from_array((shape, buf)).map_err(|e| DetectError::Run(e.to_string()))?;
-            let outputs = session
-                .run(ort::inputs![input => tensor])
-                .map_err(|e| DetectError::Run(e.to_string()))?;
-            let (oshape, data) = outputs[output]
+        let mut buf = Vec::with_capacity(batch.len() * 3 * (size * size) as usize);
+        for c in batch {
+            push_planes(c, size, &self.pre, &mut buf);
+        }
+        let shape = [batch.len(), 3, size as usize, size as usize];
+        let tensor =
+            Tensor::from_array((shape, buf)).map_err(|e| DetectError::Run(e.to_string()))?;
+        let outputs = self
+            .session
+            .run(ort::inputs![self.input.as_str() => tensor])
+            .map_err(|e| DetectError::Run(e.to_string()))?;
+        let mut per_canvas: Vec<Vec<Vec<f32>>> = vec![Vec::new(); batch.len()];
+        let mut shapes = Vec::new();
+        for name in &self.outputs {
+            let (oshape, data) = outputs[name.as_str()]
                 .try_extract_tensor::<f32>()
                 .map_err(|e| DetectError::Run(e.to_string()))?;
-            let per = data.len() / batch.len();
-            if oshape.len() != 3 || oshape[0] as usize != batch.len() {
+            if oshape.is_empty() || oshape[0] as usize != batch.len() {
                 return Err(DetectError::Run(format!(
-                    "unexpected output shape {oshape:?}"
+                    "output {name} has shape {oshape:?} for a batch of {}",
+                    batch.len()
                 )));
             }
-            Ok::<_, DetectError>(data.chunks(per).map(|c| c.to_vec()).collect::<Vec<_>>())
-        };
+            let per = data.len() / batch.len();
+            for (dst, c) in per_canvas.iter_mut().zip(data.chunks(per.max(1))) {
+                dst.push(c.to_vec());
+            }
+            shapes.push(oshape.iter().copied().collect());
+        }
+        Ok((per_canvas, shapes))
+    }
+
+    /// Runs the network on canvases (each `size × size` RGB, letterboxed as
+    /// [`Detector::preprocess`] says) and returns per canvas its raw outputs in model order:
+    /// all canvases in one call where the batch dimension is dynamic, else one by one.
+    pub fn infer(&mut self, canvases: &[&[u8]]) -> Result<Vec<Vec<Vec<f32>>>, DetectError> {
+        if canvases.is_empty() {
+            return Ok(Vec::new());
+        }
         if self.batch_dynamic {
-            run(&mut self.session, &self.input, &self.output, canvases)
+            Ok(self.run_batch(canvases)?.0)
         } else {
-            let mut all = Vec::new();
+            let mut all = Vec::with_capacity(canvases.len());
             for c in canvases {
-                all.extend(run(&mut self.session, &self.input, &self.output, &[c])?);
+                all.extend(self.run_batch(&[c])?.0);
             }
             Ok(all)
         }
@@ -513,19 +1163,12 @@ impl Detector {
     /// Decodes raw outputs of a canvas into detections in source pixels (before NMS).
     fn to_detections(
         &self,
-        out: &[f32],
-        scale: f64,
+        outs: &[Vec<f32>],
+        lb: (f64, u32, u32),
         region: [u32; 4],
         img: (u32, u32),
     ) -> Vec<Detection> {
-        let classes = self.class_names.len();
-        let expected_rows: u32 = [8, 16, 32]
-            .iter()
-            .map(|s| (self.cfg.input_size / s).pow(2))
-            .sum();
-        if out.len() != expected_rows as usize * (5 + classes) {
-            return Vec::new();
-        }
+        let (scale, dx, dy) = lb;
         let (w, h) = (img.0 as f32, img.1 as f32);
         let [ox, oy, rw, rh] = region;
         // A box that touches a region side lying inside the image may be a cut-off object:
@@ -535,13 +1178,16 @@ impl Detector {
         let inner_right = ox + rw < img.0;
         let inner_top = oy > 0;
         let inner_bottom = oy + rh < img.1;
-        decode_yolox(out, self.cfg.input_size, classes, self.cfg.score_threshold)
+        let outs: Vec<&[f32]> = outs.iter().map(Vec::as_slice).collect();
+        self.head
+            .decode(&outs, self.cfg.input_size, self.cfg.score_threshold)
             .into_iter()
             .filter(|c| self.keep.get(c.class_id).copied().unwrap_or(false))
             .filter_map(|c| {
                 let s = scale as f32;
-                let (x1, y1) = (c.bbox[0] / s, c.bbox[1] / s);
-                let (x2, y2) = (c.bbox[2] / s, c.bbox[3] / s);
+                let (dx, dy) = (dx as f32, dy as f32);
+                let (x1, y1) = ((c.bbox[0] - dx) / s, (c.bbox[1] - dy) / s);
+                let (x2, y2) = ((c.bbox[2] - dx) / s, (c.bbox[3] - dy) / s);
                 if (inner_left && x1 <= margin)
                     || (inner_right && x2 >= rw as f32 - margin)
                     || (inner_top && y1 <= margin)
@@ -566,26 +1212,50 @@ impl Detector {
 
     /// Detects objects in an image, tiling it where the config says so.
     pub fn detect(&mut self, img: &RgbImage) -> Result<Vec<Detection>, DetectError> {
-        let regions = passes(img.width, img.height, &self.cfg);
-        let boxes: Vec<Letterbox> = regions
-            .iter()
-            .map(|r| letterbox(img, *r, self.cfg.input_size))
-            .collect();
-        let canvases: Vec<&[u8]> = boxes.iter().map(|b| b.rgb.as_slice()).collect();
-        let outs = self.infer(&canvases)?;
-        let mut dets = Vec::new();
-        for ((out, lb), region) in outs.iter().zip(&boxes).zip(&regions) {
-            dets.extend(self.to_detections(out, lb.scale, *region, (img.width, img.height)));
-        }
-        let mut dets = nms_per_class(dets, self.cfg.nms_iou);
-        if let Some(f) = self.cfg.max_box_area_fraction {
-            let area = img.width as f32 * img.height as f32;
-            dets.retain(|d| (d.bbox[2] - d.bbox[0]) * (d.bbox[3] - d.bbox[1]) <= f * area);
-        }
-        Ok(dets)
+        Ok(self.detect_many(&[img])?.pop().unwrap_or_default())
     }
 
-    /// Detections of one prepared canvas (no tiling), as the reference in MODELS.md computes them.
+    /// Detects objects in several images (a sweep's cameras): every pass (tile) of every
+    /// image goes through one session call where the model's batch dimension is dynamic.
+    pub fn detect_many(&mut self, imgs: &[&RgbImage]) -> Result<Vec<Vec<Detection>>, DetectError> {
+        let mut owner = Vec::new();
+        let mut regions = Vec::new();
+        let mut boxes = Vec::new();
+        for (i, img) in imgs.iter().enumerate() {
+            for r in passes(img.width, img.height, &self.cfg) {
+                boxes.push(letterbox_with(img, r, self.cfg.input_size, &self.pre));
+                regions.push(r);
+                owner.push(i);
+            }
+        }
+        let canvases: Vec<&[u8]> = boxes.iter().map(|b| b.rgb.as_slice()).collect();
+        let outs = self.infer(&canvases)?;
+        let mut per_image: Vec<Vec<Detection>> = vec![Vec::new(); imgs.len()];
+        for (((out, lb), region), &i) in outs.iter().zip(&boxes).zip(&regions).zip(&owner) {
+            let img = imgs[i];
+            per_image[i].extend(self.to_detections(
+                out,
+                (lb.scale, lb.dx, lb.dy),
+                *region,
+                (img.width, img.height),
+            ));
+        }
+        Ok(per_image
+            .into_iter()
+            .zip(imgs)
+            .map(|(dets, img)| {
+                let mut dets = nms_per_class(dets, self.cfg.nms_iou);
+                if let Some(f) = self.cfg.max_box_area_fraction {
+                    let area = img.width as f32 * img.height as f32;
+                    dets.retain(|d| (d.bbox[2] - d.bbox[0]) * (d.bbox[3] - d.bbox[1]) <= f * area);
+                }
+                dets
+            })
+            .collect())
+    }
+
+    /// Detections of one prepared canvas (no tiling) of an `image_size` image letterboxed
+    /// with `scale`, as the reference in MODELS.md computes them.
     pub fn detect_canvas(
         &mut self,
         canvas: &[u8],
@@ -593,8 +1263,16 @@ impl Detector {
         image_size: (u32, u32),
     ) -> Result<Vec<Detection>, DetectError> {
         let out = self.infer(&[canvas])?;
+        let size = self.cfg.input_size;
+        let nw = ((image_size.0 as f64 * scale).floor() as u32).clamp(1, size);
+        let nh = ((image_size.1 as f64 * scale).floor() as u32).clamp(1, size);
+        let (dx, dy) = if self.pre.centred {
+            ((size - nw) / 2, (size - nh) / 2)
+        } else {
+            (0, 0)
+        };
         let region = [0, 0, image_size.0, image_size.1];
-        let dets = self.to_detections(&out[0], scale, region, image_size);
+        let dets = self.to_detections(&out[0], (scale, dx, dy), region, image_size);
         Ok(nms_per_class(dets, self.cfg.nms_iou))
     }
 }

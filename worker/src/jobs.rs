@@ -180,6 +180,7 @@ pub fn run_claim(
         let run_opts = RunOptions {
             runtime: opts.runtime.clone(),
             overwrite: true,
+            ..Default::default()
         };
         let r = crate::run(
             &claim.bag,

@@ -314,7 +314,8 @@ impl Label2Boxes {
                 ids.join(" ")
             )));
         }
-        let dir = std::fs::canonicalize(&cfg.kitti_label2).unwrap_or(cfg.kitti_label2.clone());
+        let given = cfg.kitti_label2.clone().unwrap_or_default();
+        let dir = std::fs::canonicalize(&given).unwrap_or(given);
         if !dir.join("label_2").is_dir() {
             return Err(bad(format!("{} has no label_2 folder", dir.display())));
         }
@@ -339,8 +340,9 @@ impl Label2Boxes {
     /// The config as it was resolved, to be recorded.
     pub fn recorded(&self) -> DetectionsConfig {
         DetectionsConfig {
-            kitti_label2: self.dir.clone(),
+            kitti_label2: Some(self.dir.clone()),
             frames: self.ids.clone(),
+            ..Default::default()
         }
     }
 }

@@ -16,6 +16,7 @@ pub mod denoise;
 pub mod detect;
 pub mod eval;
 pub mod export;
+pub mod external;
 pub mod fusion;
 pub mod ground;
 pub mod image;
@@ -59,6 +60,8 @@ pub enum Error {
     Detect(#[from] detect::DetectError),
     #[error(transparent)]
     Config(#[from] config::ConfigError),
+    #[error(transparent)]
+    External(#[from] external::ExternalError),
     #[error(transparent)]
     Dataset(#[from] dataset::DatasetError),
     /// The bag lacks what the run needs (no LiDAR topic, no camera, no CameraInfo, ...).

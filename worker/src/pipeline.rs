@@ -16,6 +16,7 @@ use crate::cloud::{decode_cloud, Cloud};
 use crate::config::Config;
 use crate::dataset::{BoxRow, DatasetWriter, FrameRow};
 use crate::detect::{Detection, Detector, COCO_CLASSES};
+use crate::external::{ExternalBoxes, SidecarWriter};
 use crate::fusion::{label_frame, CameraView, FrameLabels};
 use crate::image::{decode_compressed, decode_raw};
 use crate::kitti::Label2Boxes;
@@ -30,6 +31,10 @@ pub struct RunOptions {
     pub runtime: Option<PathBuf>,
     /// Replace an existing dataset at the output.
     pub overwrite: bool,
+    /// Also write every 2D box of the run (the detector's, before fusion) to this sidecar
+    /// file (`.json` or `.parquet`, `schemas/detections.schema.json`), to replace the
+    /// detector later with `detections.file`.
+    pub write_detections: Option<PathBuf>,
 }
 
 /// What a finished frame reports, in frame order.
@@ -106,6 +111,8 @@ pub struct Summary {
     pub objects: u64,
     pub objects_per_class: BTreeMap<String, u64>,
     pub class_names: Vec<String>,
+    /// Where the 2D boxes came from: the detector (model, family) or a file / topics.
+    pub detections_source: String,
     pub stage_seconds: StageTimes,
     pub wall_seconds: f64,
     pub frames_per_second: f64,
@@ -124,6 +131,8 @@ struct FrameResult {
     cloud: Cloud,
     labels: FrameLabels,
     detections: Vec<usize>,
+    /// The 2D boxes per camera, for `--write-detections`.
+    boxes2d: Vec<Vec<Detection>>,
     decode: Duration,
     detect: Duration,
 }
@@ -258,6 +267,7 @@ fn process(
     cfg: &Config,
     detector: &mut Option<Detector>,
     label2: Option<&Label2Boxes>,
+    external: Option<&ExternalBoxes>,
     class_names: &[String],
 ) -> Result<FrameResult, Error> {
     let t0 = Instant::now();
@@ -299,25 +309,34 @@ fn process(
     let decode = t0.elapsed();
 
     let t1 = Instant::now();
-    let mut dets: Vec<Vec<Detection>> = Vec::with_capacity(images.len());
+    let mut dets: Vec<Vec<Detection>> = vec![Vec::new(); images.len()];
+    let fp = &plan.frames[job.frame as usize];
+    let mut to_detect: Vec<(usize, &crate::image::RgbImage)> = Vec::new();
     for (c, img) in images.iter().enumerate() {
-        match img {
-            None => dets.push(Vec::new()),
-            Some(img) => {
-                let cam = &plan.cameras[c];
-                if img.width != cam.model.width || img.height != cam.model.height {
-                    return Err(Error::Topics(format!(
-                        "{}: image is {}x{} but its CameraInfo says {}x{}",
-                        cam.topic, img.width, img.height, cam.model.width, cam.model.height
-                    )));
-                }
-                // Ground-truth 2D boxes (kitti-label2) replace the detector.
-                match (label2, detector.as_mut()) {
-                    (Some(l), _) => dets.push(l.frame(job.frame, class_names)?),
-                    (None, Some(d)) => dets.push(d.detect(img)?),
-                    (None, None) => return Err(Error::Thread("no detector".into())),
-                }
-            }
+        let Some(img) = img else { continue };
+        let cam = &plan.cameras[c];
+        if img.width != cam.model.width || img.height != cam.model.height {
+            return Err(Error::Topics(format!(
+                "{}: image is {}x{} but its CameraInfo says {}x{}",
+                cam.topic, img.width, img.height, cam.model.width, cam.model.height
+            )));
+        }
+        // Ground-truth boxes (kitti-label2) or external boxes replace the detector.
+        match (label2, external, fp.images[c]) {
+            (Some(l), _, _) => dets[c] = l.frame(job.frame, class_names)?,
+            (None, Some(x), Some(i)) => dets[c] = x.get(c, cam.stamps[i]),
+            _ => to_detect.push((c, img)),
+        }
+    }
+    if !to_detect.is_empty() {
+        let d = detector
+            .as_mut()
+            .ok_or_else(|| Error::Thread("no detector".into()))?;
+        // All of the sweep's images (and their tiles) in one session call where the model
+        // allows it.
+        let imgs: Vec<&crate::image::RgbImage> = to_detect.iter().map(|(_, i)| *i).collect();
+        for ((c, _), found) in to_detect.iter().zip(d.detect_many(&imgs)?) {
+            dets[*c] = found;
         }
     }
     let detect = t1.elapsed();
@@ -339,6 +358,7 @@ fn process(
         cloud,
         labels,
         detections: dets.iter().map(Vec::len).collect(),
+        boxes2d: dets,
         decode,
         detect,
     })
@@ -367,6 +387,11 @@ pub fn run(
     // the run at once.
     // With ground-truth 2D boxes no detector runs, so no session is built.
     let sessions = if cfg.detections.is_some() { 0 } else { threads };
+    // A bad sidecar destination fails before any work.
+    let mut sidecar = match &opts.write_detections {
+        Some(p) => Some(SidecarWriter::new(p)?),
+        None => None,
+    };
     let (plan, detectors) = std::thread::scope(|s| {
         let builders: Vec<_> = (0..sessions)
             .map(|_| s.spawn(|| Detector::new(&cfg.detector, opts.runtime.as_deref())))
@@ -385,7 +410,7 @@ pub fn run(
     let detectors = detectors?;
     let plan = plan?;
     let label2 = match &cfg.detections {
-        Some(d) => {
+        Some(d) if d.kitti_label2.is_some() => {
             if plan.cameras.len() != 1 {
                 return Err(Error::Config(crate::config::ConfigError::Invalid {
                     field: "detections".into(),
@@ -397,9 +422,32 @@ pub fn run(
             }
             Some(Label2Boxes::new(d, &bag.custom_data, plan.frames.len())?)
         }
-        None => None,
+        _ => None,
     };
-    let mut detectors: Vec<Option<Detector>> = if label2.is_some() {
+    // Without a detector the class names are the configured file's, else COCO's.
+    let external_names: Vec<String> = match &cfg.detector.class_names {
+        Some(p) if cfg.detections.is_some() => std::fs::read_to_string(p)
+            .map_err(|e| crate::detect::DetectError::ClassNames {
+                path: p.clone(),
+                message: e.to_string(),
+            })?
+            .lines()
+            .map(|l| l.trim().to_string())
+            .filter(|l| !l.is_empty())
+            .collect(),
+        _ => COCO_CLASSES.iter().map(|c| c.to_string()).collect(),
+    };
+    let external = match &cfg.detections {
+        Some(d) if d.kitti_label2.is_none() => Some(ExternalBoxes::load(
+            d,
+            &bag,
+            &plan.cameras,
+            &external_names,
+            &cfg.detector.classes,
+        )?),
+        _ => None,
+    };
+    let mut detectors: Vec<Option<Detector>> = if cfg.detections.is_some() {
         (0..threads).map(|_| None).collect()
     } else {
         detectors.into_iter().map(Some).collect()
@@ -409,9 +457,24 @@ pub fn run(
     progress.started(total);
     detectors.truncate(total.max(1));
     let threads = detectors.len();
-    let class_names: Vec<String> = match detectors.first() {
-        Some(Some(d)) => d.class_names().to_vec(),
-        _ => COCO_CLASSES.iter().map(|c| c.to_string()).collect(),
+    let (class_names, detections_source): (Vec<String>, String) = match detectors.first() {
+        Some(Some(d)) => (
+            d.class_names().to_vec(),
+            format!(
+                "detector: {} ({:?}, class names: {})",
+                cfg.detector.model.display(),
+                d.family(),
+                d.class_names_source()
+            ),
+        ),
+        _ => (
+            external_names,
+            match (&external, &label2) {
+                (Some(x), _) => x.source.clone(),
+                (None, Some(l)) => format!("kitti-label2: {}", l.dir.display()),
+                (None, None) => String::new(),
+            },
+        ),
     };
     let camera_names: Vec<String> = plan.cameras.iter().map(|c| c.name.clone()).collect();
 
@@ -428,7 +491,17 @@ pub fn run(
     {
         recorded.detector.class_names = Some(p);
     }
-    recorded.detections = label2.as_ref().map(Label2Boxes::recorded);
+    recorded.detections = match (&label2, &cfg.detections) {
+        (Some(l), _) => Some(l.recorded()),
+        (None, Some(d)) => {
+            let mut d = d.clone();
+            if let Some(p) = d.file.as_ref().and_then(|p| std::fs::canonicalize(p).ok()) {
+                d.file = Some(p);
+            }
+            Some(d)
+        }
+        (None, None) => None,
+    };
     let method = serde_json::to_string(&cfg.denoise).unwrap_or_default();
     let mut writer = DatasetWriter::create(
         out,
@@ -486,13 +559,14 @@ pub fn run(
         let mut workers = Vec::new();
         for mut det in detectors.drain(..) {
             let (rx, tx, plan, abort) = (job_rx.clone(), res_tx.clone(), &plan, &abort);
-            let (label2, class_names) = (label2.as_ref(), &class_names);
+            let (label2, external, class_names) =
+                (label2.as_ref(), external.as_ref(), &class_names);
             workers.push(s.spawn(move || {
                 for job in rx.iter() {
                     if abort.is_set() {
                         break;
                     }
-                    let r = process(job, plan, cfg, &mut det, label2, class_names);
+                    let r = process(job, plan, cfg, &mut det, label2, external, class_names);
                     let failed = r.is_err();
                     if tx.send(r).is_err() || failed {
                         abort.set();
@@ -552,6 +626,10 @@ pub fn run(
                         None => cs.frames_unmatched += 1,
                     }
                     cs.detections += res.detections[c] as u64;
+                    if let (Some(w), Some(i)) = (sidecar.as_mut(), img) {
+                        let cam = &plan.cameras[c];
+                        w.push(&cam.topic, cam.stamps[*i], &res.boxes2d[c], &class_names);
+                    }
                 }
                 if fp.images.iter().all(Option::is_none) {
                     agg.3 += 1;
@@ -633,6 +711,7 @@ pub fn run(
         objects: per_class.values().sum(),
         objects_per_class: per_class,
         class_names,
+        detections_source,
         stage_seconds: times,
         wall_seconds,
         frames_per_second: if wall_seconds > 0.0 {
@@ -643,7 +722,15 @@ pub fn run(
         config: recorded,
     };
     let json = serde_json::to_value(&summary).map_err(|e| Error::Thread(e.to_string()))?;
+    // The sidecar is written beside its destination first and renamed after the dataset.
+    let pending = match sidecar.take() {
+        Some(w) => Some(w.write(&format!("lidarlabel run of {}", bag_path.display()))?),
+        None => None,
+    };
     writer.finish(&json)?;
+    if let Some(p) = pending {
+        p.commit()?;
+    }
     summary.wall_seconds = wall.elapsed().as_secs_f64();
     Ok(summary)
 }
