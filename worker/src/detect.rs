@@ -903,6 +903,40 @@ pub fn passes(width: u32, height: u32, cfg: &DetectorConfig) -> Vec<[u32; 4]> {
     out
 }
 
+/// Maps a box of a canvas (letterboxed with `lb` = (scale, dx, dy) from `region` of an
+/// `img`-sized image) back to image pixels, clipped; `None` when it is empty or touches a side
+/// of the region that lies inside the image: a cut-off object, which another tile or the full
+/// pass sees whole.
+pub fn to_source(
+    bbox: &[f32; 4],
+    lb: (f64, u32, u32),
+    region: [u32; 4],
+    img: (u32, u32),
+) -> Option<[f32; 4]> {
+    let (scale, dx, dy) = lb;
+    let (w, h) = (img.0 as f32, img.1 as f32);
+    let [ox, oy, rw, rh] = region;
+    let margin = 2.0;
+    let s = scale as f32;
+    let (dx, dy) = (dx as f32, dy as f32);
+    let (x1, y1) = ((bbox[0] - dx) / s, (bbox[1] - dy) / s);
+    let (x2, y2) = ((bbox[2] - dx) / s, (bbox[3] - dy) / s);
+    if (ox > 0 && x1 <= margin)
+        || (ox + rw < img.0 && x2 >= rw as f32 - margin)
+        || (oy > 0 && y1 <= margin)
+        || (oy + rh < img.1 && y2 >= rh as f32 - margin)
+    {
+        return None;
+    }
+    let b = [
+        (x1 + ox as f32).clamp(0.0, w),
+        (y1 + oy as f32).clamp(0.0, h),
+        (x2 + ox as f32).clamp(0.0, w),
+        (y2 + oy as f32).clamp(0.0, h),
+    ];
+    (b[2] > b[0] && b[3] > b[1]).then_some(b)
+}
+
 /// Static dims of an input or output (`-1` where symbolic).
 fn tensor_shape(t: &ort::value::ValueType) -> Option<Vec<i64>> {
     match t {
@@ -1168,43 +1202,16 @@ impl Detector {
         region: [u32; 4],
         img: (u32, u32),
     ) -> Vec<Detection> {
-        let (scale, dx, dy) = lb;
-        let (w, h) = (img.0 as f32, img.1 as f32);
-        let [ox, oy, rw, rh] = region;
-        // A box that touches a region side lying inside the image may be a cut-off object:
-        // another tile or the full pass sees it whole.
-        let margin = 2.0;
-        let inner_left = ox > 0;
-        let inner_right = ox + rw < img.0;
-        let inner_top = oy > 0;
-        let inner_bottom = oy + rh < img.1;
         let outs: Vec<&[f32]> = outs.iter().map(Vec::as_slice).collect();
         self.head
             .decode(&outs, self.cfg.input_size, self.cfg.score_threshold)
             .into_iter()
             .filter(|c| self.keep.get(c.class_id).copied().unwrap_or(false))
             .filter_map(|c| {
-                let s = scale as f32;
-                let (dx, dy) = (dx as f32, dy as f32);
-                let (x1, y1) = ((c.bbox[0] - dx) / s, (c.bbox[1] - dy) / s);
-                let (x2, y2) = ((c.bbox[2] - dx) / s, (c.bbox[3] - dy) / s);
-                if (inner_left && x1 <= margin)
-                    || (inner_right && x2 >= rw as f32 - margin)
-                    || (inner_top && y1 <= margin)
-                    || (inner_bottom && y2 >= rh as f32 - margin)
-                {
-                    return None;
-                }
-                let b = [
-                    (x1 + ox as f32).clamp(0.0, w),
-                    (y1 + oy as f32).clamp(0.0, h),
-                    (x2 + ox as f32).clamp(0.0, w),
-                    (y2 + oy as f32).clamp(0.0, h),
-                ];
-                (b[2] > b[0] && b[3] > b[1]).then_some(Detection {
+                to_source(&c.bbox, lb, region, img).map(|bbox| Detection {
                     class_id: c.class_id,
                     score: c.score,
-                    bbox: b,
+                    bbox,
                 })
             })
             .collect()
@@ -1367,5 +1374,188 @@ mod tests {
             0.45,
         );
         assert_eq!(kept, vec![d(2, 0.9, 1.0), d(2, 0.6, 50.0), d(7, 0.4, 0.0)]);
+    }
+    #[test]
+    fn families_are_recognised_from_output_shapes() {
+        use DetectorFamily as F;
+        let auto = |shapes: &[Vec<i64>], size| resolve_head(F::Auto, size, shapes, None);
+        // The two shared models.
+        assert_eq!(
+            auto(&[vec![1, 3549, 85]], 416),
+            Ok(Head::Yolox { classes: 80 })
+        );
+        let v3 = auto(&[vec![1, 255, 13, 13], vec![1, 255, 26, 26]], 416).unwrap();
+        let Head::Anchors {
+            yolov5: false,
+            classes: 80,
+            heads,
+        } = &v3
+        else {
+            panic!("{v3:?}")
+        };
+        assert_eq!((heads[0].stride, heads[1].stride), (32, 16));
+        assert_eq!(
+            heads[0].anchors,
+            [[81.0, 82.0], [135.0, 169.0], [344.0, 319.0]]
+        );
+        assert_eq!(heads[1].anchors, [[23.0, 27.0], [37.0, 58.0], [81.0, 82.0]]);
+        // Ultralytics layouts: YOLOv8 at 640 (8400 cells), exported YOLOv5, raw YOLOv5 heads.
+        assert_eq!(
+            auto(&[vec![1, 84, 8400]], 640),
+            Ok(Head::Yolov8 {
+                classes: 80,
+                boxes: 8400
+            })
+        );
+        assert_eq!(
+            auto(&[vec![1, 25200, 85]], 640),
+            Ok(Head::Yolov5Exported { classes: 80 })
+        );
+        let v5 = auto(
+            &[
+                vec![1, 3, 80, 80, 85],
+                vec![1, 3, 40, 40, 85],
+                vec![1, 3, 20, 20, 85],
+            ],
+            640,
+        )
+        .unwrap();
+        assert_eq!(v5.family(), F::Yolov5);
+        // Ambiguous or wrong shapes are refused with the shapes named.
+        let e = auto(&[vec![1, 100, 6]], 416).unwrap_err();
+        assert!(
+            e.contains("[1, 100, 6]") && e.contains("detector.family"),
+            "{e}"
+        );
+        let e = resolve_head(
+            F::Yolox,
+            416,
+            &[vec![1, 255, 13, 13], vec![1, 255, 26, 26]],
+            None,
+        )
+        .unwrap_err();
+        assert!(e.contains("YOLOX"), "{e}");
+        // Anchors override: one list per output.
+        let one = vec![vec![[10.0, 10.0]]];
+        assert!(resolve_head(
+            F::Yolov3,
+            416,
+            &[vec![1, 255, 13, 13], vec![1, 255, 26, 26]],
+            Some(&one)
+        )
+        .is_err());
+        let h = resolve_head(F::Yolov3, 416, &[vec![1, 7, 13, 13]], Some(&one)).unwrap();
+        assert_eq!(h.classes(), 2);
+    }
+
+    #[test]
+    fn yolov8_layout_decodes_a_crafted_tensor() {
+        // [4 + 3 classes, 4 candidates], channel-major as Ultralytics exports it.
+        let (classes, n) = (3usize, 4usize);
+        let mut out = vec![0f32; (4 + classes) * n];
+        let mut set = |k: usize, i: usize, v: f32| out[k * n + i] = v;
+        // Candidate 1: a class-2 box centred at (100, 50), 40 x 20, score 0.9.
+        for (k, v) in [100.0, 50.0, 40.0, 20.0].into_iter().enumerate() {
+            set(k, 1, v);
+        }
+        set(4, 1, 0.2);
+        set(6, 1, 0.9);
+        // Candidate 3: best class 0 at 0.3, not strictly above the threshold.
+        for (k, v) in [10.0, 10.0, 4.0, 4.0].into_iter().enumerate() {
+            set(k, 3, v);
+        }
+        set(4, 3, 0.3);
+        let c = Head::Yolov8 { classes, boxes: n }.decode(&[&out], 416, 0.3);
+        assert_eq!(
+            c,
+            vec![Candidate {
+                class_id: 2,
+                score: 0.9,
+                bbox: [80.0, 40.0, 120.0, 60.0]
+            }]
+        );
+        // Mapped back through a centred letterbox (r = 0.5, dy = 8): source pixels.
+        assert_eq!(
+            to_source(&c[0].bbox, (0.5, 0, 8), [0, 0, 800, 400], (800, 400)),
+            Some([160.0, 64.0, 240.0, 104.0])
+        );
+    }
+
+    #[test]
+    fn anchor_heads_decode_in_both_channel_layouts() {
+        let (gh, gw, classes) = (2usize, 2usize, 2usize);
+        let per = 5 + classes;
+        let n = gh * gw;
+        // Cell (gx 1, gy 0): tx = ty = 0, tw = ln 2, th = 0, obj logit 3, class logits [-5, 2].
+        let vals = [0.0, 0.0, 2f32.ln(), 0.0, 3.0, -5.0, 2.0];
+        let mut first = vec![-20f32; per * n];
+        let mut last = vec![-20f32; per * n];
+        for (k, v) in vals.iter().enumerate() {
+            first[k * n + 1] = *v;
+            last[per + k] = *v;
+        }
+        let head = |channels_last| AnchorHead {
+            stride: 16,
+            grid: (gh, gw),
+            anchors: vec![[10.0, 20.0]],
+            channels_last,
+        };
+        let s = |x: f32| 1.0 / (1.0 + (-x).exp());
+        let a = decode_anchor_heads(&[&first], &[head(false)], classes, false, 0.3);
+        let b = decode_anchor_heads(&[&last], &[head(true)], classes, false, 0.3);
+        assert_eq!(a, b);
+        assert_eq!(a.len(), 1);
+        assert_eq!(a[0].class_id, 1);
+        assert!((a[0].score - s(3.0) * s(2.0)).abs() < 1e-6);
+        // Darknet: cx = (0.5 + 1) * 16 = 24, cy = 8, w = 2 * 10, h = 20.
+        let want = [14.0, -2.0, 34.0, 18.0];
+        for (x, y) in a[0].bbox.iter().zip(want) {
+            assert!((x - y).abs() < 1e-4, "{:?}", a[0].bbox);
+        }
+        // YOLOv5: cx = (2 * 0.5 - 0.5 + 1) * 16 = 24, w = (2 * s(ln 2))^2 * 10.
+        let v5 = decode_anchor_heads(&[&first], &[head(false)], classes, true, 0.3);
+        let w = (2.0 * s(2f32.ln())).powi(2) * 10.0;
+        assert!(
+            (v5[0].bbox[2] - v5[0].bbox[0] - w).abs() < 1e-4,
+            "{:?}",
+            v5[0]
+        );
+    }
+
+    #[test]
+    fn names_metadata_parses_the_ultralytics_dict() {
+        assert_eq!(
+            parse_names_metadata("{0: 'person', 1: \"o'brien\", 2: 'traffic light'}").unwrap(),
+            ["person", "o'brien", "traffic light"]
+        );
+        assert_eq!(parse_names_metadata(r#"["a", "b"]"#).unwrap(), ["a", "b"]);
+        assert!(parse_names_metadata("{0: 'a', 2: 'b'}").is_err());
+        assert!(parse_names_metadata("{0: 'a'").is_err());
+        assert!(parse_names_metadata("person, car").is_err());
+    }
+
+    #[test]
+    fn centred_letterbox_places_kitti_as_models_md_says() {
+        let img = RgbImage {
+            width: 1242,
+            height: 375,
+            data: vec![200; 1242 * 375 * 3],
+        };
+        let lb = letterbox_with(&img, [0, 0, 1242, 375], 416, &Preprocess::DARKNET);
+        assert_eq!((lb.dx, lb.dy), (0, 145));
+        assert_eq!(&lb.rgb[..3], &[128, 128, 128]);
+        let row = |y: usize| &lb.rgb[y * 416 * 3..y * 416 * 3 + 3];
+        assert_eq!(
+            (row(144), row(145), row(269), row(270)),
+            (
+                &[128u8; 3][..],
+                &[200u8; 3][..],
+                &[200u8; 3][..],
+                &[128u8; 3][..]
+            )
+        );
+        let mut planes = Vec::new();
+        push_planes(&lb.rgb, 416, &Preprocess::DARKNET, &mut planes);
+        assert_eq!(planes[0], 128.0 / 255.0);
     }
 }

@@ -148,6 +148,7 @@ enum ClassRef {
 }
 
 /// An entry as read, before it is checked against the run's cameras and classes.
+#[derive(Debug)]
 struct RawEntry {
     camera: Option<String>,
     stamp_ns: Option<i64>,
@@ -843,4 +844,51 @@ pub fn sidecar_batch(entries: &[SidecarEntry]) -> Result<RecordBatch, arrow_sche
         )),
     ];
     RecordBatch::try_new(schema, cols)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::Config;
+
+    #[test]
+    fn detections_flags_parse_and_exactly_one_source_is_allowed() {
+        let p = |s| DetectionsConfig::parse_flag(s).unwrap();
+        assert_eq!(p("file:a/b.json").file, Some(PathBuf::from("a/b.json")));
+        assert_eq!(p("topics").topics, Some(BTreeMap::new()));
+        let t = p("topics:/a/image=/a/det,/b/image=/b/det").topics.unwrap();
+        assert_eq!(t.get("/b/image").map(String::as_str), Some("/b/det"));
+        assert_eq!(
+            p("kitti-label2:dir").kitti_label2,
+            Some(PathBuf::from("dir"))
+        );
+        for bad in ["file:", "topics:/a", "topics:=x", "csv:x", ""] {
+            assert!(DetectionsConfig::parse_flag(bad).is_err(), "{bad}");
+        }
+        assert!(p("file:x.json").reads_files() && !p("topics").reads_files());
+        let two = r#"{"detections": {"file": "x.json", "topics": {}}}"#;
+        assert!(Config::from_json(two)
+            .unwrap_err()
+            .to_string()
+            .contains("exactly one"));
+        assert!(Config::from_json(r#"{"detections": {"topics": {}}}"#).is_ok());
+        let anchors = r#"{"detector": {"anchors": [[[10, -1]]]}}"#;
+        assert!(Config::from_json(anchors).is_err());
+    }
+
+    #[test]
+    fn sidecar_json_reads_names_ids_and_reports_missing_fields() {
+        let e = read_json(r#"{"detections": [{"camera": "c", "stamp_ns": 5, "box": [1, 2, 3, 4], "class": 2, "score": 0.5}]}"#).unwrap();
+        assert_eq!(e.len(), 1);
+        assert!(matches!(e[0].class, Some(ClassRef::Id(2))));
+        assert_eq!(e[0].bbox.as_ref().unwrap().len(), 4);
+        assert!(
+            read_json(r#"{"detections": [{"camera": "c", "extra": 1}]}"#)
+                .unwrap_err()
+                .contains("entry 0: unknown field \"extra\"")
+        );
+        assert!(read_json(r#"[1, 2]"#).is_err());
+        assert_eq!(namespace("/kitti/cam/image_raw/compressed"), "/kitti/cam");
+        assert_eq!(namespace("/kitti/cam/detections"), "/kitti/cam");
+    }
 }
