@@ -18,6 +18,7 @@ pub mod denoise;
 pub mod detect;
 pub mod eval;
 pub mod export;
+pub mod external;
 pub mod fusion;
 pub mod ground;
 pub mod image;
@@ -66,6 +67,8 @@ pub enum Error {
     Detect(#[from] detect::DetectError),
     #[error(transparent)]
     Config(#[from] config::ConfigError),
+    #[error(transparent)]
+    External(#[from] external::ExternalError),
     #[error(transparent)]
     Dataset(#[from] dataset::DatasetError),
     /// The bag lacks what the run needs (no LiDAR topic, no camera, no CameraInfo, ...).
