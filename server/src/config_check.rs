@@ -47,8 +47,13 @@ pub fn check(value: &serde_json::Value) -> Result<Config, ApiError> {
             format!("{field}: {e}"),
         ));
     }
-    let cfg: Config = serde_json::from_value(value.clone())
-        .map_err(|e| ApiError::invalid_config(None, e.to_string()))?;
+    // What the schema lets through and serde still refuses (2.0 is an integer to JSON
+    // Schema, not to a usize field) is named by its path like any schema error.
+    let cfg: Config = serde_path_to_error::deserialize(value).map_err(|e| {
+        let field = pointer(e.path());
+        let message = rustless(&e.inner().to_string());
+        ApiError::invalid_config(Some(field.clone()), format!("{field}: {message}"))
+    })?;
     cfg.validate().map_err(|e| match e {
         lidarlabel_worker::config::ConfigError::Invalid { field, message } => {
             let ptr = format!("/{}", field.replace('.', "/"));
@@ -57,4 +62,70 @@ pub fn check(value: &serde_json::Value) -> Result<Config, ApiError> {
         e => ApiError::invalid_config(None, e.to_string()),
     })?;
     Ok(cfg)
+}
+
+/// A serde path as the JSON pointer the schema errors use.
+fn pointer(path: &serde_path_to_error::Path) -> String {
+    use serde_path_to_error::Segment;
+    let mut out = String::new();
+    for seg in path.iter() {
+        out.push('/');
+        match seg {
+            Segment::Seq { index } => out.push_str(&index.to_string()),
+            Segment::Map { key } => out.push_str(&key.replace('~', "~0").replace('/', "~1")),
+            Segment::Enum { variant } => out.push_str(variant),
+            Segment::Unknown => out.push('?'),
+        }
+    }
+    if out.is_empty() {
+        out.push('/');
+    }
+    out
+}
+
+/// serde names Rust types ("expected usize"); a client wrote JSON.
+fn rustless(message: &str) -> String {
+    let mut m = message.to_string();
+    for (rust, json) in [
+        ("expected usize", "expected a non-negative integer"),
+        ("expected u64", "expected a non-negative integer"),
+        ("expected u32", "expected a non-negative integer"),
+        ("expected f32", "expected a number"),
+        ("expected f64", "expected a number"),
+    ] {
+        m = m.replace(rust, json);
+    }
+    m
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn refused(v: serde_json::Value) -> (Option<String>, String) {
+        let e = check(&v).unwrap_err();
+        (e.field, e.message)
+    }
+
+    #[test]
+    fn an_integral_float_where_an_integer_goes_names_its_field() {
+        let (field, message) = refused(serde_json::json!({"denoise": {"k": 2.0}}));
+        assert_eq!(field.as_deref(), Some("/denoise/k"), "{message}");
+        assert!(
+            message.contains("/denoise/k") && message.contains("non-negative integer"),
+            "{message}"
+        );
+        let (field, _) = refused(serde_json::json!({"detector": {"intra_threads": 1.0}}));
+        assert_eq!(field.as_deref(), Some("/detector/intra_threads"));
+        // An integer is fine, and validate()'s own bounds keep their field.
+        assert_eq!(
+            check(&serde_json::json!({"denoise": {"k": 3}}))
+                .unwrap()
+                .denoise
+                .k,
+            3
+        );
+        let (field, _) = refused(serde_json::json!({"denoise": {"max_iterations": 1_000_000}}));
+        assert_eq!(field.as_deref(), Some("/denoise/max_iterations"));
+    }
 }

@@ -134,25 +134,42 @@ pub fn decode_cloud(msg: &PointCloud2) -> Result<Cloud, CloudError> {
     let n = w
         .checked_mul(h)
         .ok_or_else(|| CloudError::Layout("width × height overflows".into()))?;
-    if n > 0 {
-        if ps == 0 {
-            return Err(CloudError::Layout("point_step is 0".into()));
-        }
-        if rs < w.saturating_mul(ps) {
-            return Err(CloudError::Layout(format!(
-                "row_step {rs} is less than width {w} × point_step {ps}"
-            )));
-        }
-        let needed = (h - 1)
-            .saturating_mul(rs)
-            .saturating_add(w.saturating_mul(ps));
-        if (msg.data.len() as u64) < needed {
-            return Err(CloudError::Layout(format!(
-                "data has {} bytes, {h} rows of row_step {rs} need {needed}",
-                msg.data.len()
-            )));
-        }
+    if n == 0 {
+        // Nothing to read: the row loop below would otherwise index rows of an empty buffer.
+        return Ok(Cloud {
+            stamp_ns: msg.header.stamp.to_ns(),
+            frame_id: msg.header.frame_id.clone(),
+            ..Cloud::default()
+        });
     }
+    if ps == 0 {
+        return Err(CloudError::Layout("point_step is 0".into()));
+    }
+    // u32 × u32 cannot overflow u64: a product that wraps a 32-bit decoder's arithmetic is
+    // refused below, as larger than any u32 row_step.
+    let row_bytes = w * ps;
+    if rs < row_bytes {
+        return Err(CloudError::Layout(format!(
+            "row_step {rs} is less than width {w} × point_step {ps}"
+        )));
+    }
+    // Every row but the last needs row_step bytes, the last only its points.
+    let needed = (h - 1)
+        .checked_mul(rs)
+        .and_then(|b| b.checked_add(row_bytes))
+        .ok_or_else(|| {
+            CloudError::Layout(format!(
+                "{h} rows of row_step {rs} overflow the addressable size"
+            ))
+        })?;
+    if (msg.data.len() as u64) < needed {
+        return Err(CloudError::Layout(format!(
+            "data has {} bytes, {h} rows of row_step {rs} need {needed}",
+            msg.data.len()
+        )));
+    }
+    // From here every offset is below data.len(), so the casts to usize cannot truncate and
+    // the buffers below are at most 4 × data.len() (a point is at least the 4 bytes of x).
     let big = msg.is_bigendian;
     let mut xyz = Vec::with_capacity(n as usize);
     let mut intensity = Vec::with_capacity(n as usize);
@@ -184,4 +201,123 @@ pub fn decode_cloud(msg: &PointCloud2) -> Result<Cloud, CloudError> {
         xyz,
         intensity,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::msgs::Header;
+
+    fn xyz_fields() -> Vec<PointField> {
+        ["x", "y", "z"]
+            .iter()
+            .enumerate()
+            .map(|(i, n)| PointField {
+                name: n.to_string(),
+                offset: 4 * i as u32,
+                datatype: datatype::FLOAT32,
+                count: 1,
+            })
+            .collect()
+    }
+
+    fn cloud(
+        width: u32,
+        height: u32,
+        point_step: u32,
+        row_step: u32,
+        data: Vec<u8>,
+    ) -> PointCloud2 {
+        PointCloud2 {
+            header: Header::default(),
+            height,
+            width,
+            fields: xyz_fields(),
+            is_bigendian: false,
+            point_step,
+            row_step,
+            data,
+            is_dense: true,
+        }
+    }
+
+    fn layout_error(msg: &PointCloud2) -> String {
+        match decode_cloud(msg) {
+            Err(e @ CloudError::Layout(_)) => e.to_string(),
+            other => panic!("expected a layout error, got {other:?}"),
+        }
+    }
+
+    #[test]
+    fn padded_rows_decode_in_row_order() {
+        // 2 × 2 points of 12 bytes, rows padded to 28 bytes.
+        let mut data = Vec::new();
+        for r in 0..2 {
+            for c in 0..2 {
+                for v in [r as f32, c as f32, 7.0] {
+                    data.extend_from_slice(&v.to_le_bytes());
+                }
+            }
+            data.extend_from_slice(&[0xee; 4]);
+        }
+        let c = decode_cloud(&cloud(2, 2, 12, 28, data)).unwrap();
+        assert_eq!(
+            c.xyz,
+            vec![
+                [0.0, 0.0, 7.0],
+                [0.0, 1.0, 7.0],
+                [1.0, 0.0, 7.0],
+                [1.0, 1.0, 7.0]
+            ]
+        );
+    }
+
+    #[test]
+    fn point_step_times_width_overflow_is_refused() {
+        let e = layout_error(&cloud(u32::MAX, 1, u32::MAX, u32::MAX, vec![0; 64]));
+        assert!(e.contains("row_step 4294967295 is less than width"), "{e}");
+        // Rows × row_step past u64 would wrap without checked arithmetic.
+        let e = layout_error(&cloud(1, u32::MAX, 16, u32::MAX, vec![0; 64]));
+        assert!(e.contains("need 18446744060824649746"), "{e}");
+    }
+
+    #[test]
+    fn short_data_and_bad_steps_are_refused() {
+        let e = layout_error(&cloud(4, 1, 12, 48, vec![0; 47]));
+        assert!(
+            e.contains("data has 47 bytes") && e.contains("need 48"),
+            "{e}"
+        );
+        let e = layout_error(&cloud(4, 2, 12, 40, vec![0; 96]));
+        assert!(
+            e.contains("row_step 40 is less than width 4 × point_step 12"),
+            "{e}"
+        );
+        // A point_step of 0 cannot hold x: refused before any stride arithmetic.
+        let e = decode_cloud(&cloud(4, 1, 0, 0, vec![0; 96]))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("'x' at offset 0 does not fit in point_step 0"),
+            "{e}"
+        );
+        let mut m = cloud(1, 1, 8, 8, vec![0; 8]);
+        let e = decode_cloud(&m).unwrap_err().to_string();
+        assert!(
+            e.contains("'z' at offset 8 does not fit in point_step 8"),
+            "{e}"
+        );
+        m.fields[2].datatype = 9;
+        let e = decode_cloud(&m).unwrap_err().to_string();
+        assert!(e.contains("datatype 9"), "{e}");
+    }
+
+    #[test]
+    fn empty_clouds_with_huge_steps_are_empty() {
+        // No points: row_step and height are never used to index the (empty) data.
+        let c = decode_cloud(&cloud(0, 5, 12, 1 << 30, vec![])).unwrap();
+        assert!(c.is_empty());
+        let c = decode_cloud(&cloud(3, 0, 12, 36, vec![])).unwrap();
+        assert!(c.is_empty());
+    }
 }

@@ -353,8 +353,13 @@ impl Config {
         if self.denoise.k == 0 || self.denoise.k > 64 {
             return bad("denoise.k", format!("{} is not in 1..=64", self.denoise.k));
         }
-        if self.denoise.max_iterations == 0 {
-            return bad("denoise.max_iterations", "must be at least 1".into());
+        // k-means runs per 2D box per frame: a bound keeps a hostile job from pinning a
+        // worker for hours (convergence usually stops it within a few dozen).
+        if self.denoise.max_iterations == 0 || self.denoise.max_iterations > 10_000 {
+            return bad(
+                "denoise.max_iterations",
+                format!("{} is not in 1..=10000", self.denoise.max_iterations),
+            );
         }
         let dn = &self.denoise;
         for (field, v, lo, hi) in [
@@ -390,6 +395,13 @@ impl Config {
         }
         if self.threads > 256 {
             return bad("threads", format!("{} is more than 256", self.threads));
+        }
+        // Each session of each worker thread spawns this many threads.
+        if d.intra_threads > 256 {
+            return bad(
+                "detector.intra_threads",
+                format!("{} is more than 256", d.intra_threads),
+            );
         }
         Ok(())
     }

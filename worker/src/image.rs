@@ -1,5 +1,7 @@
 //! Camera images from `sensor_msgs/Image` and `sensor_msgs/CompressedImage` → packed RGB8.
 
+use image::ImageDecoder;
+
 use crate::msgs::{CompressedImage, Image};
 
 /// A packed 8-bit RGB image, row-major, `width * height * 3` bytes.
@@ -33,24 +35,43 @@ pub enum ImageError {
         needed: u64,
         got: usize,
     },
-    #[error("image of {width}x{height} pixels exceeds the limit of {limit} pixels")]
+    #[error(
+        "image of {width}x{height} pixels exceeds the limit of {limit} pixels ({MAX_SIDE} a side)"
+    )]
     TooLarge { width: u32, height: u32, limit: u64 },
+    #[error("image of {width}x{height} pixels is empty")]
+    Empty { width: u32, height: u32 },
     #[error("cannot decode compressed image (format '{format}'): {message}")]
     Compressed { format: String, message: String },
 }
 
-/// Largest image accepted, in pixels (a 16k × 16k frame): bounds memory before decoding.
-pub const MAX_PIXELS: u64 = 16384 * 16384;
+/// Largest image accepted, in pixels (8k × 8k, 192 MiB as RGB8): a compressed image is
+/// checked against it from its header, before anything is decoded, because a few kilobytes
+/// of PNG can declare gigabytes of pixels. Real cameras are well below (KITTI 1242 × 375,
+/// nuScenes 1600 × 900, an 8K panorama 8192 × 4096).
+pub const MAX_PIXELS: u64 = 8192 * 8192;
+/// Longest side accepted: the detector's tiling makes one pass per square of the short side
+/// along the long one, so a 1-pixel-high strip must not be millions of pixels wide.
+pub const MAX_SIDE: u32 = 16384;
 
-pub fn decode_raw(msg: &Image) -> Result<RgbImage, ImageError> {
-    let (w, h) = (msg.width, msg.height);
-    if w as u64 * h as u64 > MAX_PIXELS {
+/// Refuses a size before anything of that size is allocated.
+fn check_size(width: u32, height: u32) -> Result<(), ImageError> {
+    if width == 0 || height == 0 {
+        return Err(ImageError::Empty { width, height });
+    }
+    if width > MAX_SIDE || height > MAX_SIDE || width as u64 * height as u64 > MAX_PIXELS {
         return Err(ImageError::TooLarge {
-            width: w,
-            height: h,
+            width,
+            height,
             limit: MAX_PIXELS,
         });
     }
+    Ok(())
+}
+
+pub fn decode_raw(msg: &Image) -> Result<RgbImage, ImageError> {
+    let (w, h) = (msg.width, msg.height);
+    check_size(w, h)?;
     let enc = msg.encoding.as_str();
     let (channels, order): (usize, [usize; 3]) = match enc {
         "rgb8" | "8UC3" => (3, [0, 1, 2]),
@@ -65,13 +86,10 @@ pub fn decode_raw(msg: &Image) -> Result<RgbImage, ImageError> {
         }
         _ => return Err(ImageError::UnknownEncoding(enc.into())),
     };
+    // u32 × u32 products and one sum of them fit u64; check_size made h ≥ 1.
     let row_bytes = w as u64 * channels as u64;
     let step = msg.step as u64;
-    let needed = if h == 0 {
-        0
-    } else {
-        (h as u64 - 1) * step + row_bytes
-    };
+    let needed = (h as u64 - 1) * step + row_bytes;
     if step < row_bytes || (msg.data.len() as u64) < needed {
         return Err(ImageError::Size {
             width: w,
@@ -109,23 +127,28 @@ pub fn decode_compressed(msg: &CompressedImage) -> Result<RgbImage, ImageError> 
     if !matches!(fmt, image::ImageFormat::Jpeg | image::ImageFormat::Png) {
         return Err(err(format!("{fmt:?} is not supported, only JPEG and PNG")));
     }
-    let mut reader = image::ImageReader::with_format(std::io::Cursor::new(&msg.data[..]), fmt);
-    let mut limits = image::Limits::default();
-    limits.max_alloc = Some(MAX_PIXELS * 4);
-    reader.limits(limits);
-    let img = reader.decode().map_err(|e| err(e.to_string()))?;
-    if matches!(
-        img.color(),
-        image::ColorType::L16
-            | image::ColorType::La16
-            | image::ColorType::Rgb16
-            | image::ColorType::Rgba16
-    ) {
-        return Err(ImageError::UnsupportedEncoding(format!(
-            "{:?}",
-            img.color()
-        )));
+    // PNG's size is at a fixed place: checked before the decoder reads on to the first IDAT.
+    if fmt == image::ImageFormat::Png && msg.data.len() >= 24 && &msg.data[12..16] == b"IHDR" {
+        let be = |i: usize| u32::from_be_bytes(msg.data[i..i + 4].try_into().unwrap());
+        check_size(be(16), be(20))?;
     }
+    let mut reader = image::ImageReader::with_format(std::io::Cursor::new(&msg.data[..]), fmt);
+    // No width/height limits here: the decoder reads the header and check_size refuses with
+    // the image's own numbers. max_alloc bounds what the decoders buffer meanwhile.
+    let mut limits = image::Limits::no_limits();
+    limits.max_alloc = Some(MAX_PIXELS * 4);
+    reader.limits(limits.clone());
+    let mut decoder = reader.into_decoder().map_err(|e| err(e.to_string()))?;
+    let (w, h) = decoder.dimensions();
+    check_size(w, h)?;
+    let color = decoder.color_type();
+    if color.bytes_per_pixel() > color.channel_count() {
+        return Err(ImageError::UnsupportedEncoding(format!("{color:?}")));
+    }
+    limits.max_image_width = Some(MAX_SIDE);
+    limits.max_image_height = Some(MAX_SIDE);
+    decoder.set_limits(limits).map_err(|e| err(e.to_string()))?;
+    let img = image::DynamicImage::from_decoder(decoder).map_err(|e| err(e.to_string()))?;
     let rgb = img.into_rgb8();
     Ok(RgbImage {
         width: rgb.width(),
