@@ -590,35 +590,45 @@ fn broken_archives_are_the_uploaders_fault_not_the_servers() {
     nothing_stored(&s);
 }
 
-// ---- inputs found by fuzzing ------------------------------------------------------------
+// ---- inputs that crashed or misbehaved before their fix ---------------------------------
 
-/// Every file under tests/regressions/<target>/ goes through what its fuzz target runs.
+fn regression_inputs(target: &str) -> Vec<(String, Vec<u8>)> {
+    let dir = common::root().join("tests/regressions").join(target);
+    let mut v: Vec<_> = std::fs::read_dir(&dir)
+        .unwrap_or_else(|e| panic!("{}: {e}", dir.display()))
+        .map(|e| e.unwrap().path())
+        .map(|p| {
+            let name = p.file_name().unwrap().to_string_lossy().into_owned();
+            (name, std::fs::read(&p).unwrap())
+        })
+        .collect();
+    v.sort();
+    assert!(!v.is_empty(), "no inputs in {}", dir.display());
+    v
+}
+
+/// tests/regressions/cloud/: CDR PointCloud2 messages, run as the `cloud` fuzz target does.
 #[test]
-fn fuzz_regressions_are_errors_not_panics() {
-    use lidarlabel_server::storage::{unpack_archive, ArchiveLimits, Format};
-    let root = common::root().join("tests/regressions");
-    let inputs = |target: &str| -> Vec<(PathBuf, Vec<u8>)> {
-        let mut v: Vec<_> = std::fs::read_dir(root.join(target))
-            .into_iter()
-            .flatten()
-            .flatten()
-            .map(|e| (e.path(), std::fs::read(e.path()).unwrap()))
-            .collect();
-        v.sort();
-        v
-    };
-    let mut n = 0;
-    for (path, data) in inputs("cloud") {
-        if let Ok(m) = msgs::decode::<PointCloud2>(types::POINT_CLOUD2, &data) {
-            let r = lidarlabel_worker::cloud::decode_cloud(&m);
-            println!("{}: {:?}", path.display(), r.map(|c| c.len()));
+fn cloud_regressions_decode_without_panicking() {
+    for (name, data) in regression_inputs("cloud") {
+        let m: PointCloud2 = msgs::decode(types::POINT_CLOUD2, &data).unwrap();
+        let r = lidarlabel_worker::cloud::decode_cloud(&m);
+        match name.as_str() {
+            // Width 0, two rows of 1 MiB row_step, no data: indexed row 1 of an empty buffer.
+            "zero-width-two-rows-huge-row-step.cdr" => assert!(r.unwrap().is_empty()),
+            other => {
+                println!("{other}: {:?}", r.map(|c| c.len()));
+            }
         }
-        n += 1;
     }
-    for (path, data) in inputs("archive") {
-        let Some((&sel, rest)) = data.split_first() else {
-            continue;
-        };
+}
+
+/// tests/regressions/archive/: first byte 0 tar, 1 tar.gz, 2 zip, as the `archive` target.
+#[test]
+fn archive_regressions_are_typed_errors() {
+    use lidarlabel_server::storage::{unpack_archive, ArchiveLimits, Format, UploadError};
+    for (name, data) in regression_inputs("archive") {
+        let (&sel, rest) = data.split_first().unwrap();
         let format = [Format::Tar, Format::TarGz, Format::Zip][sel as usize % 3];
         let dir = scratch("regression-archive");
         let src = dir.path().join("upload");
@@ -630,8 +640,18 @@ fn fuzz_regressions_are_errors_not_panics() {
             max_bytes: 1 << 20,
         };
         let r = unpack_archive(format, &src, &dest, lim);
-        println!("{}: {r:?}", path.display());
-        n += 1;
+        match name.as_str() {
+            // A regular file named "./": File::create on the destination, an I/O error (500).
+            "file-entry-naming-the-root.tar" => {
+                assert!(
+                    matches!(&r, Err(UploadError::Archive(m)) if m.contains("has no name")),
+                    "{r:?}"
+                )
+            }
+            other => assert!(
+                !matches!(r, Err(UploadError::Io(_))),
+                "{other}: the archive's fault reported as the server's: {r:?}"
+            ),
+        }
     }
-    println!("{n} regression inputs replayed");
 }

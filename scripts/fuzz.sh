@@ -1,0 +1,64 @@
+#!/usr/bin/env bash
+# Builds the fuzz targets of fuzz/ and runs each for SECONDS (libFuzzer, stable toolchain,
+# no sanitizer). Seeds are made from the shared bags at run time into fuzz/corpus/ (ignored
+# by git); the inputs kept in tests/regressions/<target>/ are read as seeds too. A crash
+# fails the script and leaves the input in fuzz/artifacts/<target>/.
+#
+#   scripts/fuzz.sh SECONDS [TARGET...]     (default: every target)
+#   FUZZ_NICE=19 FUZZ_JOBS=2 scripts/fuzz.sh 600   two targets at a time, idle CPU only
+set -euo pipefail
+cd "$(dirname "$0")/.."
+secs=${1:?usage: scripts/fuzz.sh SECONDS [TARGET...]}
+shift
+targets=("$@")
+[ ${#targets[@]} -gt 0 ] || targets=(bag cloud image archive config camera_info)
+shared=${LIDARLABEL_SHARED:-../shared}
+nice_level=${FUZZ_NICE:-0}
+jobs=${FUZZ_JOBS:-1}
+
+command -v cargo-fuzz >/dev/null || cargo install cargo-fuzz --locked
+python3 fuzz/seeds.py "$shared" fuzz/corpus >/dev/null
+# --sanitizer none: ASan needs a nightly compiler; panics, aborts, timeouts and the RSS limit
+# are still caught. Debug assertions stay on (cargo fuzz's default) so overflows panic.
+nice -n "$nice_level" cargo fuzz build --dev --sanitizer none
+
+max_len() {
+    case $1 in
+        image) echo 262144 ;;
+        bag | archive) echo 65536 ;;
+        *) echo 8192 ;;
+    esac
+}
+
+run() {
+    local t=$1 log=fuzz/artifacts/$1.log
+    mkdir -p "fuzz/corpus/$t" "fuzz/artifacts/$t" "tests/regressions/$t"
+    # TMPDIR in memory where there is one: the bag and archive targets write a file per run.
+    if ! TMPDIR=$( [ -d /dev/shm ] && echo /dev/shm || echo "${TMPDIR:-/tmp}" ) \
+        nice -n "$nice_level" cargo fuzz run --dev --sanitizer none "$t" \
+        "fuzz/corpus/$t" "tests/regressions/$t" -- \
+        -max_total_time="$secs" -timeout=20 -rss_limit_mb=3072 -max_len="$(max_len "$t")" \
+        -print_final_stats=1 >"$log" 2>&1; then
+        tail -n 40 "$log" >&2
+        echo "fuzz target $t FAILED: input in fuzz/artifacts/$t/, log $log" >&2
+        return 1
+    fi
+    local runs exec_s cov
+    runs=$(grep -o 'stat::number_of_executed_units: [0-9]*' "$log" | tail -1 | grep -o '[0-9]*$')
+    exec_s=$(grep -o 'stat::average_exec_per_sec: [0-9]*' "$log" | tail -1 | grep -o '[0-9]*$')
+    cov=$(grep -o 'cov: [0-9]*' "$log" | tail -1 | grep -o '[0-9]*$')
+    echo "fuzz $t: ${secs}s, ${runs:-?} runs, ${exec_s:-?} exec/s, cov ${cov:-?}, corpus $(ls "fuzz/corpus/$t" | wc -l) inputs"
+}
+
+status=0
+pids=()
+for t in "${targets[@]}"; do
+    run "$t" &
+    pids+=($!)
+    if [ ${#pids[@]} -ge "$jobs" ]; then
+        wait "${pids[0]}" || status=1
+        pids=("${pids[@]:1}")
+    fi
+done
+for p in "${pids[@]}"; do wait "$p" || status=1; done
+exit $status
