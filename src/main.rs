@@ -24,7 +24,7 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Label a bag (rosbag2 directory or .mcap) into a dataset directory.
+    /// Label a bag (rosbag2 directory, .mcap, ROS 1 .bag or .db3) into a dataset directory.
     Run(Box<RunArgs>),
     /// Run the labelling service: HTTP API, job store and in-process workers.
     Serve(Box<ServiceArgs>),
@@ -38,7 +38,7 @@ enum Command {
     Token(Box<TokenArgs>),
     /// List the topics of a bag with their types and message counts.
     Topics {
-        /// rosbag2 directory or .mcap file
+        /// rosbag2 directory, .mcap, ROS 1 .bag or rosbag2 .db3 (recognised by content)
         bag: PathBuf,
     },
 }
@@ -70,7 +70,8 @@ enum FamilyArg {
 
 #[derive(clap::Args)]
 struct RunArgs {
-    /// rosbag2 directory (metadata.yaml + .mcap files) or a bare .mcap file
+    /// rosbag2 directory (metadata.yaml + .mcap or .db3 files), a bare .mcap or .db3, or a ROS 1
+    /// .bag; recognised by content, not name
     bag: PathBuf,
     /// Output dataset directory (written atomically: it appears only when complete)
     #[arg(long)]

@@ -730,9 +730,8 @@ fn bad_calibration_files_fail_with_one_line_naming_the_field() {
         ),
         (
             "nan.yaml",
-            format!(
-                "cameras:\n  - width: 1242\n    height: 375\n    K: [.nan, 0, 609.5593, 0, 721.5377, 172.854, 0, 0, 1]\n"
-            ),
+            "cameras:\n  - width: 1242\n    height: 375\n    K: [.nan, 0, 609.5593, 0, 721.5377, 172.854, 0, 0, 1]\n"
+                .to_string(),
             "calibration cameras[0].K: holds a non-finite value (NaN)",
         ),
         ("short.json", with("K", json!(k[..8])), "calibration cameras[0].K: expected 9 numbers, got 8"),

@@ -643,6 +643,14 @@ fn label_scene(
     finish(instance, instances, &candidate, timings)
 }
 
+/// Resolved claims after the cross-camera merge, with the objects each one was made of.
+type Merged = (
+    Vec<u32>,
+    Vec<Vec<u32>>,
+    Vec<(usize, usize)>,
+    Vec<Vec<usize>>,
+);
+
 /// Road vehicles: a detector often calls one vehicle `car` in one view and `truck` in the
 /// other, so these merge with each other across cameras.
 fn vehicle(name: &str) -> bool {
@@ -659,12 +667,7 @@ fn merge_resolved(
     fusion: &FusionConfig,
     class_names: &[String],
     (mut instance, members, owners): Resolved,
-) -> (
-    Vec<u32>,
-    Vec<Vec<u32>>,
-    Vec<(usize, usize)>,
-    Vec<Vec<usize>>,
-) {
+) -> Merged {
     let groups = merge_groups(xyz, views, fusion, class_names, &members, &owners);
     if groups.len() == members.len() {
         let singles = (0..members.len()).map(|k| vec![k]).collect();
@@ -744,9 +747,9 @@ fn merge_groups(
         (0..3).all(|d| la[d] <= hb[d] + md && lb[d] <= ha[d] + md)
     };
     let mut pairs = Vec::new();
-    for a in 0..n {
+    for (a, ma) in members.iter().enumerate() {
         for b in a + 1..n {
-            if camera(a) != camera(b) && !members[a].is_empty() && near(a, b) {
+            if camera(a) != camera(b) && !ma.is_empty() && near(a, b) {
                 pairs.push((a, b));
             }
         }

@@ -268,16 +268,33 @@ fn read_frames(
     Ok(t0.elapsed().saturating_sub(blocked.get()))
 }
 
+/// What every frame of a run shares, read-only, across the worker threads.
+#[derive(Clone, Copy)]
+struct RunContext<'a> {
+    plan: &'a Plan,
+    cfg: &'a Config,
+    /// Ground-truth boxes (kitti-label2) in place of the detector.
+    label2: Option<&'a Label2Boxes>,
+    /// Boxes from a sidecar file or Detection2DArray topics in place of the detector.
+    external: Option<&'a ExternalBoxes>,
+    class_names: &'a [String],
+    /// Per camera, its remap table in rectified mode.
+    rectifiers: &'a [Option<Rectifier>],
+}
+
 fn process(
     job: FrameJob,
-    plan: &Plan,
-    cfg: &Config,
+    ctx: &RunContext<'_>,
     detector: &mut Option<Detector>,
-    label2: Option<&Label2Boxes>,
-    external: Option<&ExternalBoxes>,
-    class_names: &[String],
-    rectifiers: &[Option<Rectifier>],
 ) -> Result<FrameResult, Error> {
+    let RunContext {
+        plan,
+        cfg,
+        label2,
+        external,
+        class_names,
+        rectifiers,
+    } = *ctx;
     let t0 = Instant::now();
     let msg: PointCloud2 =
         msgs::decode(types::POINT_CLOUD2, &job.cloud).map_err(|source| Error::Decode {
@@ -599,6 +616,14 @@ pub fn run(
     let mut agg = (0u64, 0u64, 0u64, 0u64);
     let mut per_class: BTreeMap<String, u64> = BTreeMap::new();
 
+    let ctx = RunContext {
+        plan: &plan,
+        cfg,
+        label2: label2.as_ref(),
+        external: external.as_ref(),
+        class_names: &class_names,
+        rectifiers: &rectifiers,
+    };
     let outcome: Result<(), Error> = std::thread::scope(|s| {
         let reader = {
             let (bag, plan, abort) = (&bag, &plan, &abort);
@@ -612,28 +637,13 @@ pub fn run(
         };
         let mut workers = Vec::new();
         for mut det in detectors.drain(..) {
-            let (rx, tx, plan, abort) = (job_rx.clone(), res_tx.clone(), &plan, &abort);
-            let (label2, external, class_names, rectifiers) = (
-                label2.as_ref(),
-                external.as_ref(),
-                &class_names,
-                &rectifiers,
-            );
+            let (rx, tx, abort) = (job_rx.clone(), res_tx.clone(), &abort);
             workers.push(s.spawn(move || {
                 for job in rx.iter() {
                     if abort.is_set() {
                         break;
                     }
-                    let r = process(
-                        job,
-                        plan,
-                        cfg,
-                        &mut det,
-                        label2,
-                        external,
-                        class_names,
-                        rectifiers,
-                    );
+                    let r = process(job, &ctx, &mut det);
                     let failed = r.is_err();
                     if tx.send(r).is_err() || failed {
                         abort.set();

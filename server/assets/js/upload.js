@@ -137,13 +137,13 @@ export function uploadPage() {
   let upload = null;
 
   // --- 1. the bag
-  const fileInput = h("input", { type: "file", id: "bag-file", accept: ".mcap,.tar,.gz,.tgz,.zip", hidden: true });
+  const fileInput = h("input", { type: "file", id: "bag-file", accept: ".mcap,.bag,.db3,.tar,.gz,.tgz,.zip", hidden: true });
   const dirInput = h("input", { type: "file", id: "bag-dir", webkitdirectory: true, hidden: true });
   const drop = h(
     "div",
     { class: "drop", id: "drop", tabindex: 0 },
     h("p", { class: "drop-title" }, "Drop a bag here"),
-    h("p", { class: "muted" }, "a bare .mcap, a rosbag2 folder, or the folder as .tar, .tar.gz or .zip"),
+    h("p", { class: "muted" }, "a bare .mcap, ROS 1 .bag or .db3, a rosbag2 folder, or the folder as .tar, .tar.gz or .zip"),
     h(
       "p",
       {},
