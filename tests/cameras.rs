@@ -644,6 +644,32 @@ fn rectified_mode_end_to_end_keeps_boxes_in_the_rectified_image_off_the_border()
         points.iter().filter(|p| p.label.is_some()).count() as u64,
         s["points_labelled"].as_u64().unwrap()
     );
+    // The frame viewer shows the image the boxes belong to: the rectified one.
+    let viewer =
+        lidarlabel_worker::view::FrameViewer::open(&out, Some(&bag("pjlab_distorted"))).unwrap();
+    let shown = viewer
+        .image(0, 0)
+        .unwrap()
+        .expect("the sweep has its image");
+    let pj = lidarlabel_worker::bag::Bag::open(&bag("pjlab_distorted")).unwrap();
+    let mut raw = None;
+    let topics = ["/center_camera/image_raw/compressed".to_string()].into();
+    pj.read(
+        &topics,
+        |m| -> Result<(), lidarlabel_worker::bag::BagError> {
+            let msg: lidarlabel_worker::msgs::CompressedImage = lidarlabel_worker::msgs::decode(
+                lidarlabel_worker::msgs::types::COMPRESSED_IMAGE,
+                m.data,
+            )
+            .unwrap();
+            raw = Some(lidarlabel_worker::image::decode_compressed(&msg).unwrap());
+            Ok(())
+        },
+    )
+    .unwrap();
+    let raw = raw.expect("the PJLab image");
+    assert_eq!(shown.data, table.apply(&raw).data);
+    assert_ne!(shown.data, raw.data);
 }
 
 #[test]

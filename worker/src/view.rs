@@ -19,11 +19,13 @@ use parquet::arrow::arrow_reader::{
 use parquet::arrow::ProjectionMask;
 
 use crate::bag::{Bag, BagError};
+use crate::config::CameraMode;
 use crate::config::Config;
 use crate::fusion::project;
 use crate::image::{decode_compressed, decode_raw, RgbImage};
 use crate::msgs::{self, types, CompressedImage, Image};
 use crate::plan::{plan, Plan};
+use crate::rectify::Rectifier;
 
 #[derive(Debug, thiserror::Error)]
 pub enum ViewError {
@@ -466,6 +468,14 @@ impl FrameViewer {
         } else {
             let m: Image = msgs::decode(types::IMAGE, &data).map_err(|e| err(e.to_string()))?;
             decode_raw(&m).map_err(|e| err(e.to_string()))?
+        };
+        // In rectified mode the points and boxes are in the rectified image: show that one.
+        let img = match cam.mode {
+            CameraMode::Raw => img,
+            CameraMode::Rectified => match Rectifier::new(&cam.raw_model) {
+                Some(r) => r.apply(&img),
+                None => return Err(err("P · R is not invertible".into())),
+            },
         };
         Ok(Some(img))
     }
