@@ -670,6 +670,26 @@ fn rectified_mode_end_to_end_keeps_boxes_in_the_rectified_image_off_the_border()
     let raw = raw.expect("the PJLab image");
     assert_eq!(shown.data, table.apply(&raw).data);
     assert_ne!(shown.data, raw.data);
+    // ... and so does the KITTI export, whose calib is the rectified camera's.
+    let kitti = dir.path().join("kitti");
+    let o = lidarlabel(&[
+        "export",
+        "--input",
+        out.to_str().unwrap(),
+        "--format",
+        "kitti",
+        "--out",
+        kitti.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let png = std::fs::read_dir(kitti.join("training/image_2"))
+        .unwrap()
+        .next()
+        .expect("one image")
+        .unwrap()
+        .path();
+    let exported = lidarlabel_worker::image::load_file(&png).unwrap();
+    assert_eq!(exported.data, shown.data);
 }
 
 #[test]

@@ -480,6 +480,25 @@ impl JobBag {
             .map(|c| self.plan.cameras[*c].topic.clone())
             .collect();
         let mut count = vec![0usize; self.plan.cameras.len()];
+        // A rectified-mode camera's labels and calibration are those of the rectified image.
+        let mut rectifiers: Vec<Option<crate::rectify::Rectifier>> = Vec::new();
+        for (c, cam) in self.plan.cameras.iter().enumerate() {
+            let r = match cam.mode {
+                crate::config::CameraMode::Rectified if cams.contains(&c) => Some(
+                    crate::rectify::Rectifier::new(&cam.raw_model).ok_or_else(|| {
+                        ExportError::Pipeline {
+                            job: job.into(),
+                            source: Box::new(crate::Error::Topics(format!(
+                                "{}: P · R is not invertible, the image cannot be rectified",
+                                cam.topic
+                            ))),
+                        }
+                    })?,
+                ),
+                _ => None,
+            };
+            rectifiers.push(r);
+        }
         let mut out_err = None;
         let r = self.bag.read(&topics, |m| -> Result<(), crate::Error> {
             let Some(c) = self.plan.cameras.iter().position(|c| c.topic == m.topic) else {
@@ -517,6 +536,10 @@ impl JobBag {
                     topic: m.topic.into(),
                     source,
                 })?
+            };
+            let img = match &rectifiers[c] {
+                Some(r) => r.apply(&img),
+                None => img,
             };
             for fr in frames {
                 if let Err(e) = f(fr, c, img.clone()) {
