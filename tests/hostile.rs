@@ -369,7 +369,7 @@ fn configs_bounding_loops_and_threads_name_the_field() {
 }
 
 #[test]
-fn job_configs_the_schema_passes_but_serde_refuses_name_the_field() {
+fn job_configs_refused_by_the_schema_or_by_serde_name_the_field() {
     let dir = scratch("hostile-job");
     let s = serve(&dir.path().join("data"), &["--workers", "0"]);
     for (config, field, words) in [
@@ -379,15 +379,16 @@ fn job_configs_the_schema_passes_but_serde_refuses_name_the_field() {
             "non-negative integer",
         ),
         (json!({"threads": 4.0}), "/threads", "non-negative integer"),
+        // These two the schema now bounds as validate() does; its message names the maximum.
         (
             json!({"denoise": {"max_iterations": 1_000_000}}),
             "/denoise/max_iterations",
-            "1..=10000",
+            "maximum of 10000",
         ),
         (
             json!({"detector": {"intra_threads": 5000}}),
             "/detector/intra_threads",
-            "more than 256",
+            "maximum of 256",
         ),
     ] {
         let r = s.post_json(
