@@ -164,9 +164,17 @@ struct ServiceArgs {
     /// Data directory: the SQLite database, stored bags, job outputs [default: ./lidarlabel-data]
     #[arg(long = "data", env = "LIDARLABEL_DATA")]
     data: Option<PathBuf>,
+    /// The job store: postgres://USER@HOST/DB for PostgreSQL, else an SQLite file
+    /// [default: DATA/lidarlabel.db]. Not DATABASE_URL, which sqlx reads at build time.
+    #[arg(long, env = "LIDARLABEL_DATABASE")]
+    database: Option<String>,
     /// Worker threads labelling jobs (serve: in-process; 0 = API only) [default: 1]
     #[arg(long, env = "LIDARLABEL_WORKERS")]
     workers: Option<usize>,
+    /// serve only: an API node with no worker threads (the same as --workers 0)
+    #[arg(long, env = "LIDARLABEL_NO_WORKERS")]
+    #[serde(default)]
+    no_workers: bool,
     /// Largest accepted upload, bytes [default: 17179869184 = 16 GiB]
     #[arg(long, env = "LIDARLABEL_MAX_UPLOAD_BYTES")]
     max_upload_bytes: Option<u64>,
@@ -188,6 +196,10 @@ struct ServiceArgs {
     /// Time between lease renewals, seconds [default: lease / 5]
     #[arg(long, env = "LIDARLABEL_HEARTBEAT_SECS")]
     heartbeat_secs: Option<f64>,
+    /// Longest wait of an idle worker before it looks at the queue again, seconds; on
+    /// PostgreSQL a new job wakes it at once [default: 0.2 on SQLite, 2 on PostgreSQL]
+    #[arg(long, env = "LIDARLABEL_CLAIM_POLL_SECS")]
+    claim_poll_secs: Option<f64>,
     /// Detector model for jobs whose config names none [default: ../shared/models/yolox_nano.onnx]
     #[arg(long, env = "LIDARLABEL_MODEL")]
     model: Option<PathBuf>,
@@ -313,7 +325,16 @@ fn service_settings(a: ServiceArgs) -> Result<lidarlabel_server::Settings> {
             .data
             .or(file.data)
             .unwrap_or_else(|| PathBuf::from("lidarlabel-data")),
-        workers: a.workers.or(file.workers).unwrap_or(1),
+        database: a
+            .database
+            .or(file.database)
+            .map(|d| lidarlabel_server::store::Database::parse(&d))
+            .transpose()?,
+        workers: if a.no_workers || file.no_workers {
+            0
+        } else {
+            a.workers.or(file.workers).unwrap_or(1)
+        },
         max_upload_bytes: max_upload,
         max_archive_entries: a
             .max_archive_entries
@@ -327,6 +348,17 @@ fn service_settings(a: ServiceArgs) -> Result<lidarlabel_server::Settings> {
         max_queued_jobs: a.max_queued_jobs.or(file.max_queued_jobs).unwrap_or(10_000),
         lease: std::time::Duration::from_secs_f64(lease),
         heartbeat: std::time::Duration::from_secs_f64(heartbeat),
+        claim_poll: a
+            .claim_poll_secs
+            .or(file.claim_poll_secs)
+            .map(|v| {
+                anyhow::ensure!(
+                    v > 0.0 && v.is_finite(),
+                    "claim-poll-secs must be a positive number"
+                );
+                Ok(std::time::Duration::from_secs_f64(v))
+            })
+            .transpose()?,
         ort_lib: a.ort_lib.or(file.ort_lib),
         // Absolute, so worker processes started elsewhere find the same file.
         default_model: Some(std::fs::canonicalize(&model).unwrap_or(model)),
@@ -381,6 +413,9 @@ struct TokenArgs {
         global = true
     )]
     data: PathBuf,
+    /// The job store, as for `serve` [default: DATA/lidarlabel.db]
+    #[arg(long, env = "LIDARLABEL_DATABASE", global = true)]
+    database: Option<String>,
     #[command(subcommand)]
     action: TokenAction,
 }
@@ -409,6 +444,7 @@ fn token_cmd(a: TokenArgs) -> Result<()> {
     use lidarlabel_server::auth;
     let settings = service_settings(ServiceArgs {
         data: Some(a.data.clone()),
+        database: a.database.clone(),
         ..Default::default()
     })?;
     let rt = tokio::runtime::Builder::new_current_thread()
@@ -479,6 +515,9 @@ struct ExportArgs {
     /// The service's data directory
     #[arg(long, env = "LIDARLABEL_DATA", default_value = "lidarlabel-data")]
     data: PathBuf,
+    /// The job store, as for `serve` [default: DATA/lidarlabel.db]
+    #[arg(long, env = "LIDARLABEL_DATABASE")]
+    database: Option<String>,
     /// kitti, openpcdet, parquet or mcap
     #[arg(long)]
     format: String,
@@ -557,6 +596,7 @@ fn export_cmd(a: ExportArgs) -> Result<()> {
         rt.block_on(async {
             let settings = ServiceArgs {
                 data: Some(a.data.clone()),
+                database: a.database.clone(),
                 ..Default::default()
             };
             let (layout, store) =

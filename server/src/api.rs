@@ -655,7 +655,9 @@ pub async fn watch_jobs(s: Shared) {
     loop {
         if let Ok(jobs) = s.store.jobs_changed_since(since).await {
             for j in jobs {
-                since = since.max(j.updated_at - 1000);
+                // Stamps come from the writers' clocks, which on several machines differ
+                // by a little: the window re-reads the last 10 s (deduplicated by `seen`).
+                since = since.max(j.updated_at - 10_000);
                 let key = (
                     j.state,
                     j.progress.frames_done,

@@ -26,7 +26,7 @@ use axum::http::{header, HeaderValue, Method, StatusCode};
 use axum::middleware::Next;
 use axum::response::{IntoResponse, Response};
 use sha2::{Digest, Sha256};
-use sqlx::{Row, SqlitePool};
+use sqlx::{AnyPool, Row};
 
 use crate::api::Shared;
 use crate::error::ApiError;
@@ -111,7 +111,7 @@ fn always_open(path: &str) -> bool {
 /// Refuses a start in which tokens are required but no admin token exists: nobody could
 /// upload or queue anything, and the fix is one command.
 pub async fn check_startup(
-    pool: &SqlitePool,
+    pool: &AnyPool,
     policy: Policy,
     listen: SocketAddr,
     data_dir: &std::path::Path,
@@ -213,7 +213,7 @@ fn hash(token: &str) -> String {
 
 /// Creates a token; returns its row and the token, which exists nowhere else afterwards.
 pub async fn create(
-    pool: &SqlitePool,
+    pool: &AnyPool,
     scope: Scope,
     name: &str,
 ) -> Result<(TokenInfo, String), StoreError> {
@@ -223,14 +223,16 @@ pub async fn create(
     let token = format!("llt_{}", hex::encode(secret));
     let id = format!("tok_{}", &uuid::Uuid::new_v4().simple().to_string()[..12]);
     let created_at = now_ms();
-    sqlx::query("INSERT INTO tokens (id, name, scope, hash, created_at) VALUES (?, ?, ?, ?, ?)")
-        .bind(&id)
-        .bind(name)
-        .bind(scope.as_str())
-        .bind(hash(&token))
-        .bind(created_at)
-        .execute(pool)
-        .await?;
+    sqlx::query(
+        "INSERT INTO tokens (id, name, scope, hash, created_at) VALUES ($1, $2, $3, $4, $5)",
+    )
+    .bind(&id)
+    .bind(name)
+    .bind(scope.as_str())
+    .bind(hash(&token))
+    .bind(created_at)
+    .execute(pool)
+    .await?;
     let info = TokenInfo {
         id,
         name: name.to_string(),
@@ -242,7 +244,7 @@ pub async fn create(
 }
 
 /// All tokens, oldest first, revoked ones included.
-pub async fn list(pool: &SqlitePool) -> Result<Vec<TokenInfo>, StoreError> {
+pub async fn list(pool: &AnyPool) -> Result<Vec<TokenInfo>, StoreError> {
     let rows = sqlx::query(
         "SELECT id, name, scope, created_at, revoked_at FROM tokens ORDER BY created_at, id",
     )
@@ -261,17 +263,18 @@ pub async fn list(pool: &SqlitePool) -> Result<Vec<TokenInfo>, StoreError> {
 }
 
 /// Revokes a token; `Ok(false)` when it already was.
-pub async fn revoke(pool: &SqlitePool, id: &str) -> Result<bool, StoreError> {
-    let done = sqlx::query("UPDATE tokens SET revoked_at = ? WHERE id = ? AND revoked_at IS NULL")
-        .bind(now_ms())
-        .bind(id)
-        .execute(pool)
-        .await?
-        .rows_affected();
+pub async fn revoke(pool: &AnyPool, id: &str) -> Result<bool, StoreError> {
+    let done =
+        sqlx::query("UPDATE tokens SET revoked_at = $1 WHERE id = $2 AND revoked_at IS NULL")
+            .bind(now_ms())
+            .bind(id)
+            .execute(pool)
+            .await?
+            .rows_affected();
     if done == 1 {
         return Ok(true);
     }
-    let exists: Option<i64> = sqlx::query_scalar("SELECT 1 FROM tokens WHERE id = ?")
+    let exists: Option<i64> = sqlx::query_scalar("SELECT 1 FROM tokens WHERE id = $1")
         .bind(id)
         .fetch_optional(pool)
         .await?;
@@ -282,9 +285,9 @@ pub async fn revoke(pool: &SqlitePool, id: &str) -> Result<bool, StoreError> {
 }
 
 /// The scope of an active token.
-pub async fn lookup(pool: &SqlitePool, token: &str) -> Result<Option<Scope>, StoreError> {
+pub async fn lookup(pool: &AnyPool, token: &str) -> Result<Option<Scope>, StoreError> {
     let scope: Option<String> =
-        sqlx::query_scalar("SELECT scope FROM tokens WHERE hash = ? AND revoked_at IS NULL")
+        sqlx::query_scalar("SELECT scope FROM tokens WHERE hash = $1 AND revoked_at IS NULL")
             .bind(hash(token))
             .fetch_optional(pool)
             .await?;

@@ -92,10 +92,7 @@ pub struct NewDataset {
     pub split: Split,
 }
 
-async fn dataset_from_row(
-    store: &Store,
-    r: &sqlx::sqlite::SqliteRow,
-) -> Result<Dataset, StoreError> {
+async fn dataset_from_row(store: &Store, r: &sqlx::any::AnyRow) -> Result<Dataset, StoreError> {
     let jobs: Vec<String> = serde_json::from_str(r.get::<&str, _>("jobs")).unwrap_or_default();
     let split: Split = serde_json::from_str(r.get::<&str, _>("split")).unwrap_or_default();
     let (mut train, mut val) = (0u64, 0u64);
@@ -136,7 +133,7 @@ async fn dataset_from_row(
 
 /// A dataset by id or by name.
 pub async fn find(store: &Store, key: &str) -> Result<Option<Dataset>, StoreError> {
-    let r = sqlx::query("SELECT * FROM datasets WHERE id = ? OR name = ?")
+    let r = sqlx::query("SELECT * FROM datasets WHERE id = $1 OR name = $2")
         .bind(key)
         .bind(key)
         .fetch_optional(store.pool())
@@ -191,7 +188,7 @@ pub async fn create(store: &Store, req: NewDataset) -> Result<Dataset, ApiError>
     }
     let id = new_id("ds");
     let r = sqlx::query(
-        "INSERT INTO datasets (id, name, jobs, split, created_at) VALUES (?, ?, ?, ?, ?)",
+        "INSERT INTO datasets (id, name, jobs, split, created_at) VALUES ($1, $2, $3, $4, $5)",
     )
     .bind(&id)
     .bind(&req.name)

@@ -23,13 +23,15 @@ use lidarlabel_worker::jobs::WorkerOptions;
 
 use crate::api::{AppState, Limits};
 use crate::storage::{ArchiveLimits, Layout};
-use crate::store::Store;
+use crate::store::{Database, Store};
 
 /// Settings of `serve` and `worker`.
 #[derive(Debug, Clone)]
 pub struct Settings {
     pub listen: SocketAddr,
     pub data_dir: PathBuf,
+    /// The job store: `None` is the SQLite file in the data directory.
+    pub database: Option<store::Database>,
     /// In-process worker threads (`serve`), or worker threads of a `worker` process.
     pub workers: usize,
     pub max_upload_bytes: u64,
@@ -39,6 +41,8 @@ pub struct Settings {
     pub max_queued_jobs: i64,
     pub lease: Duration,
     pub heartbeat: Duration,
+    /// Longest wait of an idle worker between claims (`None`: the store's default).
+    pub claim_poll: Option<Duration>,
     pub ort_lib: Option<PathBuf>,
     pub default_model: Option<PathBuf>,
     // Access (auth.rs): tokens are on off loopback unless `insecure_no_auth`, and wherever
@@ -63,15 +67,20 @@ pub struct Settings {
 pub async fn open_data(settings: &Settings) -> anyhow::Result<(Layout, Store)> {
     let layout = Layout::new(&settings.data_dir)
         .with_context(|| format!("data directory {}", settings.data_dir.display()))?;
-    let store = Store::open(&layout.db())
+    let db = settings
+        .database
+        .clone()
+        .unwrap_or_else(|| Database::Sqlite(layout.db()));
+    let store = Store::connect(&db)
         .await
-        .with_context(|| format!("database {}", layout.db().display()))?;
+        .with_context(|| format!("database {}", db.display()))?;
     Ok((layout, store))
 }
 
 /// Bag directories with no database row are leftovers of a crash between the move and the
-/// insert; they are not listed and are removed at start.
-async fn remove_orphans(layout: &Layout, store: &Store) -> anyhow::Result<()> {
+/// insert; they are not listed and are removed at start. With `grace`, only those untouched
+/// for that long: another API node on the same data directory may be between the two.
+async fn remove_orphans(layout: &Layout, store: &Store, grace: Duration) -> anyhow::Result<()> {
     let known: std::collections::HashSet<String> = store
         .bag_paths()
         .await?
@@ -80,7 +89,7 @@ async fn remove_orphans(layout: &Layout, store: &Store) -> anyhow::Result<()> {
         .collect();
     for e in std::fs::read_dir(layout.root.join("bags"))?.flatten() {
         let name = e.file_name().to_string_lossy().into_owned();
-        if !known.contains(&name) {
+        if !known.contains(&name) && storage::is_stale(&e, grace) {
             tracing::info!("removing unrecorded bag directory {name}");
             let _ = std::fs::remove_dir_all(e.path());
         }
@@ -88,7 +97,7 @@ async fn remove_orphans(layout: &Layout, store: &Store) -> anyhow::Result<()> {
     let jobs: std::collections::HashSet<String> = store.job_ids().await?.into_iter().collect();
     for e in std::fs::read_dir(layout.root.join("jobs"))?.flatten() {
         let name = e.file_name().to_string_lossy().into_owned();
-        if !jobs.contains(&name) {
+        if !jobs.contains(&name) && storage::is_stale(&e, grace) {
             let _ = std::fs::remove_dir_all(e.path());
         }
     }
@@ -138,6 +147,9 @@ pub fn spawn_workers(
         rt: tokio::runtime::Handle::current(),
         lease_ms: settings.lease.as_millis() as i64,
         default_model: settings.default_model.clone(),
+        poll: settings
+            .claim_poll
+            .unwrap_or_else(|| queue::default_poll(store.backend())),
     });
     let opts = WorkerOptions {
         runtime: settings.ort_lib.clone(),
@@ -193,8 +205,17 @@ pub async fn serve(settings: Settings) -> anyhow::Result<()> {
     )?;
     let (layout, store) = open_data(&settings).await?;
     auth::check_startup(store.pool(), auth, settings.listen, &settings.data_dir).await?;
-    layout.clear_tmp()?;
-    remove_orphans(&layout, &store).await?;
+    // On PostgreSQL other API nodes may share this data directory and be mid-upload: only
+    // what no upload has touched for a while is a crash's leftover. An SQLite data directory
+    // has one API server.
+    let grace = match store.backend() {
+        store::Backend::Sqlite => Duration::ZERO,
+        store::Backend::Postgres => {
+            (settings.upload_idle_timeout * 2).max(Duration::from_secs(600))
+        }
+    };
+    layout.clear_tmp(grace)?;
+    remove_orphans(&layout, &store, grace).await?;
     let (events, _) = tokio::sync::broadcast::channel(1024);
     let state = Arc::new(AppState {
         store: store.clone(),
@@ -260,6 +281,10 @@ pub async fn serve(settings: Settings) -> anyhow::Result<()> {
 
 /// Runs worker threads on a data directory until SIGTERM or Ctrl-C.
 pub async fn work(settings: Settings) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        settings.workers >= 1,
+        "a worker process needs at least one worker thread (--workers)"
+    );
     if let Some(bytes) = settings.worker_address_space_bytes {
         limit_address_space(bytes)?;
     }

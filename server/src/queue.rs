@@ -2,12 +2,13 @@
 //! pipeline is CPU-bound and blocking); each call runs on the tokio runtime and waits.
 
 use std::path::PathBuf;
+use std::time::Duration;
 
 use lidarlabel_worker::jobs::{Claim, Control, JobQueue, JobResult, QueueError};
 use lidarlabel_worker::Config;
 
 use crate::storage::Layout;
-use crate::store::{FrameProgress, JobState, Store};
+use crate::store::{Backend, FrameProgress, JobState, Store};
 
 pub struct SqlQueue {
     pub store: Store,
@@ -16,6 +17,19 @@ pub struct SqlQueue {
     pub lease_ms: i64,
     /// The detector model used when a job's config names none.
     pub default_model: Option<PathBuf>,
+    /// Longest wait of an idle worker before it looks at the queue again.
+    pub poll: Duration,
+}
+
+/// How long an idle worker waits before it claims again, unless told of a job. SQLite has no
+/// notifications, so its workers poll; PostgreSQL wakes them with NOTIFY, and the wait only
+/// bounds the delay when a notification is missed (sent while the worker was claiming): with
+/// 100 idle workers that is 50 claims a second, not 500.
+pub fn default_poll(backend: Backend) -> Duration {
+    match backend {
+        Backend::Sqlite => Duration::from_millis(200),
+        Backend::Postgres => Duration::from_secs(2),
+    }
 }
 
 fn q<E: std::fmt::Display>(e: E) -> QueueError {
@@ -146,6 +160,10 @@ impl JobQueue for SqlQueue {
             )
             .map_err(q)?;
         Ok(())
+    }
+
+    fn wait_for_work(&self, _idle: Duration) {
+        self.rt.block_on(self.store.wait_for_work(self.poll));
     }
 
     fn release(&self, c: &Claim, worker: &str) -> Result<(), QueueError> {

@@ -81,9 +81,14 @@ impl Layout {
         format!("jobs/{job}/attempt-{attempt}")
     }
     /// Clears uploads left by a crash.
-    pub fn clear_tmp(&self) -> std::io::Result<()> {
+    /// Removes the leftovers in `tmp/` not modified for `grace` (zero: all of them).
+    pub fn clear_tmp(&self, grace: std::time::Duration) -> std::io::Result<()> {
         for e in std::fs::read_dir(self.tmp())? {
-            let p = e?.path();
+            let e = e?;
+            if !is_stale(&e, grace) {
+                continue;
+            }
+            let p = e.path();
             let _ = if p.is_dir() {
                 std::fs::remove_dir_all(&p)
             } else {
@@ -92,6 +97,16 @@ impl Layout {
         }
         Ok(())
     }
+}
+
+/// Whether a directory entry was last modified more than `grace` ago (always, for zero).
+pub fn is_stale(e: &std::fs::DirEntry, grace: std::time::Duration) -> bool {
+    grace.is_zero()
+        || e.metadata()
+            .and_then(|m| m.modified())
+            .ok()
+            .and_then(|t| t.elapsed().ok())
+            .is_some_and(|age| age > grace)
 }
 
 /// Flushes a directory's entries, so that a rename into it survives a power cut.

@@ -1,6 +1,9 @@
-//! The job store on SQLite (WAL): bags, jobs with leases, and the results of finished jobs.
-//! Every state change is one statement or one transaction, so any number of processes can
-//! share the database file.
+//! The job store: bags, jobs with leases, results of finished jobs and API tokens, on SQLite
+//! (WAL, the embedded default) or PostgreSQL. One set of SQL serves both through sqlx's `Any`
+//! driver (runtime-checked queries with `$N` placeholders, which SQLite reads too); the few
+//! statements that differ (how a write transaction starts, how a job is claimed) branch on
+//! [`Backend`]. Every state change is one statement or one transaction, so any number of
+//! processes, on any number of machines for PostgreSQL, can share the database.
 
 use std::path::Path;
 use std::str::FromStr;
@@ -8,8 +11,8 @@ use std::time::Duration;
 
 use lidarlabel_worker::jobs::{Control, JobResult};
 use serde::Serialize;
-use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
-use sqlx::{Row, SqlitePool};
+use sqlx::any::{AnyPoolOptions, AnyRow};
+use sqlx::{AnyPool, Executor, Row};
 use utoipa::ToSchema;
 
 pub fn now_ms() -> i64 {
@@ -39,6 +42,8 @@ pub enum StoreError {
     Conflict(String),
     #[error("{0}")]
     NotFound(String),
+    #[error("{0}")]
+    Config(String),
 }
 
 #[derive(Debug, Clone, Serialize, ToSchema, PartialEq)]
@@ -216,14 +221,89 @@ pub struct ClaimRow {
     pub config: String,
 }
 
+/// The database engine behind a [`Store`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Backend {
+    Sqlite,
+    Postgres,
+}
+
+/// Where the store lives: an SQLite file (the default, in the data directory) or a
+/// PostgreSQL server.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Database {
+    Sqlite(std::path::PathBuf),
+    Postgres(String),
+}
+
+impl Database {
+    /// `postgres://…` / `postgresql://…`, `sqlite://PATH`, or a plain file path.
+    pub fn parse(s: &str) -> Result<Database, StoreError> {
+        if s.starts_with("postgres://") || s.starts_with("postgresql://") {
+            Ok(Database::Postgres(s.to_string()))
+        } else if let Some(p) = s
+            .strip_prefix("sqlite://")
+            .or_else(|| s.strip_prefix("sqlite:"))
+        {
+            Ok(Database::Sqlite(p.into()))
+        } else if s.contains("://") {
+            Err(StoreError::Config(format!(
+                "database {s:?}: only postgres:// and sqlite:// (or a file path) are supported"
+            )))
+        } else {
+            Ok(Database::Sqlite(s.into()))
+        }
+    }
+
+    /// The URL without its password, for logs and messages.
+    pub fn display(&self) -> String {
+        match self {
+            Database::Sqlite(p) => p.display().to_string(),
+            Database::Postgres(url) => match url.split_once("://") {
+                Some((scheme, rest)) => match rest.rsplit_once('@') {
+                    Some((user, host)) => {
+                        let user = user.split(':').next().unwrap_or_default();
+                        format!("{scheme}://{user}@{host}")
+                    }
+                    None => url.clone(),
+                },
+                None => url.clone(),
+            },
+        }
+    }
+}
+
+/// The NOTIFY channel that tells waiting workers a job may be claimable.
+const JOBS_CHANNEL: &str = "lidarlabel_jobs";
+
 #[derive(Clone)]
 pub struct Store {
-    pool: SqlitePool,
+    pool: AnyPool,
+    backend: Backend,
+    /// Woken by NOTIFY on PostgreSQL (see [`Store::wait_for_work`]).
+    work: std::sync::Arc<tokio::sync::Notify>,
+}
+
+/// `sqlite://` URL of a file path, percent-encoding what the URL syntax would misread.
+fn sqlite_url(path: &Path) -> Result<String, StoreError> {
+    let p = path.to_str().ok_or_else(|| {
+        StoreError::Config(format!("database path {} is not UTF-8", path.display()))
+    })?;
+    let mut url = String::from("sqlite://");
+    for b in p.bytes() {
+        if b.is_ascii_alphanumeric() || b"/._-~".contains(&b) {
+            url.push(b as char);
+        } else {
+            url.push_str(&format!("%{b:02X}"));
+        }
+    }
+    url.push_str("?mode=rwc");
+    Ok(url)
 }
 
 const JOB_COLUMNS: &str = "id, bag_id, config, state, attempts, max_attempts, cancel_requested, frames_done, frames_total, frames_per_second, error, summary, result_dir, created_at, started_at, finished_at, updated_at";
 
-fn job_from_row(r: &sqlx::sqlite::SqliteRow) -> Job {
+fn job_from_row(r: &AnyRow) -> Job {
     let state: String = r.get("state");
     let summary: Option<String> = r.get("summary");
     let summary: Option<serde_json::Value> = summary.and_then(|s| serde_json::from_str(&s).ok());
@@ -271,7 +351,7 @@ fn job_from_row(r: &sqlx::sqlite::SqliteRow) -> Job {
     }
 }
 
-fn bag_from_row(r: &sqlx::sqlite::SqliteRow) -> Bag {
+fn bag_from_row(r: &AnyRow) -> Bag {
     let topics: Vec<serde_json::Value> =
         serde_json::from_str(r.get::<&str, _>("topics")).unwrap_or_default();
     let start: Option<i64> = r.get("start_ns");
@@ -299,39 +379,125 @@ fn bag_from_row(r: &sqlx::sqlite::SqliteRow) -> Bag {
 }
 
 impl Store {
-    /// Opens (creating if needed) the database and applies the migrations.
+    /// Opens (creating if needed) the SQLite database file and applies the migrations.
     pub async fn open(path: &Path) -> Result<Store, StoreError> {
-        let opts = SqliteConnectOptions::new()
-            .filename(path)
-            .create_if_missing(true)
-            .journal_mode(SqliteJournalMode::Wal)
-            .synchronous(SqliteSynchronous::Normal)
-            .foreign_keys(true)
-            .busy_timeout(Duration::from_secs(30));
-        let pool = SqlitePoolOptions::new()
-            .max_connections(8)
-            .connect_with(opts)
-            .await?;
-        sqlx::migrate!("../migrations").run(&pool).await?;
-        Ok(Store { pool })
+        Store::connect(&Database::Sqlite(path.to_path_buf())).await
     }
 
-    pub fn pool(&self) -> &SqlitePool {
+    /// Connects to the database (creating an SQLite file if needed) and applies the
+    /// migrations of its engine. Several processes may start at once: sqlx's migrator takes
+    /// an advisory lock on PostgreSQL, and SQLite serialises the writes.
+    pub async fn connect(db: &Database) -> Result<Store, StoreError> {
+        sqlx::any::install_default_drivers();
+        let work = std::sync::Arc::new(tokio::sync::Notify::new());
+        match db {
+            Database::Sqlite(path) => {
+                let pool = AnyPoolOptions::new()
+                    .max_connections(8)
+                    .after_connect(|conn, _| {
+                        Box::pin(async move {
+                            // What SqliteConnectOptions would set, which the Any driver's
+                            // URL cannot carry.
+                            for pragma in [
+                                "PRAGMA busy_timeout = 30000",
+                                "PRAGMA journal_mode = WAL",
+                                "PRAGMA synchronous = NORMAL",
+                                "PRAGMA foreign_keys = ON",
+                            ] {
+                                conn.execute(pragma).await?;
+                            }
+                            Ok(())
+                        })
+                    })
+                    .connect(&sqlite_url(path)?)
+                    .await?;
+                sqlx::migrate!("../migrations/sqlite").run(&pool).await?;
+                Ok(Store {
+                    pool,
+                    backend: Backend::Sqlite,
+                    work,
+                })
+            }
+            Database::Postgres(url) => {
+                let pool = AnyPoolOptions::new()
+                    .max_connections(8)
+                    .acquire_timeout(Duration::from_secs(30))
+                    .connect(url)
+                    .await?;
+                sqlx::migrate!("../migrations/postgres").run(&pool).await?;
+                // One listening connection per process wakes its idle workers when a job is
+                // queued anywhere, instead of every worker polling the table.
+                let mut listener = sqlx::postgres::PgListener::connect(url).await?;
+                listener.listen(JOBS_CHANNEL).await?;
+                let notify = work.clone();
+                tokio::spawn(async move {
+                    loop {
+                        match listener.recv().await {
+                            Ok(_) => notify.notify_waiters(),
+                            Err(e) => {
+                                // recv reconnects on the next call; wake the workers so that
+                                // nothing waits on a notification that was lost meanwhile.
+                                tracing::warn!("job notifications: {e}");
+                                notify.notify_waiters();
+                                tokio::time::sleep(Duration::from_secs(1)).await;
+                            }
+                        }
+                    }
+                });
+                Ok(Store {
+                    pool,
+                    backend: Backend::Postgres,
+                    work,
+                })
+            }
+        }
+    }
+
+    pub fn pool(&self) -> &AnyPool {
         &self.pool
+    }
+
+    pub fn backend(&self) -> Backend {
+        self.backend
+    }
+
+    /// Waits until a job may have become claimable or `timeout` passes. On PostgreSQL a
+    /// NOTIFY (sent when a job is queued or handed back) ends the wait at once; SQLite has
+    /// no notifications, so its workers poll at the timeout.
+    pub async fn wait_for_work(&self, timeout: Duration) {
+        let _ = tokio::time::timeout(timeout, self.work.notified()).await;
+    }
+
+    /// Tells every waiting worker, in every process, that a job may be claimable.
+    async fn notify_work<'e, E: sqlx::Executor<'e, Database = sqlx::Any>>(
+        &self,
+        ex: E,
+    ) -> Result<(), StoreError> {
+        if self.backend == Backend::Postgres {
+            sqlx::query("SELECT pg_notify($1, '')")
+                .bind(JOBS_CHANNEL)
+                .execute(ex)
+                .await?;
+        }
+        Ok(())
     }
 
     /// A transaction that takes the write lock at its start. A deferred one that reads and
     /// then writes fails at once with "database is locked" (SQLITE_BUSY, no busy wait) when
     /// another connection wrote after its read: found by tests/crash.rs under load.
-    async fn write_tx(&self) -> Result<sqlx::Transaction<'static, sqlx::Sqlite>, StoreError> {
-        Ok(self.pool.begin_with("BEGIN IMMEDIATE").await?)
+    /// PostgreSQL locks rows as they are written and needs no such thing.
+    async fn write_tx(&self) -> Result<sqlx::Transaction<'static, sqlx::Any>, StoreError> {
+        Ok(match self.backend {
+            Backend::Sqlite => self.pool.begin_with("BEGIN IMMEDIATE").await?,
+            Backend::Postgres => self.pool.begin().await?,
+        })
     }
 
     // ---- bags ----
 
     pub async fn insert_bag(&self, b: &NewBag) -> Result<Bag, StoreError> {
         let topics = serde_json::to_string(&b.topics).unwrap_or_else(|_| "[]".into());
-        sqlx::query("INSERT INTO bags (id, name, sha256, size_bytes, format, path, start_ns, end_ns, topics, created_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)")
+        sqlx::query("INSERT INTO bags (id, name, sha256, size_bytes, format, path, start_ns, end_ns, topics, created_at) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10)")
             .bind(&b.id)
             .bind(&b.name)
             .bind(&b.sha256)
@@ -350,7 +516,7 @@ impl Store {
     }
 
     pub async fn bag(&self, id: &str) -> Result<Option<Bag>, StoreError> {
-        let r = sqlx::query("SELECT * FROM bags WHERE id = ?")
+        let r = sqlx::query("SELECT * FROM bags WHERE id = $1")
             .bind(id)
             .fetch_optional(&self.pool)
             .await?;
@@ -358,7 +524,7 @@ impl Store {
     }
 
     pub async fn bag_by_sha(&self, sha: &str) -> Result<Option<Bag>, StoreError> {
-        let r = sqlx::query("SELECT * FROM bags WHERE sha256 = ?")
+        let r = sqlx::query("SELECT * FROM bags WHERE sha256 = $1")
             .bind(sha)
             .fetch_optional(&self.pool)
             .await?;
@@ -381,7 +547,7 @@ impl Store {
     /// Deletes a bag's record unless a queued or running job uses it. Returns its path.
     pub async fn delete_bag(&self, id: &str) -> Result<String, StoreError> {
         let mut tx = self.write_tx().await?;
-        let path: Option<String> = sqlx::query_scalar("SELECT path FROM bags WHERE id = ?")
+        let path: Option<String> = sqlx::query_scalar("SELECT path FROM bags WHERE id = $1")
             .bind(id)
             .fetch_optional(&mut *tx)
             .await?;
@@ -389,7 +555,7 @@ impl Store {
             return Err(StoreError::NotFound(format!("no bag {id}")));
         };
         let active: i64 = sqlx::query_scalar(
-            "SELECT COUNT(*) FROM jobs WHERE bag_id = ? AND state IN ('queued', 'running')",
+            "SELECT COUNT(*) FROM jobs WHERE bag_id = $1 AND state IN ('queued', 'running')",
         )
         .bind(id)
         .fetch_one(&mut *tx)
@@ -399,7 +565,7 @@ impl Store {
                 "bag {id} is used by {active} queued or running job(s); cancel them first"
             )));
         }
-        sqlx::query("DELETE FROM bags WHERE id = ?")
+        sqlx::query("DELETE FROM bags WHERE id = $1")
             .bind(id)
             .execute(&mut *tx)
             .await?;
@@ -419,7 +585,7 @@ impl Store {
     ) -> Result<Job, StoreError> {
         let now = now_ms();
         let mut tx = self.write_tx().await?;
-        let exists: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM bags WHERE id = ?")
+        let exists: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM bags WHERE id = $1")
             .bind(bag)
             .fetch_one(&mut *tx)
             .await?;
@@ -434,7 +600,7 @@ impl Store {
                 "{queued} jobs are queued, the limit is {max_queued}; try again later"
             )));
         }
-        sqlx::query("INSERT INTO jobs (id, bag_id, config, state, max_attempts, created_at, updated_at) VALUES (?, ?, ?, 'queued', ?, ?, ?)")
+        sqlx::query("INSERT INTO jobs (id, bag_id, config, state, max_attempts, created_at, updated_at) VALUES ($1, $2, $3, 'queued', $4, $5, $6)")
             .bind(id)
             .bind(bag)
             .bind(config.to_string())
@@ -443,6 +609,7 @@ impl Store {
             .bind(now)
             .execute(&mut *tx)
             .await?;
+        self.notify_work(&mut *tx).await?;
         tx.commit().await?;
         self.job(id)
             .await?
@@ -450,7 +617,7 @@ impl Store {
     }
 
     pub async fn job(&self, id: &str) -> Result<Option<Job>, StoreError> {
-        let r = sqlx::query(&format!("SELECT {JOB_COLUMNS} FROM jobs WHERE id = ?"))
+        let r = sqlx::query(&format!("SELECT {JOB_COLUMNS} FROM jobs WHERE id = $1"))
             .bind(id)
             .fetch_optional(&self.pool)
             .await?;
@@ -472,16 +639,16 @@ impl Store {
     ) -> Result<(Vec<Job>, i64), StoreError> {
         let (rows, total) = match state {
             Some(s) => (
-                sqlx::query(&format!("SELECT {JOB_COLUMNS} FROM jobs WHERE state = ? ORDER BY created_at DESC, id LIMIT ? OFFSET ?"))
+                sqlx::query(&format!("SELECT {JOB_COLUMNS} FROM jobs WHERE state = $1 ORDER BY created_at DESC, id LIMIT $2 OFFSET $3"))
                     .bind(s.as_str())
                     .bind(limit)
                     .bind(offset)
                     .fetch_all(&self.pool)
                     .await?,
-                sqlx::query_scalar("SELECT COUNT(*) FROM jobs WHERE state = ?").bind(s.as_str()).fetch_one(&self.pool).await?,
+                sqlx::query_scalar("SELECT COUNT(*) FROM jobs WHERE state = $1").bind(s.as_str()).fetch_one(&self.pool).await?,
             ),
             None => (
-                sqlx::query(&format!("SELECT {JOB_COLUMNS} FROM jobs ORDER BY created_at DESC, id LIMIT ? OFFSET ?"))
+                sqlx::query(&format!("SELECT {JOB_COLUMNS} FROM jobs ORDER BY created_at DESC, id LIMIT $1 OFFSET $2"))
                     .bind(limit)
                     .bind(offset)
                     .fetch_all(&self.pool)
@@ -495,7 +662,7 @@ impl Store {
     /// Jobs changed at or after `since_ms` (for the event stream).
     pub async fn jobs_changed_since(&self, since_ms: i64) -> Result<Vec<Job>, StoreError> {
         let rows = sqlx::query(&format!(
-            "SELECT {JOB_COLUMNS} FROM jobs WHERE updated_at >= ? ORDER BY updated_at"
+            "SELECT {JOB_COLUMNS} FROM jobs WHERE updated_at >= $1 ORDER BY updated_at"
         ))
         .bind(since_ms)
         .fetch_all(&self.pool)
@@ -522,14 +689,14 @@ impl Store {
     /// Queued → canceled at once; running → asked to stop between two frames.
     pub async fn cancel(&self, id: &str) -> Result<Job, StoreError> {
         let now = now_ms();
-        let r = sqlx::query("UPDATE jobs SET state = 'canceled', finished_at = ?, updated_at = ? WHERE id = ? AND state = 'queued'")
+        let r = sqlx::query("UPDATE jobs SET state = 'canceled', finished_at = $1, updated_at = $2 WHERE id = $3 AND state = 'queued'")
             .bind(now)
             .bind(now)
             .bind(id)
             .execute(&self.pool)
             .await?;
         if r.rows_affected() == 0 {
-            let r = sqlx::query("UPDATE jobs SET cancel_requested = 1, updated_at = ? WHERE id = ? AND state = 'running'")
+            let r = sqlx::query("UPDATE jobs SET cancel_requested = 1, updated_at = $1 WHERE id = $2 AND state = 'running'")
                 .bind(now)
                 .bind(id)
                 .execute(&self.pool)
@@ -547,7 +714,7 @@ impl Store {
 
     /// A failed or canceled job goes back to the queue with a fresh set of attempts.
     pub async fn retry(&self, id: &str) -> Result<Job, StoreError> {
-        let r = sqlx::query("UPDATE jobs SET state = 'queued', attempts = 0, error = NULL, cancel_requested = 0, worker = NULL, lease_until = NULL, frames_done = 0, frames_per_second = NULL, started_at = NULL, finished_at = NULL, updated_at = ? WHERE id = ? AND state IN ('failed', 'canceled')")
+        let r = sqlx::query("UPDATE jobs SET state = 'queued', attempts = 0, error = NULL, cancel_requested = 0, worker = NULL, lease_until = NULL, frames_done = 0, frames_per_second = NULL, started_at = NULL, finished_at = NULL, updated_at = $1 WHERE id = $2 AND state IN ('failed', 'canceled')")
             .bind(now_ms())
             .bind(id)
             .execute(&self.pool)
@@ -559,13 +726,14 @@ impl Store {
                 job.state.as_str()
             )));
         }
+        self.notify_work(&self.pool).await?;
         self.job_or_not_found(id).await
     }
 
     /// Deletes a job that is not running, with its results.
     pub async fn delete_job(&self, id: &str) -> Result<(), StoreError> {
         let mut tx = self.write_tx().await?;
-        let state: Option<String> = sqlx::query_scalar("SELECT state FROM jobs WHERE id = ?")
+        let state: Option<String> = sqlx::query_scalar("SELECT state FROM jobs WHERE id = $1")
             .bind(id)
             .fetch_optional(&mut *tx)
             .await?;
@@ -578,15 +746,15 @@ impl Store {
             }
             _ => {}
         }
-        sqlx::query("DELETE FROM boxes WHERE job_id = ?")
+        sqlx::query("DELETE FROM boxes WHERE job_id = $1")
             .bind(id)
             .execute(&mut *tx)
             .await?;
-        sqlx::query("DELETE FROM frames WHERE job_id = ?")
+        sqlx::query("DELETE FROM frames WHERE job_id = $1")
             .bind(id)
             .execute(&mut *tx)
             .await?;
-        sqlx::query("DELETE FROM jobs WHERE id = ?")
+        sqlx::query("DELETE FROM jobs WHERE id = $1")
             .bind(id)
             .execute(&mut *tx)
             .await?;
@@ -598,17 +766,20 @@ impl Store {
     pub async fn requeue_expired(&self) -> Result<u64, StoreError> {
         let now = now_ms();
         let mut tx = self.write_tx().await?;
-        let failed = sqlx::query("UPDATE jobs SET state = 'failed', error = 'the worker stopped responding (lease expired) on attempt ' || attempts || ' of ' || max_attempts, worker = NULL, lease_until = NULL, finished_at = ?, updated_at = ? WHERE state = 'running' AND lease_until < ? AND attempts >= max_attempts")
+        let failed = sqlx::query("UPDATE jobs SET state = 'failed', error = 'the worker stopped responding (lease expired) on attempt ' || attempts || ' of ' || max_attempts, worker = NULL, lease_until = NULL, finished_at = $1, updated_at = $2 WHERE state = 'running' AND lease_until < $3 AND attempts >= max_attempts")
             .bind(now)
             .bind(now)
             .bind(now)
             .execute(&mut *tx)
             .await?;
-        let requeued = sqlx::query("UPDATE jobs SET state = 'queued', worker = NULL, lease_until = NULL, frames_done = 0, updated_at = ? WHERE state = 'running' AND lease_until < ?")
+        let requeued = sqlx::query("UPDATE jobs SET state = 'queued', worker = NULL, lease_until = NULL, frames_done = 0, updated_at = $1 WHERE state = 'running' AND lease_until < $2")
             .bind(now)
             .bind(now)
             .execute(&mut *tx)
             .await?;
+        if requeued.rows_affected() > 0 {
+            self.notify_work(&mut *tx).await?;
+        }
         tx.commit().await?;
         Ok(failed.rows_affected() + requeued.rows_affected())
     }
@@ -617,7 +788,15 @@ impl Store {
     pub async fn claim(&self, worker: &str, lease_ms: i64) -> Result<Option<ClaimRow>, StoreError> {
         self.requeue_expired().await?;
         let now = now_ms();
-        let row = sqlx::query("UPDATE jobs SET state = 'running', worker = ?, lease_until = ?, attempts = attempts + 1, started_at = ?, frames_done = 0, cancel_requested = 0, updated_at = ? WHERE id = (SELECT id FROM jobs WHERE state = 'queued' ORDER BY created_at, id LIMIT 1) AND state = 'queued' RETURNING id, attempts, bag_id, config")
+        // SQLite runs one writer at a time, so the subquery's pick cannot be taken between
+        // the select and the update; PostgreSQL needs the row lock, and SKIP LOCKED lets
+        // concurrent claims take different jobs instead of queueing behind one.
+        let pick = match self.backend {
+            Backend::Sqlite => "SELECT id FROM jobs WHERE state = 'queued' ORDER BY created_at, id LIMIT 1",
+            Backend::Postgres => "SELECT id FROM jobs WHERE state = 'queued' ORDER BY created_at, id LIMIT 1 FOR UPDATE SKIP LOCKED",
+        };
+        let q = format!("UPDATE jobs SET state = 'running', worker = $1, lease_until = $2, attempts = attempts + 1, started_at = $3, frames_done = 0, cancel_requested = 0, updated_at = $4 WHERE id = ({pick}) AND state = 'queued' RETURNING id, attempts, bag_id, config");
+        let row = sqlx::query(&q)
             .bind(worker)
             .bind(now + lease_ms)
             .bind(now)
@@ -626,7 +805,7 @@ impl Store {
             .await?;
         let Some(row) = row else { return Ok(None) };
         let bag_id: String = row.get("bag_id");
-        let bag_path: Option<String> = sqlx::query_scalar("SELECT path FROM bags WHERE id = ?")
+        let bag_path: Option<String> = sqlx::query_scalar("SELECT path FROM bags WHERE id = $1")
             .bind(&bag_id)
             .fetch_optional(&self.pool)
             .await?;
@@ -643,17 +822,18 @@ impl Store {
         id: &str,
         worker: &str,
         attempt: u32,
-        set: &str,
         binds: (Option<i64>, Option<i64>, Option<f64>),
         lease_ms: i64,
     ) -> Result<Control, StoreError> {
         let now = now_ms();
-        let q = format!("UPDATE jobs SET lease_until = ?, updated_at = ?{set} WHERE id = ? AND worker = ? AND attempts = ? AND state = 'running' RETURNING cancel_requested");
-        let mut q = sqlx::query(&q).bind(now + lease_ms).bind(now);
-        if !set.is_empty() {
-            q = q.bind(binds.0).bind(binds.1).bind(binds.2);
-        }
-        let r = q
+        // One statement for heartbeats and progress: NULL progress leaves the columns as
+        // they are.
+        let r = sqlx::query("UPDATE jobs SET lease_until = $1, updated_at = $2, frames_done = COALESCE($3, frames_done), frames_total = COALESCE($4, frames_total), frames_per_second = COALESCE($5, frames_per_second) WHERE id = $6 AND worker = $7 AND attempts = $8 AND state = 'running' RETURNING cancel_requested")
+            .bind(now + lease_ms)
+            .bind(now)
+            .bind(binds.0)
+            .bind(binds.1)
+            .bind(binds.2)
             .bind(id)
             .bind(worker)
             .bind(attempt as i64)
@@ -673,7 +853,7 @@ impl Store {
         attempt: u32,
         lease_ms: i64,
     ) -> Result<Control, StoreError> {
-        self.control(id, worker, attempt, "", (None, None, None), lease_ms)
+        self.control(id, worker, attempt, (None, None, None), lease_ms)
             .await
     }
 
@@ -689,7 +869,6 @@ impl Store {
             id,
             worker,
             attempt,
-            ", frames_done = ?, frames_total = ?, frames_per_second = ?",
             (Some(p.done), Some(p.total), Some(p.fps)),
             lease_ms,
         )
@@ -710,7 +889,7 @@ impl Store {
         let mut tx = self.write_tx().await?;
         let fps = r.summary["frames_per_second"].as_f64();
         let total = r.summary["frames"].as_i64();
-        let updated = sqlx::query("UPDATE jobs SET state = 'succeeded', worker = NULL, lease_until = NULL, summary = ?, result_dir = ?, error = NULL, frames_done = COALESCE(?, frames_done), frames_total = ?, frames_per_second = ?, finished_at = ?, updated_at = ? WHERE id = ? AND worker = ? AND attempts = ? AND state = 'running'")
+        let updated = sqlx::query("UPDATE jobs SET state = 'succeeded', worker = NULL, lease_until = NULL, summary = $1, result_dir = $2, error = NULL, frames_done = COALESCE($3, frames_done), frames_total = $4, frames_per_second = $5, finished_at = $6, updated_at = $7 WHERE id = $8 AND worker = $9 AND attempts = $10 AND state = 'running'")
             .bind(r.summary.to_string())
             .bind(result_dir)
             .bind(total)
@@ -726,17 +905,17 @@ impl Store {
         if updated.rows_affected() == 0 {
             return Ok(false);
         }
-        sqlx::query("DELETE FROM frames WHERE job_id = ?")
+        sqlx::query("DELETE FROM frames WHERE job_id = $1")
             .bind(id)
             .execute(&mut *tx)
             .await?;
-        sqlx::query("DELETE FROM boxes WHERE job_id = ?")
+        sqlx::query("DELETE FROM boxes WHERE job_id = $1")
             .bind(id)
             .execute(&mut *tx)
             .await?;
         for f in &r.frames {
             let nboxes = f.boxes.len() as i64;
-            sqlx::query("INSERT INTO frames (job_id, frame, stamp_ns, num_points, num_labelled, num_removed, num_boxes, cameras, decode_ms, detect_ms, fuse_ms) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)")
+            sqlx::query("INSERT INTO frames (job_id, frame, stamp_ns, num_points, num_labelled, num_removed, num_boxes, cameras, decode_ms, detect_ms, fuse_ms) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11)")
                 .bind(id)
                 .bind(f.row.frame as i64)
                 .bind(f.row.stamp_ns)
@@ -752,7 +931,7 @@ impl Store {
                 .await?;
         }
         for b in &r.boxes {
-            sqlx::query("INSERT INTO boxes (job_id, frame, instance, label, score, x, y, z, length, width, height, yaw, num_points, camera, x1, y1, x2, y2) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)")
+            sqlx::query("INSERT INTO boxes (job_id, frame, instance, label, score, x, y, z, length, width, height, yaw, num_points, camera, x1, y1, x2, y2) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16, $17, $18)")
                 .bind(id)
                 .bind(b.frame as i64)
                 .bind(b.instance as i64)
@@ -788,7 +967,7 @@ impl Store {
         error: Option<&str>,
     ) -> Result<bool, StoreError> {
         let now = now_ms();
-        let r = sqlx::query("UPDATE jobs SET state = ?, error = ?, worker = NULL, lease_until = NULL, finished_at = ?, updated_at = ? WHERE id = ? AND worker = ? AND attempts = ? AND state = 'running'")
+        let r = sqlx::query("UPDATE jobs SET state = $1, error = $2, worker = NULL, lease_until = NULL, finished_at = $3, updated_at = $4 WHERE id = $5 AND worker = $6 AND attempts = $7 AND state = 'running'")
             .bind(state.as_str())
             .bind(error)
             .bind(now)
@@ -803,20 +982,23 @@ impl Store {
 
     /// Hands a held job back to the queue without counting the attempt.
     pub async fn release(&self, id: &str, worker: &str, attempt: u32) -> Result<bool, StoreError> {
-        let r = sqlx::query("UPDATE jobs SET state = 'queued', attempts = attempts - 1, worker = NULL, lease_until = NULL, frames_done = 0, updated_at = ? WHERE id = ? AND worker = ? AND attempts = ? AND state = 'running'")
+        let r = sqlx::query("UPDATE jobs SET state = 'queued', attempts = attempts - 1, worker = NULL, lease_until = NULL, frames_done = 0, updated_at = $1 WHERE id = $2 AND worker = $3 AND attempts = $4 AND state = 'running'")
             .bind(now_ms())
             .bind(id)
             .bind(worker)
             .bind(attempt as i64)
             .execute(&self.pool)
             .await?;
+        if r.rows_affected() > 0 {
+            self.notify_work(&self.pool).await?;
+        }
         Ok(r.rows_affected() > 0)
     }
 
     // ---- results ----
 
     pub async fn frames(&self, job: &str) -> Result<Vec<Frame>, StoreError> {
-        let rows = sqlx::query("SELECT * FROM frames WHERE job_id = ? ORDER BY frame")
+        let rows = sqlx::query("SELECT * FROM frames WHERE job_id = $1 ORDER BY frame")
             .bind(job)
             .fetch_all(&self.pool)
             .await?;
@@ -828,14 +1010,14 @@ impl Store {
         job: &str,
         frame: i64,
     ) -> Result<Option<(Frame, Vec<Box3>)>, StoreError> {
-        let r = sqlx::query("SELECT * FROM frames WHERE job_id = ? AND frame = ?")
+        let r = sqlx::query("SELECT * FROM frames WHERE job_id = $1 AND frame = $2")
             .bind(job)
             .bind(frame)
             .fetch_optional(&self.pool)
             .await?;
         let Some(r) = r else { return Ok(None) };
         let boxes =
-            sqlx::query("SELECT * FROM boxes WHERE job_id = ? AND frame = ? ORDER BY instance")
+            sqlx::query("SELECT * FROM boxes WHERE job_id = $1 AND frame = $2 ORDER BY instance")
                 .bind(job)
                 .bind(frame)
                 .fetch_all(&self.pool)
@@ -856,7 +1038,7 @@ impl Store {
     }
 
     pub async fn frames_processed(&self) -> Result<i64, StoreError> {
-        Ok(sqlx::query_scalar("SELECT COALESCE(SUM(frames_done), 0) FROM jobs WHERE state IN ('running', 'succeeded')").fetch_one(&self.pool).await?)
+        Ok(sqlx::query_scalar("SELECT CAST(COALESCE(SUM(frames_done), 0) AS BIGINT) FROM jobs WHERE state IN ('running', 'succeeded')").fetch_one(&self.pool).await?)
     }
 
     /// Cumulative counts of per-frame stage latencies at or below each bucket (ms), with
@@ -869,7 +1051,7 @@ impl Store {
         let mut counts = Vec::with_capacity(buckets.len());
         for b in buckets {
             let n: i64 =
-                sqlx::query_scalar(&format!("SELECT COUNT(*) FROM frames WHERE {column} <= ?"))
+                sqlx::query_scalar(&format!("SELECT COUNT(*) FROM frames WHERE {column} <= $1"))
                     .bind(b)
                     .fetch_one(&self.pool)
                     .await?;
@@ -884,7 +1066,7 @@ impl Store {
     }
 }
 
-fn frame_from_row(r: &sqlx::sqlite::SqliteRow) -> Frame {
+fn frame_from_row(r: &AnyRow) -> Frame {
     Frame {
         frame: r.get("frame"),
         stamp_ns: r.get("stamp_ns"),
@@ -899,7 +1081,7 @@ fn frame_from_row(r: &sqlx::sqlite::SqliteRow) -> Frame {
     }
 }
 
-fn box_from_row(r: &sqlx::sqlite::SqliteRow) -> Box3 {
+fn box_from_row(r: &AnyRow) -> Box3 {
     Box3 {
         frame: r.get("frame"),
         instance: r.get("instance"),

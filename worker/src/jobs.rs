@@ -64,6 +64,11 @@ pub trait JobQueue: Sync {
     fn canceled(&self, claim: &Claim, worker: &str) -> Result<(), QueueError>;
     /// Hands the job back to the queue untouched (the worker is shutting down).
     fn release(&self, claim: &Claim, worker: &str) -> Result<(), QueueError>;
+    /// Waits after a claim found nothing: `idle` by default; a queue that can be told of new
+    /// jobs may return as soon as one is queued and wait longer otherwise.
+    fn wait_for_work(&self, idle: Duration) {
+        std::thread::sleep(idle);
+    }
 }
 
 #[derive(Debug, Clone)]
@@ -325,7 +330,7 @@ pub fn work(queue: &dyn JobQueue, worker: &str, shutdown: &AtomicBool, opts: &Wo
                     tracing::warn!(job = %claim.job_id, "could not record the end of the job: {e}");
                 }
             }
-            Ok(None) => std::thread::sleep(opts.idle),
+            Ok(None) => queue.wait_for_work(opts.idle),
             Err(e) => {
                 tracing::warn!("claim failed: {e}");
                 std::thread::sleep(opts.idle * 4);
