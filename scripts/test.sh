@@ -7,4 +7,13 @@ cd "$(dirname "$0")/.."
 # The export tests read our files back with independent Python readers.
 python3 -m pip install --quiet --disable-pip-version-check -r tests/python/requirements.txt
 ./scripts/setup-browser.sh || echo "setup-browser failed: the dashboard test (tests/dashboard.rs) will fail" >&2
+# tests/scaleout.rs needs a PostgreSQL server (the machine's own, else Debian's).
+pg=$(./scripts/setup-postgres.sh)
+# The databases earlier runs made for their tests.
+for db in $(psql "$pg/postgres" -qtAc "SELECT datname FROM pg_database WHERE datname LIKE 'lltest_%'"); do
+    psql "$pg/postgres" -qc "DROP DATABASE IF EXISTS $db" >/dev/null
+done
 cargo test --workspace --locked "$@"
+# The service's tests again with the job store on PostgreSQL: every data directory of a test
+# gets a database of its own (tests/common/service.rs).
+LIDARLABEL_TEST_POSTGRES=$pg cargo test --locked --test service --test access "$@"

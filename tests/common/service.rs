@@ -45,6 +45,42 @@ impl Drop for Proc {
     }
 }
 
+/// The store of the data directory `data`. With `LIDARLABEL_TEST_POSTGRES` set to a server
+/// (`postgres://USER@HOST:PORT`), each data directory gets a PostgreSQL database of its own,
+/// created here, and every process of a test is pointed at it through `LIDARLABEL_DATABASE`;
+/// so the same tests run on PostgreSQL. Unset: the data directory's SQLite file.
+pub fn db_env(data: &Path) -> Vec<(&'static str, String)> {
+    let Ok(base) = std::env::var("LIDARLABEL_TEST_POSTGRES") else {
+        return Vec::new();
+    };
+    use std::hash::{Hash, Hasher};
+    let mut h = std::collections::hash_map::DefaultHasher::new();
+    data.hash(&mut h);
+    let name = format!("lltest_{:016x}", h.finish());
+    let base = base.trim_end_matches('/');
+    let o = Command::new("psql")
+        .arg(format!("{base}/postgres"))
+        .args([
+            "-v",
+            "ON_ERROR_STOP=1",
+            "-qc",
+            &format!("CREATE DATABASE {name}"),
+        ])
+        .output()
+        .expect("run psql");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        o.status.success() || err.contains("already exists"),
+        "create database {name}: {err}"
+    );
+    vec![("LIDARLABEL_DATABASE", format!("{base}/{name}"))]
+}
+
+/// Whether this run's store is PostgreSQL (see [`db_env`]).
+pub fn on_postgres() -> bool {
+    std::env::var_os("LIDARLABEL_TEST_POSTGRES").is_some()
+}
+
 pub struct Server {
     pub proc: Proc,
     pub base: String,
@@ -73,6 +109,7 @@ pub fn serve(data: &Path, args: &[&str]) -> Server {
             &model(),
         ])
         .args(args)
+        .envs(db_env(data))
         .env("LIDARLABEL_LOG", "info")
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
@@ -120,6 +157,7 @@ pub fn worker(data: &Path, args: &[&str]) -> Proc {
             &model(),
         ])
         .args(args)
+        .envs(db_env(data))
         .env("LIDARLABEL_LOG", "info")
         .stdout(Stdio::null())
         .stderr(f)

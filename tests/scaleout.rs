@@ -1,0 +1,274 @@
+//! Beyond one machine: API nodes and worker processes that share one PostgreSQL database (and
+//! a data directory, standing in for storage every machine reaches). Needs a PostgreSQL
+//! server: `LIDARLABEL_TEST_POSTGRES` (default `postgres://postgres@127.0.0.1:5432`, the one
+//! `.ci/run` uses); each test makes a database of its own there.
+
+mod common;
+
+use std::io::BufRead;
+use std::path::Path;
+use std::process::Command;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use common::service::{serve, worker, Server};
+use common::{bag, read_boxes, read_frames, read_points, scratch};
+use serde_json::{json, Value};
+
+const MIN: Duration = Duration::from_secs(60);
+
+fn pg_base() -> String {
+    std::env::var("LIDARLABEL_TEST_POSTGRES")
+        .unwrap_or_else(|_| "postgres://postgres@127.0.0.1:5432".into())
+        .trim_end_matches('/')
+        .to_string()
+}
+
+/// A new, empty database on the test server; its URL.
+fn fresh_database(name: &str) -> String {
+    let name = format!("lltest_{name}_{}", common::unique());
+    for sql in [
+        format!("DROP DATABASE IF EXISTS {name}"),
+        format!("CREATE DATABASE {name}"),
+    ] {
+        let o = Command::new("psql")
+            .arg(format!("{}/postgres", pg_base()))
+            .args(["-v", "ON_ERROR_STOP=1", "-qc", &sql])
+            .output()
+            .expect("run psql");
+        assert!(
+            o.status.success(),
+            "{sql}: {} (is PostgreSQL running at {}?)",
+            String::from_utf8_lossy(&o.stderr),
+            pg_base()
+        );
+    }
+    format!("{}/{name}", pg_base())
+}
+
+fn upload(s: &Server, file: &Path, name: &str) -> String {
+    let r = s.upload_file(file, name);
+    assert!(
+        r.status == 201 || r.status == 200,
+        "{}: {}",
+        r.status,
+        String::from_utf8_lossy(&r.body)
+    );
+    r.json()["id"].as_str().unwrap().to_string()
+}
+
+fn cli_dataset(bag: &Path, config: &Value, out: &Path) {
+    let cfg = out.with_extension("json");
+    let mut config = config.clone();
+    config["detector"]["model"] = json!(common::shared().join("models/yolox_nano.onnx"));
+    std::fs::write(&cfg, config.to_string()).unwrap();
+    let o = common::lidarlabel(&[
+        "run",
+        bag.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--config",
+        cfg.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
+fn same_dataset(a: &Path, b: &Path) {
+    assert_eq!(read_points(a), read_points(b), "points differ");
+    assert_eq!(read_boxes(a), read_boxes(b), "boxes differ");
+    assert_eq!(read_frames(a), read_frames(b), "frames differ");
+}
+
+/// Reads `node`'s event stream in the background: every (job, state, frames_done) it sends.
+fn record_events(node: &Server) -> Arc<Mutex<Vec<(String, String, i64)>>> {
+    let seen = Arc::new(Mutex::new(Vec::new()));
+    let resp = ureq::get(&node.url("/api/v1/events")).call().unwrap();
+    assert_eq!(resp.header("content-type"), Some("text/event-stream"));
+    let reader = std::io::BufReader::new(resp.into_reader());
+    let out = seen.clone();
+    std::thread::spawn(move || {
+        for line in reader.lines() {
+            let Ok(line) = line else { return };
+            let Some(data) = line.strip_prefix("data:") else {
+                continue;
+            };
+            let Ok(j) = serde_json::from_str::<Value>(data.trim()) else {
+                continue;
+            };
+            out.lock().unwrap().push((
+                j["id"].as_str().unwrap_or_default().to_string(),
+                j["state"].as_str().unwrap_or_default().to_string(),
+                j["progress"]["frames_done"].as_i64().unwrap_or(-1),
+            ));
+        }
+    });
+    seen
+}
+
+#[test]
+fn two_api_nodes_and_three_workers_on_postgres_do_ten_jobs_once() {
+    let dir = scratch("scale-nodes");
+    let data = dir.path().join("data");
+    let db = fresh_database("nodes");
+    let lease = ["--lease-secs", "2", "--heartbeat-secs", "0.3"];
+    let node_args: Vec<&str> = ["--no-workers", "--database", &db]
+        .into_iter()
+        .chain(lease)
+        .collect();
+    let a = serve(&data, &node_args);
+    let b = serve(&data, &node_args);
+    assert_ne!(a.base, b.base);
+
+    // What one node stored the other lists.
+    let seq20 = upload(
+        &a,
+        &bag("kitti_raw_seq20").join("kitti_raw_seq20.mcap"),
+        "seq20",
+    );
+    let dev = upload(&b, &bag("kitti_dev").join("kitti_dev.mcap"), "dev");
+    for node in [&a, &b] {
+        let bags = node.get("/api/v1/bags").json();
+        let ids: Vec<&str> = bags["bags"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|b| b["id"].as_str().unwrap())
+            .collect();
+        assert_eq!(ids.len(), 2, "{bags}");
+        assert!(ids.contains(&seq20.as_str()) && ids.contains(&dev.as_str()));
+    }
+
+    // Node b's event stream, opened before any job exists.
+    let events = record_events(&b);
+    let config = json!({"threads": 1});
+    // The long job first, through node a; nine short ones alternately through both nodes.
+    let first = a.create_job(&seq20, config.clone());
+    let rest: Vec<String> = (0..9)
+        .map(|i| {
+            let node = if i % 2 == 0 { &b } else { &a };
+            node.create_job(&dev, config.clone())
+        })
+        .collect();
+
+    // One worker process takes the long job and dies in the middle of it.
+    let worker_args: Vec<&str> = ["--workers", "1", "--database", &db]
+        .into_iter()
+        .chain(lease)
+        .collect();
+    let mut doomed = worker(&data, &worker_args);
+    let mid = a.wait_for(&first, MIN, |j| {
+        j["progress"]["frames_done"].as_i64().unwrap_or(0) >= 3
+    });
+    assert_eq!(mid["state"], "running", "{mid}");
+    doomed.kill9();
+    let killed_at = a.job(&first);
+    assert_eq!(killed_at["state"], "running", "killed mid-job: {killed_at}");
+    assert!(killed_at["progress"]["frames_done"].as_i64().unwrap() < 20);
+
+    // Three worker processes finish everything, the lapsed job included.
+    let workers: Vec<_> = (0..3).map(|_| worker(&data, &worker_args)).collect();
+    let j = b.wait_final(&first, 3 * MIN);
+    assert_eq!(j["state"], "succeeded", "{j}");
+    assert_eq!(j["attempts"], 2, "requeued once after the kill: {j}");
+    for id in &rest {
+        let j = a.wait_final(id, 3 * MIN);
+        assert_eq!(j["state"], "succeeded", "{j}");
+        assert_eq!(j["attempts"], 1, "run once: {j}");
+        assert_eq!(j["results"]["points"], 360269);
+        // One attempt directory: no other worker ever started it.
+        let attempts = std::fs::read_dir(data.join("jobs").join(id))
+            .unwrap()
+            .count();
+        assert_eq!(attempts, 1, "job {id}");
+    }
+    for node in [&a, &b] {
+        assert_eq!(node.get("/api/v1/jobs?state=succeeded").json()["total"], 10);
+    }
+
+    // Each of the three took part, and none died.
+    let mut took_part = 0;
+    for mut w in workers {
+        assert!(
+            w.child.try_wait().unwrap().is_none(),
+            "a worker exited: {}",
+            std::fs::read_to_string(&w.log).unwrap_or_default()
+        );
+        assert!(w.term().success());
+        let log = std::fs::read_to_string(&w.log).unwrap();
+        if log.contains("succeeded") {
+            took_part += 1;
+        }
+    }
+    assert_eq!(took_part, 3, "every worker process labelled a job");
+
+    // Node b streamed the progress of a job created through node a and run by workers that
+    // neither node started.
+    let deadline = Instant::now() + MIN;
+    loop {
+        let ev = events.lock().unwrap().clone();
+        let of_first: Vec<_> = ev.iter().filter(|(id, _, _)| *id == first).collect();
+        let progressed = of_first
+            .iter()
+            .any(|(_, st, done)| st == "running" && *done >= 1);
+        let finished = of_first.iter().any(|(_, st, _)| st == "succeeded");
+        if progressed && finished {
+            break;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "node b's stream did not follow job {first}: {of_first:?}"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+
+    // The datasets equal a single-machine run's.
+    let want_seq20 = dir.path().join("want-seq20");
+    cli_dataset(&bag("kitti_raw_seq20"), &config, &want_seq20);
+    let got = dir.path().join("got-first");
+    b.download_dataset(&first, &got);
+    same_dataset(&got, &want_seq20);
+    let want_dev = dir.path().join("want-dev");
+    cli_dataset(&bag("kitti_dev"), &config, &want_dev);
+    for (i, id) in rest.iter().enumerate() {
+        let got = dir.path().join(format!("got-{i}"));
+        let node = if i % 2 == 0 { &a } else { &b };
+        node.download_dataset(id, &got);
+        same_dataset(&got, &want_dev);
+    }
+}
+
+#[test]
+fn an_idle_worker_on_postgres_is_woken_by_a_new_job_not_by_polling() {
+    let dir = scratch("scale-notify");
+    let data = dir.path().join("data");
+    let db = fresh_database("notify");
+    let s = serve(&data, &["--no-workers", "--database", &db]);
+    let dev = upload(&s, &bag("kitti_dev").join("kitti_dev.mcap"), "dev");
+    // Between notifications the worker looks at the queue once a minute: a job claimed well
+    // within that was announced to it.
+    let _w = worker(
+        &data,
+        &[
+            "--workers",
+            "1",
+            "--database",
+            &db,
+            "--claim-poll-secs",
+            "60",
+        ],
+    );
+    std::thread::sleep(Duration::from_secs(3));
+    for _ in 0..2 {
+        let t0 = Instant::now();
+        let id = s.create_job(&dev, json!({"threads": 1}));
+        let j = s.wait_for(&id, MIN, |j| j["state"] != "queued");
+        assert!(
+            t0.elapsed() < Duration::from_secs(30),
+            "claimed after {:?}, as by polling: {j}",
+            t0.elapsed()
+        );
+        assert_eq!(s.wait_final(&id, MIN)["state"], "succeeded");
+        // Back to waiting before the next job.
+        std::thread::sleep(Duration::from_secs(1));
+    }
+}
