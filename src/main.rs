@@ -168,6 +168,10 @@ struct ServiceArgs {
     /// [default: DATA/lidarlabel.db]. Not DATABASE_URL, which sqlx reads at build time.
     #[arg(long, env = "LIDARLABEL_DATABASE")]
     database: Option<String>,
+    /// Object storage for bags and job outputs: s3://BUCKET[/PREFIX] (endpoint, region and
+    /// credentials from AWS_* variables) [default: the data directory]
+    #[arg(long, env = "LIDARLABEL_STORAGE")]
+    storage: Option<String>,
     /// Worker threads labelling jobs (serve: in-process; 0 = API only) [default: 1]
     #[arg(long, env = "LIDARLABEL_WORKERS")]
     workers: Option<usize>,
@@ -330,6 +334,7 @@ fn service_settings(a: ServiceArgs) -> Result<lidarlabel_server::Settings> {
             .or(file.database)
             .map(|d| lidarlabel_server::store::Database::parse(&d))
             .transpose()?,
+        storage: a.storage.or(file.storage),
         workers: if a.no_workers || file.no_workers {
             0
         } else {
@@ -518,6 +523,9 @@ struct ExportArgs {
     /// The job store, as for `serve` [default: DATA/lidarlabel.db]
     #[arg(long, env = "LIDARLABEL_DATABASE")]
     database: Option<String>,
+    /// Object storage, as for `serve` [default: the data directory]
+    #[arg(long, env = "LIDARLABEL_STORAGE")]
+    storage: Option<String>,
     /// kitti, openpcdet, parquet or mcap
     #[arg(long)]
     format: String,
@@ -597,6 +605,7 @@ fn export_cmd(a: ExportArgs) -> Result<()> {
             let settings = ServiceArgs {
                 data: Some(a.data.clone()),
                 database: a.database.clone(),
+                storage: a.storage.clone(),
                 ..Default::default()
             };
             let (layout, store) =

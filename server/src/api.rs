@@ -311,6 +311,22 @@ async fn upload(s: Shared, q: UploadQuery, req: Request) -> Result<Response, Api
         let _ = std::fs::remove_dir_all(&staged);
         return Err(ApiError::internal(e));
     }
+    // With object storage the bag goes up before its row exists: a bag is listed only once
+    // every node can read it. The local copy stays as this node's cache.
+    if let Err(e) = s
+        .layout
+        .blobs
+        .put_dir(&s.layout.abs(&dir_rel), &dir_rel)
+        .await
+    {
+        let _ = std::fs::remove_dir_all(s.layout.abs(&dir_rel));
+        let _ = s.layout.blobs.delete_dir(&dir_rel).await;
+        return Err(ApiError::new(
+            StatusCode::SERVICE_UNAVAILABLE,
+            "storage_unavailable",
+            format!("{e}; nothing was stored"),
+        ));
+    }
     let rel_path = format!("{dir_rel}/{}", prepared.root_rel.display());
     let new = NewBag {
         id: id.clone(),
@@ -327,6 +343,7 @@ async fn upload(s: Shared, q: UploadQuery, req: Request) -> Result<Response, Api
         Ok(b) => Ok((StatusCode::CREATED, Json(b)).into_response()),
         Err(e) => {
             let _ = std::fs::remove_dir_all(s.layout.abs(&dir_rel));
+            let _ = s.layout.blobs.delete_dir(&dir_rel).await;
             // The same bytes uploaded concurrently: the other upload won.
             if let Some(b) = s.store.bag_by_sha(&received.sha256).await? {
                 return Ok((StatusCode::OK, Json(b)).into_response());
@@ -399,6 +416,9 @@ async fn delete_bag(
 ) -> Result<StatusCode, ApiError> {
     s.store.delete_bag(&id).await?;
     let _ = tokio::fs::remove_dir_all(s.layout.abs(&format!("bags/{id}"))).await;
+    if let Err(e) = s.layout.blobs.delete_dir(&format!("bags/{id}")).await {
+        tracing::warn!("bag {id}: its objects stay in the store: {e}");
+    }
     Ok(StatusCode::NO_CONTENT)
 }
 
@@ -511,6 +531,9 @@ async fn delete_job(
 ) -> Result<StatusCode, ApiError> {
     s.store.delete_job(&id).await?;
     let _ = tokio::fs::remove_dir_all(s.layout.abs(&format!("jobs/{id}"))).await;
+    if let Err(e) = s.layout.blobs.delete_dir(&format!("jobs/{id}")).await {
+        tracing::warn!("job {id}: its objects stay in the store: {e}");
+    }
     Ok(StatusCode::NO_CONTENT)
 }
 
@@ -609,7 +632,12 @@ async fn job_file(
     let dir = job
         .result_dir
         .ok_or_else(|| ApiError::internal(format!("job {id} has no result directory")))?;
-    let f = tokio::fs::File::open(s.layout.abs(&dir).join(&file))
+    let local = s
+        .layout
+        .local_dataset(&dir)
+        .await
+        .map_err(ApiError::internal)?;
+    let f = tokio::fs::File::open(local.join(&file))
         .await
         .map_err(|e| ApiError::internal(format!("{file}: {e}")))?;
     let len = f.metadata().await.map(|m| m.len()).ok();

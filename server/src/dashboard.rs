@@ -120,8 +120,20 @@ async fn viewer(s: &Shared, job_id: &str) -> Result<(Arc<FrameViewer>, Option<St
     let dir = job
         .result_dir
         .ok_or_else(|| ApiError::internal(format!("job {job_id} has no result directory")))?;
-    let dataset = s.layout.abs(&dir);
-    let bag: Option<PathBuf> = s.store.bag(&job.bag).await?.map(|b| s.layout.abs(&b.path));
+    let dataset = s
+        .layout
+        .local_dataset(&dir)
+        .await
+        .map_err(ApiError::internal)?;
+    let bag: Option<PathBuf> = match s.store.bag(&job.bag).await? {
+        Some(b) => Some(
+            s.layout
+                .local_bag(&b.path)
+                .await
+                .map_err(ApiError::internal)?,
+        ),
+        None => None,
+    };
     let deleted = bag.is_none().then(|| {
         format!(
             "bag {} of job {job_id} was deleted; its labels remain, its images are gone",

@@ -253,8 +253,14 @@ pub async fn request(
         }));
         jobs.push(JobInput {
             job: id.clone(),
-            dir: layout.abs(&dir),
-            bag: layout.abs(&bag.path),
+            dir: layout
+                .local_dataset(&dir)
+                .await
+                .map_err(ApiError::internal)?,
+            bag: layout
+                .local_bag(&bag.path)
+                .await
+                .map_err(ApiError::internal)?,
             config,
             subsets: ds.split.subsets(id, frames),
             frames,

@@ -4,6 +4,7 @@
 
 pub mod api;
 pub mod auth;
+pub mod blobs;
 pub mod config_check;
 pub mod dashboard;
 pub mod datasets;
@@ -32,6 +33,8 @@ pub struct Settings {
     pub data_dir: PathBuf,
     /// The job store: `None` is the SQLite file in the data directory.
     pub database: Option<store::Database>,
+    /// Object storage for bags and outputs (`s3://…`): `None` is the data directory.
+    pub storage: Option<String>,
     /// In-process worker threads (`serve`), or worker threads of a `worker` process.
     pub workers: usize,
     pub max_upload_bytes: u64,
@@ -65,8 +68,16 @@ pub struct Settings {
 
 /// An opened data directory: layout and store, with crash leftovers cleared.
 pub async fn open_data(settings: &Settings) -> anyhow::Result<(Layout, Store)> {
-    let layout = Layout::new(&settings.data_dir)
+    let mut layout = Layout::new(&settings.data_dir)
         .with_context(|| format!("data directory {}", settings.data_dir.display()))?;
+    if let Some(url) = &settings.storage {
+        layout.blobs = blobs::Blobs::parse(url).with_context(|| format!("storage {url}"))?;
+        layout
+            .blobs
+            .check()
+            .await
+            .with_context(|| format!("storage {url}"))?;
+    }
     let db = settings
         .database
         .clone()

@@ -70,10 +70,21 @@ impl JobQueue for SqlQueue {
         let out_dir = self
             .layout
             .abs(&self.layout.attempt_dir(&row.job_id, row.attempt));
+        // From the object store when there is one: ranged reads of what the pipeline reads.
+        let bag = match self.rt.block_on(self.layout.local_bag(&row.bag_path)) {
+            Ok(p) => p,
+            Err(e) => {
+                // The store is unreachable, not the job at fault: hand it back uncounted.
+                let _ = self
+                    .rt
+                    .block_on(self.store.release(&row.job_id, worker, row.attempt));
+                return Err(QueueError(format!("bag of job {}: {e}", row.job_id)));
+            }
+        };
         Ok(Some(Claim {
             job_id: row.job_id,
             attempt: row.attempt,
-            bag: self.layout.abs(&row.bag_path),
+            bag,
             config,
             out_dir,
         }))
@@ -113,6 +124,11 @@ impl JobQueue for SqlQueue {
 
     fn complete(&self, c: &Claim, worker: &str, result: &JobResult) -> Result<(), QueueError> {
         let rel = self.layout.attempt_dir(&c.job_id, c.attempt);
+        // Up to the store under the attempt's own keys, which nobody reads until the commit
+        // below names them.
+        self.rt
+            .block_on(self.layout.blobs.put_dir(&self.layout.abs(&rel), &rel))
+            .map_err(q)?;
         let ok = self
             .rt
             .block_on(
@@ -123,12 +139,19 @@ impl JobQueue for SqlQueue {
         if !ok {
             // Another attempt owns the job now: this attempt's files are not the dataset.
             let _ = std::fs::remove_dir_all(self.layout.abs(&rel));
+            let _ = self.rt.block_on(self.layout.blobs.delete_dir(&rel));
             return Err(QueueError(format!(
                 "job {} attempt {} was taken over; results dropped",
                 c.job_id, c.attempt
             )));
         }
         // Earlier attempts' leftovers (a killed worker's) are not needed any more.
+        if let Err(e) = self
+            .rt
+            .block_on(self.layout.blobs.delete_other_attempts(&c.job_id, &rel))
+        {
+            tracing::warn!(job = %c.job_id, "earlier attempts stay in the store: {e}");
+        }
         if let Ok(entries) = std::fs::read_dir(self.layout.abs(&format!("jobs/{}", c.job_id))) {
             for e in entries.flatten() {
                 if e.file_name().to_string_lossy() != format!("attempt-{}", c.attempt) {

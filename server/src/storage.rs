@@ -57,6 +57,9 @@ pub enum UploadError {
 #[derive(Debug, Clone)]
 pub struct Layout {
     pub root: PathBuf,
+    /// The object store behind `bags/` and `jobs/`, when there is one (then the directory is
+    /// this node's cache of it).
+    pub blobs: crate::blobs::Blobs,
 }
 
 impl Layout {
@@ -66,6 +69,7 @@ impl Layout {
         }
         Ok(Layout {
             root: root.to_path_buf(),
+            blobs: Default::default(),
         })
     }
     pub fn db(&self) -> PathBuf {
@@ -76,6 +80,21 @@ impl Layout {
     }
     pub fn abs(&self, rel: &str) -> PathBuf {
         self.root.join(rel)
+    }
+    /// The local path of a stored bag (`bags/<id>/...`), fetched from the object store into
+    /// this node's cache first where there is one.
+    pub async fn local_bag(&self, bag_path: &str) -> Result<PathBuf, crate::blobs::BlobError> {
+        let dir: Vec<&str> = bag_path.splitn(3, '/').take(2).collect();
+        self.blobs
+            .local(self, &dir.join("/"), crate::blobs::Fetch::Bag)
+            .await?;
+        Ok(self.abs(bag_path))
+    }
+    /// The local path of a committed dataset directory (`jobs/<id>/attempt-N`), likewise.
+    pub async fn local_dataset(&self, rel: &str) -> Result<PathBuf, crate::blobs::BlobError> {
+        self.blobs
+            .local(self, rel, crate::blobs::Fetch::Whole)
+            .await
     }
     pub fn attempt_dir(&self, job: &str, attempt: u32) -> String {
         format!("jobs/{job}/attempt-{attempt}")
@@ -115,7 +134,7 @@ pub fn sync_dir(dir: &Path) -> std::io::Result<()> {
 }
 
 /// Flushes every file and directory under `dir` (a staged bag is a few files at most).
-fn sync_tree(dir: &Path) -> std::io::Result<()> {
+pub fn sync_tree(dir: &Path) -> std::io::Result<()> {
     for e in std::fs::read_dir(dir)? {
         let e = e?;
         let ft = e.file_type()?;

@@ -165,6 +165,27 @@ fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> BagError + '_ {
     }
 }
 
+/// The byte ranges of an MCAP file that [`Bag::read`] touches besides its head, summary and
+/// footer: the chunk records its chunk index lists, as (offset, length). `path` needs only its
+/// first 8 bytes, its summary section and its footer to be there (the rest may be a hole of a
+/// sparse file), so a bag in object storage can be fetched by ranges: those parts first, then
+/// these. `None` when the file has no chunk index (it is then read from end to end).
+pub fn mcap_chunk_records(path: &Path) -> Result<Option<Vec<(u64, u64)>>, BagError> {
+    let file = std::fs::File::open(path).map_err(io_err(path))?;
+    // SAFETY: read-only map of a file this process just wrote; see `Bag::open`.
+    let map = unsafe { Mmap::map(&file) }.map_err(io_err(path))?;
+    let summary = mcap::Summary::read(&map).map_err(|source| BagError::Mcap {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    Ok(summary.filter(|s| !s.chunk_indexes.is_empty()).map(|s| {
+        s.chunk_indexes
+            .iter()
+            .map(|c| (c.chunk_start_offset, c.chunk_length))
+            .collect()
+    }))
+}
+
 impl Bag {
     pub fn open(path: &Path) -> Result<Bag, BagError> {
         let meta = std::fs::metadata(path).map_err(io_err(path))?;
