@@ -14,6 +14,17 @@ for db in $(psql "$pg/postgres" -qtAc "SELECT datname FROM pg_database WHERE dat
     psql "$pg/postgres" -qc "DROP DATABASE IF EXISTS $db" >/dev/null
 done
 cargo test --workspace --locked "$@"
-# The service's tests again with the job store on PostgreSQL: every data directory of a test
-# gets a database of its own (tests/common/service.rs).
-LIDARLABEL_TEST_POSTGRES=$pg cargo test --locked --test service --test access "$@"
+# The service's tests again with the job store on PostgreSQL and bags and outputs in S3
+# (moto's server on loopback): every data directory of a test gets a database and a bucket
+# prefix of its own (tests/common/service.rs).
+port=$(python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
+mkdir -p target
+python3 -m moto.server -H 127.0.0.1 -p "$port" >target/moto.log 2>&1 &
+moto=$!
+trap 'kill $moto 2>/dev/null || true' EXIT
+for _ in $(seq 100); do
+    curl -sf "http://127.0.0.1:$port/" >/dev/null && break
+    sleep 0.2
+done
+LIDARLABEL_TEST_POSTGRES=$pg LIDARLABEL_TEST_S3=http://127.0.0.1:$port \
+    cargo test --locked --test service --test access "$@"

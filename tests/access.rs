@@ -19,7 +19,7 @@ fn token(data: &Path, args: &[&str]) -> std::process::Output {
         .args(args)
         .arg("--data")
         .arg(data)
-        .envs(common::service::db_env(data))
+        .envs(common::service::store_env(data))
         .output()
         .expect("run lidarlabel token");
     assert!(
@@ -288,7 +288,7 @@ fn tokens_gate_writes_and_reads_and_revocation_is_immediate() {
     let o = Command::new(common::bin())
         .args(["token", "revoke", "tok_nosuch", "--data"])
         .arg(&data)
-        .envs(common::service::db_env(&data))
+        .envs(common::service::store_env(&data))
         .output()
         .unwrap();
     assert!(!o.status.success());
@@ -333,7 +333,7 @@ fn try_serve(data: &Path, args: &[&str]) -> Result<Server, String> {
         .current_dir(common::root())
         .args(["serve", "--data", data.to_str().unwrap(), "--workers", "0"])
         .args(args)
-        .envs(common::service::db_env(data))
+        .envs(common::service::store_env(data))
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
         .spawn()

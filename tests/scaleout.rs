@@ -1,17 +1,18 @@
-//! Beyond one machine: API nodes and worker processes that share one PostgreSQL database (and
-//! a data directory, standing in for storage every machine reaches). Needs a PostgreSQL
-//! server: `LIDARLABEL_TEST_POSTGRES` (default `postgres://postgres@127.0.0.1:5432`, the one
-//! `.ci/run` uses); each test makes a database of its own there.
+//! Beyond one machine: API nodes and worker processes that share nothing but one PostgreSQL
+//! database and one S3 bucket (moto's server on loopback); each process has a data directory
+//! of its own, its cache. Needs a PostgreSQL server: `LIDARLABEL_TEST_POSTGRES` (default
+//! `postgres://postgres@127.0.0.1:5432`, the one `.ci/run` uses) and moto (`pip install
+//! 'moto[server]'`); each test makes a database and a bucket of its own.
 
 mod common;
 
 use std::io::BufRead;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use common::service::{serve, worker, Server};
+use common::service::{create_bucket, s3_env, s3_keys, s3_server, serve, worker, Proc, Server};
 use common::{bag, read_boxes, read_frames, read_points, scratch};
 use serde_json::{json, Value};
 
@@ -105,18 +106,73 @@ fn record_events(node: &Server) -> Arc<Mutex<Vec<(String, String, i64)>>> {
     seen
 }
 
+/// A machine of the fleet: `serve` or `worker` with its own data directory, the shared
+/// database and the bucket.
+struct Fleet {
+    dir: PathBuf,
+    db: String,
+    s3: String,
+    storage: String,
+}
+
+impl Fleet {
+    fn new(dir: &Path, name: &str) -> Fleet {
+        let s3 = s3_server(&dir.join("moto.log"));
+        create_bucket(&s3.endpoint, "fleet");
+        let fleet = Fleet {
+            dir: dir.to_path_buf(),
+            db: fresh_database(name),
+            s3: s3.endpoint.clone(),
+            storage: "s3://fleet/lidarlabel".into(),
+        };
+        // The server lives as long as the test binary.
+        S3_SERVERS.lock().unwrap().push(s3.proc);
+        fleet
+    }
+    fn env(&self) {
+        for (k, v) in s3_env(&self.s3) {
+            std::env::set_var(k, v);
+        }
+    }
+    fn args<'a>(&'a self, extra: &[&'a str]) -> Vec<&'a str> {
+        let mut v = vec!["--database", &self.db, "--storage", &self.storage];
+        v.extend_from_slice(extra);
+        v
+    }
+    fn node(&self, name: &str, extra: &[&str]) -> Server {
+        self.env();
+        serve(
+            &self.dir.join(name),
+            &self.args(&[&["--no-workers"], extra].concat()),
+        )
+    }
+    fn worker(&self, name: &str, extra: &[&str]) -> Proc {
+        self.env();
+        worker(
+            &self.dir.join(name),
+            &self.args(&[&["--workers", "1"], extra].concat()),
+        )
+    }
+    /// The attempt directories of a job in the bucket.
+    fn attempts_in_store(&self, job: &str) -> Vec<String> {
+        let mut v: Vec<String> = s3_keys(&self.s3, "fleet", &format!("lidarlabel/jobs/{job}/"))
+            .iter()
+            .filter_map(|k| k.split('/').nth(3).map(String::from))
+            .collect();
+        v.dedup();
+        v
+    }
+}
+
+static S3_SERVERS: Mutex<Vec<Proc>> = Mutex::new(Vec::new());
+
 #[test]
-fn two_api_nodes_and_three_workers_on_postgres_do_ten_jobs_once() {
+fn two_api_nodes_and_three_workers_share_only_postgres_and_s3() {
     let dir = scratch("scale-nodes");
-    let data = dir.path().join("data");
-    let db = fresh_database("nodes");
+    let fleet = Fleet::new(dir.path(), "nodes");
     let lease = ["--lease-secs", "2", "--heartbeat-secs", "0.3"];
-    let node_args: Vec<&str> = ["--no-workers", "--database", &db]
-        .into_iter()
-        .chain(lease)
-        .collect();
-    let a = serve(&data, &node_args);
-    let b = serve(&data, &node_args);
+    let a = fleet.node("node-a", &lease);
+    let b = fleet.node("node-b", &lease);
     assert_ne!(a.base, b.base);
 
     // What one node stored the other lists.
@@ -151,11 +207,7 @@ fn two_api_nodes_and_three_workers_on_postgres_do_ten_jobs_once() {
         .collect();
 
     // One worker process takes the long job and dies in the middle of it.
-    let worker_args: Vec<&str> = ["--workers", "1", "--database", &db]
-        .into_iter()
-        .chain(lease)
-        .collect();
-    let mut doomed = worker(&data, &worker_args);
+    let mut doomed = fleet.worker("worker-doomed", &lease);
     let mid = a.wait_for(&first, MIN, |j| {
         j["progress"]["frames_done"].as_i64().unwrap_or(0) >= 3
     });
@@ -166,25 +218,32 @@ fn two_api_nodes_and_three_workers_on_postgres_do_ten_jobs_once() {
     assert!(killed_at["progress"]["frames_done"].as_i64().unwrap() < 20);
 
     // Three worker processes finish everything, the lapsed job included.
-    let workers: Vec<_> = (0..3).map(|_| worker(&data, &worker_args)).collect();
+    let workers: Vec<_> = (0..3)
+        .map(|i| fleet.worker(&format!("worker-{i}"), &lease))
+        .collect();
     let j = b.wait_final(&first, 3 * MIN);
     assert_eq!(j["state"], "succeeded", "{j}");
     assert_eq!(j["attempts"], 2, "requeued once after the kill: {j}");
+    assert_eq!(fleet.attempts_in_store(&first), vec!["attempt-2"]);
     for id in &rest {
         let j = a.wait_final(id, 3 * MIN);
         assert_eq!(j["state"], "succeeded", "{j}");
         assert_eq!(j["attempts"], 1, "run once: {j}");
         assert_eq!(j["results"]["points"], 360269);
-        // One attempt directory: no other worker ever started it.
-        let attempts = std::fs::read_dir(data.join("jobs").join(id))
-            .unwrap()
-            .count();
-        assert_eq!(attempts, 1, "job {id}");
+        // One attempt in the store: no other worker ever finished it.
+        assert_eq!(fleet.attempts_in_store(id), vec!["attempt-1"], "job {id}");
     }
     for node in [&a, &b] {
         assert_eq!(node.get("/api/v1/jobs?state=succeeded").json()["total"], 10);
     }
 
+    // The API nodes had no job output on disk until asked: what they serve below comes from
+    // the bucket.
+    for node in ["node-a", "node-b"] {
+        let jobs = dir.path().join(node).join("jobs");
+        let n = std::fs::read_dir(&jobs).map(|d| d.count()).unwrap_or(0);
+        assert_eq!(n, 0, "{node} holds job outputs before any download");
+    }
     // Each of the three took part, and none died.
     let mut took_part = 0;
     for mut w in workers {

@@ -45,38 +45,136 @@ impl Drop for Proc {
     }
 }
 
-/// The store of the data directory `data`. With `LIDARLABEL_TEST_POSTGRES` set to a server
+/// The job store and object storage of the data directory `data`, as environment variables
+/// for every process of a test. With `LIDARLABEL_TEST_POSTGRES` set to a server
 /// (`postgres://USER@HOST:PORT`), each data directory gets a PostgreSQL database of its own,
-/// created here, and every process of a test is pointed at it through `LIDARLABEL_DATABASE`;
-/// so the same tests run on PostgreSQL. Unset: the data directory's SQLite file.
-pub fn db_env(data: &Path) -> Vec<(&'static str, String)> {
-    let Ok(base) = std::env::var("LIDARLABEL_TEST_POSTGRES") else {
-        return Vec::new();
-    };
+/// created here; with `LIDARLABEL_TEST_S3` set to an S3 endpoint (`http://HOST:PORT`, e.g.
+/// moto's server), a prefix of its own in the bucket `lltest`. So the same tests run on
+/// PostgreSQL and S3. Unset: the data directory's SQLite file and files.
+pub fn store_env(data: &Path) -> Vec<(&'static str, String)> {
     use std::hash::{Hash, Hasher};
     let mut h = std::collections::hash_map::DefaultHasher::new();
     data.hash(&mut h);
     let name = format!("lltest_{:016x}", h.finish());
-    let base = base.trim_end_matches('/');
-    let o = Command::new("psql")
-        .arg(format!("{base}/postgres"))
-        .args([
-            "-v",
-            "ON_ERROR_STOP=1",
-            "-qc",
-            &format!("CREATE DATABASE {name}"),
-        ])
-        .output()
-        .expect("run psql");
-    let err = String::from_utf8_lossy(&o.stderr);
-    assert!(
-        o.status.success() || err.contains("already exists"),
-        "create database {name}: {err}"
-    );
-    vec![("LIDARLABEL_DATABASE", format!("{base}/{name}"))]
+    let mut env = Vec::new();
+    if let Ok(base) = std::env::var("LIDARLABEL_TEST_POSTGRES") {
+        let base = base.trim_end_matches('/');
+        let o = Command::new("psql")
+            .arg(format!("{base}/postgres"))
+            .args([
+                "-v",
+                "ON_ERROR_STOP=1",
+                "-qc",
+                &format!("CREATE DATABASE {name}"),
+            ])
+            .output()
+            .expect("run psql");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            o.status.success() || err.contains("already exists"),
+            "create database {name}: {err}"
+        );
+        env.push(("LIDARLABEL_DATABASE", format!("{base}/{name}")));
+    }
+    if let Ok(endpoint) = std::env::var("LIDARLABEL_TEST_S3") {
+        create_bucket(&endpoint, "lltest");
+        env.extend(s3_env(&endpoint));
+        env.push(("LIDARLABEL_STORAGE", format!("s3://lltest/{name}")));
+    }
+    env
 }
 
-/// Whether this run's store is PostgreSQL (see [`db_env`]).
+/// What a process needs to reach the S3 server at `endpoint` (moto takes any credentials).
+pub fn s3_env(endpoint: &str) -> Vec<(&'static str, String)> {
+    vec![
+        ("AWS_ENDPOINT_URL", endpoint.to_string()),
+        ("AWS_ALLOW_HTTP", "true".into()),
+        ("AWS_ACCESS_KEY_ID", "lidarlabel-test".into()),
+        ("AWS_SECRET_ACCESS_KEY", "lidarlabel-test".into()),
+        ("AWS_DEFAULT_REGION", "us-east-1".into()),
+    ]
+}
+
+pub fn create_bucket(endpoint: &str, bucket: &str) {
+    match ureq::put(&format!("{endpoint}/{bucket}")).call() {
+        Ok(_) | Err(ureq::Error::Status(409, _)) => {}
+        Err(e) => panic!("create bucket {bucket} at {endpoint}: {e}"),
+    }
+}
+
+/// The keys under `prefix` in `bucket` (ListObjectsV2, every page).
+pub fn s3_keys(endpoint: &str, bucket: &str, prefix: &str) -> Vec<String> {
+    let mut keys = Vec::new();
+    let mut token: Option<String> = None;
+    loop {
+        let mut req = ureq::get(&format!("{endpoint}/{bucket}"))
+            .query("list-type", "2")
+            .query("prefix", prefix);
+        if let Some(t) = &token {
+            req = req.query("continuation-token", t);
+        }
+        let xml = req.call().unwrap().into_string().unwrap();
+        let tag = |t: &str| -> Vec<String> {
+            xml.split(&format!("<{t}>"))
+                .skip(1)
+                .filter_map(|p| p.split(&format!("</{t}>")).next())
+                .map(String::from)
+                .collect()
+        };
+        keys.extend(tag("Key"));
+        token = tag("NextContinuationToken").into_iter().next();
+        if token.is_none() {
+            return keys;
+        }
+    }
+}
+
+/// moto's S3 server on an ephemeral loopback port, for as long as this lives.
+pub struct S3Server {
+    pub proc: Proc,
+    pub endpoint: String,
+}
+
+pub fn s3_server(log: &Path) -> S3Server {
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let f = std::fs::File::create(log).unwrap();
+    let child = Command::new("python3")
+        .args([
+            "-m",
+            "moto.server",
+            "-H",
+            "127.0.0.1",
+            "-p",
+            &port.to_string(),
+        ])
+        .stdout(Stdio::null())
+        .stderr(f)
+        .spawn()
+        .expect("start moto's S3 server (pip install 'moto[server]')");
+    let endpoint = format!("http://127.0.0.1:{port}");
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while ureq::get(&format!("{endpoint}/")).call().is_err() {
+        assert!(
+            Instant::now() < deadline,
+            "moto's S3 server did not start; log {}",
+            log.display()
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    S3Server {
+        proc: Proc {
+            child,
+            log: log.to_path_buf(),
+        },
+        endpoint,
+    }
+}
+
+/// Whether this run's store is PostgreSQL (see [`store_env`]).
 pub fn on_postgres() -> bool {
     std::env::var_os("LIDARLABEL_TEST_POSTGRES").is_some()
 }
@@ -109,7 +207,7 @@ pub fn serve(data: &Path, args: &[&str]) -> Server {
             &model(),
         ])
         .args(args)
-        .envs(db_env(data))
+        .envs(store_env(data))
         .env("LIDARLABEL_LOG", "info")
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
@@ -157,7 +255,7 @@ pub fn worker(data: &Path, args: &[&str]) -> Proc {
             &model(),
         ])
         .args(args)
-        .envs(db_env(data))
+        .envs(store_env(data))
         .env("LIDARLABEL_LOG", "info")
         .stdout(Stdio::null())
         .stderr(f)
