@@ -656,3 +656,40 @@ fn archive_regressions_are_typed_errors() {
         }
     }
 }
+
+/// tests/regressions/bag/: bare MCAP files, opened, listed and read as the `bag` fuzz target
+/// does; each is a typed error naming the file, or reads.
+#[test]
+fn bag_regressions_are_typed_errors() {
+    use lidarlabel_worker::bag::{Bag, BagError};
+    for (name, data) in regression_inputs("bag") {
+        let dir = scratch("regression-bag");
+        let path = dir.path().join("fuzz.mcap");
+        std::fs::write(&path, &data).unwrap();
+        let listed = Bag::open(&path).and_then(|b| {
+            let topics = b.topics()?;
+            let names = topics.into_iter().map(|t| t.name).collect();
+            let mut n = 0usize;
+            b.read::<BagError>(&names, |_| {
+                n += 1;
+                Ok(())
+            })?;
+            Ok(n)
+        });
+        match name.as_str() {
+            // No summary, so the topics are counted by reading every record; a message record
+            // inside the one uncompressed chunk declares a length near 2^64, which panicked in
+            // mcap's chunk reader (integer overflow) before bag::linear_messages.
+            "chunk-record-length-near-2-64.mcap" => {
+                let e = listed.expect_err("a record longer than its chunk");
+                let msg = e.to_string();
+                assert!(msg.contains("fuzz.mcap"), "{msg}");
+                assert!(
+                    matches!(e, BagError::Mcap { .. }),
+                    "an MCAP error, not {e:?}"
+                );
+            }
+            other => println!("{other}: {listed:?}"),
+        }
+    }
+}

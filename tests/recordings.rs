@@ -573,3 +573,62 @@ fn a_ros1_upload_and_a_zipped_sqlite3_directory_become_done_jobs() {
         same_dataset(yolox_reference(), &got);
     }
 }
+
+/// MCAP files with no summary (no chunk index, no statistics) are read from end to end by
+/// `bag::linear_messages`: uncompressed, zstd and lz4 chunks and no chunks at all give the
+/// messages of `kitti_dev`, in order, and the same topic counts.
+#[test]
+fn mcap_files_without_a_summary_read_as_the_indexed_bag() {
+    let src = std::fs::read(bag("kitti_dev").join("kitti_dev.mcap")).unwrap();
+    let msgs: Vec<mcap::Message> = mcap::MessageStream::new(&src)
+        .unwrap()
+        .map(|m| m.unwrap())
+        .collect();
+    let want: Vec<(String, u64, Vec<u8>)> = msgs
+        .iter()
+        .map(|m| (m.channel.topic.clone(), m.log_time, m.data.to_vec()))
+        .collect();
+    let want_topics = Bag::open(&bag("kitti_dev")).unwrap().topics().unwrap();
+    let variants: [(&str, Option<mcap::Compression>, bool); 4] = [
+        ("plain", None, true),
+        ("zstd", Some(mcap::Compression::Zstd), true),
+        ("lz4", Some(mcap::Compression::Lz4), true),
+        ("unchunked", None, false),
+    ];
+    for (name, compression, chunks) in variants {
+        let path = work().join(format!("nosummary-{name}.mcap"));
+        let out = std::io::BufWriter::new(std::fs::File::create(&path).unwrap());
+        let mut w = mcap::WriteOptions::new()
+            .compression(compression)
+            .use_chunks(chunks)
+            .emit_summary_records(false)
+            .emit_summary_offsets(false)
+            .emit_statistics(false)
+            .emit_chunk_indexes(false)
+            .emit_message_indexes(false)
+            .repeat_channels(false)
+            .repeat_schemas(false)
+            .create(out)
+            .unwrap();
+        for m in &msgs {
+            w.write(m).unwrap();
+        }
+        w.finish().unwrap();
+        drop(w);
+        let b = Bag::open(&path).unwrap();
+        let mut topics = b.topics().unwrap();
+        topics.sort_by(|a, b| a.name.cmp(&b.name));
+        let mut expected = want_topics.clone();
+        expected.sort_by(|a, b| a.name.cmp(&b.name));
+        assert_eq!(topics, expected, "{name}");
+        let names: HashSet<String> = topics.into_iter().map(|t| t.name).collect();
+        let mut got = Vec::new();
+        b.read::<BagError>(&names, |m| {
+            got.push((m.topic.to_string(), m.log_time, m.data.to_vec()));
+            Ok(())
+        })
+        .unwrap();
+        assert_eq!(got.len(), want.len(), "{name}");
+        assert!(got == want, "{name}: messages differ");
+    }
+}

@@ -165,6 +165,122 @@ fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> BagError + '_ {
     }
 }
 
+/// Every message of an MCAP file in file order, without its summary: what `mcap::MessageStream`
+/// does, done here because mcap 0.26 reads the records inside a chunk with no length limit, so
+/// a record declaring a length near 2^64 overflows its arithmetic and panics (found by
+/// `fuzz/bag`; `tests/regressions/bag/`). File records are read with the file's length as the
+/// limit, a chunk's records with its decompressed length; a chunk's declared size is capped
+/// at [`ros1::MAX_CHUNK`] before anything is allocated.
+fn linear_messages<E: From<BagError>>(
+    path: &Path,
+    buf: &[u8],
+    mut f: impl FnMut(&Arc<mcap::Channel<'static>>, u64, &[u8]) -> Result<(), E>,
+) -> Result<(), E> {
+    use mcap::records::Record;
+    use std::borrow::Cow;
+    let err = |source: mcap::McapError| BagError::Mcap {
+        path: path.to_path_buf(),
+        source,
+    };
+    let mut schemas: HashMap<u16, Arc<mcap::Schema<'static>>> = HashMap::new();
+    let mut channels: HashMap<u16, Arc<mcap::Channel<'static>>> = HashMap::new();
+    let mut handle = |rec: Record<'_>| -> Result<(), E> {
+        match rec {
+            Record::Schema { header, data } => {
+                schemas.insert(
+                    header.id,
+                    Arc::new(mcap::Schema {
+                        id: header.id,
+                        name: header.name,
+                        encoding: header.encoding,
+                        data: Cow::Owned(data.into_owned()),
+                    }),
+                );
+            }
+            Record::Channel(c) => {
+                let schema =
+                    match c.schema_id {
+                        0 => None,
+                        id => Some(schemas.get(&id).cloned().ok_or_else(|| {
+                            err(mcap::McapError::UnknownSchema(c.topic.clone(), id))
+                        })?),
+                    };
+                channels.insert(
+                    c.id,
+                    Arc::new(mcap::Channel {
+                        id: c.id,
+                        topic: c.topic,
+                        schema,
+                        message_encoding: c.message_encoding,
+                        metadata: c.metadata,
+                    }),
+                );
+            }
+            Record::Message { header, data } => {
+                let c = channels.get(&header.channel_id).ok_or_else(|| {
+                    err(mcap::McapError::UnknownChannel(
+                        header.sequence,
+                        header.channel_id,
+                    ))
+                })?;
+                f(c, header.log_time, &data)?;
+            }
+            _ => {}
+        }
+        Ok(())
+    };
+    for rec in mcap::read::LinearReader::new(buf).map_err(err)? {
+        match rec.map_err(err)? {
+            Record::Chunk { header, data } => {
+                let raw = decompress_chunk(&header, &data).map_err(err)?;
+                for inner in mcap::read::LinearReader::sans_magic(&raw) {
+                    handle(inner.map_err(err)?)?;
+                }
+            }
+            // The summary repeats schemas and channels; nothing after it is a message.
+            Record::DataEnd(_) => break,
+            other => handle(other)?,
+        }
+    }
+    Ok(())
+}
+
+/// A chunk's records, decompressed to exactly the size its header declares.
+fn decompress_chunk<'a>(
+    header: &mcap::records::ChunkHeader,
+    data: &'a [u8],
+) -> Result<std::borrow::Cow<'a, [u8]>, mcap::McapError> {
+    use std::io::Read;
+    let size = header.uncompressed_size;
+    if size > ros1::MAX_CHUNK {
+        return Err(mcap::McapError::ChunkBufferTooLarge(size));
+    }
+    let out = match header.compression.as_str() {
+        "" => std::borrow::Cow::Borrowed(data),
+        "zstd" => std::borrow::Cow::Owned(
+            zstd::bulk::decompress(data, size as usize)
+                .map_err(|e| mcap::McapError::DecompressionError(e.to_string()))?,
+        ),
+        "lz4" => {
+            let mut out = Vec::new();
+            lz4::Decoder::new(data)
+                .map_err(|e| mcap::McapError::DecompressionError(e.to_string()))?
+                .take(size)
+                .read_to_end(&mut out)
+                .map_err(|e| mcap::McapError::DecompressionError(e.to_string()))?;
+            std::borrow::Cow::Owned(out)
+        }
+        other => return Err(mcap::McapError::UnsupportedCompression(other.into())),
+    };
+    if out.len() as u64 != size {
+        return Err(mcap::McapError::DecompressionError(format!(
+            "chunk declares {size} bytes, decompresses to {}",
+            out.len()
+        )));
+    }
+    Ok(out)
+}
+
 /// The byte ranges of an MCAP file that [`Bag::read`] touches besides its head, summary and
 /// footer: the chunk records its chunk index lists, as (offset, length). `path` needs only its
 /// first 8 bytes, its summary section and its footer to be there (the rest may be a hole of a
@@ -406,21 +522,10 @@ impl Bag {
                 None => {
                     let mut by_id: HashMap<u16, (Arc<mcap::Channel<'static>>, u64)> =
                         HashMap::new();
-                    for msg in
-                        mcap::MessageStream::new(&m.map).map_err(|source| BagError::Mcap {
-                            path: f.path.clone(),
-                            source,
-                        })?
-                    {
-                        let msg = msg.map_err(|source| BagError::Mcap {
-                            path: f.path.clone(),
-                            source,
-                        })?;
-                        by_id
-                            .entry(msg.channel.id)
-                            .or_insert((msg.channel.clone(), 0))
-                            .1 += 1;
-                    }
+                    linear_messages::<BagError>(&f.path, &m.map, |c, _, _| {
+                        by_id.entry(c.id).or_insert((c.clone(), 0)).1 += 1;
+                        Ok(())
+                    })?;
                     by_id.into_values().collect()
                 }
             };
@@ -596,13 +701,12 @@ fn read_mcap<E: From<BagError>>(
             }
         }
         _ => {
-            for m in mcap::MessageStream::new(&file.map).map_err(mcap_err)? {
-                let m = m.map_err(mcap_err)?;
-                if !topics.contains(&m.channel.topic) || m.log_time < first || m.log_time > last {
-                    continue;
+            linear_messages(path, &file.map, |c, log_time, data| {
+                if !topics.contains(&c.topic) || log_time < first || log_time > last {
+                    return Ok(());
                 }
-                emit(&m.channel, m.log_time, &m.data)?;
-            }
+                emit(c, log_time, data)
+            })?;
         }
     }
     Ok(())
