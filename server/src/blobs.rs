@@ -226,7 +226,7 @@ impl Blobs {
             match how {
                 Fetch::Bag => r.fetch_indexed(&o.location, size, &path).await?,
                 Fetch::Whole => {
-                    r.fetch_ranges(&o.location, &path, size, vec![0..size])
+                    r.fetch_ranges(&o.location, &path, size, whole_object(size))
                         .await?
                 }
             }
@@ -305,7 +305,7 @@ impl Remote {
     /// An MCAP file with a chunk index: its head, summary and footer, then the chunk records
     /// the index lists (what `Bag::read` touches); anything else whole.
     async fn fetch_indexed(&self, key: &Key, size: u64, path: &Path) -> Result<(), BlobError> {
-        let whole = || self.fetch_ranges(key, path, size, vec![0..size]);
+        let whole = || self.fetch_ranges(key, path, size, whole_object(size));
         if size < MCAP_FOOTER + MCAP_MAGIC.len() as u64 + 64 {
             return whole().await;
         }
@@ -353,6 +353,11 @@ impl Remote {
         }
         self.fetch_ranges(key, path, size, ranges).await
     }
+}
+
+/// The one range of a whole object.
+fn whole_object(size: u64) -> Vec<Range<u64>> {
+    std::iter::once(0..size).collect()
 }
 
 /// Every regular file under `dir` with its path relative to `dir` ('/'-separated).
