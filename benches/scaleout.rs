@@ -116,7 +116,8 @@ fn run(workers: usize, jobs: usize) -> f64 {
             .unwrap()
             .into_json()
             .unwrap();
-        assert_eq!(r["state"], "queued");
+        // Often "running" already: an idle worker is woken by the job's NOTIFY at once.
+        assert!(r["id"].is_string(), "{r}");
     }
     loop {
         let done = get(&format!("{base}/api/v1/jobs?state=succeeded"))["total"]
