@@ -1102,3 +1102,53 @@ fn box_from_row(r: &AnyRow) -> Box3 {
         y2: r.get("y2"),
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn database_settings_parse_and_hide_passwords() {
+        assert_eq!(
+            Database::parse("postgres://u:secret@db:5432/ll").unwrap(),
+            Database::Postgres("postgres://u:secret@db:5432/ll".into())
+        );
+        assert_eq!(
+            Database::parse("postgres://u:secret@db:5432/ll")
+                .unwrap()
+                .display(),
+            "postgres://u@db:5432/ll"
+        );
+        assert_eq!(
+            Database::parse("sqlite:///tmp/x.db").unwrap(),
+            Database::Sqlite("/tmp/x.db".into())
+        );
+        assert_eq!(
+            Database::parse("data/x.db").unwrap(),
+            Database::Sqlite("data/x.db".into())
+        );
+        let e = Database::parse("mysql://root@db/ll")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("only postgres:// and sqlite://"), "{e}");
+    }
+
+    #[test]
+    fn sqlite_urls_escape_what_a_url_would_misread() {
+        assert_eq!(
+            sqlite_url(Path::new("/data dir/a#b?c%.db")).unwrap(),
+            "sqlite:///data%20dir/a%23b%3Fc%25.db?mode=rwc"
+        );
+    }
+
+    #[tokio::test]
+    async fn a_data_directory_with_odd_characters_opens() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("odd #1? 100%").join("lidarlabel.db");
+        std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+        let store = Store::open(&path).await.unwrap();
+        assert_eq!(store.backend(), Backend::Sqlite);
+        assert!(path.exists());
+        assert_eq!(store.job_counts().await.unwrap(), vec![]);
+    }
+}
