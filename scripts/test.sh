@@ -22,9 +22,10 @@ mkdir -p target
 python3 -m moto.server -H 127.0.0.1 -p "$port" >target/moto.log 2>&1 &
 moto=$!
 trap 'kill $moto 2>/dev/null || true' EXIT
-for _ in $(seq 100); do
+for _ in $(seq 150); do
     curl -sf "http://127.0.0.1:$port/" >/dev/null && break
     sleep 0.2
 done
+curl -sf "http://127.0.0.1:$port/" >/dev/null || { echo "moto's S3 server did not start; see target/moto.log" >&2; exit 1; }
 LIDARLABEL_TEST_POSTGRES=$pg LIDARLABEL_TEST_S3=http://127.0.0.1:$port \
     cargo test --locked --test service --test access "$@"

@@ -304,6 +304,22 @@ async fn upload(s: Shared, q: UploadQuery, req: Request) -> Result<Response, Api
     .await
     .map_err(ApiError::internal)?;
     let prepared = prepared?;
+    let name = name.unwrap_or_else(|| "bag".into());
+    // Its own task: a client that goes away now does not cancel the upload into the object
+    // store and the insert halfway (a bag whose objects exist and whose row never will).
+    tokio::spawn(store_bag(s.clone(), received, prepared, name))
+        .await
+        .map_err(ApiError::internal)?
+}
+
+/// Moves a prepared upload into `bags/`, into the object store when there is one, and makes it
+/// a listed bag.
+async fn store_bag(
+    s: Shared,
+    received: storage::Received,
+    prepared: storage::Prepared,
+    name: String,
+) -> Result<Response, ApiError> {
     let id = new_id("bag");
     let dir_rel = format!("bags/{id}");
     let staged = prepared.staged.keep();
@@ -330,7 +346,7 @@ async fn upload(s: Shared, q: UploadQuery, req: Request) -> Result<Response, Api
     let rel_path = format!("{dir_rel}/{}", prepared.root_rel.display());
     let new = NewBag {
         id: id.clone(),
-        name: name.unwrap_or_else(|| "bag".into()),
+        name,
         sha256: received.sha256.clone(),
         size_bytes: received.size as i64,
         format: prepared.format.as_str().into(),

@@ -33,6 +33,16 @@ pub enum BlobError {
     Object { key: String, message: String },
 }
 
+impl BlobError {
+    /// An error no retry mends: the object is not there, or what it holds is inconsistent.
+    pub fn is_permanent(&self) -> bool {
+        matches!(
+            self,
+            BlobError::Object { .. } | BlobError::Store(object_store::Error::NotFound { .. })
+        )
+    }
+}
+
 /// Files at least this large go up as multipart uploads, in parts of this size.
 const PART: usize = 8 << 20;
 /// Ranged reads in flight at once per fetched file.
@@ -131,18 +141,30 @@ impl Blobs {
             } else {
                 let mut w =
                     WriteMultipart::new_with_chunk_size(r.store.put_multipart(&key).await?, PART);
-                let mut f = tokio::fs::File::open(&file).await?;
-                let mut buf = vec![0u8; PART];
-                loop {
-                    use tokio::io::AsyncReadExt;
-                    let n = f.read(&mut buf).await?;
-                    if n == 0 {
-                        break;
+                let sent = async {
+                    let mut f = tokio::fs::File::open(&file).await?;
+                    let mut buf = vec![0u8; PART];
+                    loop {
+                        use tokio::io::AsyncReadExt;
+                        let n = f.read(&mut buf).await?;
+                        if n == 0 {
+                            return Ok::<_, BlobError>(());
+                        }
+                        w.wait_for_capacity(2).await?;
+                        w.write(&buf[..n]);
                     }
-                    w.wait_for_capacity(2).await?;
-                    w.write(&buf[..n]);
                 }
-                w.finish().await?;
+                .await;
+                match sent {
+                    // An unfinished multipart upload costs storage until it is aborted.
+                    Err(e) => {
+                        let _ = w.abort().await;
+                        return Err(e);
+                    }
+                    Ok(()) => {
+                        w.finish().await?;
+                    }
+                }
             }
             sent += len;
         }
@@ -351,7 +373,17 @@ impl Remote {
             };
             ranges.push(off..end);
         }
-        self.fetch_ranges(key, path, size, ranges).await
+        // An index may list a chunk many times or overlap them: each byte is fetched once, so
+        // no index makes a fetch larger than the object.
+        ranges.sort_by_key(|r| r.start);
+        let mut merged: Vec<Range<u64>> = Vec::with_capacity(ranges.len());
+        for r in ranges {
+            match merged.last_mut() {
+                Some(last) if r.start <= last.end => last.end = last.end.max(r.end),
+                _ => merged.push(r),
+            }
+        }
+        self.fetch_ranges(key, path, size, merged).await
     }
 }
 

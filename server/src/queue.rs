@@ -36,6 +36,37 @@ fn q<E: std::fmt::Display>(e: E) -> QueueError {
     QueueError(e.to_string())
 }
 
+impl SqlQueue {
+    /// Runs `fut` to its end while renewing the job's lease, so that a long fetch or upload
+    /// outside the pipeline's own heartbeats does not look like a dead worker.
+    fn with_lease<T>(
+        &self,
+        job: &str,
+        worker: &str,
+        attempt: u32,
+        fut: impl std::future::Future<Output = T>,
+    ) -> T {
+        self.rt.block_on(async {
+            let every = Duration::from_millis((self.lease_ms / 4).max(50) as u64);
+            let beat = async {
+                let mut t = tokio::time::interval(every);
+                t.tick().await;
+                loop {
+                    t.tick().await;
+                    let _ = self
+                        .store
+                        .heartbeat(job, worker, attempt, self.lease_ms)
+                        .await;
+                }
+            };
+            tokio::select! {
+                v = fut => v,
+                _ = beat => unreachable!("the heartbeat loop never ends"),
+            }
+        })
+    }
+}
+
 impl JobQueue for SqlQueue {
     fn claim(&self, worker: &str) -> Result<Option<Claim>, QueueError> {
         let Some(row) = self
@@ -70,9 +101,30 @@ impl JobQueue for SqlQueue {
         let out_dir = self
             .layout
             .abs(&self.layout.attempt_dir(&row.job_id, row.attempt));
-        // From the object store when there is one: ranged reads of what the pipeline reads.
-        let bag = match self.rt.block_on(self.layout.local_bag(&row.bag_path)) {
+        // From the object store when there is one: ranged reads of what the pipeline reads,
+        // under a renewed lease (a big bag takes longer than one).
+        let fetched = self.with_lease(
+            &row.job_id,
+            worker,
+            row.attempt,
+            self.layout.local_bag(&row.bag_path),
+        );
+        let bag = match fetched {
             Ok(p) => p,
+            Err(e) if e.is_permanent() => {
+                // Not in the store, or its index lies: no retry will fetch it.
+                let reason = format!("the bag cannot be read from the store: {e}");
+                self.rt
+                    .block_on(self.store.finish(
+                        &row.job_id,
+                        worker,
+                        row.attempt,
+                        JobState::Failed,
+                        Some(&reason),
+                    ))
+                    .map_err(q)?;
+                return Ok(None);
+            }
             Err(e) => {
                 // The store is unreachable, not the job at fault: hand it back uncounted.
                 let _ = self
@@ -126,9 +178,13 @@ impl JobQueue for SqlQueue {
         let rel = self.layout.attempt_dir(&c.job_id, c.attempt);
         // Up to the store under the attempt's own keys, which nobody reads until the commit
         // below names them.
-        self.rt
-            .block_on(self.layout.blobs.put_dir(&self.layout.abs(&rel), &rel))
-            .map_err(q)?;
+        self.with_lease(
+            &c.job_id,
+            worker,
+            c.attempt,
+            self.layout.blobs.put_dir(&self.layout.abs(&rel), &rel),
+        )
+        .map_err(q)?;
         let ok = self
             .rt
             .block_on(

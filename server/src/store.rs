@@ -482,10 +482,20 @@ impl Store {
         Ok(())
     }
 
+    /// A row-lock clause for a read that a write of the same transaction depends on. SQLite's
+    /// `BEGIN IMMEDIATE` already holds the database's one write lock; PostgreSQL reads at READ
+    /// COMMITTED, so the rows must be locked.
+    fn lock_rows(&self, clause: &'static str) -> &'static str {
+        match self.backend {
+            Backend::Sqlite => "",
+            Backend::Postgres => clause,
+        }
+    }
+
     /// A transaction that takes the write lock at its start. A deferred one that reads and
     /// then writes fails at once with "database is locked" (SQLITE_BUSY, no busy wait) when
     /// another connection wrote after its read: found by tests/crash.rs under load.
-    /// PostgreSQL locks rows as they are written and needs no such thing.
+    /// On PostgreSQL a plain transaction, whose reads lock what they depend on (`lock_rows`).
     async fn write_tx(&self) -> Result<sqlx::Transaction<'static, sqlx::Any>, StoreError> {
         Ok(match self.backend {
             Backend::Sqlite => self.pool.begin_with("BEGIN IMMEDIATE").await?,
@@ -547,7 +557,11 @@ impl Store {
     /// Deletes a bag's record unless a queued or running job uses it. Returns its path.
     pub async fn delete_bag(&self, id: &str) -> Result<String, StoreError> {
         let mut tx = self.write_tx().await?;
-        let path: Option<String> = sqlx::query_scalar("SELECT path FROM bags WHERE id = $1")
+        let q = format!(
+            "SELECT path FROM bags WHERE id = $1{}",
+            self.lock_rows(" FOR UPDATE")
+        );
+        let path: Option<String> = sqlx::query_scalar(&q)
             .bind(id)
             .fetch_optional(&mut *tx)
             .await?;
@@ -585,11 +599,17 @@ impl Store {
     ) -> Result<Job, StoreError> {
         let now = now_ms();
         let mut tx = self.write_tx().await?;
-        let exists: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM bags WHERE id = $1")
+        // The bag's row stays locked until the job is in, so a concurrent delete_bag either
+        // runs first (no bag) or waits and then sees the job (conflict).
+        let q = format!(
+            "SELECT id FROM bags WHERE id = $1{}",
+            self.lock_rows(" FOR SHARE")
+        );
+        let exists: Option<String> = sqlx::query_scalar(&q)
             .bind(bag)
-            .fetch_one(&mut *tx)
+            .fetch_optional(&mut *tx)
             .await?;
-        if exists == 0 {
+        if exists.is_none() {
             return Err(StoreError::NotFound(format!("no bag {bag}")));
         }
         let queued: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM jobs WHERE state = 'queued'")
@@ -733,7 +753,12 @@ impl Store {
     /// Deletes a job that is not running, with its results.
     pub async fn delete_job(&self, id: &str) -> Result<(), StoreError> {
         let mut tx = self.write_tx().await?;
-        let state: Option<String> = sqlx::query_scalar("SELECT state FROM jobs WHERE id = $1")
+        // Locked, so that a claim (which skips locked rows) cannot start it meanwhile.
+        let q = format!(
+            "SELECT state FROM jobs WHERE id = $1{}",
+            self.lock_rows(" FOR UPDATE")
+        );
+        let state: Option<String> = sqlx::query_scalar(&q)
             .bind(id)
             .fetch_optional(&mut *tx)
             .await?;
@@ -826,19 +851,35 @@ impl Store {
         lease_ms: i64,
     ) -> Result<Control, StoreError> {
         let now = now_ms();
-        // One statement for heartbeats and progress: NULL progress leaves the columns as
-        // they are.
-        let r = sqlx::query("UPDATE jobs SET lease_until = $1, updated_at = $2, frames_done = COALESCE($3, frames_done), frames_total = COALESCE($4, frames_total), frames_per_second = COALESCE($5, frames_per_second) WHERE id = $6 AND worker = $7 AND attempts = $8 AND state = 'running' RETURNING cancel_requested")
-            .bind(now + lease_ms)
-            .bind(now)
-            .bind(binds.0)
-            .bind(binds.1)
-            .bind(binds.2)
-            .bind(id)
-            .bind(worker)
-            .bind(attempt as i64)
-            .fetch_optional(&self.pool)
-            .await?;
+        // Two statements, not one with NULLs for "unchanged": sqlx's PostgreSQL driver
+        // prepares a statement with the types of its first binds, and a NULL f64 is sent as
+        // float4, so the same statement later refused every real frames/s ("incorrect binary
+        // data format in bind parameter 5").
+        let r = match binds {
+            (Some(done), Some(total), Some(fps)) => {
+                sqlx::query("UPDATE jobs SET lease_until = $1, updated_at = $2, frames_done = $3, frames_total = $4, frames_per_second = $5 WHERE id = $6 AND worker = $7 AND attempts = $8 AND state = 'running' RETURNING cancel_requested")
+                    .bind(now + lease_ms)
+                    .bind(now)
+                    .bind(done)
+                    .bind(total)
+                    .bind(fps)
+                    .bind(id)
+                    .bind(worker)
+                    .bind(attempt as i64)
+                    .fetch_optional(&self.pool)
+                    .await?
+            }
+            _ => {
+                sqlx::query("UPDATE jobs SET lease_until = $1, updated_at = $2 WHERE id = $3 AND worker = $4 AND attempts = $5 AND state = 'running' RETURNING cancel_requested")
+                    .bind(now + lease_ms)
+                    .bind(now)
+                    .bind(id)
+                    .bind(worker)
+                    .bind(attempt as i64)
+                    .fetch_optional(&self.pool)
+                    .await?
+            }
+        };
         Ok(match r {
             None => Control::Lost,
             Some(r) if r.get::<i64, _>("cancel_requested") != 0 => Control::Cancel,
@@ -889,7 +930,10 @@ impl Store {
         let mut tx = self.write_tx().await?;
         let fps = r.summary["frames_per_second"].as_f64();
         let total = r.summary["frames"].as_i64();
+        // Not a prepared statement: `fps` may be NULL, which sqlx would fix the statement's
+        // parameter type to float4 with (see `control`).
         let updated = sqlx::query("UPDATE jobs SET state = 'succeeded', worker = NULL, lease_until = NULL, summary = $1, result_dir = $2, error = NULL, frames_done = COALESCE($3, frames_done), frames_total = $4, frames_per_second = $5, finished_at = $6, updated_at = $7 WHERE id = $8 AND worker = $9 AND attempts = $10 AND state = 'running'")
+            .persistent(false)
             .bind(r.summary.to_string())
             .bind(result_dir)
             .bind(total)

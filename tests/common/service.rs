@@ -194,6 +194,11 @@ fn model() -> String {
 
 /// Starts `lidarlabel serve` on an ephemeral port.
 pub fn serve(data: &Path, args: &[&str]) -> Server {
+    serve_with_env(data, args, &[])
+}
+
+/// [`serve`] with more environment variables for the process.
+pub fn serve_with_env(data: &Path, args: &[&str], env: &[(&str, String)]) -> Server {
     let log = data.with_extension("serve.log");
     let mut child = Command::new(super::bin())
         .current_dir(super::root())
@@ -208,6 +213,7 @@ pub fn serve(data: &Path, args: &[&str]) -> Server {
         ])
         .args(args)
         .envs(store_env(data))
+        .envs(env.iter().map(|(k, v)| (k, v)))
         .env("LIDARLABEL_LOG", "info")
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
@@ -243,6 +249,11 @@ pub fn serve(data: &Path, args: &[&str]) -> Server {
 
 /// Starts `lidarlabel worker` processes' worth of threads on `data`.
 pub fn worker(data: &Path, args: &[&str]) -> Proc {
+    worker_with_env(data, args, &[])
+}
+
+/// [`worker`] with more environment variables for the process.
+pub fn worker_with_env(data: &Path, args: &[&str], env: &[(&str, String)]) -> Proc {
     let log = data.with_extension(format!("worker-{}.log", super::unique()));
     let f = std::fs::File::create(&log).unwrap();
     let child = Command::new(super::bin())
@@ -256,6 +267,7 @@ pub fn worker(data: &Path, args: &[&str]) -> Proc {
         ])
         .args(args)
         .envs(store_env(data))
+        .envs(env.iter().map(|(k, v)| (k, v)))
         .env("LIDARLABEL_LOG", "info")
         .stdout(Stdio::null())
         .stderr(f)

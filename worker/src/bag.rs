@@ -285,7 +285,8 @@ fn decompress_chunk<'a>(
 /// footer: the chunk records its chunk index lists, as (offset, length). `path` needs only its
 /// first 8 bytes, its summary section and its footer to be there (the rest may be a hole of a
 /// sparse file), so a bag in object storage can be fetched by ranges: those parts first, then
-/// these. `None` when the file has no chunk index (it is then read from end to end).
+/// these. `None` when the file has no chunk index or no statistics (it is then read from end
+/// to end).
 pub fn mcap_chunk_records(path: &Path) -> Result<Option<Vec<(u64, u64)>>, BagError> {
     let file = std::fs::File::open(path).map_err(io_err(path))?;
     // SAFETY: read-only map of a file this process just wrote; see `Bag::open`.
@@ -294,12 +295,16 @@ pub fn mcap_chunk_records(path: &Path) -> Result<Option<Vec<(u64, u64)>>, BagErr
         path: path.to_path_buf(),
         source,
     })?;
-    Ok(summary.filter(|s| !s.chunk_indexes.is_empty()).map(|s| {
-        s.chunk_indexes
-            .iter()
-            .map(|c| (c.chunk_start_offset, c.chunk_length))
-            .collect()
-    }))
+    // Without statistics `Bag::topics` counts messages by reading the file from end to end,
+    // so such a file must be fetched whole.
+    Ok(summary
+        .filter(|s| !s.chunk_indexes.is_empty() && s.stats.is_some())
+        .map(|s| {
+            s.chunk_indexes
+                .iter()
+                .map(|c| (c.chunk_start_offset, c.chunk_length))
+                .collect()
+        }))
 }
 
 impl Bag {
