@@ -353,4 +353,24 @@ put("config", "defaults.json", json.dumps(full, indent=1).encode())
 put("config", "kmeans.json", b'{"denoise":{"method":"kmeans","k":3,"max_iterations":50},"threads":2}')
 put("config", "tiling.json", b'{"detector":{"tiling":"on","tile_overlap":0.5,"input_size":640},"cameras":["/a","/b"],"camera_info":{"/a":"/a/info"}}')
 put("config", "float_k.json", b'{"denoise":{"k":2.0}}')
+# Calibration files: the shared KITTI calib.txt, and the project's document (YAML and JSON,
+# matrix and quaternion extrinsics) and a camera_info YAML built around its numbers.
+kitti_txt = open(os.path.join(shared, "bags", "kitti_dev_nocalib", "calib_kitti.txt"), "rb").read()
+put("calibration", "kitti_calib.txt", kitti_txt)
+K = [721.5377, 0, 609.5593, 0, 721.5377, 172.854, 0, 0, 1]
+doc = {"cameras": [{"topic": "/fuzz/camera", "width": 1242, "height": 375, "K": K,
+                    "distortion_model": "plumb_bob", "D": [-0.1, 0.01, 0, 0, 0],
+                    "lidar_to_camera": {"matrix": [0, -1, 0, 0, 0, 0, -1, -0.08, 1, 0, 0, -0.27, 0, 0, 0, 1]}}]}
+put("calibration", "doc.json", json.dumps(doc).encode())
+doc_q = {"cameras": [dict(doc["cameras"][0], distortion_model="equidistant", D=[0.1, 0, 0, 0],
+                          lidar_to_camera={"translation": [0, -0.08, -0.27], "quaternion": [0.5, -0.5, 0.5, -0.5]})]}
+put("calibration", "doc_quat.yaml", "\n".join(
+    ["cameras:", "  - " + json.dumps(doc_q["cameras"][0])]).encode())
+put("calibration", "camera_info.yaml", (
+    "image_width: 1242\nimage_height: 375\ncamera_name: cam\n"
+    "camera_matrix: {rows: 3, cols: 3, data: [721.5, 0, 609.5, 0, 721.5, 172.8, 0, 0, 1]}\n"
+    "distortion_model: rational_polynomial\n"
+    "distortion_coefficients: {rows: 1, cols: 8, data: [0.1, -0.2, 0, 0, 0.01, 0, 0, 0]}\n"
+    "rectification_matrix: {rows: 3, cols: 3, data: [1, 0, 0, 0, 1, 0, 0, 0, 1]}\n"
+    "projection_matrix: {rows: 3, cols: 4, data: [721.5, 0, 609.5, 0, 0, 721.5, 172.8, 0, 0, 0, 1, 0]}\n").encode())
 print("seeds:", {t: len(os.listdir(os.path.join(out, t))) for t in sorted(os.listdir(out))})

@@ -11,16 +11,24 @@ cd "$(dirname "$0")/.."
 secs=${1:?usage: scripts/fuzz.sh SECONDS [TARGET...]}
 shift
 targets=("$@")
-[ ${#targets[@]} -gt 0 ] || targets=(bag cloud image archive config camera_info)
+[ ${#targets[@]} -gt 0 ] || targets=(bag cloud image archive config camera_info calibration)
 shared=${LIDARLABEL_SHARED:-../shared}
 nice_level=${FUZZ_NICE:-0}
 jobs=${FUZZ_JOBS:-1}
 
-command -v cargo-fuzz >/dev/null || cargo install cargo-fuzz --locked
 python3 fuzz/seeds.py "$shared" fuzz/corpus >/dev/null
-# --sanitizer none: ASan needs a nightly compiler; panics, aborts, timeouts and the RSS limit
-# are still caught. Debug assertions stay on (cargo fuzz's default) so overflows panic.
-nice -n "$nice_level" cargo fuzz build --dev --sanitizer none
+# What `cargo fuzz build --dev --sanitizer none` does, without installing cargo-fuzz (minutes
+# of CI for one command): libFuzzer's coverage instrumentation on the stable compiler, debug
+# assertions on (overflows panic), and an explicit --target so that build scripts and proc
+# macros are built without it. `cargo fuzz run --dev --sanitizer none TARGET` works as well
+# where cargo-fuzz is installed. No sanitizer: ASan needs a nightly compiler; panics, aborts,
+# timeouts and the RSS limit are still caught.
+triple=$(rustc -vV | sed -n 's/^host: //p')
+export RUSTFLAGS="--cfg fuzzing -Cpasses=sancov-module -Cllvm-args=-sanitizer-coverage-level=4 \
+-Cllvm-args=-sanitizer-coverage-inline-8bit-counters -Cllvm-args=-sanitizer-coverage-pc-table \
+-Cllvm-args=-sanitizer-coverage-trace-compares -Cdebug-assertions"
+nice -n "$nice_level" cargo build --locked --manifest-path fuzz/Cargo.toml --target "$triple" --bins
+bindir=fuzz/target/$triple/debug
 
 max_len() {
     case $1 in
@@ -35,8 +43,8 @@ run() {
     mkdir -p "fuzz/corpus/$t" "fuzz/artifacts/$t" "tests/regressions/$t"
     # TMPDIR in memory where there is one: the bag and archive targets write a file per run.
     if ! TMPDIR=$( [ -d /dev/shm ] && echo /dev/shm || echo "${TMPDIR:-/tmp}" ) \
-        nice -n "$nice_level" cargo fuzz run --dev --sanitizer none "$t" \
-        "fuzz/corpus/$t" "tests/regressions/$t" -- \
+        nice -n "$nice_level" "$bindir/$t" \
+        "fuzz/corpus/$t" "tests/regressions/$t" -artifact_prefix="fuzz/artifacts/$t/" \
         -max_total_time="$secs" -timeout=20 -rss_limit_mb=3072 -max_len="$(max_len "$t")" \
         -print_final_stats=1 >"$log" 2>&1; then
         tail -n 40 "$log" >&2
