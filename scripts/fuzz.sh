@@ -32,8 +32,9 @@ bindir=fuzz/target/$triple/debug
 
 max_len() {
     case $1 in
-        image) echo 262144 ;;
-        bag | archive) echo 65536 ;;
+        # Images: headers and small images are what the decoder front is about; a full
+        # decode of a 256 kB JPEG took the target down to 58 executions a second.
+        bag | archive | image) echo 65536 ;;
         *) echo 8192 ;;
     esac
 }
@@ -52,9 +53,10 @@ run() {
         return 1
     fi
     local runs exec_s cov
-    runs=$(grep -o 'stat::number_of_executed_units: [0-9]*' "$log" | tail -1 | grep -o '[0-9]*$')
-    exec_s=$(grep -o 'stat::average_exec_per_sec: [0-9]*' "$log" | tail -1 | grep -o '[0-9]*$')
-    cov=$(grep -o 'cov: [0-9]*' "$log" | tail -1 | grep -o '[0-9]*$')
+    # libFuzzer pads its stats with spaces; a missing line is "?", not a failed run.
+    runs=$(grep -o 'stat::number_of_executed_units:[[:space:]]*[0-9]*' "$log" | tail -1 | grep -o '[0-9]*$' || true)
+    exec_s=$(grep -o 'stat::average_exec_per_sec:[[:space:]]*[0-9]*' "$log" | tail -1 | grep -o '[0-9]*$' || true)
+    cov=$(grep -o 'cov: [0-9]*' "$log" | tail -1 | grep -o '[0-9]*$' || true)
     echo "fuzz $t: ${secs}s, ${runs:-?} runs, ${exec_s:-?} exec/s, cov ${cov:-?}, corpus $(ls "fuzz/corpus/$t" | wc -l) inputs"
 }
 
