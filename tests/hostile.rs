@@ -689,6 +689,14 @@ fn bag_regressions_are_typed_errors() {
                     "an MCAP error, not {e:?}"
                 );
             }
+            // No summary; an attachment record of 33 bytes, shorter than its own header and
+            // CRC: mcap's record parser sliced out of bounds. Attachments are not parsed now;
+            // what follows it is no record (a length past the end), a typed error.
+            "attachment-shorter-than-its-header.mcap" => {
+                let e = listed.expect_err("a record past the end of the file");
+                assert!(e.to_string().contains("fuzz.mcap"), "{e}");
+                assert!(matches!(e, BagError::Mcap { .. }), "{e:?}");
+            }
             other => println!("{other}: {listed:?}"),
         }
     }

@@ -166,9 +166,10 @@ fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> BagError + '_ {
 }
 
 /// Every message of an MCAP file in file order, without its summary: what `mcap::MessageStream`
-/// does, done here because mcap 0.26 reads the records inside a chunk with no length limit, so
-/// a record declaring a length near 2^64 overflows its arithmetic and panics (found by
-/// `fuzz/bag`; `tests/regressions/bag/`). File records are read with the file's length as the
+/// does, done here because mcap 0.26 panics on hostile input there: it reads the records
+/// inside a chunk with no length limit, so a record declaring a length near 2^64 overflows its
+/// arithmetic, and it parses every record, of which a short attachment slices out of bounds
+/// (both found by `fuzz/bag`; `tests/regressions/bag/`). File records are read with the file's length as the
 /// limit, a chunk's records with its decompressed length; a chunk's declared size is capped
 /// at [`ros1::MAX_CHUNK`] before anything is allocated.
 fn linear_messages<E: From<BagError>>(
@@ -229,17 +230,72 @@ fn linear_messages<E: From<BagError>>(
         }
         Ok(())
     };
-    for rec in mcap::read::LinearReader::new(buf).map_err(err)? {
-        match rec.map_err(err)? {
-            Record::Chunk { header, data } => {
+    use mcap::records::op;
+    use mcap::sans_io::LinearReaderOptions;
+    // Only the records read here are parsed: mcap's parser panics on some others (an
+    // attachment shorter than its own header slices out of bounds; fuzz/bag again).
+    let wanted = |opcode: u8| matches!(opcode, op::SCHEMA | op::CHANNEL | op::MESSAGE);
+    let file = LinearReaderOptions::default()
+        .with_record_length_limit(buf.len())
+        .with_emit_chunks(true);
+    raw_records::<E>(path, buf, file, |opcode, body| {
+        match opcode {
+            op::CHUNK => {
+                let Record::Chunk { header, data } =
+                    mcap::parse_record(opcode, body).map_err(err)?
+                else {
+                    return Ok(true);
+                };
                 let raw = decompress_chunk(&header, &data).map_err(err)?;
-                for inner in mcap::read::LinearReader::sans_magic(&raw) {
-                    handle(inner.map_err(err)?)?;
-                }
+                let inner = LinearReaderOptions::default()
+                    .with_skip_start_magic(true)
+                    .with_skip_end_magic(true)
+                    .with_record_length_limit(raw.len());
+                raw_records::<E>(path, &raw, inner, |opcode, body| {
+                    if wanted(opcode) {
+                        handle(mcap::parse_record(opcode, body).map_err(err)?)?;
+                    }
+                    Ok(true)
+                })?;
             }
             // The summary repeats schemas and channels; nothing after it is a message.
-            Record::DataEnd(_) => break,
-            other => handle(other)?,
+            op::DATA_END => return Ok(false),
+            o if wanted(o) => handle(mcap::parse_record(opcode, body).map_err(err)?)?,
+            _ => {}
+        }
+        Ok(true)
+    })?;
+    Ok(())
+}
+
+/// Calls `f` with the opcode and body of each record of `buf`, read by mcap's sans-io reader
+/// (bounded by `opts`' record length limit), until `f` returns false.
+fn raw_records<E: From<BagError>>(
+    path: &Path,
+    buf: &[u8],
+    opts: mcap::sans_io::LinearReaderOptions,
+    mut f: impl FnMut(u8, &[u8]) -> Result<bool, E>,
+) -> Result<(), E> {
+    use mcap::sans_io::LinearReadEvent;
+    let mut reader = mcap::sans_io::LinearReader::new_with_options(opts);
+    let mut rest = buf;
+    while let Some(event) = reader.next_event() {
+        let event = event.map_err(|source| BagError::Mcap {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        match event {
+            LinearReadEvent::ReadRequest(need) => {
+                let n = need.min(rest.len());
+                reader.insert(n).copy_from_slice(&rest[..n]);
+                reader.notify_read(n);
+                rest = &rest[n..];
+            }
+            LinearReadEvent::Record { data, opcode } => {
+                if !f(opcode, data)? {
+                    break;
+                }
+            }
         }
     }
     Ok(())
