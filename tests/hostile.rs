@@ -697,6 +697,13 @@ fn bag_regressions_are_typed_errors() {
                 assert!(e.to_string().contains("fuzz.mcap"), "{e}");
                 assert!(matches!(e, BagError::Mcap { .. }), "{e:?}");
             }
+            // Its footer says the summary starts at byte 8, so the "summary" holds the header
+            // and a chunk; mcap's summary reader read that chunk and underflowed on a record
+            // running past it. The summary section is checked first now.
+            "chunk-record-in-the-summary.mcap" => {
+                let e = listed.expect_err("a chunk in the summary section");
+                assert!(e.to_string().contains("in the summary section"), "{e}");
+            }
             other => println!("{other}: {listed:?}"),
         }
     }

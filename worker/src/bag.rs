@@ -51,6 +51,8 @@ pub enum BagError {
         #[source]
         source: DecodeError,
     },
+    #[error("{path} is not a valid MCAP file: {message}")]
+    McapSummary { path: PathBuf, message: String },
     #[error("{path} is not a valid MCAP file: {source}")]
     Mcap {
         path: PathBuf,
@@ -247,9 +249,11 @@ fn linear_messages<E: From<BagError>>(
                     return Ok(true);
                 };
                 let raw = decompress_chunk(&header, &data).map_err(err)?;
+                // A chunk inside a chunk is emitted whole (and skipped), never read as one.
                 let inner = LinearReaderOptions::default()
                     .with_skip_start_magic(true)
                     .with_skip_end_magic(true)
+                    .with_emit_chunks(true)
                     .with_record_length_limit(raw.len());
                 raw_records::<E>(path, &raw, inner, |opcode, body| {
                     if wanted(opcode) {
@@ -265,6 +269,60 @@ fn linear_messages<E: From<BagError>>(
         }
         Ok(true)
     })?;
+    Ok(())
+}
+
+/// Checks that an MCAP's summary section holds only summary records, each within the section,
+/// before `mcap::Summary::read` parses it: mcap 0.26 reads a chunk record found there as a
+/// chunk and underflows its arithmetic on one whose record runs past the chunk (a panic, found
+/// by `fuzz/bag`). Files without a footer or summary are left to mcap's own errors.
+fn plain_summary(map: &[u8]) -> Result<(), String> {
+    use mcap::records::op;
+    const FOOTER: usize = 1 + 8 + 8 + 8 + 4 + 8;
+    let n = map.len();
+    if n < 8 + FOOTER || map[n - FOOTER] != op::FOOTER {
+        return Ok(());
+    }
+    let u64_at = |i: usize| u64::from_le_bytes(map[i..i + 8].try_into().expect("8 bytes"));
+    let start = u64_at(n - FOOTER + 9);
+    let end = (n - FOOTER) as u64;
+    if start == 0 {
+        return Ok(());
+    }
+    if start < 8 || start > end {
+        return Err(format!(
+            "summary section starts at {start}, outside the file"
+        ));
+    }
+    let mut pos = start;
+    while pos < end {
+        if end - pos < 9 {
+            return Err(format!("summary record at {pos} is cut off"));
+        }
+        let opcode = map[pos as usize];
+        let len = u64_at(pos as usize + 1);
+        if len > end - pos - 9 {
+            return Err(format!(
+                "summary record at {pos} runs past the summary section"
+            ));
+        }
+        let summary_kind = matches!(
+            opcode,
+            op::SCHEMA
+                | op::CHANNEL
+                | op::CHUNK_INDEX
+                | op::ATTACHMENT_INDEX
+                | op::METADATA_INDEX
+                | op::STATISTICS
+                | op::SUMMARY_OFFSET
+        ) || opcode >= 0x80;
+        if !summary_kind {
+            return Err(format!(
+                "record with opcode {opcode:#04x} in the summary section"
+            ));
+        }
+        pos += 9 + len;
+    }
     Ok(())
 }
 
@@ -444,6 +502,10 @@ impl Bag {
                     // bytes, which the MCAP reader treats as corrupt input (CRCs, bounds),
                     // not UB in our code.
                     let map = unsafe { Mmap::map(&file) }.map_err(io_err(&f))?;
+                    plain_summary(&map).map_err(|message| BagError::McapSummary {
+                        path: f.clone(),
+                        message,
+                    })?;
                     let summary = mcap::Summary::read(&map).map_err(|source| BagError::Mcap {
                         path: f.clone(),
                         source,
