@@ -13,10 +13,10 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use common::service::{
-    create_bucket, s3_env, s3_keys, s3_server, serve, serve_with_env, worker, worker_with_env,
-    Proc, Server,
+    cli_dataset, create_bucket, s3_env, s3_keys, s3_server, same_dataset, serve, serve_with_env,
+    worker, worker_with_env, Proc, Server,
 };
-use common::{bag, read_boxes, read_frames, read_points, scratch};
+use common::{bag, scratch};
 use serde_json::{json, Value};
 
 const MIN: Duration = Duration::from_secs(60);
@@ -59,28 +59,6 @@ fn upload(s: &Server, file: &Path, name: &str) -> String {
         String::from_utf8_lossy(&r.body)
     );
     r.json()["id"].as_str().unwrap().to_string()
-}
-
-fn cli_dataset(bag: &Path, config: &Value, out: &Path) {
-    let cfg = out.with_extension("json");
-    let mut config = config.clone();
-    config["detector"]["model"] = json!(common::shared().join("models/yolox_nano.onnx"));
-    std::fs::write(&cfg, config.to_string()).unwrap();
-    let o = common::lidarlabel(&[
-        "run",
-        bag.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-        "--config",
-        cfg.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-}
-
-fn same_dataset(a: &Path, b: &Path) {
-    assert_eq!(read_points(a), read_points(b), "points differ");
-    assert_eq!(read_boxes(a), read_boxes(b), "boxes differ");
-    assert_eq!(read_frames(a), read_frames(b), "frames differ");
 }
 
 /// Reads `node`'s event stream in the background: every (job, state, frames_done) it sends.

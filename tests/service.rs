@@ -7,8 +7,8 @@ use std::process::Command;
 use std::sync::Mutex;
 use std::time::Duration;
 
-use common::service::{serve, worker, Server};
-use common::{bag, read_boxes, read_frames, read_points, scratch};
+use common::service::{cli_dataset, same_dataset, serve, worker, Server};
+use common::{bag, read_boxes, read_frames, scratch};
 use serde_json::{json, Value};
 
 /// The heavy tests share two cores: one at a time keeps their timing honest.
@@ -19,29 +19,6 @@ fn serial() -> std::sync::MutexGuard<'static, ()> {
 }
 
 const MIN: Duration = Duration::from_secs(60);
-
-/// The CLI's dataset of a bag with a config, for comparison.
-fn cli_dataset(bag: &Path, config: &Value, out: &Path) {
-    let cfg = out.with_extension("json");
-    let mut config = config.clone();
-    config["detector"]["model"] = json!(common::shared().join("models/yolox_nano.onnx"));
-    std::fs::write(&cfg, config.to_string()).unwrap();
-    let o = common::lidarlabel(&[
-        "run",
-        bag.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-        "--config",
-        cfg.to_str().unwrap(),
-    ]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-}
-
-fn same_dataset(a: &Path, b: &Path) {
-    assert_eq!(read_points(a), read_points(b), "points differ");
-    assert_eq!(read_boxes(a), read_boxes(b), "boxes differ");
-    assert_eq!(read_frames(a), read_frames(b), "frames differ");
-}
 
 fn upload(s: &Server, file: &Path, name: &str) -> Value {
     let r = s.upload_file(file, name);

@@ -391,3 +391,35 @@ impl Server {
         }
     }
 }
+
+/// The CLI's dataset of a bag with a config (the shared model), for comparison with a job's.
+pub fn cli_dataset(bag: &Path, config: &Value, out: &Path) {
+    let cfg = out.with_extension("json");
+    let mut config = config.clone();
+    config["detector"]["model"] = serde_json::json!(super::shared().join("models/yolox_nano.onnx"));
+    std::fs::write(&cfg, config.to_string()).unwrap();
+    let o = super::lidarlabel(&[
+        "run",
+        bag.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--config",
+        cfg.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
+/// The three Parquet tables of two datasets are equal.
+pub fn same_dataset(a: &Path, b: &Path) {
+    assert_eq!(
+        super::read_points(a),
+        super::read_points(b),
+        "points differ"
+    );
+    assert_eq!(super::read_boxes(a), super::read_boxes(b), "boxes differ");
+    assert_eq!(
+        super::read_frames(a),
+        super::read_frames(b),
+        "frames differ"
+    );
+}
