@@ -14,7 +14,7 @@ use std::time::{Duration, Instant};
 
 use common::service::{
     cli_dataset, create_bucket, s3_env, s3_keys, s3_server, same_dataset, serve, serve_with_env,
-    worker, worker_with_env, Proc, Server,
+    worker, worker_with_env, Proc, S3Server, Server,
 };
 use common::{bag, scratch};
 use serde_json::{json, Value};
@@ -94,21 +94,21 @@ struct Fleet {
     db: String,
     s3: String,
     storage: String,
+    /// moto's server, stopped when the fleet is dropped (a static would never be).
+    _s3: S3Server,
 }
 
 impl Fleet {
     fn new(dir: &Path, name: &str) -> Fleet {
         let s3 = s3_server(&dir.join("moto.log"));
         create_bucket(&s3.endpoint, "fleet");
-        let fleet = Fleet {
+        Fleet {
             dir: dir.to_path_buf(),
             db: fresh_database(name),
             s3: s3.endpoint.clone(),
             storage: "s3://fleet/lidarlabel".into(),
-        };
-        // The server lives as long as the test binary.
-        S3_SERVERS.lock().unwrap().push(s3.proc);
-        fleet
+            _s3: s3,
+        }
     }
     fn args<'a>(&'a self, extra: &[&'a str]) -> Vec<&'a str> {
         let mut v = vec!["--database", &self.db, "--storage", &self.storage];
@@ -139,8 +139,6 @@ impl Fleet {
         v
     }
 }
-
-static S3_SERVERS: Mutex<Vec<Proc>> = Mutex::new(Vec::new());
 
 #[test]
 fn two_api_nodes_and_three_workers_share_only_postgres_and_s3() {
