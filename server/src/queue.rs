@@ -37,6 +37,23 @@ fn q<E: std::fmt::Display>(e: E) -> QueueError {
 }
 
 impl SqlQueue {
+    /// Fails a job this worker has just claimed, before any pipeline run, with `reason`.
+    fn fail_claimed(
+        &self,
+        job: &str,
+        worker: &str,
+        attempt: u32,
+        reason: &str,
+    ) -> Result<(), QueueError> {
+        self.rt
+            .block_on(
+                self.store
+                    .finish(job, worker, attempt, JobState::Failed, Some(reason)),
+            )
+            .map_err(q)?;
+        Ok(())
+    }
+
     /// Runs `fut` to its end while renewing the job's lease, so that a long fetch or upload
     /// outside the pipeline's own heartbeats does not look like a dead worker.
     fn with_lease<T>(
@@ -82,15 +99,7 @@ impl JobQueue for SqlQueue {
             Err(e) => {
                 // Checked at submission; a config the pipeline no longer reads fails the job.
                 let reason = format!("invalid config: {e}");
-                self.rt
-                    .block_on(self.store.finish(
-                        &row.job_id,
-                        worker,
-                        row.attempt,
-                        JobState::Failed,
-                        Some(&reason),
-                    ))
-                    .map_err(q)?;
+                self.fail_claimed(&row.job_id, worker, row.attempt, &reason)?;
                 return Ok(None);
             }
         };
@@ -114,15 +123,7 @@ impl JobQueue for SqlQueue {
             Err(e) if e.is_permanent() => {
                 // Not in the store, or its index lies: no retry will fetch it.
                 let reason = format!("the bag cannot be read from the store: {e}");
-                self.rt
-                    .block_on(self.store.finish(
-                        &row.job_id,
-                        worker,
-                        row.attempt,
-                        JobState::Failed,
-                        Some(&reason),
-                    ))
-                    .map_err(q)?;
+                self.fail_claimed(&row.job_id, worker, row.attempt, &reason)?;
                 return Ok(None);
             }
             Err(e) => {
