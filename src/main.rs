@@ -895,6 +895,7 @@ fn run(args: RunArgs) -> Result<()> {
         runtime: args.ort_lib.clone(),
         overwrite: args.overwrite,
         write_detections: args.write_detections.clone(),
+        part: None,
     };
     let res = lidarlabel_worker::run(&args.bag, &args.out, &cfg, &opts, &bar);
     bar.0.finish_and_clear();

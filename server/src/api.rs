@@ -76,6 +76,7 @@ pub fn router(state: Shared) -> axum::Router {
         .routes(routes!(get_job, delete_job))
         .routes(routes!(cancel_job))
         .routes(routes!(retry_job))
+        .routes(routes!(job_parts))
         .routes(routes!(job_frames))
         .routes(routes!(job_frame))
         .routes(routes!(job_file))
@@ -449,6 +450,12 @@ pub struct NewJob {
     #[serde(default)]
     #[schema(value_type = Object)]
     config: serde_json::Value,
+    /// Label the bag in this many parts (by the log times of its sweeps), by as many workers
+    /// at once, assembled into one dataset equal to a whole run's (default 1, at most 64).
+    /// A bag that cannot be split (not one indexed MCAP file, /tf, detections from outside)
+    /// is labelled whole.
+    #[serde(default)]
+    parts: Option<i64>,
 }
 
 /// Queue a labelling job of a bag.
@@ -471,12 +478,22 @@ async fn create_job(
         req.config
     };
     crate::config_check::check(&config)?;
+    let parts = req.parts.unwrap_or(1);
+    let max = lidarlabel_worker::split::MAX_PARTS as i64;
+    if !(1..=max).contains(&parts) {
+        return Err(ApiError::new(
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid_request",
+            format!("parts: {parts} is not within 1..={max}"),
+        ));
+    }
     let job = s
         .store
         .create_job(
             &new_id("job"),
             &req.bag,
             &config,
+            parts,
             s.limits.max_attempts,
             s.limits.max_queued_jobs,
         )
@@ -537,6 +554,16 @@ async fn job_or_404(s: &Shared, id: &str) -> Result<Job, ApiError> {
 #[utoipa::path(get, path = "/api/v1/jobs/{id}", params(("id" = String, Path)), responses((status = 200, body = Job), (status = 404, body = ErrorBody)), tag = "jobs")]
 async fn get_job(State(s): State<Shared>, Path(id): Path<String>) -> Result<Json<Job>, ApiError> {
     Ok(Json(job_or_404(&s, &id).await?))
+}
+
+/// How a job was cut into parts, and each part's state, worker and bytes read from the
+/// object store (no parts for a job labelled whole).
+#[utoipa::path(get, path = "/api/v1/jobs/{id}/parts", params(("id" = String, Path)), responses((status = 200, body = crate::store::JobParts), (status = 404, body = ErrorBody)), tag = "jobs")]
+async fn job_parts(
+    State(s): State<Shared>,
+    Path(id): Path<String>,
+) -> Result<Json<crate::store::JobParts>, ApiError> {
+    Ok(Json(s.store.job_parts(&id).await?))
 }
 
 /// Delete a job that is not running, with its results.

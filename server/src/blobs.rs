@@ -59,6 +59,12 @@ pub enum Fetch {
     /// A bag: each indexed MCAP file by ranges into a sparse file (head, summary, footer, then
     /// the chunk records its index lists); any other file whole.
     Bag,
+    /// What cutting a bag into parts reads: as `Bag`, but of the chunks only their message
+    /// indexes and the chunks of the calibration (`bag::mcap_split_records`).
+    Split,
+    /// One part of a split bag: as `Bag`, only the chunks overlapping these log times
+    /// (inclusive; `bag::mcap_window_records`).
+    Window(u64, u64),
 }
 
 #[derive(Clone, Default)]
@@ -211,13 +217,26 @@ impl Blobs {
         rel: &str,
         how: Fetch,
     ) -> Result<PathBuf, BlobError> {
-        let dest = layout.abs(rel);
+        Ok(self.local_as(layout, rel, rel, how).await?.0)
+    }
+
+    /// As [`Blobs::local`], into `dest_rel` instead of `rel` (a part of a bag is not the bag),
+    /// with the bytes read from the store.
+    pub async fn local_as(
+        &self,
+        layout: &Layout,
+        rel: &str,
+        dest_rel: &str,
+        how: Fetch,
+    ) -> Result<(PathBuf, u64), BlobError> {
+        let dest = layout.abs(dest_rel);
         let Some(r) = &self.remote else {
-            return Ok(dest);
+            return Ok((layout.abs(rel), 0));
         };
         if dest.exists() {
-            return Ok(dest);
+            return Ok((dest, 0));
         }
+        let mut bytes = 0;
         let prefix = r.key(rel);
         let objects: Vec<_> = r.store.list(Some(&prefix)).try_collect().await?;
         if objects.is_empty() {
@@ -245,13 +264,13 @@ impl Blobs {
                 std::fs::create_dir_all(parent)?;
             }
             let size = o.size;
-            match how {
-                Fetch::Bag => r.fetch_indexed(&o.location, size, &path).await?,
+            bytes += match how {
                 Fetch::Whole => {
                     r.fetch_ranges(&o.location, &path, size, whole_object(size))
                         .await?
                 }
-            }
+                indexed => r.fetch_indexed(&o.location, size, &path, indexed).await?,
+            };
         }
         std::fs::create_dir_all(dest.parent().unwrap_or(&layout.root))?;
         let staged = staging.keep();
@@ -263,7 +282,7 @@ impl Blobs {
                 return Err(e.into());
             }
         }
-        Ok(dest)
+        Ok((dest, bytes))
     }
 }
 
@@ -285,7 +304,7 @@ impl Remote {
         path: &Path,
         size: u64,
         ranges: Vec<Range<u64>>,
-    ) -> Result<(), BlobError> {
+    ) -> Result<u64, BlobError> {
         let file = std::fs::OpenOptions::new()
             .create(true)
             .truncate(false)
@@ -316,40 +335,55 @@ impl Remote {
                 self.fetched
                     .fetch_add(bytes.len() as u64, Ordering::Relaxed);
                 file.write_all_at(&bytes, r.start)?;
-                Ok(())
+                Ok(bytes.len() as u64)
             })
             .buffer_unordered(CONCURRENT_RANGES)
-            .try_collect::<Vec<()>>()
-            .await?;
-        Ok(())
+            .try_collect::<Vec<u64>>()
+            .await
+            .map(|v| v.into_iter().sum())
     }
 
     /// An MCAP file with a chunk index: its head, summary and footer, then the chunk records
     /// the index lists (what `Bag::read` touches); anything else whole.
-    async fn fetch_indexed(&self, key: &Key, size: u64, path: &Path) -> Result<(), BlobError> {
+    async fn fetch_indexed(
+        &self,
+        key: &Key,
+        size: u64,
+        path: &Path,
+        how: Fetch,
+    ) -> Result<u64, BlobError> {
         let whole = || self.fetch_ranges(key, path, size, whole_object(size));
         if size < MCAP_FOOTER + MCAP_MAGIC.len() as u64 + 64 {
             return whole().await;
         }
         let head = self.store.get_range(key, 0..8).await?;
         self.fetched.fetch_add(head.len() as u64, Ordering::Relaxed);
+        let mut bytes = head.len() as u64;
         if head.as_ref() != MCAP_MAGIC {
-            return whole().await;
+            return Ok(bytes + whole().await?);
         }
         let tail = self.store.get_range(key, size - MCAP_FOOTER..size).await?;
         self.fetched.fetch_add(tail.len() as u64, Ordering::Relaxed);
+        bytes += tail.len() as u64;
         let summary_start = tail
             .get(9..17)
             .map(|b| u64::from_le_bytes(b.try_into().expect("8 bytes")))
             .unwrap_or(0);
         if tail.first() != Some(&0x02) || summary_start == 0 || summary_start >= size {
-            return whole().await;
+            return Ok(bytes + whole().await?);
         }
-        self.fetch_ranges(key, path, size, vec![0..8, summary_start..size])
+        bytes += self
+            .fetch_ranges(key, path, size, vec![0..8, summary_start..size])
             .await?;
         let file = path.to_path_buf();
-        let chunks =
-            tokio::task::spawn_blocking(move || lidarlabel_worker::bag::mcap_chunk_records(&file))
+        let chunks = tokio::task::spawn_blocking(move || {
+            use lidarlabel_worker::bag;
+            match how {
+                Fetch::Split => bag::mcap_split_records(&file),
+                Fetch::Window(first, last) => bag::mcap_window_records(&file, first, last),
+                _ => bag::mcap_chunk_records(&file),
+            }
+        })
                 .await
                 .map_err(|e| BlobError::Object {
                     key: key.to_string(),
@@ -360,7 +394,7 @@ impl Remote {
                     message: e.to_string(),
                 })?;
         let Some(chunks) = chunks else {
-            return whole().await;
+            return Ok(bytes + whole().await?);
         };
         let mut ranges = Vec::with_capacity(chunks.len());
         for (off, len) in chunks {
@@ -383,7 +417,7 @@ impl Remote {
                 _ => merged.push(r),
             }
         }
-        self.fetch_ranges(key, path, size, merged).await
+        Ok(bytes + self.fetch_ranges(key, path, size, merged).await?)
     }
 }
 

@@ -4,11 +4,12 @@
 use std::path::PathBuf;
 use std::time::Duration;
 
-use lidarlabel_worker::jobs::{Claim, Control, JobQueue, JobResult, QueueError};
+use lidarlabel_worker::jobs::{Claim, Control, JobQueue, JobResult, QueueError, Work};
 use lidarlabel_worker::Config;
 
 use crate::storage::Layout;
-use crate::store::{Backend, FrameProgress, JobState, Store};
+use crate::blobs::Fetch;
+use crate::store::{Backend, ClaimKind, ClaimRow, FrameProgress, JobState, Store};
 
 pub struct SqlQueue {
     pub store: Store,
@@ -30,6 +31,11 @@ pub fn default_poll(backend: Backend) -> Duration {
         Backend::Sqlite => Duration::from_millis(200),
         Backend::Postgres => Duration::from_secs(2),
     }
+}
+
+/// A part's dataset: `jobs/<id>/part-<k>/attempt-<n>`.
+fn part_dir(job: &str, part: u32, attempt: u32) -> String {
+    format!("jobs/{job}/part-{part}/attempt-{attempt}")
 }
 
 fn q<E: std::fmt::Display>(e: E) -> QueueError {
@@ -63,6 +69,18 @@ impl SqlQueue {
         attempt: u32,
         fut: impl std::future::Future<Output = T>,
     ) -> T {
+        self.with_lease_of(job, None, worker, attempt, fut)
+    }
+
+    /// As `with_lease`, of a part of the job when `part` is given.
+    fn with_lease_of<T>(
+        &self,
+        job: &str,
+        part: Option<u32>,
+        worker: &str,
+        attempt: u32,
+        fut: impl std::future::Future<Output = T>,
+    ) -> T {
         self.rt.block_on(async {
             let every = Duration::from_millis((self.lease_ms / 4).max(50) as u64);
             let beat = async {
@@ -70,10 +88,14 @@ impl SqlQueue {
                 t.tick().await;
                 loop {
                     t.tick().await;
-                    let _ = self
-                        .store
-                        .heartbeat(job, worker, attempt, self.lease_ms)
-                        .await;
+                    let _ = match part {
+                        Some(p) => {
+                            self.store
+                                .part_control(job, p, worker, attempt, None, self.lease_ms)
+                                .await
+                        }
+                        None => self.store.heartbeat(job, worker, attempt, self.lease_ms).await,
+                    };
                 }
             };
             tokio::select! {
@@ -84,71 +106,266 @@ impl SqlQueue {
     }
 }
 
-impl JobQueue for SqlQueue {
-    fn claim(&self, worker: &str) -> Result<Option<Claim>, QueueError> {
-        let Some(row) = self
-            .rt
-            .block_on(self.store.claim(worker, self.lease_ms))
-            .map_err(q)?
-        else {
-            return Ok(None);
+/// `bags/<id>` of a bag path, and the rest (the bag inside that directory).
+fn bag_dir(bag_path: &str) -> (String, String) {
+    let parts: Vec<&str> = bag_path.splitn(3, '/').collect();
+    let dir = parts.iter().take(2).copied().collect::<Vec<_>>().join("/");
+    (dir, parts.get(2).copied().unwrap_or("").to_string())
+}
+
+fn join_rest(root: PathBuf, rest: &str) -> PathBuf {
+    if rest.is_empty() {
+        root
+    } else {
+        root.join(rest)
+    }
+}
+
+/// Where a part's window of the bag is fetched to (a part of a bag is not the bag: it must
+/// never be taken for the cached whole one).
+fn part_cache(job: &str, part: u32, attempt: u32) -> String {
+    format!("tmp/part-{job}-{part}-{attempt}")
+}
+
+enum Fetched {
+    Ok(PathBuf, u64),
+    /// The job was failed or handed back; claim again.
+    Done,
+}
+
+impl SqlQueue {
+    /// Fetches `how` of a bag under the job's lease into `dest_rel`; a permanent failure
+    /// fails the job, a passing one hands it back (`Err`).
+    fn fetch_bag(
+        &self,
+        row: &ClaimRow,
+        worker: &str,
+        dest_rel: Option<&str>,
+        how: Fetch,
+    ) -> Result<Fetched, QueueError> {
+        let (dir, rest) = bag_dir(&row.bag_path);
+        let dest = dest_rel.unwrap_or(&dir);
+        let part = match &row.kind {
+            ClaimKind::Part { part, .. } => Some(*part),
+            _ => None,
         };
-        let raw: serde_json::Value = serde_json::from_str(&row.config).map_err(q)?;
-        let mut config: Config = match serde_json::from_value(raw.clone()) {
-            Ok(c) => c,
-            Err(e) => {
-                // Checked at submission; a config the pipeline no longer reads fails the job.
-                let reason = format!("invalid config: {e}");
-                self.fail_claimed(&row.job_id, worker, row.attempt, &reason)?;
-                return Ok(None);
-            }
-        };
-        let names_model = raw.get("detector").and_then(|d| d.get("model")).is_some();
-        if let (false, Some(m)) = (names_model, &self.default_model) {
-            config.detector.model = m.clone();
-        }
-        let out_dir = self
-            .layout
-            .abs(&self.layout.attempt_dir(&row.job_id, row.attempt));
-        // From the object store when there is one: ranged reads of what the pipeline reads,
-        // under a renewed lease (a big bag takes longer than one).
-        let fetched = self.with_lease(
+        let fetched = self.with_lease_of(
             &row.job_id,
+            part,
             worker,
             row.attempt,
-            self.layout.local_bag(&row.bag_path),
+            self.layout.blobs.local_as(&self.layout, &dir, dest, how),
         );
-        let bag = match fetched {
-            Ok(p) => p,
+        match fetched {
+            Ok((p, n)) => Ok(Fetched::Ok(join_rest(p, &rest), n)),
             Err(e) if e.is_permanent() => {
                 // Not in the store, or its index lies: no retry will fetch it.
                 let reason = format!("the bag cannot be read from the store: {e}");
-                self.fail_claimed(&row.job_id, worker, row.attempt, &reason)?;
-                return Ok(None);
+                self.fail_row(row, worker, &reason)?;
+                Ok(Fetched::Done)
             }
             Err(e) => {
                 // The store is unreachable, not the job at fault: hand it back uncounted.
-                let _ = self
-                    .rt
-                    .block_on(self.store.release(&row.job_id, worker, row.attempt));
-                return Err(QueueError(format!("bag of job {}: {e}", row.job_id)));
+                let _ = self.rt.block_on(async {
+                    match &row.kind {
+                        ClaimKind::Part { part, .. } => {
+                            self.store
+                                .part_release(&row.job_id, *part, worker, row.attempt)
+                                .await
+                        }
+                        _ => self.store.release(&row.job_id, worker, row.attempt).await,
+                    }
+                });
+                Err(QueueError(format!("bag of job {}: {e}", row.job_id)))
+            }
+        }
+    }
+
+    fn fail_row(&self, row: &ClaimRow, worker: &str, reason: &str) -> Result<(), QueueError> {
+        match &row.kind {
+            ClaimKind::Part { part, .. } => self
+                .rt
+                .block_on(self.store.part_finish(
+                    &row.job_id,
+                    *part,
+                    worker,
+                    row.attempt,
+                    JobState::Failed,
+                    Some(reason),
+                ))
+                .map(|_| ())
+                .map_err(q),
+            _ => self.fail_claimed(&row.job_id, worker, row.attempt, reason),
+        }
+    }
+
+    /// Cuts a claimed job into parts. False when the bag is labelled whole instead.
+    fn split(
+        &self,
+        row: &ClaimRow,
+        config: &Config,
+        worker: &str,
+        parts: u32,
+    ) -> Result<Option<bool>, QueueError> {
+        let dest = format!("tmp/split-{}-{}", row.job_id, row.attempt);
+        let (path, bytes) = match self.fetch_bag(row, worker, Some(&dest), Fetch::Split)? {
+            Fetched::Ok(p, n) => (p, n),
+            Fetched::Done => return Ok(None),
+        };
+        let cut = lidarlabel_worker::bag::Bag::open(&path)
+            .map_err(|e| e.to_string())
+            .and_then(|bag| lidarlabel_worker::split::plan_split(&bag, config, parts as usize));
+        let _ = std::fs::remove_dir_all(self.layout.abs(&dest));
+        let cut = match cut {
+            Ok(c) => c,
+            Err(reason) => {
+                tracing::info!(job = %row.job_id, "labelled whole, not in {parts} parts: {reason}");
+                self.rt
+                    .block_on(self.store.set_whole(&row.job_id, worker, row.attempt))
+                    .map_err(q)?;
+                return Ok(Some(false));
             }
         };
-        Ok(Some(Claim {
-            job_id: row.job_id,
-            attempt: row.attempt,
-            bag,
-            config,
-            out_dir,
-        }))
+        let specs: Vec<(u32, String)> = cut
+            .iter()
+            .map(|p| Ok((p.frame_offset, serde_json::to_string(p).map_err(q)?)))
+            .collect::<Result<_, QueueError>>()?;
+        let remote = self.layout.blobs.is_remote().then_some(bytes);
+        let ok = self
+            .rt
+            .block_on(
+                self.store
+                    .split_job(&row.job_id, worker, row.attempt, &specs, remote),
+            )
+            .map_err(q)?;
+        tracing::info!(job = %row.job_id, parts = specs.len(), "bag cut into parts");
+        Ok(ok.then_some(true))
+    }
+}
+
+impl JobQueue for SqlQueue {
+    fn claim(&self, worker: &str) -> Result<Option<Claim>, QueueError> {
+        // Twice at most: a job cut into parts is followed by the claim of one of its parts.
+        for _ in 0..2 {
+            let Some(row) = self
+                .rt
+                .block_on(self.store.claim(worker, self.lease_ms))
+                .map_err(q)?
+            else {
+                return Ok(None);
+            };
+            let raw: serde_json::Value = serde_json::from_str(&row.config).map_err(q)?;
+            let mut config: Config = match serde_json::from_value(raw.clone()) {
+                Ok(c) => c,
+                Err(e) => {
+                    // Checked at submission; a config the pipeline no longer reads fails the job.
+                    let reason = format!("invalid config: {e}");
+                    self.fail_row(&row, worker, &reason)?;
+                    return Ok(None);
+                }
+            };
+            let names_model = raw.get("detector").and_then(|d| d.get("model")).is_some();
+            if let (false, Some(m)) = (names_model, &self.default_model) {
+                config.detector.model = m.clone();
+            }
+            let claim = |bag: PathBuf, out_rel: String, work: Work, fetched: Option<u64>| Claim {
+                job_id: row.job_id.clone(),
+                attempt: row.attempt,
+                bag,
+                config: config.clone(),
+                out_dir: self.layout.abs(&out_rel),
+                work,
+                fetched_bytes: fetched,
+            };
+            let remote = self.layout.blobs.is_remote();
+            match &row.kind {
+                ClaimKind::Job { parts } if *parts > 1 => {
+                    match self.split(&row, &config, worker, *parts)? {
+                        None | Some(true) => continue,
+                        Some(false) => {}
+                    }
+                }
+                ClaimKind::Job { .. } => {}
+                ClaimKind::Part { part, spec } => {
+                    let p: lidarlabel_worker::split::Part = match serde_json::from_str(spec) {
+                        Ok(p) => p,
+                        Err(e) => {
+                            self.fail_row(&row, worker, &format!("part {part}: {e}"))?;
+                            return Ok(None);
+                        }
+                    };
+                    let dest = part_cache(&row.job_id, *part, row.attempt);
+                    let how = Fetch::Window(p.images.0, p.images.1);
+                    let Fetched::Ok(bag, n) = self.fetch_bag(&row, worker, Some(&dest), how)?
+                    else {
+                        return Ok(None);
+                    };
+                    let out = part_dir(&row.job_id, *part, row.attempt);
+                    return Ok(Some(claim(bag, out, Work::Part(p), remote.then_some(n))));
+                }
+                ClaimKind::Assemble { dirs, started_at } => {
+                    let mut parts = Vec::with_capacity(dirs.len());
+                    for d in dirs {
+                        let local = self.with_lease(
+                            &row.job_id,
+                            worker,
+                            row.attempt,
+                            self.layout.local_dataset(d),
+                        );
+                        match local {
+                            Ok(p) => parts.push(p),
+                            Err(e) => {
+                                let _ = self.rt.block_on(self.store.release(
+                                    &row.job_id,
+                                    worker,
+                                    row.attempt,
+                                ));
+                                return Err(QueueError(format!(
+                                    "parts of job {}: {e}",
+                                    row.job_id
+                                )));
+                            }
+                        }
+                    }
+                    let wall = Duration::from_millis(
+                        (crate::store::now_ms() - started_at).max(0) as u64,
+                    );
+                    let out = self.layout.attempt_dir(&row.job_id, row.attempt);
+                    return Ok(Some(claim(
+                        PathBuf::new(),
+                        out,
+                        Work::Assemble { parts, wall },
+                        None,
+                    )));
+                }
+            }
+            // From the object store when there is one: ranged reads of what the pipeline
+            // reads, under a renewed lease (a big bag takes longer than one).
+            let Fetched::Ok(bag, n) = self.fetch_bag(&row, worker, None, Fetch::Bag)? else {
+                return Ok(None);
+            };
+            let out = self.layout.attempt_dir(&row.job_id, row.attempt);
+            return Ok(Some(claim(bag, out, Work::Run, remote.then_some(n))));
+        }
+        Ok(None)
     }
 
     fn heartbeat(&self, c: &Claim, worker: &str) -> Result<Control, QueueError> {
         self.rt
-            .block_on(
-                self.store
-                    .heartbeat(&c.job_id, worker, c.attempt, self.lease_ms),
-            )
+            .block_on(async {
+                match &c.work {
+                    Work::Part(p) => {
+                        self.store
+                            .part_control(&c.job_id, p.index, worker, c.attempt, None, self.lease_ms)
+                            .await
+                    }
+                    _ => {
+                        self.store
+                            .heartbeat(&c.job_id, worker, c.attempt, self.lease_ms)
+                            .await
+                    }
+                }
+            })
             .map_err(q)
     }
 
@@ -160,22 +377,40 @@ impl JobQueue for SqlQueue {
         total: usize,
         fps: f64,
     ) -> Result<Control, QueueError> {
+        let p = FrameProgress {
+            done: done as i64,
+            total: total as i64,
+            fps,
+        };
         self.rt
-            .block_on(self.store.progress(
-                &c.job_id,
-                worker,
-                c.attempt,
-                FrameProgress {
-                    done: done as i64,
-                    total: total as i64,
-                    fps,
-                },
-                self.lease_ms,
-            ))
+            .block_on(async {
+                match &c.work {
+                    Work::Part(part) => {
+                        self.store
+                            .part_control(
+                                &c.job_id,
+                                part.index,
+                                worker,
+                                c.attempt,
+                                Some(p),
+                                self.lease_ms,
+                            )
+                            .await
+                    }
+                    _ => {
+                        self.store
+                            .progress(&c.job_id, worker, c.attempt, p, self.lease_ms)
+                            .await
+                    }
+                }
+            })
             .map_err(q)
     }
 
     fn complete(&self, c: &Claim, worker: &str, result: &JobResult) -> Result<(), QueueError> {
+        if let Work::Part(p) = &c.work {
+            return self.complete_part(c, p.index, worker);
+        }
         let rel = self.layout.attempt_dir(&c.job_id, c.attempt);
         // Up to the store under the attempt's own keys, which nobody reads until the commit
         // below names them.
@@ -202,7 +437,8 @@ impl JobQueue for SqlQueue {
                 c.job_id, c.attempt
             )));
         }
-        // Earlier attempts' leftovers (a killed worker's) are not needed any more.
+        // Earlier attempts' leftovers (a killed worker's) and the parts of a split job are
+        // not needed any more.
         if let Err(e) = self
             .rt
             .block_on(self.layout.blobs.delete_other_attempts(&c.job_id, &rel))
@@ -220,26 +456,11 @@ impl JobQueue for SqlQueue {
     }
 
     fn fail(&self, c: &Claim, worker: &str, reason: &str) -> Result<(), QueueError> {
-        self.rt
-            .block_on(self.store.finish(
-                &c.job_id,
-                worker,
-                c.attempt,
-                JobState::Failed,
-                Some(reason),
-            ))
-            .map_err(q)?;
-        Ok(())
+        self.end(c, worker, JobState::Failed, Some(reason))
     }
 
     fn canceled(&self, c: &Claim, worker: &str) -> Result<(), QueueError> {
-        self.rt
-            .block_on(
-                self.store
-                    .finish(&c.job_id, worker, c.attempt, JobState::Canceled, None),
-            )
-            .map_err(q)?;
-        Ok(())
+        self.end(c, worker, JobState::Canceled, None)
     }
 
     fn wait_for_work(&self, _idle: Duration) {
@@ -248,8 +469,100 @@ impl JobQueue for SqlQueue {
 
     fn release(&self, c: &Claim, worker: &str) -> Result<(), QueueError> {
         self.rt
-            .block_on(self.store.release(&c.job_id, worker, c.attempt))
+            .block_on(async {
+                match &c.work {
+                    Work::Part(p) => {
+                        self.store
+                            .part_release(&c.job_id, p.index, worker, c.attempt)
+                            .await
+                    }
+                    _ => self.store.release(&c.job_id, worker, c.attempt).await,
+                }
+            })
+            .map_err(q)?;
+        self.drop_part_cache(c);
+        Ok(())
+    }
+
+    fn unsplit(&self, c: &Claim, worker: &str, reason: &str) -> Result<(), QueueError> {
+        tracing::warn!(job = %c.job_id, "labelled again, whole: {reason}");
+        let _ = std::fs::remove_dir_all(&c.out_dir);
+        self.rt
+            .block_on(self.store.unsplit(&c.job_id, worker, c.attempt))
             .map_err(q)?;
         Ok(())
     }
+}
+
+impl SqlQueue {
+    fn end(
+        &self,
+        c: &Claim,
+        worker: &str,
+        state: JobState,
+        reason: Option<&str>,
+    ) -> Result<(), QueueError> {
+        self.rt
+            .block_on(async {
+                match &c.work {
+                    Work::Part(p) => {
+                        let reason =
+                            reason.map(|r| format!("part {} of {}: {r}", p.index + 1, p.count));
+                        self.store
+                            .part_finish(&c.job_id, p.index, worker, c.attempt, state, reason.as_deref())
+                            .await
+                    }
+                    _ => {
+                        self.store
+                            .finish(&c.job_id, worker, c.attempt, state, reason)
+                            .await
+                    }
+                }
+            })
+            .map_err(q)?;
+        self.drop_part_cache(c);
+        Ok(())
+    }
+
+    /// A part's window of the bag is fetched for that part only.
+    fn drop_part_cache(&self, c: &Claim) {
+        if let Work::Part(p) = &c.work {
+            let _ =
+                std::fs::remove_dir_all(self.layout.abs(&part_cache(&c.job_id, p.index, c.attempt)));
+        }
+    }
+
+    fn complete_part(&self, c: &Claim, part: u32, worker: &str) -> Result<(), QueueError> {
+        self.drop_part_cache(c);
+        let rel = part_dir(&c.job_id, part, c.attempt);
+        self.with_lease_of(
+            &c.job_id,
+            Some(part),
+            worker,
+            c.attempt,
+            self.layout.blobs.put_dir(&self.layout.abs(&rel), &rel),
+        )
+        .map_err(q)?;
+        let ok = self
+            .rt
+            .block_on(self.store.part_complete(
+                &c.job_id,
+                part,
+                worker,
+                c.attempt,
+                &rel,
+                c.fetched_bytes,
+            ))
+            .map_err(q)?;
+        if !ok {
+            let _ = std::fs::remove_dir_all(self.layout.abs(&rel));
+            let _ = self.rt.block_on(self.layout.blobs.delete_dir(&rel));
+            return Err(QueueError(format!(
+                "part {part} of job {} attempt {} was taken over; results dropped",
+                c.job_id, c.attempt
+            )));
+        }
+        Ok(())
+    }
+
 }

@@ -144,6 +144,8 @@ pub struct Job {
     /// The run config as submitted (`{}` = defaults).
     #[schema(value_type = Object)]
     pub config: serde_json::Value,
+    /// Parts the bag is labelled in, by as many workers at once (1: whole).
+    pub parts: i64,
     pub attempts: i64,
     pub max_attempts: i64,
     pub cancel_requested: bool,
@@ -219,6 +221,44 @@ pub struct ClaimRow {
     pub attempt: u32,
     pub bag_path: String,
     pub config: String,
+    pub kind: ClaimKind,
+}
+
+/// What a claim is for.
+#[derive(Debug, Clone, PartialEq)]
+pub enum ClaimKind {
+    /// A job: labelled whole, or cut into `parts` first when that is more than 1.
+    Job { parts: u32 },
+    /// One part of a split job (`attempt` is the part's); `spec` is its JSON.
+    Part { part: u32, spec: String },
+    /// A split job whose parts have all succeeded: their datasets, in part order, and
+    /// when the job started (Unix ms).
+    Assemble { dirs: Vec<String>, started_at: i64 },
+}
+
+/// One part of a split job.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct JobPart {
+    pub part: i64,
+    pub state: String,
+    pub first_frame: i64,
+    pub attempts: i64,
+    /// The holder while running; the worker that did it once succeeded.
+    pub worker: Option<String>,
+    pub frames_done: i64,
+    pub frames_total: Option<i64>,
+    /// Bytes the worker read from the object store for this part (none without one).
+    pub fetched_bytes: Option<i64>,
+}
+
+/// How a split job was cut, and its parts.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct JobParts {
+    pub parts: i64,
+    /// The worker that cut the bag, and what it read from the object store for it.
+    pub split_by: Option<String>,
+    pub split_fetched_bytes: Option<i64>,
+    pub items: Vec<JobPart>,
 }
 
 /// The database engine behind a [`Store`].
@@ -301,7 +341,12 @@ fn sqlite_url(path: &Path) -> Result<String, StoreError> {
     Ok(url)
 }
 
-const JOB_COLUMNS: &str = "id, bag_id, config, state, attempts, max_attempts, cancel_requested, frames_done, frames_total, frames_per_second, error, summary, result_dir, created_at, started_at, finished_at, updated_at";
+/// A job (the row of `jobs` in scope) that has been cut into parts.
+const HAS_PARTS: &str = "EXISTS (SELECT 1 FROM job_parts p WHERE p.job_id = jobs.id)";
+/// A running split job that no worker holds: no part running and no assembler.
+const IDLE_SPLIT: &str = "state = 'running' AND worker IS NULL AND EXISTS (SELECT 1 FROM job_parts p WHERE p.job_id = jobs.id) AND NOT EXISTS (SELECT 1 FROM job_parts p WHERE p.job_id = jobs.id AND p.state = 'running')";
+
+const JOB_COLUMNS: &str = "id, bag_id, config, state, parts, attempts, max_attempts, cancel_requested, frames_done, frames_total, frames_per_second, error, summary, result_dir, created_at, started_at, finished_at, updated_at";
 
 fn job_from_row(r: &AnyRow) -> Job {
     let state: String = r.get("state");
@@ -327,6 +372,7 @@ fn job_from_row(r: &AnyRow) -> Job {
         bag: r.get("bag_id"),
         state: state.parse().unwrap_or(JobState::Failed),
         config: serde_json::from_str(r.get::<&str, _>("config")).unwrap_or_default(),
+        parts: r.get("parts"),
         attempts: r.get("attempts"),
         max_attempts: r.get("max_attempts"),
         cancel_requested: r.get::<i64, _>("cancel_requested") != 0,
@@ -594,6 +640,7 @@ impl Store {
         id: &str,
         bag: &str,
         config: &serde_json::Value,
+        parts: i64,
         max_attempts: i64,
         max_queued: i64,
     ) -> Result<Job, StoreError> {
@@ -620,10 +667,11 @@ impl Store {
                 "{queued} jobs are queued, the limit is {max_queued}; try again later"
             )));
         }
-        sqlx::query("INSERT INTO jobs (id, bag_id, config, state, max_attempts, created_at, updated_at) VALUES ($1, $2, $3, 'queued', $4, $5, $6)")
+        sqlx::query("INSERT INTO jobs (id, bag_id, config, state, parts, max_attempts, created_at, updated_at) VALUES ($1, $2, $3, 'queued', $4, $5, $6, $7)")
             .bind(id)
             .bind(bag)
             .bind(config.to_string())
+            .bind(parts)
             .bind(max_attempts)
             .bind(now)
             .bind(now)
@@ -709,7 +757,9 @@ impl Store {
     /// Queued → canceled at once; running → asked to stop between two frames.
     pub async fn cancel(&self, id: &str) -> Result<Job, StoreError> {
         let now = now_ms();
-        let r = sqlx::query("UPDATE jobs SET state = 'canceled', finished_at = $1, updated_at = $2 WHERE id = $3 AND state = 'queued'")
+        // A split job nobody works on right now (its parts queued or done) has nobody to
+        // see the request: it ends at once.
+        let r = sqlx::query(&format!("UPDATE jobs SET state = 'canceled', finished_at = $1, updated_at = $2 WHERE id = $3 AND (state = 'queued' OR ({IDLE_SPLIT}))"))
             .bind(now)
             .bind(now)
             .bind(id)
@@ -734,6 +784,11 @@ impl Store {
 
     /// A failed or canceled job goes back to the queue with a fresh set of attempts.
     pub async fn retry(&self, id: &str) -> Result<Job, StoreError> {
+        // A retried split job is cut again.
+        sqlx::query("DELETE FROM job_parts WHERE job_id = $1 AND EXISTS (SELECT 1 FROM jobs WHERE id = $1 AND state IN ('failed', 'canceled'))")
+            .bind(id)
+            .execute(&self.pool)
+            .await?;
         let r = sqlx::query("UPDATE jobs SET state = 'queued', attempts = 0, error = NULL, cancel_requested = 0, worker = NULL, lease_until = NULL, frames_done = 0, frames_per_second = NULL, started_at = NULL, finished_at = NULL, updated_at = $1 WHERE id = $2 AND state IN ('failed', 'canceled')")
             .bind(now_ms())
             .bind(id)
@@ -779,6 +834,10 @@ impl Store {
             .bind(id)
             .execute(&mut *tx)
             .await?;
+        sqlx::query("DELETE FROM job_parts WHERE job_id = $1")
+            .bind(id)
+            .execute(&mut *tx)
+            .await?;
         sqlx::query("DELETE FROM jobs WHERE id = $1")
             .bind(id)
             .execute(&mut *tx)
@@ -788,39 +847,120 @@ impl Store {
     }
 
     /// Running jobs whose lease lapsed go back to the queue, or fail once out of attempts.
+    /// A split job's parts likewise; a split job whose assembler stopped waits for the next
+    /// one, and one canceled while none of its parts ran ends canceled.
     pub async fn requeue_expired(&self) -> Result<u64, StoreError> {
         let now = now_ms();
         let mut tx = self.write_tx().await?;
-        let failed = sqlx::query("UPDATE jobs SET state = 'failed', error = 'the worker stopped responding (lease expired) on attempt ' || attempts || ' of ' || max_attempts, worker = NULL, lease_until = NULL, finished_at = $1, updated_at = $2 WHERE state = 'running' AND lease_until < $3 AND attempts >= max_attempts")
+        let failed = sqlx::query(&format!("UPDATE jobs SET state = 'failed', error = 'the worker stopped responding (lease expired) on attempt ' || attempts || ' of ' || max_attempts, worker = NULL, lease_until = NULL, finished_at = $1, updated_at = $2 WHERE state = 'running' AND lease_until < $3 AND attempts >= max_attempts + (CASE WHEN {HAS_PARTS} THEN 1 ELSE 0 END)"))
             .bind(now)
             .bind(now)
             .bind(now)
             .execute(&mut *tx)
             .await?;
-        let requeued = sqlx::query("UPDATE jobs SET state = 'queued', worker = NULL, lease_until = NULL, frames_done = 0, updated_at = $1 WHERE state = 'running' AND lease_until < $2")
+        let requeued = sqlx::query(&format!("UPDATE jobs SET state = 'queued', worker = NULL, lease_until = NULL, frames_done = 0, updated_at = $1 WHERE state = 'running' AND lease_until < $2 AND NOT {HAS_PARTS}"))
             .bind(now)
             .bind(now)
             .execute(&mut *tx)
             .await?;
-        if requeued.rows_affected() > 0 {
+        let reassemble = sqlx::query(&format!("UPDATE jobs SET worker = NULL, lease_until = NULL, updated_at = $1 WHERE state = 'running' AND lease_until < $2 AND {HAS_PARTS}"))
+            .bind(now)
+            .bind(now)
+            .execute(&mut *tx)
+            .await?;
+        let parts_failed = sqlx::query("UPDATE jobs SET state = 'failed', error = 'the worker of a part stopped responding (lease expired) on its last attempt', worker = NULL, lease_until = NULL, finished_at = $1, updated_at = $2 WHERE state = 'running' AND EXISTS (SELECT 1 FROM job_parts p WHERE p.job_id = jobs.id AND p.state = 'running' AND p.lease_until < $3 AND p.attempts >= jobs.max_attempts)")
+            .bind(now)
+            .bind(now)
+            .bind(now)
+            .execute(&mut *tx)
+            .await?;
+        let parts = sqlx::query("UPDATE job_parts SET state = 'queued', worker = NULL, lease_until = NULL, frames_done = 0, updated_at = $1 WHERE state = 'running' AND lease_until < $2")
+            .bind(now)
+            .bind(now)
+            .execute(&mut *tx)
+            .await?;
+        sqlx::query(&format!("UPDATE jobs SET state = 'canceled', finished_at = $1, updated_at = $2 WHERE cancel_requested = 1 AND {IDLE_SPLIT}"))
+            .bind(now)
+            .bind(now)
+            .execute(&mut *tx)
+            .await?;
+        if requeued.rows_affected() + reassemble.rows_affected() + parts.rows_affected() > 0 {
             self.notify_work(&mut *tx).await?;
         }
         tx.commit().await?;
-        Ok(failed.rows_affected() + requeued.rows_affected())
+        Ok(failed.rows_affected()
+            + requeued.rows_affected()
+            + reassemble.rows_affected()
+            + parts_failed.rows_affected()
+            + parts.rows_affected())
     }
 
-    /// Takes the oldest queued job, atomically, with a lease of `lease_ms`.
+    /// Takes work, atomically, with a lease of `lease_ms`: first a queued part of a split
+    /// job, then a split job ready to be assembled, then the oldest queued job.
     pub async fn claim(&self, worker: &str, lease_ms: i64) -> Result<Option<ClaimRow>, StoreError> {
         self.requeue_expired().await?;
         let now = now_ms();
         // SQLite runs one writer at a time, so the subquery's pick cannot be taken between
         // the select and the update; PostgreSQL needs the row lock, and SKIP LOCKED lets
         // concurrent claims take different jobs instead of queueing behind one.
-        let pick = match self.backend {
-            Backend::Sqlite => "SELECT id FROM jobs WHERE state = 'queued' ORDER BY created_at, id LIMIT 1",
-            Backend::Postgres => "SELECT id FROM jobs WHERE state = 'queued' ORDER BY created_at, id LIMIT 1 FOR UPDATE SKIP LOCKED",
-        };
-        let q = format!("UPDATE jobs SET state = 'running', worker = $1, lease_until = $2, attempts = attempts + 1, started_at = $3, frames_done = 0, cancel_requested = 0, updated_at = $4 WHERE id = ({pick}) AND state = 'queued' RETURNING id, attempts, bag_id, config");
+        let skip = |clause: &'static str| self.lock_rows(clause);
+        let q = format!("UPDATE job_parts SET state = 'running', worker = $1, lease_until = $2, attempts = attempts + 1, frames_done = 0, updated_at = $3 WHERE (job_id, part) = (SELECT p.job_id, p.part FROM job_parts p JOIN jobs j ON j.id = p.job_id WHERE p.state = 'queued' AND j.state = 'running' AND j.cancel_requested = 0 ORDER BY j.created_at, p.job_id, p.part LIMIT 1{}) AND state = 'queued' RETURNING job_id, part, attempts, spec", skip(" FOR UPDATE OF p SKIP LOCKED"));
+        let part = sqlx::query(&q)
+            .bind(worker)
+            .bind(now + lease_ms)
+            .bind(now)
+            .fetch_optional(&self.pool)
+            .await?;
+        if let Some(row) = part {
+            let job: String = row.get("job_id");
+            sqlx::query("UPDATE jobs SET updated_at = $1 WHERE id = $2")
+                .bind(now)
+                .bind(&job)
+                .execute(&self.pool)
+                .await?;
+            let (bag_path, config) = self.bag_and_config(&job).await?;
+            return Ok(Some(ClaimRow {
+                job_id: job,
+                attempt: row.get::<i64, _>("attempts") as u32,
+                bag_path,
+                config,
+                kind: ClaimKind::Part {
+                    part: row.get::<i64, _>("part") as u32,
+                    spec: row.get("spec"),
+                },
+            }));
+        }
+        let q = format!("UPDATE jobs SET worker = $1, lease_until = $2, attempts = attempts + 1, updated_at = $3 WHERE id = (SELECT id FROM jobs WHERE state = 'running' AND worker IS NULL AND cancel_requested = 0 AND {HAS_PARTS} AND NOT EXISTS (SELECT 1 FROM job_parts p WHERE p.job_id = jobs.id AND p.state <> 'succeeded') ORDER BY created_at, id LIMIT 1{}) AND worker IS NULL RETURNING id, attempts, bag_id, config, started_at", skip(" FOR UPDATE SKIP LOCKED"));
+        let assemble = sqlx::query(&q)
+            .bind(worker)
+            .bind(now + lease_ms)
+            .bind(now)
+            .fetch_optional(&self.pool)
+            .await?;
+        if let Some(row) = assemble {
+            let job: String = row.get("id");
+            let dirs: Vec<Option<String>> =
+                sqlx::query_scalar("SELECT result_dir FROM job_parts WHERE job_id = $1 ORDER BY part")
+                    .bind(&job)
+                    .fetch_all(&self.pool)
+                    .await?;
+            let (bag_path, _) = self.bag_and_config(&job).await?;
+            return Ok(Some(ClaimRow {
+                job_id: job,
+                attempt: row.get::<i64, _>("attempts") as u32,
+                bag_path,
+                config: row.get("config"),
+                kind: ClaimKind::Assemble {
+                    dirs: dirs.into_iter().flatten().collect(),
+                    started_at: row.get::<Option<i64>, _>("started_at").unwrap_or(now),
+                },
+            }));
+        }
+        let pick = format!(
+            "SELECT id FROM jobs WHERE state = 'queued' ORDER BY created_at, id LIMIT 1{}",
+            skip(" FOR UPDATE SKIP LOCKED")
+        );
+        let q = format!("UPDATE jobs SET state = 'running', worker = $1, lease_until = $2, attempts = attempts + 1, started_at = $3, frames_done = 0, cancel_requested = 0, updated_at = $4 WHERE id = ({pick}) AND state = 'queued' RETURNING id, attempts, bag_id, config, parts");
         let row = sqlx::query(&q)
             .bind(worker)
             .bind(now + lease_ms)
@@ -839,7 +979,299 @@ impl Store {
             attempt: row.get::<i64, _>("attempts") as u32,
             bag_path: bag_path.unwrap_or_default(),
             config: row.get("config"),
+            kind: ClaimKind::Job {
+                parts: row.get::<i64, _>("parts").clamp(1, u32::MAX as i64) as u32,
+            },
         }))
+    }
+
+    async fn bag_and_config(&self, job: &str) -> Result<(String, String), StoreError> {
+        let row = sqlx::query("SELECT b.path AS path, j.config AS config FROM jobs j LEFT JOIN bags b ON b.id = j.bag_id WHERE j.id = $1")
+            .bind(job)
+            .fetch_one(&self.pool)
+            .await?;
+        Ok((
+            row.get::<Option<String>, _>("path").unwrap_or_default(),
+            row.get("config"),
+        ))
+    }
+
+    // ---- split jobs ----
+
+    /// Cuts a job this worker holds into parts (`(first frame, spec JSON)` each), recording
+    /// what the cut read from the object store; the job stays running and nobody holds it
+    /// until its parts are done. False when the worker lost the job meanwhile.
+    pub async fn split_job(
+        &self,
+        id: &str,
+        worker: &str,
+        attempt: u32,
+        parts: &[(u32, String)],
+        fetched_bytes: Option<u64>,
+    ) -> Result<bool, StoreError> {
+        let now = now_ms();
+        let mut tx = self.write_tx().await?;
+        let r = sqlx::query("UPDATE jobs SET worker = NULL, lease_until = NULL, parts = $1, split_by = $2, split_fetched_bytes = $3, updated_at = $4 WHERE id = $5 AND worker = $6 AND attempts = $7 AND state = 'running'")
+            .persistent(false)
+            .bind(parts.len() as i64)
+            .bind(worker)
+            .bind(fetched_bytes.map(|b| b as i64))
+            .bind(now)
+            .bind(id)
+            .bind(worker)
+            .bind(attempt as i64)
+            .execute(&mut *tx)
+            .await?;
+        if r.rows_affected() == 0 {
+            return Ok(false);
+        }
+        sqlx::query("DELETE FROM job_parts WHERE job_id = $1")
+            .bind(id)
+            .execute(&mut *tx)
+            .await?;
+        for (k, (first, spec)) in parts.iter().enumerate() {
+            sqlx::query("INSERT INTO job_parts (job_id, part, spec, first_frame, state, updated_at) VALUES ($1, $2, $3, $4, 'queued', $5)")
+                .bind(id)
+                .bind(k as i64)
+                .bind(spec)
+                .bind(*first as i64)
+                .bind(now)
+                .execute(&mut *tx)
+                .await?;
+        }
+        self.notify_work(&mut *tx).await?;
+        tx.commit().await?;
+        Ok(true)
+    }
+
+    /// A job this worker holds that cannot be split: labelled whole from here on.
+    pub async fn set_whole(&self, id: &str, worker: &str, attempt: u32) -> Result<(), StoreError> {
+        sqlx::query("UPDATE jobs SET parts = 1, updated_at = $1 WHERE id = $2 AND worker = $3 AND attempts = $4")
+            .bind(now_ms())
+            .bind(id)
+            .bind(worker)
+            .bind(attempt as i64)
+            .execute(&self.pool)
+            .await?;
+        Ok(())
+    }
+
+    /// A split job whose parts do not add up to a whole run (held by its assembler): its
+    /// parts are dropped and it is queued again, to be labelled whole.
+    pub async fn unsplit(&self, id: &str, worker: &str, attempt: u32) -> Result<bool, StoreError> {
+        let mut tx = self.write_tx().await?;
+        let r = sqlx::query("UPDATE jobs SET parts = 1, state = 'queued', worker = NULL, lease_until = NULL, frames_done = 0, updated_at = $1 WHERE id = $2 AND worker = $3 AND attempts = $4 AND state = 'running'")
+            .bind(now_ms())
+            .bind(id)
+            .bind(worker)
+            .bind(attempt as i64)
+            .execute(&mut *tx)
+            .await?;
+        if r.rows_affected() > 0 {
+            sqlx::query("DELETE FROM job_parts WHERE job_id = $1")
+                .bind(id)
+                .execute(&mut *tx)
+                .await?;
+            self.notify_work(&mut *tx).await?;
+        }
+        tx.commit().await?;
+        Ok(r.rows_affected() > 0)
+    }
+
+    /// Renews a part's lease (and records its progress, and the job's sum of its parts').
+    pub async fn part_control(
+        &self,
+        id: &str,
+        part: u32,
+        worker: &str,
+        attempt: u32,
+        progress: Option<FrameProgress>,
+        lease_ms: i64,
+    ) -> Result<Control, StoreError> {
+        let now = now_ms();
+        let q = match progress {
+            Some(_) => "UPDATE job_parts SET lease_until = $1, updated_at = $2, frames_done = $3, frames_total = $4 WHERE job_id = $5 AND part = $6 AND worker = $7 AND attempts = $8 AND state = 'running' RETURNING job_id",
+            None => "UPDATE job_parts SET lease_until = $1, updated_at = $2 WHERE job_id = $3 AND part = $4 AND worker = $5 AND attempts = $6 AND state = 'running' RETURNING job_id",
+        };
+        let mut query = sqlx::query(q).bind(now + lease_ms).bind(now);
+        if let Some(p) = progress {
+            query = query.bind(p.done).bind(p.total);
+        }
+        let held = query
+            .bind(id)
+            .bind(part as i64)
+            .bind(worker)
+            .bind(attempt as i64)
+            .fetch_optional(&self.pool)
+            .await?;
+        if held.is_none() {
+            return Ok(Control::Lost);
+        }
+        if progress.is_some() {
+            let sums = sqlx::query("SELECT CAST(SUM(frames_done) AS BIGINT) AS done, CAST(SUM(frames_total) AS BIGINT) AS total, COUNT(frames_total) AS known, COUNT(*) AS n FROM job_parts WHERE job_id = $1")
+                .bind(id)
+                .fetch_one(&self.pool)
+                .await?;
+            let done: i64 = sums.get::<Option<i64>, _>("done").unwrap_or(0);
+            let total = if sums.get::<i64, _>("known") == sums.get::<i64, _>("n") {
+                sums.get::<Option<i64>, _>("total")
+            } else {
+                None
+            };
+            let started: Option<i64> = sqlx::query_scalar("SELECT started_at FROM jobs WHERE id = $1")
+                .bind(id)
+                .fetch_optional(&self.pool)
+                .await?
+                .flatten();
+            let secs = started.map_or(0.0, |s| (now - s) as f64 / 1e3);
+            let fps = if secs > 0.0 { done as f64 / secs } else { 0.0 };
+            sqlx::query("UPDATE jobs SET frames_done = $1, frames_total = $2, frames_per_second = $3, updated_at = $4 WHERE id = $5 AND state = 'running'")
+                .persistent(false)
+                .bind(done)
+                .bind(total)
+                .bind(fps)
+                .bind(now)
+                .bind(id)
+                .execute(&self.pool)
+                .await?;
+        }
+        let job: Option<AnyRow> =
+            sqlx::query("SELECT state, cancel_requested FROM jobs WHERE id = $1")
+                .bind(id)
+                .fetch_optional(&self.pool)
+                .await?;
+        Ok(match job {
+            Some(r) if r.get::<String, _>("state") != "running" => Control::Lost,
+            Some(r) if r.get::<i64, _>("cancel_requested") != 0 => Control::Cancel,
+            Some(_) => Control::Continue,
+            None => Control::Lost,
+        })
+    }
+
+    /// Records a part as done (its dataset under `result_dir`), only if `worker` still holds
+    /// this attempt of it. The job becomes ready to assemble with its last part.
+    pub async fn part_complete(
+        &self,
+        id: &str,
+        part: u32,
+        worker: &str,
+        attempt: u32,
+        result_dir: &str,
+        fetched_bytes: Option<u64>,
+    ) -> Result<bool, StoreError> {
+        let now = now_ms();
+        let mut tx = self.write_tx().await?;
+        let r = sqlx::query("UPDATE job_parts SET state = 'succeeded', lease_until = NULL, result_dir = $1, fetched_bytes = $2, frames_done = COALESCE(frames_total, frames_done), updated_at = $3 WHERE job_id = $4 AND part = $5 AND worker = $6 AND attempts = $7 AND state = 'running'")
+            .persistent(false)
+            .bind(result_dir)
+            .bind(fetched_bytes.map(|b| b as i64))
+            .bind(now)
+            .bind(id)
+            .bind(part as i64)
+            .bind(worker)
+            .bind(attempt as i64)
+            .execute(&mut *tx)
+            .await?;
+        if r.rows_affected() == 0 {
+            return Ok(false);
+        }
+        sqlx::query("UPDATE jobs SET updated_at = $1 WHERE id = $2")
+            .bind(now)
+            .bind(id)
+            .execute(&mut *tx)
+            .await?;
+        self.notify_work(&mut *tx).await?;
+        tx.commit().await?;
+        Ok(true)
+    }
+
+    /// Ends a split job from one of its parts (failed with `error`, or canceled), only if
+    /// `worker` holds that part.
+    pub async fn part_finish(
+        &self,
+        id: &str,
+        part: u32,
+        worker: &str,
+        attempt: u32,
+        state: JobState,
+        error: Option<&str>,
+    ) -> Result<bool, StoreError> {
+        let now = now_ms();
+        let mut tx = self.write_tx().await?;
+        let r = sqlx::query("UPDATE job_parts SET state = 'queued', worker = NULL, lease_until = NULL, updated_at = $1 WHERE job_id = $2 AND part = $3 AND worker = $4 AND attempts = $5 AND state = 'running'")
+            .bind(now)
+            .bind(id)
+            .bind(part as i64)
+            .bind(worker)
+            .bind(attempt as i64)
+            .execute(&mut *tx)
+            .await?;
+        if r.rows_affected() == 0 {
+            return Ok(false);
+        }
+        sqlx::query("UPDATE jobs SET state = $1, error = $2, worker = NULL, lease_until = NULL, finished_at = $3, updated_at = $4 WHERE id = $5 AND state = 'running'")
+            .bind(state.as_str())
+            .bind(error)
+            .bind(now)
+            .bind(now)
+            .bind(id)
+            .execute(&mut *tx)
+            .await?;
+        tx.commit().await?;
+        Ok(true)
+    }
+
+    /// Hands a held part back to the queue without counting the attempt.
+    pub async fn part_release(
+        &self,
+        id: &str,
+        part: u32,
+        worker: &str,
+        attempt: u32,
+    ) -> Result<bool, StoreError> {
+        let r = sqlx::query("UPDATE job_parts SET state = 'queued', attempts = attempts - 1, worker = NULL, lease_until = NULL, frames_done = 0, updated_at = $1 WHERE job_id = $2 AND part = $3 AND worker = $4 AND attempts = $5 AND state = 'running'")
+            .bind(now_ms())
+            .bind(id)
+            .bind(part as i64)
+            .bind(worker)
+            .bind(attempt as i64)
+            .execute(&self.pool)
+            .await?;
+        if r.rows_affected() > 0 {
+            self.notify_work(&self.pool).await?;
+        }
+        Ok(r.rows_affected() > 0)
+    }
+
+    /// How a job was split, and its parts (none for a job labelled whole).
+    pub async fn job_parts(&self, id: &str) -> Result<JobParts, StoreError> {
+        let job = sqlx::query("SELECT parts, split_by, split_fetched_bytes FROM jobs WHERE id = $1")
+            .bind(id)
+            .fetch_optional(&self.pool)
+            .await?
+            .ok_or_else(|| StoreError::NotFound(format!("no job {id}")))?;
+        let rows = sqlx::query("SELECT part, state, first_frame, attempts, worker, frames_done, frames_total, fetched_bytes FROM job_parts WHERE job_id = $1 ORDER BY part")
+            .bind(id)
+            .fetch_all(&self.pool)
+            .await?;
+        Ok(JobParts {
+            parts: job.get("parts"),
+            split_by: job.get("split_by"),
+            split_fetched_bytes: job.get("split_fetched_bytes"),
+            items: rows
+                .iter()
+                .map(|r| JobPart {
+                    part: r.get("part"),
+                    state: r.get("state"),
+                    first_frame: r.get("first_frame"),
+                    attempts: r.get("attempts"),
+                    worker: r.get("worker"),
+                    frames_done: r.get("frames_done"),
+                    frames_total: r.get("frames_total"),
+                    fetched_bytes: r.get("fetched_bytes"),
+                })
+                .collect(),
+        })
     }
 
     async fn control(

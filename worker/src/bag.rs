@@ -421,6 +421,90 @@ pub fn mcap_chunk_records(path: &Path) -> Result<Option<Vec<(u64, u64)>>, BagErr
         }))
 }
 
+/// A chunk's message index records (every channel's), as (offset, length): they lie right
+/// after the chunk and give each message's log time without reading the chunk.
+fn message_index_range(c: &mcap::records::ChunkIndex) -> Option<(u64, u64)> {
+    let start = c.message_index_offsets.values().min()?;
+    Some((*start, c.message_index_length))
+}
+
+/// The chunks a part of a split run reads (see `crate::split`): those whose log times overlap
+/// `first..=last`, as (offset, length). `None` as for [`mcap_chunk_records`].
+pub fn mcap_window_records(
+    path: &Path,
+    first: u64,
+    last: u64,
+) -> Result<Option<Vec<(u64, u64)>>, BagError> {
+    Ok(indexed_summary(path)?.map(|s| {
+        s.chunk_indexes
+            .iter()
+            .filter(|c| c.message_end_time >= first && c.message_start_time <= last)
+            .map(|c| (c.chunk_start_offset, c.chunk_length))
+            .collect()
+    }))
+}
+
+/// What splitting a bag reads (see `crate::split`), as (offset, length): every chunk's message
+/// index records, the chunks holding `/tf_static`, and for each CameraInfo topic the chunks
+/// that can hold its first message. `None` as for [`mcap_chunk_records`].
+pub fn mcap_split_records(path: &Path) -> Result<Option<Vec<(u64, u64)>>, BagError> {
+    let Some(s) = indexed_summary(path)? else {
+        return Ok(None);
+    };
+    let mut out: Vec<(u64, u64)> = s
+        .chunk_indexes
+        .iter()
+        .filter_map(message_index_range)
+        .collect();
+    for c in s.channels.values() {
+        let info = c.schema.as_ref().map(|s| s.name.as_str()) == Some(msgs::types::CAMERA_INFO)
+            || c.schema.as_ref().map(|s| s.name.as_str()) == Some("sensor_msgs/CameraInfo");
+        if c.topic == "/tf_static" {
+            out.extend(chunks_with(&s, c.id, u64::MAX));
+        } else if info {
+            if let Some(bound) = first_bound(&s, c.id) {
+                out.extend(chunks_with(&s, c.id, bound));
+            }
+        }
+    }
+    Ok(Some(out))
+}
+
+/// The summary of an MCAP file read by ranges: `None` without a chunk index or statistics.
+fn indexed_summary(path: &Path) -> Result<Option<mcap::Summary>, BagError> {
+    let file = std::fs::File::open(path).map_err(io_err(path))?;
+    // SAFETY: read-only map of a file this process just wrote; see `Bag::open`.
+    let map = unsafe { Mmap::map(&file) }.map_err(io_err(path))?;
+    plain_summary(&map).map_err(|message| BagError::McapSummary {
+        path: path.to_path_buf(),
+        message,
+    })?;
+    let summary = mcap::Summary::read(&map).map_err(|source| BagError::Mcap {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    Ok(summary.filter(|s| !s.chunk_indexes.is_empty() && s.stats.is_some()))
+}
+
+/// The chunks holding channel `id` that start at or before `until`.
+fn chunks_with(s: &mcap::Summary, id: u16, until: u64) -> Vec<(u64, u64)> {
+    s.chunk_indexes
+        .iter()
+        .filter(|c| c.message_index_offsets.contains_key(&id) && c.message_start_time <= until)
+        .map(|c| (c.chunk_start_offset, c.chunk_length))
+        .collect()
+}
+
+/// A log time no earlier than channel `id`'s first message: the earliest end of a chunk
+/// holding it (every such chunk has one of its messages at or before its end).
+fn first_bound(s: &mcap::Summary, id: u16) -> Option<u64> {
+    s.chunk_indexes
+        .iter()
+        .filter(|c| c.message_index_offsets.contains_key(&id))
+        .map(|c| c.message_end_time)
+        .min()
+}
+
 impl Bag {
     pub fn open(path: &Path) -> Result<Bag, BagError> {
         let meta = std::fs::metadata(path).map_err(io_err(path))?;
@@ -595,6 +679,85 @@ impl Bag {
             });
         }
         range
+    }
+
+    /// Log times of every message of `topic`, ascending, from the MCAP message indexes alone
+    /// (no chunk is read). `None` unless every file is an MCAP with a chunk index.
+    pub fn indexed_log_times(&self, topic: &str) -> Result<Option<Vec<u64>>, BagError> {
+        use mcap::records::{op, Record};
+        let mut out = Vec::new();
+        for f in &self.files {
+            let Storage::Mcap(m) = &f.storage else {
+                return Ok(None);
+            };
+            let Some(s) = m.summary.as_ref().filter(|s| !s.chunk_indexes.is_empty()) else {
+                return Ok(None);
+            };
+            let bad = |message: String| BagError::McapSummary {
+                path: f.path.clone(),
+                message,
+            };
+            for c in s.channels.values().filter(|c| c.topic == topic) {
+                for chunk in &s.chunk_indexes {
+                    let Some(&at) = chunk.message_index_offsets.get(&c.id) else {
+                        continue;
+                    };
+                    let head = at
+                        .checked_add(9)
+                        .filter(|&e| e <= m.map.len() as u64)
+                        .ok_or_else(|| bad(format!("message index at {at} is past the end")))?;
+                    let at = at as usize;
+                    if m.map[at] != op::MESSAGE_INDEX {
+                        return Err(bad(format!("no message index at {at}")));
+                    }
+                    let len = u64::from_le_bytes(m.map[at + 1..at + 9].try_into().expect("8"));
+                    let end = head
+                        .checked_add(len)
+                        .filter(|&e| e <= m.map.len() as u64)
+                        .ok_or_else(|| bad(format!("message index at {at} runs past the end")))?;
+                    let body = &m.map[head as usize..end as usize];
+                    match mcap::parse_record(op::MESSAGE_INDEX, body) {
+                        Ok(Record::MessageIndex(ix)) => {
+                            out.extend(ix.records.iter().map(|e| e.log_time))
+                        }
+                        Ok(_) => return Err(bad(format!("no message index at {at}"))),
+                        Err(source) => {
+                            return Err(BagError::Mcap {
+                                path: f.path.clone(),
+                                source,
+                            })
+                        }
+                    }
+                }
+            }
+        }
+        out.sort_unstable();
+        Ok(Some(out))
+    }
+
+    /// A log time at or after the first message of `topic` in a bag of one MCAP file with a
+    /// chunk index (`u64::MAX` otherwise): reading up to it is enough to see that message.
+    pub fn first_message_bound(&self, topic: &str) -> u64 {
+        let [f] = self.files.as_slice() else {
+            return u64::MAX;
+        };
+        let Storage::Mcap(m) = &f.storage else {
+            return u64::MAX;
+        };
+        let Some(s) = m.summary.as_ref() else {
+            return u64::MAX;
+        };
+        s.channels
+            .values()
+            .filter(|c| c.topic == topic)
+            .filter_map(|c| first_bound(s, c.id))
+            .min()
+            .unwrap_or(u64::MAX)
+    }
+
+    /// Number of files (a split rosbag2 directory has several).
+    pub fn file_count(&self) -> usize {
+        self.files.len()
     }
 
     /// Topics with their types and message counts, in name order.

@@ -118,6 +118,8 @@ pub struct DatasetWriter {
     frames: Vec<FrameRow>,
     metadata: Vec<KeyValue>,
     overwrite: bool,
+    /// Further files of the dataset (a split run's `part.json`), written by `finish`.
+    extra: Vec<(String, Vec<u8>)>,
 }
 
 fn out_err(path: &Path, message: impl std::fmt::Display) -> DatasetError {
@@ -188,6 +190,7 @@ impl DatasetWriter {
             frames: Vec::new(),
             metadata,
             overwrite,
+            extra: Vec::new(),
         })
     }
 
@@ -270,6 +273,28 @@ impl DatasetWriter {
         };
         self.frames.push(row);
         Ok((row, self.boxes[first_box..].to_vec()))
+    }
+
+    /// Appends rows of `points.parquet` as they are (assembling a split run's parts).
+    pub fn write_points(&mut self, batch: &RecordBatch) -> Result<(), DatasetError> {
+        if let Some(w) = self.points.as_mut() {
+            w.write(batch).map_err(|source| DatasetError::Parquet {
+                file: "points.parquet",
+                source,
+            })?;
+        }
+        Ok(())
+    }
+
+    /// Appends rows of `frames.parquet` and `boxes.parquet`, in frame order.
+    pub fn push_rows(&mut self, frames: Vec<FrameRow>, boxes: Vec<BoxRow>) {
+        self.frames.extend(frames);
+        self.boxes.extend(boxes);
+    }
+
+    /// One more file of the dataset, written beside the tables by `finish`.
+    pub fn add_file(&mut self, name: &str, data: Vec<u8>) {
+        self.extra.push((name.to_string(), data));
     }
 
     fn write_table(&self, name: &'static str, batch: RecordBatch) -> Result<(), DatasetError> {
@@ -360,12 +385,14 @@ impl DatasetWriter {
         let text = serde_json::to_string_pretty(summary).map_err(|e| out_err(tmp.path(), e))?;
         std::fs::write(tmp.path().join("summary.json"), text + "\n")
             .map_err(|e| out_err(tmp.path(), e))?;
-        for name in [
-            "points.parquet",
-            "boxes.parquet",
-            "frames.parquet",
-            "summary.json",
-        ] {
+        for (name, data) in &self.extra {
+            std::fs::write(tmp.path().join(name), data).map_err(|e| out_err(tmp.path(), e))?;
+        }
+        let names = ["points.parquet", "boxes.parquet", "frames.parquet", "summary.json"];
+        for name in names
+            .into_iter()
+            .chain(self.extra.iter().map(|(n, _)| n.as_str()))
+        {
             File::open(tmp.path().join(name))
                 .and_then(|f| f.sync_all())
                 .map_err(|e| out_err(tmp.path(), e))?;

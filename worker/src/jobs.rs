@@ -22,6 +22,21 @@ pub struct Claim {
     /// Where this attempt writes its dataset; each attempt has its own directory, so a worker
     /// that lost its lease can never mix its files into another attempt's.
     pub out_dir: PathBuf,
+    pub work: Work,
+    /// Bytes read from an object store to make the claim (none without one).
+    pub fetched_bytes: Option<u64>,
+}
+
+/// What a claim asks for.
+#[derive(Debug, Clone)]
+pub enum Work {
+    /// Label the bag.
+    Run,
+    /// Label one part of the bag (`crate::split`); `attempt` is the part's.
+    Part(crate::split::Part),
+    /// Assemble a split job from its parts' datasets (in part order); the job has taken
+    /// `wall` so far.
+    Assemble { parts: Vec<PathBuf>, wall: Duration },
 }
 
 /// What the queue says about a held job.
@@ -64,6 +79,10 @@ pub trait JobQueue: Sync {
     fn canceled(&self, claim: &Claim, worker: &str) -> Result<(), QueueError>;
     /// Hands the job back to the queue untouched (the worker is shutting down).
     fn release(&self, claim: &Claim, worker: &str) -> Result<(), QueueError>;
+    /// An assembly found that the parts do not add up to a whole run: label the bag whole.
+    fn unsplit(&self, claim: &Claim, worker: &str, reason: &str) -> Result<(), QueueError> {
+        self.fail(claim, worker, reason)
+    }
     /// Waits after a claim found nothing: `idle` by default; a queue that can be told of new
     /// jobs may return as soon as one is queued and wait longer otherwise.
     fn wait_for_work(&self, idle: Duration) {
@@ -220,6 +239,22 @@ impl Progress for JobProgress<'_> {
     }
 }
 
+enum Ran {
+    Run(crate::Summary),
+    Assembled(crate::split::Assembled),
+}
+
+enum Failure {
+    Run(Error),
+    Assemble(crate::split::AssembleError),
+}
+
+impl From<crate::split::AssembleError> for Failure {
+    fn from(e: crate::split::AssembleError) -> Self {
+        Failure::Assemble(e)
+    }
+}
+
 /// Runs one claimed job to its end state.
 pub fn run_claim(
     queue: &dyn JobQueue,
@@ -265,13 +300,31 @@ pub fn run_claim(
             overwrite: true,
             ..Default::default()
         };
-        let r = crate::run(
-            &claim.bag,
-            &claim.out_dir,
-            &claim.config,
-            &run_opts,
-            &progress,
-        );
+        let r = match &claim.work {
+            Work::Assemble { parts, wall } => {
+                crate::split::assemble(parts, &claim.out_dir, *wall)
+                    .map(Ran::Assembled)
+                    .map_err(Failure::from)
+            }
+            work => {
+                let run_opts = RunOptions {
+                    part: match work {
+                        Work::Part(p) => Some(p.clone()),
+                        _ => None,
+                    },
+                    ..run_opts
+                };
+                crate::run(
+                    &claim.bag,
+                    &claim.out_dir,
+                    &claim.config,
+                    &run_opts,
+                    &progress,
+                )
+                .map(Ran::Run)
+                .map_err(Failure::Run)
+            }
+        };
         done.store(true, Ordering::SeqCst);
         r
     });
@@ -282,7 +335,29 @@ pub fn run_claim(
             let _ = std::fs::remove_dir_all(&claim.out_dir);
             Ok(())
         }
-        (Ok(summary), _) => {
+        (Ok(Ran::Assembled(a)), _) => {
+            let boxes = a.frames.iter().flat_map(|f| f.boxes.iter().cloned()).collect();
+            tracing::info!(frames = a.frames.len(), "assembled");
+            queue.complete(
+                claim,
+                worker,
+                &JobResult {
+                    summary: a.summary,
+                    frames: a.frames,
+                    boxes,
+                },
+            )
+        }
+        (Err(Failure::Assemble(crate::split::AssembleError::Mismatch(m))), _) => {
+            tracing::warn!("parts do not add up ({m}); the bag is labelled whole");
+            queue.unsplit(claim, worker, &m)
+        }
+        (Err(Failure::Assemble(e)), _) => {
+            let reason = format!("assembling the parts: {e}");
+            tracing::warn!("failed: {reason}");
+            queue.fail(claim, worker, &reason)
+        }
+        (Ok(Ran::Run(summary)), _) => {
             let frames = progress.frames.into_inner().unwrap_or_default();
             let boxes = frames
                 .iter()
@@ -300,19 +375,19 @@ pub fn run_claim(
                 },
             )
         }
-        (Err(Error::Canceled), Some(Stop::Cancel)) => {
+        (Err(Failure::Run(Error::Canceled)), Some(Stop::Cancel)) => {
             tracing::info!("canceled");
             queue.canceled(claim, worker)
         }
-        (Err(Error::Canceled), Some(Stop::Lost)) => {
+        (Err(Failure::Run(Error::Canceled)), Some(Stop::Lost)) => {
             tracing::warn!("lease lost; another worker has the job");
             Ok(())
         }
-        (Err(Error::Canceled), Some(Stop::Shutdown)) => {
+        (Err(Failure::Run(Error::Canceled)), Some(Stop::Shutdown)) => {
             tracing::info!("shutting down: job handed back");
             queue.release(claim, worker)
         }
-        (Err(e), _) => {
+        (Err(Failure::Run(e)), _) => {
             let reason = e.to_string();
             tracing::warn!("failed: {reason}");
             queue.fail(claim, worker, &reason)

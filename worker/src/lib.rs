@@ -29,6 +29,7 @@ pub mod pipeline;
 pub mod plan;
 pub mod rectify;
 pub mod ros1;
+pub mod split;
 pub mod view;
 pub mod wire;
 

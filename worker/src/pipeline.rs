@@ -21,7 +21,7 @@ use crate::fusion::{label_frame, CameraView, FrameLabels};
 use crate::image::{decode_compressed, decode_raw};
 use crate::kitti::Label2Boxes;
 use crate::msgs::{self, types, CompressedImage, Image, PointCloud2};
-use crate::plan::{plan, Plan};
+use crate::plan::Plan;
 use crate::rectify::{large_box_filter, Rectifier};
 use crate::Error;
 
@@ -36,6 +36,9 @@ pub struct RunOptions {
     /// file (`.json` or `.parquet`, `schemas/detections.schema.json`), to replace the
     /// detector later with `detections.file`.
     pub write_detections: Option<PathBuf>,
+    /// Label only this part of the bag (a split run, `crate::split`): its frames keep the
+    /// whole bag's numbers and the dataset gets the part's record (`part.json`).
+    pub part: Option<crate::split::Part>,
 }
 
 /// What a finished frame reports, in frame order.
@@ -226,9 +229,16 @@ fn read_frames(
         Ok(())
     };
 
-    bag.read(&topics, |m| -> Result<(), Error> {
+    let (first, last) = plan.window.map_or((0, u64::MAX), |w| w.images);
+    bag.read_window(&topics, first, last, |m| -> Result<(), Error> {
         if abort.is_set() {
             return Err(Error::Canceled);
+        }
+        if let Some(w) = &plan.window {
+            // The plan's own filter, so that the n-th sweep read is the plan's n-th.
+            if !w.keeps(m.topic == plan.lidar_topic, m.log_time) {
+                return Ok(());
+            }
         }
         if m.topic == plan.lidar_topic {
             let frame = plan.frame_of_cloud[cloud_count];
@@ -418,6 +428,11 @@ pub fn run(
     progress: &dyn Progress,
 ) -> Result<Summary, Error> {
     cfg.validate()?;
+    if opts.part.is_some() && cfg.detections.is_some() {
+        return Err(Error::Topics(
+            "a run with detections from outside is not split into parts".into(),
+        ));
+    }
     let wall = Instant::now();
     let bag = Bag::open(bag_path)?;
     let threads = if cfg.threads == 0 {
@@ -441,7 +456,7 @@ pub fn run(
         let builders: Vec<_> = (0..sessions)
             .map(|_| s.spawn(|| Detector::new(&cfg.detector, opts.runtime.as_deref())))
             .collect();
-        let plan = plan(&bag, cfg);
+        let plan = crate::plan::plan_part(&bag, cfg, opts.part.as_ref());
         let detectors: Result<Vec<Detector>, Error> = builders
             .into_iter()
             .map(|b| {
@@ -586,6 +601,8 @@ pub fn run(
         ],
     )?;
 
+    let frame_offset = plan.window.map_or(0, |w| w.frame_offset);
+    let mut part_frames: Vec<crate::split::PartFrame> = Vec::new();
     let abort = Abort(AtomicBool::new(false));
     let (job_tx, job_rx): (Sender<FrameJob>, Receiver<FrameJob>) = bounded(threads * 2);
     let (res_tx, res_rx) = bounded::<Result<FrameResult, Error>>(threads * 2);
@@ -672,7 +689,7 @@ pub fn run(
             while let Some(res) = reorder.remove(&next) {
                 let t = Instant::now();
                 let (row, boxes) = match writer.write_frame(
-                    res.frame,
+                    res.frame + frame_offset,
                     &res.cloud,
                     &res.labels,
                     &class_names,
@@ -713,6 +730,29 @@ pub fn run(
                 }
                 if fp.images.iter().all(Option::is_none) {
                     agg.3 += 1;
+                }
+                if opts.part.is_some() {
+                    let t = &res.labels.timings;
+                    part_frames.push(crate::split::PartFrame {
+                        frame: row.frame,
+                        stamp_ns: fp.stamp_ns,
+                        images: fp
+                            .images
+                            .iter()
+                            .zip(&plan.cameras)
+                            .map(|(i, c)| i.map(|i| (c.log_times[i], c.stamps[i])))
+                            .collect(),
+                        cameras: fp
+                            .images
+                            .iter()
+                            .zip(&camera_names)
+                            .filter(|(img, _)| img.is_some())
+                            .map(|(_, n)| n.clone())
+                            .collect(),
+                        decode_ms: res.decode.as_secs_f64() * 1e3,
+                        detect_ms: res.detect.as_secs_f64() * 1e3,
+                        fuse_ms: (t.project + t.denoise + t.boxes).as_secs_f64() * 1e3,
+                    });
                 }
                 agg.0 += res.cloud.len() as u64;
                 agg.1 += res.labels.num_candidates as u64;
@@ -807,6 +847,26 @@ pub fn run(
         Some(w) => Some(w.write(&format!("lidarlabel run of {}", bag_path.display()))?),
         None => None,
     };
+    if let Some(part) = &opts.part {
+        let record = crate::split::PartRecord {
+            index: part.index,
+            count: part.count,
+            frame_offset: part.frame_offset,
+            tolerance_ns: (cfg.sync.tolerance_ms * 1e6) as i64,
+            cameras: plan
+                .cameras
+                .iter()
+                .map(|c| crate::split::PartCamera {
+                    topic: c.topic.clone(),
+                    time_offset_ns: c.time_offset_ns,
+                    seen: c.log_times.iter().copied().zip(c.stamps.iter().copied()).collect(),
+                })
+                .collect(),
+            frames: std::mem::take(&mut part_frames),
+        };
+        let data = serde_json::to_vec(&record).map_err(|e| Error::Thread(e.to_string()))?;
+        writer.add_file(crate::split::PART_RECORD, data);
+    }
     writer.finish(&json)?;
     if let Some(p) = pending {
         p.commit()?;

@@ -36,6 +36,8 @@ pub struct CameraPlan {
     pub calibration_source: String,
     /// Header stamps of the images, in bag order (without the time offset).
     pub stamps: Vec<i64>,
+    /// Log times of the images, in bag order.
+    pub log_times: Vec<u64>,
 }
 
 impl CameraPlan {
@@ -73,6 +75,32 @@ pub struct Plan {
     pub frame_of_cloud: Vec<u32>,
     pub frames: Vec<FramePlan>,
     pub topics: Vec<TopicInfo>,
+    /// In a part of a split run: its window, read instead of the whole bag (`crate::split`).
+    pub window: Option<Window>,
+}
+
+/// The messages a part of a split run reads: sweeps with log times in `clouds`, images in
+/// `images` (both inclusive); its frames are numbered from `frame_offset`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Window {
+    pub clouds: (u64, u64),
+    pub images: (u64, u64),
+    pub frame_offset: u32,
+}
+
+impl Window {
+    pub fn of(part: &crate::split::Part) -> Window {
+        Window {
+            clouds: part.clouds,
+            images: part.images,
+            frame_offset: part.frame_offset,
+        }
+    }
+
+    /// Whether a message of the read is one of the window's: a sweep in its sweeps' window.
+    pub fn keeps(&self, lidar: bool, log_time: u64) -> bool {
+        !lidar || (self.clouds.0..=self.clouds.1).contains(&log_time)
+    }
 }
 
 fn list(topics: &[TopicInfo]) -> String {
@@ -125,6 +153,18 @@ impl Plan {
 }
 
 pub fn plan(bag: &Bag, cfg: &Config) -> Result<Plan, Error> {
+    plan_part(bag, cfg, None)
+}
+
+/// The plan of one part of a split run (`None`: the whole bag). A part reads the split's
+/// context messages (`/tf_static`, the first CameraInfo of each topic) and then only its
+/// window of the bag.
+pub fn plan_part(
+    bag: &Bag,
+    cfg: &Config,
+    part: Option<&crate::split::Part>,
+) -> Result<Plan, Error> {
+    let window = part.map(Window::of);
     let topics = bag.topics()?;
     let of_type = |ty: &[&str]| -> Vec<&TopicInfo> {
         topics
@@ -275,7 +315,8 @@ pub fn plan(bag: &Bag, cfg: &Config) -> Result<Plan, Error> {
         .collect();
     let mut cam_info: BTreeMap<String, CameraInfo> = BTreeMap::new();
     let mut tf = TfTree::default();
-    bag.read(&wanted, |m| -> Result<(), Error> {
+    let mut img_log: Vec<Vec<u64>> = vec![Vec::new(); camera_topics.len()];
+    let mut handle = |m: crate::bag::MessageRef<'_>| -> Result<(), Error> {
         if m.topic == lidar_topic {
             let h: HeaderOnly =
                 msgs::decode(types::POINT_CLOUD2, m.data).map_err(decode_err(m.topic))?;
@@ -284,6 +325,7 @@ pub fn plan(bag: &Bag, cfg: &Config) -> Result<Plan, Error> {
         } else if let Some(&ci) = cam_index.get(m.topic) {
             let h: HeaderOnly = msgs::decode(types::IMAGE, m.data).map_err(decode_err(m.topic))?;
             img_stamps[ci].push(h.header.stamp.to_ns());
+            img_log[ci].push(m.log_time);
             img_frame[ci].get_or_insert(h.header.frame_id);
             if need_size[ci] && img_size[ci].is_none() {
                 img_size[ci] = Some(if m.type_name == types::COMPRESSED_IMAGE {
@@ -319,7 +361,29 @@ pub fn plan(bag: &Bag, cfg: &Config) -> Result<Plan, Error> {
             }
         }
         Ok(())
-    })?;
+    };
+    match (part, window) {
+        (Some(part), Some(w)) => {
+            for c in &part.context {
+                handle(crate::bag::MessageRef {
+                    topic: &c.topic,
+                    type_name: &c.type_name,
+                    log_time: c.log_time,
+                    data: &c.data,
+                    wire: crate::bag::Wire::Cdr,
+                })?;
+            }
+            let mut own: HashSet<String> = camera_topics.iter().map(|t| t.name.clone()).collect();
+            own.insert(lidar_topic.clone());
+            bag.read_window(&own, w.images.0, w.images.1, |m| {
+                if w.keeps(m.topic == lidar_topic, m.log_time) {
+                    handle(m)?;
+                }
+                Ok::<(), Error>(())
+            })?;
+        }
+        _ => bag.read(&wanted, handle)?,
+    }
 
     let mut cameras = Vec::new();
     for (ci, cam) in camera_topics.iter().enumerate() {
@@ -389,6 +453,7 @@ pub fn plan(bag: &Bag, cfg: &Config) -> Result<Plan, Error> {
             cam_from_lidar,
             calibration_source,
             stamps: std::mem::take(&mut img_stamps[ci]),
+            log_times: std::mem::take(&mut img_log[ci]),
         });
     }
     let lidar_frame_id = lidar_frame_id.unwrap_or_default();
@@ -445,6 +510,7 @@ pub fn plan(bag: &Bag, cfg: &Config) -> Result<Plan, Error> {
         frame_of_cloud,
         frames,
         topics,
+        window,
     };
     // Fail before any work when a camera cannot be placed relative to the LiDAR.
     if let Some(first) = plan.frames.first() {

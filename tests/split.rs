@@ -1,0 +1,159 @@
+//! A bag cut into parts (`lidarlabel_worker::split`), each labelled on its own window of the
+//! bag, assembles into the dataset of one whole run; the parts read a fraction of the bag;
+//! parts that do not add up are refused.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use lidarlabel_worker::bag::{self, Bag};
+use lidarlabel_worker::split::{self, AssembleError, Part, PartRecord, PART_RECORD};
+use lidarlabel_worker::{run, Config, RunOptions};
+
+fn seq20() -> PathBuf {
+    common::bag("kitti_raw_seq20")
+}
+
+fn cfg() -> Config {
+    let mut c = common::config();
+    c.threads = 2;
+    c
+}
+
+fn run_parts(parts: &[Part], out: &Path) -> Vec<PathBuf> {
+    parts
+        .iter()
+        .map(|p| {
+            let dir = out.join(format!("part-{}", p.index));
+            let opts = RunOptions {
+                part: Some(p.clone()),
+                ..Default::default()
+            };
+            let s = run(&seq20(), &dir, &cfg(), &opts, &lidarlabel_worker::pipeline::Quiet)
+                .unwrap_or_else(|e| panic!("part {}: {e}", p.index));
+            assert!(s.frames > 0, "part {} labelled nothing", p.index);
+            dir
+        })
+        .collect()
+}
+
+fn same_tables(a: &Path, b: &Path) {
+    assert_eq!(common::read_frames(a), common::read_frames(b), "frames differ");
+    assert_eq!(common::read_boxes(a), common::read_boxes(b), "boxes differ");
+    assert_eq!(common::read_points(a), common::read_points(b), "points differ");
+}
+
+#[test]
+fn three_parts_assemble_into_the_whole_run_and_read_a_third_of_the_bag_each() {
+    let tmp = common::scratch("split");
+    let whole = tmp.path().join("whole");
+    let summary = run(&seq20(), &whole, &cfg(), &RunOptions::default(), &lidarlabel_worker::pipeline::Quiet)
+        .expect("whole run");
+    assert_eq!(summary.frames, 20);
+
+    let b = Bag::open(&seq20()).unwrap();
+    let parts = split::plan_split(&b, &cfg(), 3).expect("kitti_raw_seq20 splits");
+    assert_eq!(parts.len(), 3);
+    // 20 sweeps in 3: 0..6, 6..13, 13..20, numbered as in the whole run.
+    let offsets: Vec<u32> = parts.iter().map(|p| p.frame_offset).collect();
+    assert_eq!(offsets, [0, 6, 13]);
+    // The sweeps' windows tile the log-time axis; the images' overlap by the margin.
+    assert_eq!(parts[0].clouds.0, 0);
+    assert_eq!(parts[2].clouds.1, u64::MAX);
+    for w in parts.windows(2) {
+        assert_eq!(w[0].clouds.1 + 1, w[1].clouds.0);
+        assert!(w[0].images.1 >= w[0].clouds.0 && w[1].images.0 <= w[1].clouds.0);
+    }
+    // The calibration every part needs: /tf_static and the one CameraInfo topic's first.
+    let ctx: Vec<&str> = parts[1].context.iter().map(|c| c.topic.as_str()).collect();
+    assert_eq!(ctx, ["/tf_static", "/kitti/camera_color_left/camera_info"]);
+
+    let dirs = run_parts(&parts, tmp.path());
+    let assembled = tmp.path().join("assembled");
+    let a = split::assemble(&dirs, &assembled, Duration::from_secs(1)).expect("assemble");
+    same_tables(&whole, &assembled);
+    assert_eq!(a.frames.len(), 20);
+    assert_eq!(
+        a.frames.iter().map(|f| f.row.frame).collect::<Vec<_>>(),
+        (0..20).collect::<Vec<_>>()
+    );
+    let whole_boxes: usize = common::read_boxes(&whole).len();
+    assert_eq!(a.frames.iter().map(|f| f.boxes.len()).sum::<usize>(), whole_boxes);
+    assert_eq!(a.summary["frames"], 20);
+    assert_eq!(a.summary["points"], summary.points);
+    assert_eq!(a.summary["objects"], summary.objects);
+    assert_eq!(a.summary["parts"], 3);
+    assert_eq!(
+        a.summary["cameras"][0]["frames_matched"],
+        summary.cameras[0].frames_matched
+    );
+
+    // What a part reads of the file: its window's chunks. What cutting reads: the message
+    // indexes and the chunks of the calibration.
+    let file = seq20().join("kitti_raw_seq20.mcap");
+    let size = std::fs::metadata(&file).unwrap().len();
+    let sum = |r: Vec<(u64, u64)>| r.iter().map(|(_, l)| l).sum::<u64>();
+    for p in &parts {
+        let read = sum(bag::mcap_window_records(&file, p.images.0, p.images.1).unwrap().unwrap());
+        eprintln!("part {}: {read} of {size} bytes", p.index);
+        assert!(
+            read * 100 < size * 45,
+            "part {} reads {read} of {size} bytes",
+            p.index
+        );
+    }
+    let cut = sum(bag::mcap_split_records(&file).unwrap().unwrap());
+    eprintln!("cut: {cut} of {size} bytes");
+    assert!(cut * 100 < size * 12, "cutting reads {cut} of {size} bytes");
+}
+
+#[test]
+fn parts_that_do_not_add_up_are_refused() {
+    let tmp = common::scratch("split-bad");
+    let b = Bag::open(&seq20()).unwrap();
+    let parts = split::plan_split(&b, &cfg(), 2).unwrap();
+    let dirs = run_parts(&parts, tmp.path());
+    let mismatch = |dirs: &[PathBuf], what: &str| match split::assemble(
+        dirs,
+        &tmp.path().join("out"),
+        Duration::ZERO,
+    ) {
+        Err(AssembleError::Mismatch(m)) => m,
+        Err(e) => panic!("{what}: {e}"),
+        Ok(_) => panic!("{what}: assembled"),
+    };
+    // Out of order.
+    let m = mismatch(&[dirs[1].clone(), dirs[0].clone()], "swapped");
+    assert!(m.contains("part 0 says it is 1 of 2"), "{m}");
+    // A part missing.
+    let m = mismatch(&dirs[..1], "one of two");
+    assert!(m.contains("1 of 2") || m.contains("says it is 0 of 2"), "{m}");
+    // A sweep paired with an image the whole run would not pair it with: part 1's first
+    // frame said to use the image part 0's last frame used.
+    let record = |d: &Path| -> PartRecord {
+        serde_json::from_str(&std::fs::read_to_string(d.join(PART_RECORD)).unwrap()).unwrap()
+    };
+    let last_of_0 = record(&dirs[0]).frames.last().unwrap().images[0];
+    let mut r1 = record(&dirs[1]);
+    r1.frames[0].images[0] = last_of_0;
+    std::fs::write(dirs[1].join(PART_RECORD), serde_json::to_vec(&r1).unwrap()).unwrap();
+    let m = mismatch(&dirs, "repaired");
+    assert!(m.contains("pairs with another image"), "{m}");
+    assert!(!tmp.path().join("out").exists(), "nothing is written on a refusal");
+}
+
+#[test]
+fn bags_that_cannot_be_cut_say_why() {
+    let ros1 = Bag::open(&common::bag("kitti_dev_ros1.bag")).unwrap();
+    let e = split::plan_split(&ros1, &cfg(), 3).unwrap_err();
+    assert!(e.contains("MCAP"), "{e}");
+    let mut with_boxes = cfg();
+    with_boxes.detections = Some(Default::default());
+    let seq = Bag::open(&seq20()).unwrap();
+    let e = split::plan_split(&seq, &with_boxes, 3).unwrap_err();
+    assert!(e.contains("detections"), "{e}");
+    // One part asked: nothing to cut.
+    let e = split::plan_split(&seq, &cfg(), 1).unwrap_err();
+    assert!(e.contains("one part"), "{e}");
+}

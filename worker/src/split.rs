@@ -1,0 +1,543 @@
+//! One long bag labelled by several workers at once: the bag is cut into parts by the log
+//! times of its sweeps, each part is an ordinary run over its own window of the bag (with the
+//! frame numbers of the whole bag), and the parts' datasets are assembled into one.
+//!
+//! A part reads only the chunks of its window, so a worker fetching the bag from object
+//! storage fetches only those. What every part needs from outside its window (`/tf_static`
+//! and the first CameraInfo of each topic: the calibration) is read once by [`plan_split`]
+//! and handed to each part as its [`ContextMessage`]s.
+//!
+//! A split run gives the dataset of a whole run when the sweeps' header stamps are in the
+//! order of their log times across part boundaries and every sweep pairs with an image that
+//! its part saw. [`assemble`] checks both from what each part recorded (`part.json`) and
+//! refuses ([`AssembleError::Mismatch`]) otherwise, so that the caller can run the bag whole.
+
+use std::collections::{BTreeMap, HashSet};
+use std::fs::File;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use serde::{Deserialize, Serialize};
+
+use crate::bag::Bag;
+use crate::config::Config;
+use crate::dataset::{BoxRow, DatasetWriter, FrameRow};
+use crate::msgs::types;
+use crate::pipeline::FrameReport;
+
+/// The most parts one bag is cut into.
+pub const MAX_PARTS: usize = 64;
+
+/// A message every part reads before its window (stored with the part, CDR).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ContextMessage {
+    pub topic: String,
+    pub type_name: String,
+    pub log_time: u64,
+    pub data: Vec<u8>,
+}
+
+/// One part of a split run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Part {
+    pub index: u32,
+    pub count: u32,
+    /// The number of the part's first frame: sweeps of the bag before its window.
+    pub frame_offset: u32,
+    /// Log times of the part's sweeps, inclusive.
+    pub clouds: (u64, u64),
+    /// Log times of the images the part reads, inclusive: its sweeps' ± the pairing margin.
+    pub images: (u64, u64),
+    pub context: Vec<ContextMessage>,
+}
+
+/// What a part records beside its dataset (`part.json`), for [`assemble`].
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct PartRecord {
+    pub index: u32,
+    pub count: u32,
+    pub frame_offset: u32,
+    pub tolerance_ns: i64,
+    pub cameras: Vec<PartCamera>,
+    pub frames: Vec<PartFrame>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct PartCamera {
+    pub topic: String,
+    pub time_offset_ns: i64,
+    /// (log time, header stamp) of every image the part read.
+    pub seen: Vec<(u64, i64)>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct PartFrame {
+    pub frame: u32,
+    pub stamp_ns: i64,
+    /// Per camera, (log time, header stamp) of the paired image.
+    pub images: Vec<Option<(u64, i64)>>,
+    pub cameras: Vec<String>,
+    pub decode_ms: f64,
+    pub detect_ms: f64,
+    pub fuse_ms: f64,
+}
+
+pub const PART_RECORD: &str = "part.json";
+
+/// Cuts `bag` into at most `parts` parts of about as many sweeps each. `Err` says why the
+/// bag is labelled whole instead (the caller runs it as one job).
+pub fn plan_split(bag: &Bag, cfg: &Config, parts: usize) -> Result<Vec<Part>, String> {
+    if cfg.detections.is_some() {
+        return Err("2D boxes from outside the run (detections) are read for the whole bag".into());
+    }
+    if bag.file_count() != 1 {
+        return Err("only a bag of one MCAP file is split".into());
+    }
+    let topics = bag.topics().map_err(|e| e.to_string())?;
+    if topics
+        .iter()
+        .any(|t| t.name == "/tf" && t.type_name == types::TF_MESSAGE && t.count > 0)
+    {
+        return Err("the bag has /tf (time-varying transforms), read for the whole bag".into());
+    }
+    let clouds: Vec<&str> = topics
+        .iter()
+        .filter(|t| t.type_name == types::POINT_CLOUD2)
+        .map(|t| t.name.as_str())
+        .collect();
+    let lidar = match (&cfg.lidar, clouds.as_slice()) {
+        (Some(l), _) => l.clone(),
+        (None, [one]) => one.to_string(),
+        _ => return Err("the LiDAR topic is not known before the run".into()),
+    };
+    let Some(times) = bag.indexed_log_times(&lidar).map_err(|e| e.to_string())? else {
+        return Err("not an MCAP file with a chunk index".into());
+    };
+    // Boundaries where the log time steps, so that a log-time window holds exactly its sweeps.
+    let n = times.len();
+    let mut starts: Vec<usize> = vec![0];
+    for k in 1..parts.clamp(1, MAX_PARTS) {
+        let mut a = k * n / parts;
+        while a < n && a > 0 && times[a] == times[a - 1] {
+            a += 1;
+        }
+        if a < n && a > *starts.last().expect("one") {
+            starts.push(a);
+        }
+    }
+    if starts.len() < 2 {
+        return Err(format!("{n} sweep(s) make one part"));
+    }
+    // Images pair with a sweep within the tolerance of its stamp, after their offset.
+    let max_offset = cfg
+        .camera_options
+        .values()
+        .map(|o| o.time_offset_ms.abs())
+        .fold(0.0, f64::max);
+    let margin = ((cfg.sync.tolerance_ms + max_offset) * 1e6).ceil() as u64;
+
+    let mut context = Vec::new();
+    let mut keep = |m: crate::bag::MessageRef<'_>| -> Result<(), crate::bag::BagError> {
+        context.push(ContextMessage {
+            topic: m.topic.to_string(),
+            type_name: m.type_name.to_string(),
+            log_time: m.log_time,
+            data: m.data.to_vec(),
+        });
+        Ok(())
+    };
+    if topics.iter().any(|t| t.name == "/tf_static") {
+        bag.read(&HashSet::from(["/tf_static".to_string()]), &mut keep)
+            .map_err(|e| e.to_string())?;
+    }
+    for t in topics.iter().filter(|t| t.type_name == types::CAMERA_INFO) {
+        let mut first = None;
+        bag.read_window(
+            &HashSet::from([t.name.clone()]),
+            0,
+            bag.first_message_bound(&t.name),
+            |m| -> Result<(), crate::bag::BagError> {
+                if first.is_none() {
+                    first = Some(ContextMessage {
+                        topic: m.topic.to_string(),
+                        type_name: m.type_name.to_string(),
+                        log_time: m.log_time,
+                        data: m.data.to_vec(),
+                    });
+                }
+                Ok(())
+            },
+        )
+        .map_err(|e| e.to_string())?;
+        context.extend(first);
+    }
+    // In log-time order, as a whole run reads them.
+    context.sort_by_key(|m| m.log_time);
+
+    let count = starts.len() as u32;
+    Ok(starts
+        .iter()
+        .enumerate()
+        .map(|(k, &a)| {
+            let last = k + 1 == starts.len();
+            let b = if last { n - 1 } else { starts[k + 1] - 1 };
+            Part {
+                index: k as u32,
+                count,
+                frame_offset: a as u32,
+                clouds: (
+                    if k == 0 { 0 } else { times[a] },
+                    if last { u64::MAX } else { times[b + 1] - 1 },
+                ),
+                images: (
+                    if k == 0 { 0 } else { times[a].saturating_sub(margin) },
+                    if last {
+                        u64::MAX
+                    } else {
+                        times[b].saturating_add(margin)
+                    },
+                ),
+                context: context.clone(),
+            }
+        })
+        .collect())
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum AssembleError {
+    /// The parts do not add up to the whole run's dataset: run the bag whole.
+    #[error("the parts differ from a whole run: {0}")]
+    Mismatch(String),
+    #[error("part {path}: {message}")]
+    Part { path: PathBuf, message: String },
+    #[error(transparent)]
+    Dataset(#[from] crate::dataset::DatasetError),
+}
+
+fn part_err(path: &Path, e: impl std::fmt::Display) -> AssembleError {
+    AssembleError::Part {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    }
+}
+
+/// The rows of a Parquet table of a part, batch by batch.
+fn batches(
+    dir: &Path,
+    name: &str,
+) -> Result<Vec<arrow_array::RecordBatch>, AssembleError> {
+    let path = dir.join(name);
+    let file = File::open(&path).map_err(|e| part_err(&path, e))?;
+    ParquetRecordBatchReaderBuilder::try_new(file)
+        .and_then(|b| b.build())
+        .map_err(|e| part_err(&path, e))?
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(|e| part_err(&path, e))
+}
+
+fn col<'a, T: 'static>(
+    b: &'a arrow_array::RecordBatch,
+    name: &str,
+    path: &Path,
+) -> Result<&'a T, AssembleError> {
+    b.column_by_name(name)
+        .and_then(|c| c.as_any().downcast_ref::<T>())
+        .ok_or_else(|| part_err(path, format!("no column {name} of the expected type")))
+}
+
+fn read_frames(dir: &Path) -> Result<Vec<FrameRow>, AssembleError> {
+    use arrow_array::{Int64Array, UInt32Array};
+    let path = dir.join("frames.parquet");
+    let mut out = Vec::new();
+    for b in batches(dir, "frames.parquet")? {
+        let frame = col::<UInt32Array>(&b, "frame", &path)?;
+        let stamp = col::<Int64Array>(&b, "stamp_ns", &path)?;
+        let np = col::<UInt32Array>(&b, "num_points", &path)?;
+        let nl = col::<UInt32Array>(&b, "num_labelled", &path)?;
+        let nr = col::<UInt32Array>(&b, "num_removed", &path)?;
+        for i in 0..b.num_rows() {
+            out.push(FrameRow {
+                frame: frame.value(i),
+                stamp_ns: stamp.value(i),
+                num_points: np.value(i),
+                num_labelled: nl.value(i),
+                num_removed: nr.value(i),
+            });
+        }
+    }
+    Ok(out)
+}
+
+fn read_boxes(dir: &Path) -> Result<Vec<BoxRow>, AssembleError> {
+    use arrow_array::{Float32Array, StringArray, UInt32Array};
+    let path = dir.join("boxes.parquet");
+    let mut out = Vec::new();
+    for b in batches(dir, "boxes.parquet")? {
+        let u = |n| col::<UInt32Array>(&b, n, &path);
+        let f = |n| col::<Float32Array>(&b, n, &path);
+        let s = |n| col::<StringArray>(&b, n, &path);
+        let (frame, instance, num_points) = (u("frame")?, u("instance")?, u("num_points")?);
+        let (label, camera) = (s("label")?, s("camera")?);
+        let fs: Vec<&Float32Array> = [
+            "score", "x", "y", "z", "length", "width", "height", "yaw", "x1", "y1", "x2", "y2",
+        ]
+        .into_iter()
+        .map(f)
+        .collect::<Result<_, _>>()?;
+        for i in 0..b.num_rows() {
+            let v = |k: usize| fs[k].value(i);
+            out.push(BoxRow {
+                frame: frame.value(i),
+                instance: instance.value(i),
+                label: label.value(i).to_string(),
+                score: v(0),
+                xyz: [v(1), v(2), v(3)],
+                lwh: [v(4), v(5), v(6)],
+                yaw: v(7),
+                num_points: num_points.value(i),
+                camera: camera.value(i).to_string(),
+                bbox: [v(8), v(9), v(10), v(11)],
+            });
+        }
+    }
+    Ok(out)
+}
+
+fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T, AssembleError> {
+    let text = std::fs::read_to_string(path).map_err(|e| part_err(path, e))?;
+    serde_json::from_str(&text).map_err(|e| part_err(path, e))
+}
+
+/// Checks that the parts' numbering and pairing are the whole run's (see the module docs).
+fn check(records: &[PartRecord]) -> Result<(), AssembleError> {
+    let mismatch = |m: String| Err(AssembleError::Mismatch(m));
+    let mut next = 0u32;
+    let mut last_stamp = i64::MIN;
+    for (k, r) in records.iter().enumerate() {
+        if r.index as usize != k || r.count as usize != records.len() {
+            return mismatch(format!("part {k} says it is {} of {}", r.index, r.count));
+        }
+        if r.frame_offset != next {
+            return mismatch(format!(
+                "part {k} starts at frame {} but the parts before it hold {next}",
+                r.frame_offset
+            ));
+        }
+        if let Some(f) = r.frames.first() {
+            if f.stamp_ns < last_stamp {
+                return mismatch(format!(
+                    "frame {} (part {k}) is stamped before the frame ahead of it: sweep stamps are out of log-time order",
+                    f.frame
+                ));
+            }
+        }
+        if let Some(f) = r.frames.last() {
+            last_stamp = f.stamp_ns;
+        }
+        next += r.frames.len() as u32;
+        if r.cameras.len() != records[0].cameras.len()
+            || r.cameras
+                .iter()
+                .zip(&records[0].cameras)
+                .any(|(a, b)| a.topic != b.topic || a.time_offset_ns != b.time_offset_ns)
+        {
+            return mismatch(format!("part {k} has other cameras than part 0"));
+        }
+    }
+    let tol = records[0].tolerance_ns;
+    for c in 0..records[0].cameras.len() {
+        // Every image any part saw, by log time (the order a whole run numbers them in).
+        let mut seen: BTreeMap<u64, i64> = BTreeMap::new();
+        for r in records {
+            for &(t, s) in &r.cameras[c].seen {
+                if *seen.entry(t).or_insert(s) != s {
+                    return mismatch(format!(
+                        "{}: two images at log time {t}",
+                        r.cameras[c].topic
+                    ));
+                }
+            }
+        }
+        let offset = records[0].cameras[c].time_offset_ns;
+        let mut by_stamp: Vec<(i64, usize, u64)> = seen
+            .iter()
+            .enumerate()
+            .map(|(i, (&t, &s))| (s + offset, i, t))
+            .collect();
+        by_stamp.sort();
+        for r in records {
+            for f in &r.frames {
+                let at = by_stamp.partition_point(|(s, _, _)| *s < f.stamp_ns);
+                let best = [at.checked_sub(1), Some(at)]
+                    .into_iter()
+                    .flatten()
+                    .filter_map(|i| by_stamp.get(i))
+                    .map(|&(s, i, t)| ((s - f.stamp_ns).abs(), i, t))
+                    .filter(|(d, _, _)| *d <= tol)
+                    .min()
+                    .map(|(_, _, t)| t);
+                if best != f.images[c].map(|(t, _)| t) {
+                    return mismatch(format!(
+                        "frame {} pairs with another image of {} than a whole run would",
+                        f.frame, r.cameras[c].topic
+                    ));
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Adds up the parts' summaries: counts summed, skews weighted by matched frames.
+fn merge_summaries(parts: &[serde_json::Value], wall: Duration) -> serde_json::Value {
+    use serde_json::Value;
+    let mut out = parts[0].clone();
+    let sum = |key: &str| -> u64 { parts.iter().filter_map(|p| p[key].as_u64()).sum() };
+    for key in [
+        "frames",
+        "frames_without_images",
+        "points",
+        "points_in_frustums",
+        "points_labelled",
+        "points_removed",
+        "objects",
+    ] {
+        out[key] = Value::from(sum(key));
+    }
+    let mut per_class: BTreeMap<String, u64> = BTreeMap::new();
+    for p in parts {
+        if let Some(m) = p["objects_per_class"].as_object() {
+            for (k, v) in m {
+                *per_class.entry(k.clone()).or_default() += v.as_u64().unwrap_or(0);
+            }
+        }
+    }
+    out["objects_per_class"] = serde_json::to_value(per_class).unwrap_or_default();
+    if let Some(stages) = out["stage_seconds"].as_object_mut() {
+        for (k, v) in stages.iter_mut() {
+            *v = Value::from(
+                parts
+                    .iter()
+                    .filter_map(|p| p["stage_seconds"][k].as_f64())
+                    .sum::<f64>(),
+            );
+        }
+    }
+    if let Some(cams) = out["cameras"].as_array_mut() {
+        for (c, cam) in cams.iter_mut().enumerate() {
+            let of = |key: &'static str| parts.iter().map(move |p| &p["cameras"][c][key]);
+            let matched: u64 = of("frames_matched").filter_map(Value::as_u64).sum();
+            let skew: f64 = parts
+                .iter()
+                .map(|p| {
+                    p["cameras"][c]["mean_skew_ms"].as_f64().unwrap_or(0.0)
+                        * p["cameras"][c]["frames_matched"].as_f64().unwrap_or(0.0)
+                })
+                .sum();
+            cam["frames_matched"] = Value::from(matched);
+            cam["frames_unmatched"] =
+                Value::from(of("frames_unmatched").filter_map(Value::as_u64).sum::<u64>());
+            cam["detections"] =
+                Value::from(of("detections").filter_map(Value::as_u64).sum::<u64>());
+            cam["mean_skew_ms"] = Value::from(if matched > 0 {
+                skew / matched as f64
+            } else {
+                0.0
+            });
+            cam["max_skew_ms"] = Value::from(
+                of("max_skew_ms")
+                    .filter_map(Value::as_f64)
+                    .fold(0.0, f64::max),
+            );
+        }
+    }
+    let frames = sum("frames") as f64;
+    let wall = wall.as_secs_f64();
+    out["wall_seconds"] = Value::from(wall);
+    out["frames_per_second"] = Value::from(if wall > 0.0 { frames / wall } else { 0.0 });
+    out["parts"] = Value::from(parts.len());
+    out
+}
+
+/// The assembled dataset's summary and its frames as a run reports them.
+pub struct Assembled {
+    pub summary: serde_json::Value,
+    pub frames: Vec<FrameReport>,
+}
+
+/// Assembles the parts' datasets (in part order) into one dataset at `out`, after checking
+/// that they add up to a whole run. `wall` is the time the split run took, for the summary.
+pub fn assemble(parts: &[PathBuf], out: &Path, wall: Duration) -> Result<Assembled, AssembleError> {
+    if parts.is_empty() {
+        return Err(AssembleError::Mismatch("no parts".into()));
+    }
+    let records: Vec<PartRecord> = parts
+        .iter()
+        .map(|p| read_json(&p.join(PART_RECORD)))
+        .collect::<Result<_, _>>()?;
+    check(&records)?;
+    let summaries: Vec<serde_json::Value> = parts
+        .iter()
+        .map(|p| read_json(&p.join("summary.json")))
+        .collect::<Result<_, _>>()?;
+    // The Parquet metadata of the first part: the run's topic, frame and config.
+    let first = parts[0].join("points.parquet");
+    let meta = ParquetRecordBatchReaderBuilder::try_new(File::open(&first).map_err(|e| part_err(&first, e))?)
+        .map_err(|e| part_err(&first, e))?
+        .metadata()
+        .file_metadata()
+        .key_value_metadata()
+        .map(|kv| {
+            kv.iter()
+                .map(|k| (k.key.clone(), k.value.clone().unwrap_or_default()))
+                .collect()
+        })
+        .unwrap_or_default();
+    let mut writer = DatasetWriter::create(out, true, meta)?;
+    let mut reports = Vec::new();
+    for (dir, record) in parts.iter().zip(&records) {
+        // Row group by row group: memory stays at one batch however long the bag.
+        let path = dir.join("points.parquet");
+        let file = File::open(&path).map_err(|e| part_err(&path, e))?;
+        let reader = ParquetRecordBatchReaderBuilder::try_new(file)
+            .and_then(|b| b.build())
+            .map_err(|e| part_err(&path, e))?;
+        for b in reader {
+            writer.write_points(&b.map_err(|e| part_err(&path, e))?)?;
+        }
+        let frames = read_frames(dir)?;
+        let boxes = read_boxes(dir)?;
+        if frames.len() != record.frames.len() {
+            return Err(part_err(dir, "frames.parquet and part.json disagree"));
+        }
+        let mut by_frame: BTreeMap<u32, Vec<BoxRow>> = BTreeMap::new();
+        for b in &boxes {
+            by_frame.entry(b.frame).or_default().push(b.clone());
+        }
+        for (row, f) in frames.iter().zip(&record.frames) {
+            reports.push(FrameReport {
+                done: reports.len() + 1,
+                total: 0,
+                row: *row,
+                boxes: by_frame.remove(&row.frame).unwrap_or_default(),
+                cameras: f.cameras.clone(),
+                decode: Duration::from_secs_f64(f.decode_ms.max(0.0) / 1e3),
+                detect: Duration::from_secs_f64(f.detect_ms.max(0.0) / 1e3),
+                fuse: Duration::from_secs_f64(f.fuse_ms.max(0.0) / 1e3),
+            });
+        }
+        writer.push_rows(frames, boxes);
+    }
+    let total = reports.len();
+    for r in &mut reports {
+        r.total = total;
+    }
+    let mut summary = merge_summaries(&summaries, wall);
+    summary["output"] = serde_json::Value::from(out.display().to_string());
+    writer.finish(&summary)?;
+    Ok(Assembled {
+        summary,
+        frames: reports,
+    })
+}
