@@ -217,7 +217,7 @@ fn main() {
         // 1,000 queued, plus the ones each round takes, so that 1,000 stay queued.
         for i in 0..1400 {
             store
-                .create_job(&format!("job_{i:05}"), "bag_bench", &config, 3, 100_000)
+                .create_job(&format!("job_{i:05}"), "bag_bench", &config, 1, 3, 100_000)
                 .await
                 .unwrap();
         }

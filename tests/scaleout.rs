@@ -275,6 +275,82 @@ fn two_api_nodes_and_three_workers_share_only_postgres_and_s3() {
 }
 
 #[test]
+fn a_bag_split_across_three_workers_equals_one_worker_and_each_fetches_a_fraction() {
+    let dir = scratch("scale-split");
+    let fleet = Fleet::new(dir.path(), "split");
+    let a = fleet.node("node-a", &[]);
+    let b = fleet.node("node-b", &[]);
+    let file = bag("kitti_raw_seq20").join("kitti_raw_seq20.mcap");
+    let size = std::fs::metadata(&file).unwrap().len();
+    let seq20 = upload(&a, &file, "seq20");
+    let workers: Vec<_> = (0..3)
+        .map(|i| fleet.worker(&format!("worker-{i}"), &[]))
+        .collect();
+    let events = record_events(&b);
+    let config = json!({"threads": 1});
+    let r = a.post_json(
+        "/api/v1/jobs",
+        &json!({"bag": seq20, "config": config, "parts": 3}),
+    );
+    assert_eq!(r.status, 201, "{}", String::from_utf8_lossy(&r.body));
+    let id = r.json()["id"].as_str().unwrap().to_string();
+    let j = b.wait_final(&id, 3 * MIN);
+    assert_eq!(j["state"], "succeeded", "{j}");
+
+    // Bytes each worker process read from the bucket: its parts' windows, and for the one
+    // that cut the bag, the indexes and calibration chunks the cut read.
+    let p = b.get(&format!("/api/v1/jobs/{id}/parts")).json();
+    eprintln!("parts of {id}: {p}");
+    let items = p["items"].as_array().unwrap();
+    assert_eq!(items.len(), 3, "{p}");
+    let mut per_worker: std::collections::BTreeMap<String, u64> = Default::default();
+    for i in items {
+        assert_eq!(i["state"], "succeeded", "{p}");
+        let n = i["fetched_bytes"].as_u64().unwrap();
+        assert!(
+            n * 100 < size * 45,
+            "a part fetched {n} of {size} bytes: {p}"
+        );
+        *per_worker
+            .entry(i["worker"].as_str().unwrap().to_string())
+            .or_default() += n;
+    }
+    *per_worker
+        .entry(p["split_by"].as_str().unwrap().to_string())
+        .or_default() += p["split_fetched_bytes"].as_u64().unwrap();
+    assert!(per_worker.len() >= 2, "one worker did it all: {p}");
+    for (w, n) in &per_worker {
+        assert!(
+            n * 100 < size * 55,
+            "{w} fetched {n} of {size} bytes of the bag"
+        );
+    }
+    // Of the job, only the assembled dataset stays in the bucket.
+    assert_eq!(fleet.attempts_in_store(&id), vec!["attempt-2"]);
+
+    // Node b streamed the parts' progress as the job's, summed.
+    let ev = events.lock().unwrap().clone();
+    let done: Vec<i64> = ev
+        .iter()
+        .filter(|(j, st, _)| *j == id && st == "running")
+        .map(|(_, _, d)| *d)
+        .collect();
+    assert!(
+        done.iter().any(|&d| d > 0 && d < 20),
+        "no progress of the parts streamed: {done:?}"
+    );
+
+    let want = dir.path().join("want");
+    cli_dataset(&bag("kitti_raw_seq20"), &config, &want);
+    let got = dir.path().join("got");
+    b.download_dataset(&id, &got);
+    same_dataset(&got, &want);
+    for mut w in workers {
+        assert!(w.term().success());
+    }
+}
+
+#[test]
 fn an_idle_worker_on_postgres_is_woken_by_a_new_job_not_by_polling() {
     let dir = scratch("scale-notify");
     let data = dir.path().join("data");

@@ -278,6 +278,105 @@ fn a_killed_worker_s_job_is_finished_by_another_and_equals_an_uninterrupted_run(
 }
 
 #[test]
+fn a_bag_in_three_parts_on_three_workers_equals_a_whole_run() {
+    let _g = serial();
+    let dir = scratch("svc-split");
+    let data = dir.path().join("data");
+    let s = serve(&data, &["--workers", "0"]);
+    let b = upload(
+        &s,
+        &bag("kitti_raw_seq20").join("kitti_raw_seq20.mcap"),
+        "seq20",
+    );
+    let bag_id = b["id"].as_str().unwrap();
+    let size = b["size_bytes"].as_u64().unwrap();
+    for bad in [0, 65] {
+        let r = s.post_json("/api/v1/jobs", &json!({"bag": bag_id, "parts": bad}));
+        assert_eq!(r.status, 422, "parts {bad}");
+        assert!(r.json()["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("parts"));
+    }
+    let workers: Vec<_> = (0..3).map(|_| worker(&data, &["--workers", "1"])).collect();
+    let config = json!({"threads": 1});
+    let r = s.post_json(
+        "/api/v1/jobs",
+        &json!({"bag": bag_id, "config": config, "parts": 3}),
+    );
+    assert_eq!(r.status, 201, "{}", String::from_utf8_lossy(&r.body));
+    assert_eq!(r.json()["parts"], 3);
+    let id = r.json()["id"].as_str().unwrap().to_string();
+    let j = s.wait_final(&id, 3 * MIN);
+    assert_eq!(j["state"], "succeeded", "{j}");
+    assert_eq!(j["results"]["frames"], 20);
+    assert_eq!(j["progress"]["frames_done"], 20);
+
+    // Cut at sweeps 6 and 13, each part done once, by at least two of the three workers.
+    let p = s.get(&format!("/api/v1/jobs/{id}/parts")).json();
+    eprintln!("parts of {id}: {p}");
+    assert_eq!(p["parts"], 3, "{p}");
+    let items = p["items"].as_array().unwrap();
+    let first: Vec<i64> = items
+        .iter()
+        .map(|i| i["first_frame"].as_i64().unwrap())
+        .collect();
+    assert_eq!(first, [0, 6, 13]);
+    let done: Vec<i64> = items
+        .iter()
+        .map(|i| i["frames_done"].as_i64().unwrap())
+        .collect();
+    assert_eq!(done, [6, 7, 7]);
+    for i in items {
+        assert_eq!(i["state"], "succeeded", "{p}");
+        assert_eq!(i["attempts"], 1, "{p}");
+    }
+    let by: std::collections::BTreeSet<&str> = items
+        .iter()
+        .map(|i| i["worker"].as_str().unwrap())
+        .collect();
+    assert!(by.len() >= 2, "one worker did every part: {p}");
+    if std::env::var_os("LIDARLABEL_TEST_S3").is_some() {
+        // Each part fetched its window of the bag, not the bag: at most 45 % of it; the cut
+        // read the indexes and the calibration's chunks.
+        for i in items {
+            let n = i["fetched_bytes"].as_u64().unwrap();
+            assert!(
+                n > 0 && n * 100 < size * 45,
+                "part fetched {n} of {size}: {p}"
+            );
+        }
+        let cut = p["split_fetched_bytes"].as_u64().unwrap();
+        assert!(cut * 100 < size * 12, "the cut fetched {cut} of {size}");
+    } else {
+        assert!(items.iter().all(|i| i["fetched_bytes"].is_null()), "{p}");
+    }
+
+    let frames = s.get(&format!("/api/v1/jobs/{id}/frames")).json();
+    let numbers: Vec<i64> = frames["frames"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|f| f["frame"].as_i64().unwrap())
+        .collect();
+    assert_eq!(numbers, (0..20).collect::<Vec<i64>>());
+    let got = dir.path().join("got");
+    s.download_dataset(&id, &got);
+    let want = dir.path().join("want");
+    cli_dataset(&bag("kitti_raw_seq20"), &config, &want);
+    same_dataset(&got, &want);
+    // The parts' datasets are gone once the job is assembled.
+    let left: Vec<String> = std::fs::read_dir(data.join("jobs").join(&id))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    assert_eq!(left, ["attempt-2"], "the cut was attempt 1, the assembly 2");
+    for mut w in workers {
+        assert!(w.term().success());
+    }
+}
+
+#[test]
 fn three_workers_eight_jobs_each_done_exactly_once() {
     let _g = serial();
     let dir = scratch("svc-many");

@@ -30,8 +30,14 @@ fn run_parts(parts: &[Part], out: &Path) -> Vec<PathBuf> {
                 part: Some(p.clone()),
                 ..Default::default()
             };
-            let s = run(&seq20(), &dir, &cfg(), &opts, &lidarlabel_worker::pipeline::Quiet)
-                .unwrap_or_else(|e| panic!("part {}: {e}", p.index));
+            let s = run(
+                &seq20(),
+                &dir,
+                &cfg(),
+                &opts,
+                &lidarlabel_worker::pipeline::Quiet,
+            )
+            .unwrap_or_else(|e| panic!("part {}: {e}", p.index));
             assert!(s.frames > 0, "part {} labelled nothing", p.index);
             dir
         })
@@ -39,17 +45,31 @@ fn run_parts(parts: &[Part], out: &Path) -> Vec<PathBuf> {
 }
 
 fn same_tables(a: &Path, b: &Path) {
-    assert_eq!(common::read_frames(a), common::read_frames(b), "frames differ");
+    assert_eq!(
+        common::read_frames(a),
+        common::read_frames(b),
+        "frames differ"
+    );
     assert_eq!(common::read_boxes(a), common::read_boxes(b), "boxes differ");
-    assert_eq!(common::read_points(a), common::read_points(b), "points differ");
+    assert_eq!(
+        common::read_points(a),
+        common::read_points(b),
+        "points differ"
+    );
 }
 
 #[test]
 fn three_parts_assemble_into_the_whole_run_and_read_a_third_of_the_bag_each() {
     let tmp = common::scratch("split");
     let whole = tmp.path().join("whole");
-    let summary = run(&seq20(), &whole, &cfg(), &RunOptions::default(), &lidarlabel_worker::pipeline::Quiet)
-        .expect("whole run");
+    let summary = run(
+        &seq20(),
+        &whole,
+        &cfg(),
+        &RunOptions::default(),
+        &lidarlabel_worker::pipeline::Quiet,
+    )
+    .expect("whole run");
     assert_eq!(summary.frames, 20);
 
     let b = Bag::open(&seq20()).unwrap();
@@ -79,7 +99,10 @@ fn three_parts_assemble_into_the_whole_run_and_read_a_third_of_the_bag_each() {
         (0..20).collect::<Vec<_>>()
     );
     let whole_boxes: usize = common::read_boxes(&whole).len();
-    assert_eq!(a.frames.iter().map(|f| f.boxes.len()).sum::<usize>(), whole_boxes);
+    assert_eq!(
+        a.frames.iter().map(|f| f.boxes.len()).sum::<usize>(),
+        whole_boxes
+    );
     assert_eq!(a.summary["frames"], 20);
     assert_eq!(a.summary["points"], summary.points);
     assert_eq!(a.summary["objects"], summary.objects);
@@ -95,7 +118,9 @@ fn three_parts_assemble_into_the_whole_run_and_read_a_third_of_the_bag_each() {
     let size = std::fs::metadata(&file).unwrap().len();
     let sum = |r: Vec<(u64, u64)>| r.iter().map(|(_, l)| l).sum::<u64>();
     for p in &parts {
-        let read = sum(bag::mcap_window_records(&file, p.images.0, p.images.1).unwrap().unwrap());
+        let read = sum(bag::mcap_window_records(&file, p.images.0, p.images.1)
+            .unwrap()
+            .unwrap());
         eprintln!("part {}: {read} of {size} bytes", p.index);
         assert!(
             read * 100 < size * 45,
@@ -128,7 +153,10 @@ fn parts_that_do_not_add_up_are_refused() {
     assert!(m.contains("part 0 says it is 1 of 2"), "{m}");
     // A part missing.
     let m = mismatch(&dirs[..1], "one of two");
-    assert!(m.contains("1 of 2") || m.contains("says it is 0 of 2"), "{m}");
+    assert!(
+        m.contains("1 of 2") || m.contains("says it is 0 of 2"),
+        "{m}"
+    );
     // A sweep paired with an image the whole run would not pair it with: part 1's first
     // frame said to use the image part 0's last frame used.
     let record = |d: &Path| -> PartRecord {
@@ -140,7 +168,10 @@ fn parts_that_do_not_add_up_are_refused() {
     std::fs::write(dirs[1].join(PART_RECORD), serde_json::to_vec(&r1).unwrap()).unwrap();
     let m = mismatch(&dirs, "repaired");
     assert!(m.contains("pairs with another image"), "{m}");
-    assert!(!tmp.path().join("out").exists(), "nothing is written on a refusal");
+    assert!(
+        !tmp.path().join("out").exists(),
+        "nothing is written on a refusal"
+    );
 }
 
 #[test]

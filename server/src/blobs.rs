@@ -384,15 +384,15 @@ impl Remote {
                 _ => bag::mcap_chunk_records(&file),
             }
         })
-                .await
-                .map_err(|e| BlobError::Object {
-                    key: key.to_string(),
-                    message: e.to_string(),
-                })?
-                .map_err(|e| BlobError::Object {
-                    key: key.to_string(),
-                    message: e.to_string(),
-                })?;
+        .await
+        .map_err(|e| BlobError::Object {
+            key: key.to_string(),
+            message: e.to_string(),
+        })?
+        .map_err(|e| BlobError::Object {
+            key: key.to_string(),
+            message: e.to_string(),
+        })?;
         let Some(chunks) = chunks else {
             return Ok(bytes + whole().await?);
         };

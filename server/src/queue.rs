@@ -7,8 +7,8 @@ use std::time::Duration;
 use lidarlabel_worker::jobs::{Claim, Control, JobQueue, JobResult, QueueError, Work};
 use lidarlabel_worker::Config;
 
-use crate::storage::Layout;
 use crate::blobs::Fetch;
+use crate::storage::Layout;
 use crate::store::{Backend, ClaimKind, ClaimRow, FrameProgress, JobState, Store};
 
 pub struct SqlQueue {
@@ -94,7 +94,11 @@ impl SqlQueue {
                                 .part_control(job, p, worker, attempt, None, self.lease_ms)
                                 .await
                         }
-                        None => self.store.heartbeat(job, worker, attempt, self.lease_ms).await,
+                        None => {
+                            self.store
+                                .heartbeat(job, worker, attempt, self.lease_ms)
+                                .await
+                        }
                     };
                 }
             };
@@ -327,9 +331,8 @@ impl JobQueue for SqlQueue {
                             }
                         }
                     }
-                    let wall = Duration::from_millis(
-                        (crate::store::now_ms() - started_at).max(0) as u64,
-                    );
+                    let wall =
+                        Duration::from_millis((crate::store::now_ms() - started_at).max(0) as u64);
                     let out = self.layout.attempt_dir(&row.job_id, row.attempt);
                     return Ok(Some(claim(
                         PathBuf::new(),
@@ -356,7 +359,14 @@ impl JobQueue for SqlQueue {
                 match &c.work {
                     Work::Part(p) => {
                         self.store
-                            .part_control(&c.job_id, p.index, worker, c.attempt, None, self.lease_ms)
+                            .part_control(
+                                &c.job_id,
+                                p.index,
+                                worker,
+                                c.attempt,
+                                None,
+                                self.lease_ms,
+                            )
                             .await
                     }
                     _ => {
@@ -509,7 +519,14 @@ impl SqlQueue {
                         let reason =
                             reason.map(|r| format!("part {} of {}: {r}", p.index + 1, p.count));
                         self.store
-                            .part_finish(&c.job_id, p.index, worker, c.attempt, state, reason.as_deref())
+                            .part_finish(
+                                &c.job_id,
+                                p.index,
+                                worker,
+                                c.attempt,
+                                state,
+                                reason.as_deref(),
+                            )
                             .await
                     }
                     _ => {
@@ -527,8 +544,9 @@ impl SqlQueue {
     /// A part's window of the bag is fetched for that part only.
     fn drop_part_cache(&self, c: &Claim) {
         if let Work::Part(p) = &c.work {
-            let _ =
-                std::fs::remove_dir_all(self.layout.abs(&part_cache(&c.job_id, p.index, c.attempt)));
+            let _ = std::fs::remove_dir_all(
+                self.layout.abs(&part_cache(&c.job_id, p.index, c.attempt)),
+            );
         }
     }
 
@@ -564,5 +582,4 @@ impl SqlQueue {
         }
         Ok(())
     }
-
 }

@@ -939,11 +939,12 @@ impl Store {
             .await?;
         if let Some(row) = assemble {
             let job: String = row.get("id");
-            let dirs: Vec<Option<String>> =
-                sqlx::query_scalar("SELECT result_dir FROM job_parts WHERE job_id = $1 ORDER BY part")
-                    .bind(&job)
-                    .fetch_all(&self.pool)
-                    .await?;
+            let dirs: Vec<Option<String>> = sqlx::query_scalar(
+                "SELECT result_dir FROM job_parts WHERE job_id = $1 ORDER BY part",
+            )
+            .bind(&job)
+            .fetch_all(&self.pool)
+            .await?;
             let (bag_path, _) = self.bag_and_config(&job).await?;
             return Ok(Some(ClaimRow {
                 job_id: job,
@@ -1118,11 +1119,12 @@ impl Store {
             } else {
                 None
             };
-            let started: Option<i64> = sqlx::query_scalar("SELECT started_at FROM jobs WHERE id = $1")
-                .bind(id)
-                .fetch_optional(&self.pool)
-                .await?
-                .flatten();
+            let started: Option<i64> =
+                sqlx::query_scalar("SELECT started_at FROM jobs WHERE id = $1")
+                    .bind(id)
+                    .fetch_optional(&self.pool)
+                    .await?
+                    .flatten();
             let secs = started.map_or(0.0, |s| (now - s) as f64 / 1e3);
             let fps = if secs > 0.0 { done as f64 / secs } else { 0.0 };
             sqlx::query("UPDATE jobs SET frames_done = $1, frames_total = $2, frames_per_second = $3, updated_at = $4 WHERE id = $5 AND state = 'running'")
@@ -1245,11 +1247,12 @@ impl Store {
 
     /// How a job was split, and its parts (none for a job labelled whole).
     pub async fn job_parts(&self, id: &str) -> Result<JobParts, StoreError> {
-        let job = sqlx::query("SELECT parts, split_by, split_fetched_bytes FROM jobs WHERE id = $1")
-            .bind(id)
-            .fetch_optional(&self.pool)
-            .await?
-            .ok_or_else(|| StoreError::NotFound(format!("no job {id}")))?;
+        let job =
+            sqlx::query("SELECT parts, split_by, split_fetched_bytes FROM jobs WHERE id = $1")
+                .bind(id)
+                .fetch_optional(&self.pool)
+                .await?
+                .ok_or_else(|| StoreError::NotFound(format!("no job {id}")))?;
         let rows = sqlx::query("SELECT part, state, first_frame, attempts, worker, frames_done, frames_total, fetched_bytes FROM job_parts WHERE job_id = $1 ORDER BY part")
             .bind(id)
             .fetch_all(&self.pool)

@@ -388,7 +388,12 @@ impl DatasetWriter {
         for (name, data) in &self.extra {
             std::fs::write(tmp.path().join(name), data).map_err(|e| out_err(tmp.path(), e))?;
         }
-        let names = ["points.parquet", "boxes.parquet", "frames.parquet", "summary.json"];
+        let names = [
+            "points.parquet",
+            "boxes.parquet",
+            "frames.parquet",
+            "summary.json",
+        ];
         for name in names
             .into_iter()
             .chain(self.extra.iter().map(|(n, _)| n.as_str()))

@@ -240,7 +240,7 @@ impl Progress for JobProgress<'_> {
 }
 
 enum Ran {
-    Run(crate::Summary),
+    Run(Box<crate::Summary>),
     Assembled(crate::split::Assembled),
 }
 
@@ -301,11 +301,9 @@ pub fn run_claim(
             ..Default::default()
         };
         let r = match &claim.work {
-            Work::Assemble { parts, wall } => {
-                crate::split::assemble(parts, &claim.out_dir, *wall)
-                    .map(Ran::Assembled)
-                    .map_err(Failure::from)
-            }
+            Work::Assemble { parts, wall } => crate::split::assemble(parts, &claim.out_dir, *wall)
+                .map(Ran::Assembled)
+                .map_err(Failure::from),
             work => {
                 let run_opts = RunOptions {
                     part: match work {
@@ -321,7 +319,7 @@ pub fn run_claim(
                     &run_opts,
                     &progress,
                 )
-                .map(Ran::Run)
+                .map(|s| Ran::Run(Box::new(s)))
                 .map_err(Failure::Run)
             }
         };
@@ -336,7 +334,11 @@ pub fn run_claim(
             Ok(())
         }
         (Ok(Ran::Assembled(a)), _) => {
-            let boxes = a.frames.iter().flat_map(|f| f.boxes.iter().cloned()).collect();
+            let boxes = a
+                .frames
+                .iter()
+                .flat_map(|f| f.boxes.iter().cloned())
+                .collect();
             tracing::info!(frames = a.frames.len(), "assembled");
             queue.complete(
                 claim,

@@ -859,7 +859,12 @@ pub fn run(
                 .map(|c| crate::split::PartCamera {
                     topic: c.topic.clone(),
                     time_offset_ns: c.time_offset_ns,
-                    seen: c.log_times.iter().copied().zip(c.stamps.iter().copied()).collect(),
+                    seen: c
+                        .log_times
+                        .iter()
+                        .copied()
+                        .zip(c.stamps.iter().copied())
+                        .collect(),
                 })
                 .collect(),
             frames: std::mem::take(&mut part_frames),

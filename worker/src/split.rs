@@ -191,7 +191,11 @@ pub fn plan_split(bag: &Bag, cfg: &Config, parts: usize) -> Result<Vec<Part>, St
                     if last { u64::MAX } else { times[b + 1] - 1 },
                 ),
                 images: (
-                    if k == 0 { 0 } else { times[a].saturating_sub(margin) },
+                    if k == 0 {
+                        0
+                    } else {
+                        times[a].saturating_sub(margin)
+                    },
                     if last {
                         u64::MAX
                     } else {
@@ -223,10 +227,7 @@ fn part_err(path: &Path, e: impl std::fmt::Display) -> AssembleError {
 }
 
 /// The rows of a Parquet table of a part, batch by batch.
-fn batches(
-    dir: &Path,
-    name: &str,
-) -> Result<Vec<arrow_array::RecordBatch>, AssembleError> {
+fn batches(dir: &Path, name: &str) -> Result<Vec<arrow_array::RecordBatch>, AssembleError> {
     let path = dir.join(name);
     let file = File::open(&path).map_err(|e| part_err(&path, e))?;
     ParquetRecordBatchReaderBuilder::try_new(file)
@@ -436,8 +437,11 @@ fn merge_summaries(parts: &[serde_json::Value], wall: Duration) -> serde_json::V
                 })
                 .sum();
             cam["frames_matched"] = Value::from(matched);
-            cam["frames_unmatched"] =
-                Value::from(of("frames_unmatched").filter_map(Value::as_u64).sum::<u64>());
+            cam["frames_unmatched"] = Value::from(
+                of("frames_unmatched")
+                    .filter_map(Value::as_u64)
+                    .sum::<u64>(),
+            );
             cam["detections"] =
                 Value::from(of("detections").filter_map(Value::as_u64).sum::<u64>());
             cam["mean_skew_ms"] = Value::from(if matched > 0 {
@@ -483,17 +487,19 @@ pub fn assemble(parts: &[PathBuf], out: &Path, wall: Duration) -> Result<Assembl
         .collect::<Result<_, _>>()?;
     // The Parquet metadata of the first part: the run's topic, frame and config.
     let first = parts[0].join("points.parquet");
-    let meta = ParquetRecordBatchReaderBuilder::try_new(File::open(&first).map_err(|e| part_err(&first, e))?)
-        .map_err(|e| part_err(&first, e))?
-        .metadata()
-        .file_metadata()
-        .key_value_metadata()
-        .map(|kv| {
-            kv.iter()
-                .map(|k| (k.key.clone(), k.value.clone().unwrap_or_default()))
-                .collect()
-        })
-        .unwrap_or_default();
+    let meta = ParquetRecordBatchReaderBuilder::try_new(
+        File::open(&first).map_err(|e| part_err(&first, e))?,
+    )
+    .map_err(|e| part_err(&first, e))?
+    .metadata()
+    .file_metadata()
+    .key_value_metadata()
+    .map(|kv| {
+        kv.iter()
+            .map(|k| (k.key.clone(), k.value.clone().unwrap_or_default()))
+            .collect()
+    })
+    .unwrap_or_default();
     let mut writer = DatasetWriter::create(out, true, meta)?;
     let mut reports = Vec::new();
     for (dir, record) in parts.iter().zip(&records) {
