@@ -325,7 +325,12 @@ fn a_bag_split_across_three_workers_equals_one_worker_and_each_fetches_a_fractio
             "{w} fetched {n} of {size} bytes of the bag"
         );
     }
-    // Of the job, only the assembled dataset stays in the bucket.
+    // Of the job, only the assembled dataset stays in the bucket (the parts' keys are deleted
+    // right after the commit).
+    let deadline = Instant::now() + MIN;
+    while fleet.attempts_in_store(&id) != ["attempt-2"] && Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(200));
+    }
     assert_eq!(fleet.attempts_in_store(&id), vec!["attempt-2"]);
 
     // Node b streamed the parts' progress as the job's, summed.

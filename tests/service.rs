@@ -365,12 +365,37 @@ fn a_bag_in_three_parts_on_three_workers_equals_a_whole_run() {
     let want = dir.path().join("want");
     cli_dataset(&bag("kitti_raw_seq20"), &config, &want);
     same_dataset(&got, &want);
-    // The parts' datasets are gone once the job is assembled.
-    let left: Vec<String> = std::fs::read_dir(data.join("jobs").join(&id))
-        .unwrap()
-        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
-        .collect();
-    assert_eq!(left, ["attempt-2"], "the cut was attempt 1, the assembly 2");
+    // The parts' datasets are gone once the job is assembled (right after the commit).
+    let left = || -> Vec<String> {
+        std::fs::read_dir(data.join("jobs").join(&id))
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect()
+    };
+    let deadline = std::time::Instant::now() + MIN;
+    while left() != ["attempt-2"] && std::time::Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    assert_eq!(
+        left(),
+        ["attempt-2"],
+        "the cut was attempt 1, the assembly 2"
+    );
+
+    // A bag that cannot be cut (a ROS 1 bag: no MCAP message indexes) is labelled whole.
+    let ros1 = upload(&s, &bag("kitti_dev_ros1.bag"), "ros1");
+    let r = s.post_json(
+        "/api/v1/jobs",
+        &json!({"bag": ros1["id"], "config": config, "parts": 3}),
+    );
+    let id = r.json()["id"].as_str().unwrap().to_string();
+    let j = s.wait_final(&id, 3 * MIN);
+    assert_eq!(j["state"], "succeeded", "{j}");
+    assert_eq!(j["parts"], 1, "{j}");
+    assert_eq!(j["attempts"], 1, "{j}");
+    assert_eq!(j["results"]["points"], 360269);
+    let p = s.get(&format!("/api/v1/jobs/{id}/parts")).json();
+    assert_eq!(p["items"].as_array().unwrap().len(), 0, "{p}");
     for mut w in workers {
         assert!(w.term().success());
     }

@@ -48,6 +48,8 @@ const PART: usize = 8 << 20;
 /// Ranged reads in flight at once per fetched file.
 const CONCURRENT_RANGES: usize = 4;
 const MCAP_MAGIC: &[u8] = b"\x89MCAP0\r\n";
+/// Files up to this size are fetched whole whatever is asked.
+const SMALL: u64 = 1 << 20;
 /// Footer record (opcode, length, summary start, summary offset start, CRC) + magic.
 const MCAP_FOOTER: u64 = 1 + 8 + 8 + 8 + 4 + 8;
 
@@ -359,7 +361,14 @@ impl Remote {
         let head = self.store.get_range(key, 0..8).await?;
         self.fetched.fetch_add(head.len() as u64, Ordering::Relaxed);
         let mut bytes = head.len() as u64;
+        // A cut reads indexes only: a file without them (not an MCAP, or one without a
+        // summary) is not fetched for it, and the bag is then labelled whole. Small files
+        // (rosbag2's metadata.yaml) come whole.
+        let skip = how == Fetch::Split && size > SMALL;
         if head.as_ref() != MCAP_MAGIC {
+            if skip {
+                return Ok(bytes);
+            }
             return Ok(bytes + whole().await?);
         }
         let tail = self.store.get_range(key, size - MCAP_FOOTER..size).await?;
@@ -370,6 +379,9 @@ impl Remote {
             .map(|b| u64::from_le_bytes(b.try_into().expect("8 bytes")))
             .unwrap_or(0);
         if tail.first() != Some(&0x02) || summary_start == 0 || summary_start >= size {
+            if skip {
+                return Ok(bytes);
+            }
             return Ok(bytes + whole().await?);
         }
         bytes += self
@@ -394,6 +406,9 @@ impl Remote {
             message: e.to_string(),
         })?;
         let Some(chunks) = chunks else {
+            if skip {
+                return Ok(bytes);
+            }
             return Ok(bytes + whole().await?);
         };
         let mut ranges = Vec::with_capacity(chunks.len());

@@ -1461,7 +1461,8 @@ impl Store {
 
     /// Hands a held job back to the queue without counting the attempt.
     pub async fn release(&self, id: &str, worker: &str, attempt: u32) -> Result<bool, StoreError> {
-        let r = sqlx::query("UPDATE jobs SET state = 'queued', attempts = attempts - 1, worker = NULL, lease_until = NULL, frames_done = 0, updated_at = $1 WHERE id = $2 AND worker = $3 AND attempts = $4 AND state = 'running'")
+        // A split job's assembler hands back only the assembly: the parts stay done.
+        let r = sqlx::query(&format!("UPDATE jobs SET state = CASE WHEN {HAS_PARTS} THEN 'running' ELSE 'queued' END, attempts = attempts - 1, worker = NULL, lease_until = NULL, frames_done = CASE WHEN {HAS_PARTS} THEN frames_done ELSE 0 END, updated_at = $1 WHERE id = $2 AND worker = $3 AND attempts = $4 AND state = 'running'"))
             .bind(now_ms())
             .bind(id)
             .bind(worker)
