@@ -356,6 +356,63 @@ fn a_bag_split_across_three_workers_equals_one_worker_and_each_fetches_a_fractio
 }
 
 #[test]
+fn a_part_whose_worker_is_killed_is_done_again_by_another() {
+    let dir = scratch("scale-split-kill");
+    let fleet = Fleet::new(dir.path(), "splitkill");
+    let lease = ["--lease-secs", "2", "--heartbeat-secs", "0.3"];
+    let a = fleet.node("node-a", &lease);
+    let seq20 = upload(
+        &a,
+        &bag("kitti_raw_seq20").join("kitti_raw_seq20.mcap"),
+        "seq20",
+    );
+    // One worker alone cuts the job and takes its first part; it dies two frames into it.
+    let mut doomed = fleet.worker("worker-doomed", &lease);
+    let config = json!({"threads": 1});
+    let r = a.post_json(
+        "/api/v1/jobs",
+        &json!({"bag": seq20, "config": config, "parts": 3}),
+    );
+    let id = r.json()["id"].as_str().unwrap().to_string();
+    a.wait_for(&id, MIN, |j| {
+        j["progress"]["frames_done"].as_i64().unwrap_or(0) >= 2
+    });
+    doomed.kill9();
+    let p = a.get(&format!("/api/v1/jobs/{id}/parts")).json();
+    let held: Vec<i64> = p["items"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|i| i["state"] == "running")
+        .map(|i| i["part"].as_i64().unwrap())
+        .collect();
+    assert_eq!(held.len(), 1, "the killed worker held one part: {p}");
+
+    let workers: Vec<_> = (0..2)
+        .map(|i| fleet.worker(&format!("worker-{i}"), &lease))
+        .collect();
+    let j = a.wait_final(&id, 3 * MIN);
+    assert_eq!(j["state"], "succeeded", "{j}");
+    let p = a.get(&format!("/api/v1/jobs/{id}/parts")).json();
+    for i in p["items"].as_array().unwrap() {
+        let again = i["part"].as_i64() == Some(held[0]);
+        assert_eq!(i["attempts"], if again { 2 } else { 1 }, "{p}");
+        assert_eq!(i["state"], "succeeded", "{p}");
+        if again {
+            assert_ne!(i["worker"], p["split_by"], "done again by another: {p}");
+        }
+    }
+    let want = dir.path().join("want");
+    cli_dataset(&bag("kitti_raw_seq20"), &config, &want);
+    let got = dir.path().join("got");
+    a.download_dataset(&id, &got);
+    same_dataset(&got, &want);
+    for mut w in workers {
+        assert!(w.term().success());
+    }
+}
+
+#[test]
 fn an_idle_worker_on_postgres_is_woken_by_a_new_job_not_by_polling() {
     let dir = scratch("scale-notify");
     let data = dir.path().join("data");

@@ -238,6 +238,19 @@ try {
   check("no markup from a topic name ran or was inserted (upload page)", xss2.xss === null && xss2.injected === 0, xss2);
   await shot("bags-with-markup-topic");
 
+  // ------------------------------------------------------------ a job in parts
+  await page.goto(`${base}/#/upload`);
+  check("the upload page offers parts, 1 by default", (await page.inputValue("#parts")) === "1");
+  const cut = await fetch(`${base}/api/v1/jobs`, { method: "POST", headers: { "content-type": "application/json" }, body: JSON.stringify({ bag: seqBag.id, config: {}, parts: 2 }) });
+  const splitId = (await cut.json()).id;
+  await page.goto(`${base}/#/jobs/${splitId}`);
+  await page.waitForSelector(".badge.succeeded", { timeout: 180000 });
+  await page.waitForFunction(() => [...document.querySelectorAll('#parts td[data-role="state"]')].every((t) => t.textContent === "succeeded") && document.querySelectorAll("#parts tbody tr").length > 0);
+  const partRows = await page.evaluate(() => [...document.querySelectorAll("#parts tbody tr")].map((r) => [r.querySelector('[data-role="frames"]').textContent, r.querySelector('[data-role="state"]').textContent]));
+  check("a job in 2 parts shows both, with their frames", JSON.stringify(partRows) === JSON.stringify([["0–9", "succeeded"], ["10–19", "succeeded"]]), partRows);
+  check("and says it was cut", (await page.textContent('[data-role="parts"]')).startsWith("2"));
+  await shot("job-in-parts");
+
   // ------------------------------------------------------------ the job page
   await page.goto(`${base}/#/jobs/${jobId}`);
   await page.waitForSelector('.job-results[data-loaded="true"]');

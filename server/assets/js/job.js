@@ -47,12 +47,55 @@ export function jobPage(id) {
         h("dd", {}, fmtTime(job.finished_at)),
         h("dt", {}, "attempts"),
         h("dd", {}, `${job.attempts} of ${job.max_attempts}`),
+        job.parts > 1 ? h("dt", {}, "parts") : null,
+        job.parts > 1 ? h("dd", { "data-role": "parts" }, `${job.parts}, labelled at once and assembled`) : null,
         h("dt", {}, "config"),
         h("dd", {}, h("code", { class: "config" }, JSON.stringify(job.config))),
       ),
       h("div", { class: "actions" }, jobActions(job, (j, what) => (what === "delete" ? (location.hash = "#/jobs") : update(j)))),
     );
   }
+
+  // A split job's parts: which frames, who, how far, what each read from the bucket.
+  const partsBox = h("div", { class: "job-parts" });
+  let partsAt = 0;
+  async function renderParts(job, force) {
+    if (!(job.parts > 1)) return clear(partsBox);
+    if (!force && performance.now() - partsAt < 1000) return;
+    partsAt = performance.now();
+    let p;
+    try {
+      p = await api(`/api/v1/jobs/${enc}/parts`);
+    } catch {
+      return;
+    }
+    const rows = p.items.map((it) =>
+      h(
+        "tr",
+        { "data-part": String(it.part) },
+        h("td", {}, String(it.part + 1)),
+        h("td", { "data-role": "frames" }, it.frames_total == null ? `from ${it.first_frame}` : `${it.first_frame}–${it.first_frame + it.frames_total - 1}`),
+        h("td", { "data-role": "state" }, it.state),
+        h("td", {}, `${fmtInt(it.frames_done)}${it.frames_total == null ? "" : ` / ${fmtInt(it.frames_total)}`}`),
+        h("td", { class: "mono" }, it.worker || "—"),
+        h("td", {}, String(it.attempts)),
+        h("td", {}, it.fetched_bytes == null ? "—" : `${fmtNum(it.fetched_bytes / 1e6)} MB`),
+      ),
+    );
+    clear(partsBox).append(
+      h("h2", {}, "Parts"),
+      rows.length
+        ? h(
+            "table",
+            { id: "parts", class: "table" },
+            h("thead", {}, h("tr", {}, ...["part", "frames", "state", "done", "worker", "attempts", "fetched"].map((c) => h("th", {}, c)))),
+            h("tbody", {}, ...rows),
+          )
+        : h("p", { class: "muted" }, "Not cut yet."),
+    );
+    partsBox.dataset.loaded = "true";
+  }
+  live.after(partsBox);
 
   function renderLive(job) {
     clear(live);
@@ -73,8 +116,10 @@ export function jobPage(id) {
       renderLive(job);
       if (job.state === "succeeded") renderResults(job);
       else clear(results);
+      renderParts(job, true);
       shownState = job.state;
     } else if (bar) {
+      renderParts(job, false);
       bar.update(job);
       const fps = live.querySelector('[data-role="fps"]');
       const e = live.querySelector('[data-role="eta"]');

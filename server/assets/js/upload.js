@@ -296,6 +296,8 @@ export function uploadPage() {
     (e) => flash(e.message, "error"),
   );
 
+  const partsInput = h("input", { type: "number", id: "parts", min: "1", max: "64", step: "1", value: "1" });
+
   submit.addEventListener("click", async () => {
     check();
     if (submit.disabled) return;
@@ -303,7 +305,8 @@ export function uploadPage() {
     submitStatus.textContent = "Starting…";
     try {
       // The text as typed, so the server judges exactly what the user wrote.
-      const body = `{"bag": ${JSON.stringify(chosen.id)}, "config": ${editor.value.trim() || "{}"}}`;
+      const parts = Math.max(1, Math.min(64, Math.round(Number(partsInput.value) || 1)));
+      const body = `{"bag": ${JSON.stringify(chosen.id)}, "parts": ${parts}, "config": ${editor.value.trim() || "{}"}}`;
       const job = await api("/api/v1/jobs", { method: "POST", body });
       submitStatus.textContent = `Job ${job.id} queued.`;
       location.hash = `#/jobs?new=${encodeURIComponent(job.id)}`;
@@ -348,7 +351,14 @@ export function uploadPage() {
       h("label", { class: "row" }, "Preset ", preset),
       h("div", { class: "editor" }, h("label", { for: "config", class: "muted" }, "Config JSON (every field optional; see schemas/config.schema.json)"), editor, fieldError),
     ),
-    h("section", { class: "step" }, h("h2", {}, "3. Start"), submit, submitStatus),
+    h(
+      "section",
+      { class: "step" },
+      h("h2", {}, "3. Start"),
+      h("label", { class: "row", title: "Cut the bag into this many parts, labelled by as many workers at once and assembled into one dataset" }, "Parts ", partsInput),
+      submit,
+      submitStatus,
+    ),
     h("section", { class: "step" }, h("h2", {}, "Stored bags"), bagList),
   );
   return () => {
