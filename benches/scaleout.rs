@@ -63,11 +63,16 @@ fn get(url: &str) -> serde_json::Value {
 
 /// Wall seconds for `jobs` kitti_dev jobs with `workers` worker processes.
 fn run(workers: usize, jobs: usize) -> f64 {
-    let scratch = root().join(format!("target/bench-scaleout/w{workers}"));
+    run_bag(workers, jobs, "kitti_dev/kitti_dev.mcap", 1)
+}
+
+/// Wall seconds for `jobs` jobs of `bag` (under ../shared/bags) in `parts` parts each.
+fn run_bag(workers: usize, jobs: usize, bag: &str, parts: usize) -> f64 {
+    let scratch = root().join(format!("target/bench-scaleout/w{workers}-p{parts}"));
     let _ = std::fs::remove_dir_all(&scratch);
     std::fs::create_dir_all(&scratch).unwrap();
     let data = scratch.join("data");
-    let db = fresh_database(&format!("llbench_w{workers}"));
+    let db = fresh_database(&format!("llbench_w{workers}_p{parts}"));
     let mut serve = lidarlabel(&["serve", "--listen", "127.0.0.1:0", "--no-workers"])
         .arg("--data")
         .arg(&data)
@@ -86,7 +91,7 @@ fn run(workers: usize, jobs: usize) -> f64 {
     std::thread::spawn(move || for _ in lines {});
     let _serve = Kill(serve);
     let base = format!("http://{addr}");
-    let bag = std::fs::read(root().join("../shared/bags/kitti_dev/kitti_dev.mcap")).unwrap();
+    let bag = std::fs::read(root().join("../shared/bags").join(bag)).unwrap();
     let b: serde_json::Value = ureq::put(&format!("{base}/api/v1/bags?name=dev"))
         .send_bytes(&bag)
         .unwrap()
@@ -112,7 +117,7 @@ fn run(workers: usize, jobs: usize) -> f64 {
     let t = Instant::now();
     for _ in 0..jobs {
         let r: serde_json::Value = ureq::post(&format!("{base}/api/v1/jobs"))
-            .send_json(serde_json::json!({"bag": bag_id, "config": {"threads": 1}}))
+            .send_json(serde_json::json!({"bag": bag_id, "config": {"threads": 1}, "parts": parts}))
             .unwrap()
             .into_json()
             .unwrap();
@@ -195,6 +200,20 @@ fn main() {
             jobs as f64 / s * 60.0,
             (jobs * 3) as f64 / s
         );
+    }
+
+    println!();
+    println!(
+        "one kitti_raw_seq20 job (20 frames) in 1, 2 or 3 parts, 3 worker processes (median of 3)"
+    );
+    println!("| parts | wall s | frames/s |");
+    println!("|---|---|---|");
+    for parts in [1, 2, 3] {
+        let mut t: Vec<f64> = (0..3)
+            .map(|_| run_bag(3, 1, "kitti_raw_seq20/kitti_raw_seq20.mcap", parts))
+            .collect();
+        let s = quantile(&mut t, 0.5);
+        println!("| {parts} | {s:.2} | {:.1} |", 20.0 / s);
     }
 
     let rt = tokio::runtime::Runtime::new().unwrap();
