@@ -84,6 +84,13 @@ fn three_parts_assemble_into_the_whole_run_and_read_a_third_of_the_bag_each() {
     for w in parts.windows(2) {
         assert_eq!(w[0].clouds.1 + 1, w[1].clouds.0);
         assert!(w[0].images.1 >= w[0].clouds.0 && w[1].images.0 <= w[1].clouds.0);
+        // Together the parts read every image: no image lies between two windows.
+        assert!(
+            w[0].images.1 + 1 >= w[1].images.0,
+            "{:?} {:?}",
+            w[0].images,
+            w[1].images
+        );
     }
     // The calibration every part needs: /tf_static and the one CameraInfo topic's first.
     let ctx: Vec<&str> = parts[1].context.iter().map(|c| c.topic.as_str()).collect();
@@ -91,7 +98,7 @@ fn three_parts_assemble_into_the_whole_run_and_read_a_third_of_the_bag_each() {
 
     let dirs = run_parts(&parts, tmp.path());
     let assembled = tmp.path().join("assembled");
-    let a = split::assemble(&dirs, &assembled, Duration::from_secs(1)).expect("assemble");
+    let a = split::assemble(&dirs, &seq20(), &assembled, Duration::from_secs(1)).expect("assemble");
     same_tables(&whole, &assembled);
     assert_eq!(a.frames.len(), 20);
     assert_eq!(
@@ -107,6 +114,7 @@ fn three_parts_assemble_into_the_whole_run_and_read_a_third_of_the_bag_each() {
     assert_eq!(a.summary["points"], summary.points);
     assert_eq!(a.summary["objects"], summary.objects);
     assert_eq!(a.summary["parts"], 3);
+    assert_eq!(a.summary["bag"], seq20().display().to_string());
     assert_eq!(
         a.summary["cameras"][0]["frames_matched"],
         summary.cameras[0].frames_matched
@@ -141,6 +149,7 @@ fn parts_that_do_not_add_up_are_refused() {
     let dirs = run_parts(&parts, tmp.path());
     let mismatch = |dirs: &[PathBuf], what: &str| match split::assemble(
         dirs,
+        &seq20(),
         &tmp.path().join("out"),
         Duration::ZERO,
     ) {

@@ -5,6 +5,7 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use lidarlabel_worker::jobs::{Claim, Control, JobQueue, JobResult, QueueError, Work};
+use lidarlabel_worker::split::Part;
 use lidarlabel_worker::Config;
 
 use crate::blobs::Fetch;
@@ -33,9 +34,13 @@ pub fn default_poll(backend: Backend) -> Duration {
     }
 }
 
-/// A part's dataset: `jobs/<id>/part-<k>/attempt-<n>`.
-fn part_dir(job: &str, part: u32, attempt: u32) -> String {
-    format!("jobs/{job}/part-{part}/attempt-{attempt}")
+/// A part's dataset: `jobs/<id>/part-<k>/cut-<c>-attempt-<n>` (a retried job is cut again,
+/// and its parts' attempts count from 1 again: the cut keeps their files apart).
+fn part_dir(job: &str, part: &Part, attempt: u32) -> String {
+    format!(
+        "jobs/{job}/part-{}/cut-{}-attempt-{attempt}",
+        part.index, part.cut
+    )
 }
 
 fn q<E: std::fmt::Display>(e: E) -> QueueError {
@@ -127,8 +132,8 @@ fn join_rest(root: PathBuf, rest: &str) -> PathBuf {
 
 /// Where a part's window of the bag is fetched to (a part of a bag is not the bag: it must
 /// never be taken for the cached whole one).
-fn part_cache(job: &str, part: u32, attempt: u32) -> String {
-    format!("tmp/part-{job}-{part}-{attempt}")
+fn part_cache(job: &str, part: &Part, attempt: u32) -> String {
+    format!("tmp/part-{job}-{}-{}-{attempt}", part.cut, part.index)
 }
 
 enum Fetched {
@@ -220,16 +225,22 @@ impl SqlQueue {
             .map_err(|e| e.to_string())
             .and_then(|bag| lidarlabel_worker::split::plan_split(&bag, config, parts as usize));
         let _ = std::fs::remove_dir_all(self.layout.abs(&dest));
-        let cut = match cut {
+        let mut cut = match cut {
             Ok(c) => c,
             Err(reason) => {
                 tracing::info!(job = %row.job_id, "labelled whole, not in {parts} parts: {reason}");
-                self.rt
+                let held = self
+                    .rt
                     .block_on(self.store.set_whole(&row.job_id, worker, row.attempt))
                     .map_err(q)?;
-                return Ok(Some(false));
+                return Ok(held.then_some(false));
             }
         };
+        // Unique per cut of this job: the clock of the cut.
+        let id = crate::store::now_ms().max(0) as u64;
+        for p in &mut cut {
+            p.cut = id;
+        }
         let specs: Vec<(u32, String)> = cut
             .iter()
             .map(|p| Ok((p.frame_offset, serde_json::to_string(p).map_err(q)?)))
@@ -291,20 +302,20 @@ impl JobQueue for SqlQueue {
                 }
                 ClaimKind::Job { .. } => {}
                 ClaimKind::Part { part, spec } => {
-                    let p: lidarlabel_worker::split::Part = match serde_json::from_str(spec) {
+                    let p: Part = match serde_json::from_str(spec) {
                         Ok(p) => p,
                         Err(e) => {
                             self.fail_row(&row, worker, &format!("part {part}: {e}"))?;
                             return Ok(None);
                         }
                     };
-                    let dest = part_cache(&row.job_id, *part, row.attempt);
+                    let dest = part_cache(&row.job_id, &p, row.attempt);
                     let how = Fetch::Window(p.images.0, p.images.1);
                     let Fetched::Ok(bag, n) = self.fetch_bag(&row, worker, Some(&dest), how)?
                     else {
                         return Ok(None);
                     };
-                    let out = part_dir(&row.job_id, *part, row.attempt);
+                    let out = part_dir(&row.job_id, &p, row.attempt);
                     return Ok(Some(claim(bag, out, Work::Part(p), remote.then_some(n))));
                 }
                 ClaimKind::Assemble { dirs, started_at } => {
@@ -318,6 +329,14 @@ impl JobQueue for SqlQueue {
                         );
                         match local {
                             Ok(p) => parts.push(p),
+                            Err(e) if e.is_permanent() => {
+                                // A part's dataset is gone: label the bag whole instead.
+                                tracing::warn!(job = %row.job_id, "a part's dataset cannot be read ({e}); labelled whole");
+                                self.rt
+                                    .block_on(self.store.unsplit(&row.job_id, worker, row.attempt))
+                                    .map_err(q)?;
+                                return Ok(None);
+                            }
                             Err(e) => {
                                 let _ = self.rt.block_on(self.store.release(
                                     &row.job_id,
@@ -334,12 +353,9 @@ impl JobQueue for SqlQueue {
                     let wall =
                         Duration::from_millis((crate::store::now_ms() - started_at).max(0) as u64);
                     let out = self.layout.attempt_dir(&row.job_id, row.attempt);
-                    return Ok(Some(claim(
-                        PathBuf::new(),
-                        out,
-                        Work::Assemble { parts, wall },
-                        None,
-                    )));
+                    // The bag's path as a whole run on this node would record it.
+                    let bag = self.layout.abs(&row.bag_path);
+                    return Ok(Some(claim(bag, out, Work::Assemble { parts, wall }, None)));
                 }
             }
             // From the object store when there is one: ranged reads of what the pipeline
@@ -419,7 +435,7 @@ impl JobQueue for SqlQueue {
 
     fn complete(&self, c: &Claim, worker: &str, result: &JobResult) -> Result<(), QueueError> {
         if let Work::Part(p) = &c.work {
-            return self.complete_part(c, p.index, worker);
+            return self.complete_part(c, p, worker);
         }
         let rel = self.layout.attempt_dir(&c.job_id, c.attempt);
         // Up to the store under the attempt's own keys, which nobody reads until the commit
@@ -544,15 +560,14 @@ impl SqlQueue {
     /// A part's window of the bag is fetched for that part only.
     fn drop_part_cache(&self, c: &Claim) {
         if let Work::Part(p) = &c.work {
-            let _ = std::fs::remove_dir_all(
-                self.layout.abs(&part_cache(&c.job_id, p.index, c.attempt)),
-            );
+            let _ = std::fs::remove_dir_all(self.layout.abs(&part_cache(&c.job_id, p, c.attempt)));
         }
     }
 
-    fn complete_part(&self, c: &Claim, part: u32, worker: &str) -> Result<(), QueueError> {
+    fn complete_part(&self, c: &Claim, p: &Part, worker: &str) -> Result<(), QueueError> {
         self.drop_part_cache(c);
-        let rel = part_dir(&c.job_id, part, c.attempt);
+        let part = p.index;
+        let rel = part_dir(&c.job_id, p, c.attempt);
         self.with_lease_of(
             &c.job_id,
             Some(part),

@@ -1045,23 +1045,30 @@ impl Store {
         Ok(true)
     }
 
-    /// A job this worker holds that cannot be split: labelled whole from here on.
-    pub async fn set_whole(&self, id: &str, worker: &str, attempt: u32) -> Result<(), StoreError> {
-        sqlx::query("UPDATE jobs SET parts = 1, updated_at = $1 WHERE id = $2 AND worker = $3 AND attempts = $4")
+    /// A job this worker holds that cannot be split: labelled whole from here on. False when
+    /// the worker lost the job meanwhile.
+    pub async fn set_whole(
+        &self,
+        id: &str,
+        worker: &str,
+        attempt: u32,
+    ) -> Result<bool, StoreError> {
+        let r = sqlx::query("UPDATE jobs SET parts = 1, updated_at = $1 WHERE id = $2 AND worker = $3 AND attempts = $4 AND state = 'running'")
             .bind(now_ms())
             .bind(id)
             .bind(worker)
             .bind(attempt as i64)
             .execute(&self.pool)
             .await?;
-        Ok(())
+        Ok(r.rows_affected() > 0)
     }
 
     /// A split job whose parts do not add up to a whole run (held by its assembler): its
-    /// parts are dropped and it is queued again, to be labelled whole.
+    /// parts are dropped and it is queued again, to be labelled whole, with its attempts
+    /// afresh (the cut and the assembly were not tries of a whole run).
     pub async fn unsplit(&self, id: &str, worker: &str, attempt: u32) -> Result<bool, StoreError> {
         let mut tx = self.write_tx().await?;
-        let r = sqlx::query("UPDATE jobs SET parts = 1, state = 'queued', worker = NULL, lease_until = NULL, frames_done = 0, updated_at = $1 WHERE id = $2 AND worker = $3 AND attempts = $4 AND state = 'running'")
+        let r = sqlx::query("UPDATE jobs SET parts = 1, state = 'queued', attempts = 0, worker = NULL, lease_until = NULL, frames_done = 0, updated_at = $1 WHERE id = $2 AND worker = $3 AND attempts = $4 AND state = 'running'")
             .bind(now_ms())
             .bind(id)
             .bind(worker)

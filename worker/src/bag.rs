@@ -451,6 +451,13 @@ pub fn mcap_split_records(path: &Path) -> Result<Option<Vec<(u64, u64)>>, BagErr
     let Some(s) = indexed_summary(path)? else {
         return Ok(None);
     };
+    // A chunk without message indexes cannot be cut from the index: the bag is labelled whole.
+    if s.chunk_indexes
+        .iter()
+        .any(|c| c.message_index_offsets.is_empty())
+    {
+        return Ok(None);
+    }
     let mut out: Vec<(u64, u64)> = s
         .chunk_indexes
         .iter()
@@ -735,6 +742,25 @@ impl Bag {
         Ok(Some(out))
     }
 
+    /// Whether the bag is one MCAP file whose summary indexes every message: a chunk index
+    /// with message index offsets in every chunk, and statistics. Only such a bag is cut into
+    /// parts from its index alone.
+    pub fn is_indexed_mcap(&self) -> bool {
+        let [f] = self.files.as_slice() else {
+            return false;
+        };
+        let Storage::Mcap(m) = &f.storage else {
+            return false;
+        };
+        m.summary.as_ref().is_some_and(|s| {
+            s.stats.is_some()
+                && !s.chunk_indexes.is_empty()
+                && s.chunk_indexes
+                    .iter()
+                    .all(|c| !c.message_index_offsets.is_empty())
+        })
+    }
+
     /// A log time at or after the first message of `topic` in a bag of one MCAP file with a
     /// chunk index (`u64::MAX` otherwise): reading up to it is enough to see that message.
     pub fn first_message_bound(&self, topic: &str) -> u64 {
@@ -753,11 +779,6 @@ impl Bag {
             .filter_map(|c| first_bound(s, c.id))
             .min()
             .unwrap_or(u64::MAX)
-    }
-
-    /// Number of files (a split rosbag2 directory has several).
-    pub fn file_count(&self) -> usize {
-        self.files.len()
     }
 
     /// Topics with their types and message counts, in name order.

@@ -35,7 +35,7 @@ pub enum Work {
     /// Label one part of the bag (`crate::split`); `attempt` is the part's.
     Part(crate::split::Part),
     /// Assemble a split job from its parts' datasets (in part order); the job has taken
-    /// `wall` so far.
+    /// `wall` so far. The claim's `bag` is the bag's path as a whole run would record it.
     Assemble { parts: Vec<PathBuf>, wall: Duration },
 }
 
@@ -301,9 +301,11 @@ pub fn run_claim(
             ..Default::default()
         };
         let r = match &claim.work {
-            Work::Assemble { parts, wall } => crate::split::assemble(parts, &claim.out_dir, *wall)
-                .map(Ran::Assembled)
-                .map_err(Failure::from),
+            Work::Assemble { parts, wall } => {
+                crate::split::assemble(parts, &claim.bag, &claim.out_dir, *wall)
+                    .map(Ran::Assembled)
+                    .map_err(Failure::from)
+            }
             work => {
                 let run_opts = RunOptions {
                     part: match work {

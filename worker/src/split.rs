@@ -47,9 +47,14 @@ pub struct Part {
     pub frame_offset: u32,
     /// Log times of the part's sweeps, inclusive.
     pub clouds: (u64, u64),
-    /// Log times of the images the part reads, inclusive: its sweeps' ± the pairing margin.
+    /// Log times of the images the part reads, inclusive: its sweeps' ± the pairing margin,
+    /// and up to the next part's, so that the parts together read every image of the bag.
     pub images: (u64, u64),
     pub context: Vec<ContextMessage>,
+    /// Which cut of the job this part is of (a retried job is cut again): set by the caller,
+    /// so that the files of parts of different cuts never share a name.
+    #[serde(default)]
+    pub cut: u64,
 }
 
 /// What a part records beside its dataset (`part.json`), for [`assemble`].
@@ -91,9 +96,12 @@ pub fn plan_split(bag: &Bag, cfg: &Config, parts: usize) -> Result<Vec<Part>, St
     if cfg.detections.is_some() {
         return Err("2D boxes from outside the run (detections) are read for the whole bag".into());
     }
-    if bag.file_count() != 1 {
-        return Err("only a bag of one MCAP file is split".into());
+    if !bag.is_indexed_mcap() {
+        return Err(
+            "only a bag of one MCAP file whose summary indexes every message is split".into(),
+        );
     }
+    let parts = parts.clamp(1, MAX_PARTS);
     let topics = bag.topics().map_err(|e| e.to_string())?;
     if topics
         .iter()
@@ -117,7 +125,7 @@ pub fn plan_split(bag: &Bag, cfg: &Config, parts: usize) -> Result<Vec<Part>, St
     // Boundaries where the log time steps, so that a log-time window holds exactly its sweeps.
     let n = times.len();
     let mut starts: Vec<usize> = vec![0];
-    for k in 1..parts.clamp(1, MAX_PARTS) {
+    for k in 1..parts {
         let mut a = k * n / parts;
         while a < n && a > 0 && times[a] == times[a - 1] {
             a += 1;
@@ -176,6 +184,13 @@ pub fn plan_split(bag: &Bag, cfg: &Config, parts: usize) -> Result<Vec<Part>, St
     context.sort_by_key(|m| m.log_time);
 
     let count = starts.len() as u32;
+    let first_image = |k: usize| -> u64 {
+        if k == 0 {
+            0
+        } else {
+            times[starts[k]].saturating_sub(margin)
+        }
+    };
     Ok(starts
         .iter()
         .enumerate()
@@ -190,19 +205,21 @@ pub fn plan_split(bag: &Bag, cfg: &Config, parts: usize) -> Result<Vec<Part>, St
                     if k == 0 { 0 } else { times[a] },
                     if last { u64::MAX } else { times[b + 1] - 1 },
                 ),
+                // Up to where the next part's images begin: between two sweeps further apart
+                // than twice the margin lie images no sweep's margin reaches, and a whole run
+                // sees those too (`assemble` checks the pairing against every image).
                 images: (
-                    if k == 0 {
-                        0
-                    } else {
-                        times[a].saturating_sub(margin)
-                    },
+                    first_image(k),
                     if last {
                         u64::MAX
                     } else {
-                        times[b].saturating_add(margin)
+                        times[b]
+                            .saturating_add(margin)
+                            .max(first_image(k + 1).saturating_sub(1))
                     },
                 ),
                 context: context.clone(),
+                cut: 0,
             }
         })
         .collect())
@@ -348,7 +365,8 @@ fn check(records: &[PartRecord]) -> Result<(), AssembleError> {
     }
     let tol = records[0].tolerance_ns;
     for c in 0..records[0].cameras.len() {
-        // Every image any part saw, by log time (the order a whole run numbers them in).
+        // Every image of the bag (the parts' windows tile it), by log time: the order a whole
+        // run numbers them in.
         let mut seen: BTreeMap<u64, i64> = BTreeMap::new();
         for r in records {
             for &(t, s) in &r.cameras[c].seen {
@@ -378,7 +396,7 @@ fn check(records: &[PartRecord]) -> Result<(), AssembleError> {
                     .filter(|(d, _, _)| *d <= tol)
                     .min()
                     .map(|(_, _, t)| t);
-                if best != f.images[c].map(|(t, _)| t) {
+                if best != f.images.get(c).copied().flatten().map(|(t, _)| t) {
                     return mismatch(format!(
                         "frame {} pairs with another image of {} than a whole run would",
                         f.frame, r.cameras[c].topic
@@ -472,7 +490,12 @@ pub struct Assembled {
 
 /// Assembles the parts' datasets (in part order) into one dataset at `out`, after checking
 /// that they add up to a whole run. `wall` is the time the split run took, for the summary.
-pub fn assemble(parts: &[PathBuf], out: &Path, wall: Duration) -> Result<Assembled, AssembleError> {
+pub fn assemble(
+    parts: &[PathBuf],
+    bag: &Path,
+    out: &Path,
+    wall: Duration,
+) -> Result<Assembled, AssembleError> {
     if parts.is_empty() {
         return Err(AssembleError::Mismatch("no parts".into()));
     }
@@ -485,6 +508,40 @@ pub fn assemble(parts: &[PathBuf], out: &Path, wall: Duration) -> Result<Assembl
         .iter()
         .map(|p| read_json(&p.join("summary.json")))
         .collect::<Result<_, _>>()?;
+    for (p, s) in parts.iter().zip(&summaries) {
+        if !s.is_object() || !s["cameras"].is_array() {
+            return Err(part_err(p, "summary.json is not a run's summary"));
+        }
+    }
+    // What each part read from its own first messages must be the same for all.
+    let same = |s: &serde_json::Value| {
+        let cams: Vec<serde_json::Value> = s["cameras"]
+            .as_array()
+            .map(|c| {
+                c.iter()
+                    .map(|c| {
+                        serde_json::json!([
+                            c["name"],
+                            c["topic"],
+                            c["width"],
+                            c["height"],
+                            c["calibration_source"],
+                            c["distortion"]
+                        ])
+                    })
+                    .collect()
+            })
+            .unwrap_or_default();
+        (s["lidar_topic"].clone(), s["lidar_frame_id"].clone(), cams)
+    };
+    if let Some(k) = summaries
+        .iter()
+        .position(|s| same(s) != same(&summaries[0]))
+    {
+        return Err(AssembleError::Mismatch(format!(
+            "part {k} has another LiDAR frame or other camera models than part 0"
+        )));
+    }
     // The Parquet metadata of the first part: the run's topic, frame and config.
     let first = parts[0].join("points.parquet");
     let meta = ParquetRecordBatchReaderBuilder::try_new(
@@ -496,7 +553,14 @@ pub fn assemble(parts: &[PathBuf], out: &Path, wall: Duration) -> Result<Assembl
     .key_value_metadata()
     .map(|kv| {
         kv.iter()
-            .map(|k| (k.key.clone(), k.value.clone().unwrap_or_default()))
+            .map(|k| {
+                // The bag, not the part's fetched window of it.
+                let v = match k.key.as_str() {
+                    "source" => bag.display().to_string(),
+                    _ => k.value.clone().unwrap_or_default(),
+                };
+                (k.key.clone(), v)
+            })
             .collect()
     })
     .unwrap_or_default();
@@ -541,6 +605,7 @@ pub fn assemble(parts: &[PathBuf], out: &Path, wall: Duration) -> Result<Assembl
     }
     let mut summary = merge_summaries(&summaries, wall);
     summary["output"] = serde_json::Value::from(out.display().to_string());
+    summary["bag"] = serde_json::Value::from(bag.display().to_string());
     writer.finish(&summary)?;
     Ok(Assembled {
         summary,
