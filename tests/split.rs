@@ -44,20 +44,6 @@ fn run_parts(parts: &[Part], out: &Path) -> Vec<PathBuf> {
         .collect()
 }
 
-fn same_tables(a: &Path, b: &Path) {
-    assert_eq!(
-        common::read_frames(a),
-        common::read_frames(b),
-        "frames differ"
-    );
-    assert_eq!(common::read_boxes(a), common::read_boxes(b), "boxes differ");
-    assert_eq!(
-        common::read_points(a),
-        common::read_points(b),
-        "points differ"
-    );
-}
-
 #[test]
 fn three_parts_assemble_into_the_whole_run_and_read_a_third_of_the_bag_each() {
     let tmp = common::scratch("split");
@@ -99,7 +85,7 @@ fn three_parts_assemble_into_the_whole_run_and_read_a_third_of_the_bag_each() {
     let dirs = run_parts(&parts, tmp.path());
     let assembled = tmp.path().join("assembled");
     let a = split::assemble(&dirs, &seq20(), &assembled, Duration::from_secs(1)).expect("assemble");
-    same_tables(&whole, &assembled);
+    common::service::same_dataset(&assembled, &whole);
     assert_eq!(a.frames.len(), 20);
     assert_eq!(
         a.frames.iter().map(|f| f.row.frame).collect::<Vec<_>>(),

@@ -731,6 +731,14 @@ pub fn run(
                 if fp.images.iter().all(Option::is_none) {
                     agg.3 += 1;
                 }
+                // Names of the cameras paired with this sweep.
+                let cameras: Vec<String> = fp
+                    .images
+                    .iter()
+                    .zip(&camera_names)
+                    .filter(|(img, _)| img.is_some())
+                    .map(|(_, n)| n.clone())
+                    .collect();
                 if opts.part.is_some() {
                     let t = &res.labels.timings;
                     part_frames.push(crate::split::PartFrame {
@@ -742,13 +750,7 @@ pub fn run(
                             .zip(&plan.cameras)
                             .map(|(i, c)| i.map(|i| (c.log_times[i], c.stamps[i])))
                             .collect(),
-                        cameras: fp
-                            .images
-                            .iter()
-                            .zip(&camera_names)
-                            .filter(|(img, _)| img.is_some())
-                            .map(|(_, n)| n.clone())
-                            .collect(),
+                        cameras: cameras.clone(),
                         decode_ms: res.decode.as_secs_f64() * 1e3,
                         detect_ms: res.detect.as_secs_f64() * 1e3,
                         fuse_ms: (t.project + t.denoise + t.boxes).as_secs_f64() * 1e3,
@@ -769,13 +771,7 @@ pub fn run(
                     total,
                     row,
                     boxes,
-                    cameras: fp
-                        .images
-                        .iter()
-                        .zip(&camera_names)
-                        .filter(|(img, _)| img.is_some())
-                        .map(|(_, n)| n.clone())
-                        .collect(),
+                    cameras,
                     decode: res.decode,
                     detect: res.detect,
                     fuse: t.project + t.denoise + t.boxes,
