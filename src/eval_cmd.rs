@@ -11,9 +11,10 @@ use lidarlabel_worker::{Config, RunOptions};
 
 #[derive(clap::Args)]
 pub struct EvalArgs {
-    /// The dataset to score (with --bag: where to write it; default a temporary directory)
+    /// The dataset to score (with --bag: where to write it; default a temporary directory).
+    /// Repeatable: the frames of every dataset are pooled into one report
     #[arg(long)]
-    pred: Option<PathBuf>,
+    pred: Vec<PathBuf>,
     /// KITTI object folder with calib/, label_2/ and image_2/ (e.g. ../shared/data/kitti/training)
     #[arg(long, conflicts_with = "nuscenes")]
     kitti: Option<PathBuf>,
@@ -24,9 +25,10 @@ pub struct EvalArgs {
     /// nuScenes keyframe info (mmdetection3d record as JSON, e.g. ../shared/data/nuscenes/sample_info.json)
     #[arg(long)]
     nuscenes: Option<PathBuf>,
-    /// Label this bag into --pred first
+    /// Label this bag into --pred first. Repeatable (bags of different calibrations): each
+    /// is labelled into its own --pred (or temporary directory) and the frames are pooled
     #[arg(long)]
-    bag: Option<PathBuf>,
+    bag: Vec<PathBuf>,
     /// With --bag: config file (JSON or TOML)
     #[arg(long, requires = "bag")]
     config: Option<PathBuf>,
@@ -58,7 +60,7 @@ fn parse_detections(s: &str) -> Result<DetectionsConfig, String> {
 }
 
 /// The KITTI ids of a dataset's frames: given, recorded by the run, or the bag's metadata.
-fn frame_ids(args: &EvalArgs, pred: &Path) -> Result<Vec<String>> {
+fn frame_ids(args: &EvalArgs, pred: &Path, bag: Option<&Path>) -> Result<Vec<String>> {
     if let Some(f) = &args.frames {
         return Ok(f.iter().map(|s| s.trim().to_string()).collect());
     }
@@ -77,8 +79,8 @@ fn frame_ids(args: &EvalArgs, pred: &Path) -> Result<Vec<String>> {
             return Ok(ids);
         }
     }
-    let bag = match (&args.bag, summary.as_ref().and_then(|s| s["bag"].as_str())) {
-        (Some(b), _) => b.clone(),
+    let bag = match (bag, summary.as_ref().and_then(|s| s["bag"].as_str())) {
+        (Some(b), _) => b.to_path_buf(),
         (None, Some(b)) => PathBuf::from(b),
         (None, None) => bail!(
             "no --frames, and {} has no summary.json naming its bag",
@@ -122,56 +124,57 @@ pub fn run(args: EvalArgs) -> Result<()> {
     if args.kitti.is_none() && args.nuscenes.is_none() {
         bail!("give the ground truth: --kitti DIR or --nuscenes sample_info.json");
     }
-    // Without --pred a labelled bag goes to a temporary directory, removed at the end.
-    let mut scratch = None;
-    let pred = match (&args.pred, &args.bag) {
-        (Some(p), _) => p.clone(),
-        (None, Some(_)) => {
-            let s = Scratch::new()?;
-            let p = s.0.join("dataset");
-            scratch = Some(s);
-            p
-        }
-        (None, None) => bail!("give the dataset to score (--pred DIR) or a bag to label (--bag)"),
-    };
-    if let Some(bag) = &args.bag {
-        let mut cfg = match &args.config {
-            Some(p) => Config::from_file(p)?,
-            None => Config::default(),
-        };
-        if let Some(m) = args.denoise {
-            cfg.denoise.method = m;
-        }
-        if let Some(d) = &args.detections {
-            let mut d = d.clone();
-            if let Some(f) = &args.frames {
-                d.frames = f.clone();
-            }
-            cfg.detections = Some(d);
-        }
-        if let Some(m) = &args.model {
-            cfg.detector.model = m.clone();
-        }
-        crate::add_calibration(&mut cfg, &args.calibration);
-        cfg.validate()?;
-        let opts = RunOptions {
-            runtime: args.ort_lib.clone(),
-            overwrite: args.overwrite,
-            ..Default::default()
-        };
-        lidarlabel_worker::run(bag, &pred, &cfg, &opts, &lidarlabel_worker::pipeline::Quiet)
-            .with_context(|| format!("labelling {}", bag.display()))?;
+    if args.pred.is_empty() && args.bag.is_empty() {
+        bail!("give the dataset to score (--pred DIR) or a bag to label (--bag)");
     }
-    let gt = if let Some(dir) = &args.kitti {
-        let ids = frame_ids(&args, &pred)?;
-        eval::kitti_ground_truth(dir, &ids)?
-    } else if let Some(info) = &args.nuscenes {
-        eval::nuscenes_ground_truth(info)?
+    if !args.bag.is_empty() && !args.pred.is_empty() && args.bag.len() != args.pred.len() {
+        bail!(
+            "{} --bag but {} --pred: give one --pred per bag, or none",
+            args.bag.len(),
+            args.pred.len()
+        );
+    }
+    let n = args.bag.len().max(args.pred.len());
+    if n > 1 && args.frames.is_some() {
+        bail!("--frames names the frames of one dataset: give one --bag or --pred with it");
+    }
+    // Without --pred a labelled bag goes to a temporary directory, removed at the end.
+    let scratch = if args.pred.is_empty() {
+        Some(Scratch::new()?)
     } else {
-        bail!("give the ground truth: --kitti DIR or --nuscenes sample_info.json");
+        None
     };
-    let frames = eval::read_dataset(&pred)
-        .with_context(|| format!("reading the dataset {}", pred.display()))?;
+    let preds: Vec<PathBuf> = match &scratch {
+        Some(s) => (0..n).map(|k| s.0.join(format!("dataset-{k}"))).collect(),
+        None => args.pred.clone(),
+    };
+    let mut frames = Vec::new();
+    let mut gt = Vec::new();
+    for (k, pred) in preds.iter().enumerate() {
+        let bag = args.bag.get(k).map(PathBuf::as_path);
+        if let Some(bag) = bag {
+            label(&args, bag, pred)?;
+        }
+        gt.extend(if let Some(dir) = &args.kitti {
+            let ids = frame_ids(&args, pred, bag)?;
+            eval::kitti_ground_truth(dir, &ids)?
+        } else if let Some(info) = &args.nuscenes {
+            eval::nuscenes_ground_truth(info)?
+        } else {
+            unreachable!("checked above")
+        });
+        let f = eval::read_dataset(pred)
+            .with_context(|| format!("reading the dataset {}", pred.display()))?;
+        if f.len() != gt.len() - frames.len() {
+            bail!(
+                "{}: the dataset has {} frame(s) but its ground truth {}",
+                pred.display(),
+                f.len(),
+                gt.len() - frames.len()
+            );
+        }
+        frames.extend(f);
+    }
     let report = eval::evaluate(&frames, &gt)?;
     drop(scratch);
     if args.json {
@@ -179,5 +182,36 @@ pub fn run(args: EvalArgs) -> Result<()> {
     } else {
         print!("{}", report.table());
     }
+    Ok(())
+}
+
+/// Labels `bag` into `pred` with the run flags of `eval`.
+fn label(args: &EvalArgs, bag: &Path, pred: &Path) -> Result<()> {
+    let mut cfg = match &args.config {
+        Some(p) => Config::from_file(p)?,
+        None => Config::default(),
+    };
+    if let Some(m) = args.denoise {
+        cfg.denoise.method = m;
+    }
+    if let Some(d) = &args.detections {
+        let mut d = d.clone();
+        if let Some(f) = &args.frames {
+            d.frames = f.clone();
+        }
+        cfg.detections = Some(d);
+    }
+    if let Some(m) = &args.model {
+        cfg.detector.model = m.clone();
+    }
+    crate::add_calibration(&mut cfg, &args.calibration);
+    cfg.validate()?;
+    let opts = RunOptions {
+        runtime: args.ort_lib.clone(),
+        overwrite: args.overwrite,
+        ..Default::default()
+    };
+    lidarlabel_worker::run(bag, pred, &cfg, &opts, &lidarlabel_worker::pipeline::Quiet)
+        .with_context(|| format!("labelling {}", bag.display()))?;
     Ok(())
 }

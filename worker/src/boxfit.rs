@@ -136,6 +136,10 @@ pub struct SizePrior {
     pub length: f32,
     pub width: f32,
     pub height: f32,
+    /// A compact body (a person, a rider on a bicycle) rather than a box-shaped hull: the
+    /// LiDAR's points spread over its depth (limbs, wheels, the rider over the frame), so
+    /// they are centred on it, where a vehicle shows only its near faces.
+    pub compact: bool,
 }
 
 /// The size prior of a COCO class name; `None` for classes without one.
@@ -147,21 +151,22 @@ pub struct SizePrior {
 /// × 0.60 × 1.29); bus and motorcycle have only nuScenes means (11.19 × 2.94 × 3.47, 2.11 ×
 /// 0.77 × 1.47), train only the KITTI tram. Taking the middle favours neither dataset.
 pub fn size_prior(class: &str) -> Option<SizePrior> {
-    let p = |length, width, height| {
+    let p = |length, width, height, compact| {
         Some(SizePrior {
             length,
             width,
             height,
+            compact,
         })
     };
     match class {
-        "car" => p(4.26, 1.80, 1.63),
-        "truck" => p(8.53, 2.55, 3.05),
-        "bus" => p(11.19, 2.94, 3.47),
-        "train" => p(16.17, 2.53, 3.53),
-        "person" => p(0.79, 0.66, 1.77),
-        "bicycle" => p(1.72, 0.60, 1.52),
-        "motorcycle" => p(2.11, 0.77, 1.47),
+        "car" => p(4.26, 1.80, 1.63, false),
+        "truck" => p(8.53, 2.55, 3.05, false),
+        "bus" => p(11.19, 2.94, 3.47, false),
+        "train" => p(16.17, 2.53, 3.53, false),
+        "person" => p(0.79, 0.66, 1.77, true),
+        "bicycle" => p(1.72, 0.60, 1.52, true),
+        "motorcycle" => p(2.11, 0.77, 1.47, true),
         _ => None,
     }
 }
@@ -270,26 +275,29 @@ pub fn fit_lshape(points: &[[f32; 3]], prior: Option<SizePrior>, ground_z: Optio
     const ORIENTATION_POINTS: usize = 256;
     let stride = xy.len().div_ceil(ORIENTATION_POINTS).max(1);
     let sample: Vec<[f32; 2]> = xy.iter().step_by(stride).copied().collect();
-    let (theta, _) = lshape_orientation(&sample, 90);
+    let (mut theta, _) = lshape_orientation(&sample, 90);
     let mut scratch = (vec![0.0; xy.len()], vec![0.0; xy.len()]);
-    let (_, [a0, a1, b0, b1]) = variance_score(&xy, theta, &mut scratch);
-    let (s, c) = theta.sin_cos();
-    let (e1, e2) = (a1 - a0, b1 - b0);
+    let (_, [mut a0, mut a1, mut b0, mut b1]) = variance_score(&xy, theta, &mut scratch);
     let n = points.len() as f32;
     let centroid = xy
         .iter()
         .fold([0f32; 2], |m, p| [m[0] + p[0] / n, m[1] + p[1] / n]);
     let ray = centroid[1].atan2(centroid[0]);
     // Which axis is the length: the clearly longer visible edge; when neither edge is longer
-    // than the class is wide, the view is end-on or partial and the heading is the axis
-    // nearer the viewing ray.
-    let along1 = match prior {
-        Some(p) if e1.max(e2) <= p.width * 1.2 => {
-            let d1 = crate::boxfit::angle_diff_half_pi(theta, ray);
-            d1 <= std::f32::consts::FRAC_PI_4
-        }
-        _ => e1 >= e2,
+    // than the class is wide, the view is end-on or partial: only one face of the object is
+    // seen, and a face seen end-on is across the viewing ray, so the heading is the ray
+    // (an L-shape search over a single face, often a few points far away, picks a heading
+    // from noise).
+    let (e1, e2) = (a1 - a0, b1 - b0);
+    let end_on = prior.is_some_and(|p| e1.max(e2) <= p.width * 1.2);
+    let along1 = if end_on {
+        theta = ray.rem_euclid(std::f32::consts::FRAC_PI_2);
+        [a0, a1, b0, b1] = variance_score(&xy, theta, &mut scratch).1;
+        crate::boxfit::angle_diff_half_pi(theta, ray) <= std::f32::consts::FRAC_PI_4
+    } else {
+        e1 >= e2
     };
+    let (s, c) = theta.sin_cos();
     // Extents in the (axis 1, axis 2) frame; the sensor sits at (0, 0).
     let (mut r1, mut r2) = ((a0, a1), (b0, b1));
     if let Some(p) = prior {
@@ -298,8 +306,22 @@ pub fn fit_lshape(points: &[[f32; 3]], prior: Option<SizePrior>, ground_z: Optio
         } else {
             (p.width, p.length)
         };
-        r1 = grow(a0, a1, 0.0, want1);
-        r2 = grow(b0, b1, 0.0, want2);
+        if p.compact {
+            // Centred on the points (their median, robust to a stray return behind), as
+            // large as they spread but at least the class's size and at most twice it.
+            let (mut u, mut v): (Vec<f32>, Vec<f32>) = xy
+                .iter()
+                .map(|q| (q[0] * c + q[1] * s, -q[0] * s + q[1] * c))
+                .unzip();
+            let (mu, mv) = (median(&mut u), median(&mut v));
+            let h1 = (a1 - a0).clamp(want1, 2.0 * want1) / 2.0;
+            let h2 = (b1 - b0).clamp(want2, 2.0 * want2) / 2.0;
+            r1 = (mu - h1, mu + h1);
+            r2 = (mv - h2, mv + h2);
+        } else {
+            r1 = grow(a0, a1, 0.0, want1);
+            r2 = grow(b0, b1, 0.0, want2);
+        }
     }
     let (m1, m2) = ((r1.0 + r1.1) / 2.0, (r2.0 + r2.1) / 2.0);
     let centre = [m1 * c - m2 * s, m1 * s + m2 * c];
@@ -325,6 +347,15 @@ pub fn fit_lshape(points: &[[f32; 3]], prior: Option<SizePrior>, ground_z: Optio
         height: (ztop - bottom).max(MIN_EXTENT),
         yaw: wrap_half_pi(yaw as f64) as f32,
     }
+}
+
+/// The median of `v` (reordered), 0 when empty.
+fn median(v: &mut [f32]) -> f32 {
+    if v.is_empty() {
+        return 0.0;
+    }
+    let mid = v.len() / 2;
+    *v.select_nth_unstable_by(mid, f32::total_cmp).1
 }
 
 /// |a − b| for undirected axes, in [0, π/2].

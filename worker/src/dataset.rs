@@ -269,7 +269,7 @@ impl DatasetWriter {
             stamp_ns: cloud.stamp_ns,
             num_points: n as u32,
             num_labelled: labels.num_labelled,
-            num_removed: labels.num_candidates - labels.num_labelled,
+            num_removed: labels.num_removed,
         };
         self.frames.push(row);
         Ok((row, self.boxes[first_box..].to_vec()))

@@ -635,6 +635,10 @@ pub struct ObjectMatch {
     pub yaw_error_deg: Option<f64>,
     /// The matched predicted box (frame-local instance id).
     pub instance: Option<u32>,
+    /// The ground-truth box in the LiDAR frame.
+    pub gt_box: Obb,
+    /// The matched predicted box.
+    pub pred_box: Option<Obb>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -660,12 +664,68 @@ pub struct BoxScores {
     pub objects: Vec<ObjectMatch>,
 }
 
+/// Box-level figures of one class group.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct GroupBoxScores {
+    pub gt_objects: usize,
+    /// Ground-truth objects matched at BEV IoU ≥ 0.5.
+    pub matched_bev_50: usize,
+    pub recall_bev_50: Option<f64>,
+    pub mean_bev_iou: Option<f64>,
+    /// Predicted boxes of the group (by the group their label claims, or matched).
+    pub predicted: usize,
+    pub predicted_correct: usize,
+    pub predicted_ignored: usize,
+    pub precision: Option<f64>,
+}
+
+/// What one predicted box was judged.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Verdict {
+    /// Matches a ground-truth object of its group at BEV IoU ≥ [`MATCH_IOU`].
+    Correct,
+    /// On what the ground truth leaves out: counts neither way.
+    Ignored,
+    /// A false positive.
+    Wrong,
+}
+
+/// How one predicted box was judged.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct PredMatch {
+    pub frame: u32,
+    pub frame_id: String,
+    pub instance: u32,
+    pub label: String,
+    /// The group it is scored in: the one it matched, else the one its label claims.
+    pub group: Option<Group>,
+    /// Best BEV IoU with a ground-truth object its label fits (0 without any).
+    pub bev_iou: f64,
+    pub verdict: Verdict,
+}
+
+/// The counts of one frame, so that frames can be pooled in other ways (leave one out).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct FrameScore {
+    pub frame: u32,
+    pub frame_id: String,
+    /// vehicle, pedestrian, cyclist and all: labelled, gt and correct counts.
+    pub points: BTreeMap<String, PointScore>,
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct EvalReport {
     pub frames: usize,
     /// vehicle, pedestrian, cyclist and all.
     pub points: BTreeMap<String, PointScore>,
     pub boxes: BoxScores,
+    /// Box figures per class group.
+    pub box_groups: BTreeMap<String, GroupBoxScores>,
+    /// Every predicted box and its verdict.
+    pub predictions: Vec<PredMatch>,
+    /// Point counts per frame.
+    pub per_frame: Vec<FrameScore>,
 }
 
 /// BEV IoU at which a predicted box counts as matching (box precision, errors).
@@ -701,8 +761,15 @@ pub fn evaluate(pred: &[PredFrame], gt: &[FrameGt]) -> Result<EvalReport, EvalEr
         GROUPS.iter().map(|g| (*g, PointScore::default())).collect();
     let mut all = PointScore::default();
     let mut objects = Vec::new();
+    let mut predictions = Vec::new();
+    let mut per_frame = Vec::new();
     let (mut predicted, mut predicted_correct, mut predicted_ignored) = (0, 0, 0);
     for (fi, (pf, g)) in pred.iter().zip(gt).enumerate() {
+        let before: Vec<PointScore> = GROUPS
+            .iter()
+            .map(|gr| groups[gr].clone())
+            .chain([all.clone()])
+            .collect();
         let mut in_view = vec![0usize; g.objects.len()];
         // Per instance: (scored points, ignored points), for the box precision.
         let mut inst_points: BTreeMap<u32, (usize, usize)> = BTreeMap::new();
@@ -818,6 +885,8 @@ pub fn evaluate(pred: &[PredFrame], gt: &[FrameGt]) -> Result<EvalReport, EvalEr
                         centre_error_m: Some(d.sqrt()),
                         yaw_error_deg: Some(yaw_error(b.obb.yaw, o.lidar_box.yaw).to_degrees()),
                         instance: Some(b.instance),
+                        gt_box: o.lidar_box,
+                        pred_box: Some(b.obb),
                     }
                 }
                 _ => ObjectMatch {
@@ -831,20 +900,61 @@ pub fn evaluate(pred: &[PredFrame], gt: &[FrameGt]) -> Result<EvalReport, EvalEr
                     centre_error_m: None,
                     yaw_error_deg: None,
                     instance: None,
+                    gt_box: o.lidar_box,
+                    pred_box: None,
                 },
             };
             objects.push(m);
         }
+        let mut frame_points = BTreeMap::new();
+        for (k, name) in GROUPS.iter().map(|g| g.name()).chain(["all"]).enumerate() {
+            let now = if k < GROUPS.len() {
+                &groups[&GROUPS[k]]
+            } else {
+                &all
+            };
+            let mut d = PointScore {
+                labelled: now.labelled - before[k].labelled,
+                gt: now.gt - before[k].gt,
+                correct: now.correct - before[k].correct,
+                ..Default::default()
+            };
+            d.finish();
+            frame_points.insert(name.to_string(), d);
+        }
+        per_frame.push(FrameScore {
+            frame: fi as u32,
+            frame_id: g.id.clone(),
+            points: frame_points,
+        });
         for b in &pf.boxes {
             predicted += 1;
-            let right = g.objects.iter().any(|o| match o.role {
-                Role::Object(gr) => {
-                    label_fits(&b.label, gr) && bev_iou(&o.lidar_box, &b.obb) >= MATCH_IOU
-                }
-                _ => false,
-            });
-            if right {
+            // The best object its label fits (any IoU), for the verdict and its group.
+            let best = g
+                .objects
+                .iter()
+                .filter_map(|o| match o.role {
+                    Role::Object(gr) if label_fits(&b.label, gr) => {
+                        Some((bev_iou(&o.lidar_box, &b.obb), gr))
+                    }
+                    _ => None,
+                })
+                .max_by(|a, b| a.0.total_cmp(&b.0));
+            let mut m = PredMatch {
+                frame: fi as u32,
+                frame_id: g.id.clone(),
+                instance: b.instance,
+                label: b.label.clone(),
+                group: pred_group(&b.label),
+                bev_iou: best.map_or(0.0, |x| x.0),
+                verdict: Verdict::Wrong,
+            };
+            if let Some((iou, gr)) = best.filter(|x| x.0 >= MATCH_IOU) {
                 predicted_correct += 1;
+                m.group = Some(gr);
+                m.bev_iou = iou;
+                m.verdict = Verdict::Correct;
+                predictions.push(m);
                 continue;
             }
             // A box on what the ground truth leaves out (most of its points in ignored
@@ -856,7 +966,9 @@ pub fn evaluate(pred: &[PredFrame], gt: &[FrameGt]) -> Result<EvalReport, EvalEr
             let (scored, ignored) = inst_points.get(&b.instance).copied().unwrap_or((0, 0));
             if on_ignored || ignored > scored {
                 predicted_ignored += 1;
+                m.verdict = Verdict::Ignored;
             }
+            predictions.push(m);
         }
     }
     let mut points = BTreeMap::new();
@@ -887,10 +999,37 @@ pub fn evaluate(pred: &[PredFrame], gt: &[FrameGt]) -> Result<EvalReport, EvalEr
         median_yaw_error_deg: median(matched.iter().filter_map(|o| o.yaw_error_deg).collect()),
         objects,
     };
+    let mut box_groups = BTreeMap::new();
+    for gr in GROUPS {
+        let objs: Vec<&ObjectMatch> = boxes.objects.iter().filter(|o| o.group == gr).collect();
+        let preds: Vec<&PredMatch> = predictions.iter().filter(|p| p.group == Some(gr)).collect();
+        let n = objs.len();
+        let count = |v: Verdict| preds.iter().filter(|p| p.verdict == v).count();
+        let (correct, ignored) = (count(Verdict::Correct), count(Verdict::Ignored));
+        let matched = objs.iter().filter(|o| o.bev_iou >= 0.5).count();
+        let scored = preds.len() - ignored;
+        box_groups.insert(
+            gr.name().to_string(),
+            GroupBoxScores {
+                gt_objects: n,
+                matched_bev_50: matched,
+                recall_bev_50: (n > 0).then(|| matched as f64 / n as f64),
+                mean_bev_iou: (n > 0)
+                    .then(|| objs.iter().map(|o| o.bev_iou).sum::<f64>() / n as f64),
+                predicted: preds.len(),
+                predicted_correct: correct,
+                predicted_ignored: ignored,
+                precision: (scored > 0).then(|| correct as f64 / scored as f64),
+            },
+        );
+    }
     Ok(EvalReport {
         frames: pred.len(),
         points,
         boxes,
+        box_groups,
+        predictions,
+        per_frame,
     })
 }
 

@@ -7,12 +7,22 @@
 use std::collections::{HashMap, HashSet};
 use std::time::{Duration, Instant};
 
+use crate::beyond::{at_border, grow_out_of_view, Pool};
 use crate::boxfit::{fit_box, fit_lshape, size_prior, Box3d};
 use crate::calib::{CameraCalib, Distortion};
+use crate::cluster::Radius;
 use crate::config::{DenoiseConfig, DenoiseMethod, FusionConfig};
 use crate::denoise::{denoise, in_footprint, object_points, ContextPoints, Explanation, Seed};
 use crate::detect::Detection;
 use crate::ground::{Ground, GroundParams};
+
+/// A 2D box this close to the image edge may be cut by it, px.
+const BORDER_PX: f32 = 2.0;
+
+/// How far past the class size prior an object may grow (the fragments of `object_points`
+/// and the points beyond the image alike): a quarter, for vehicles a little larger than the
+/// class mean.
+const PRIOR_SLACK: f32 = 1.25;
 
 /// A point that lands inside a camera image.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -128,6 +138,9 @@ pub struct FrameLabels {
     /// Points inside at least one frustum.
     pub num_candidates: u32,
     pub num_labelled: u32,
+    /// Frustum points that took no label (the object of a box cut by the image border may
+    /// also take points outside every frustum, so this is not candidates − labelled).
+    pub num_removed: u32,
     pub timings: FusionTimings,
 }
 
@@ -306,6 +319,11 @@ fn finish(
     FrameLabels {
         num_labelled: instances.iter().map(|i| i.num_points).sum(),
         num_candidates: candidate.iter().filter(|c| **c).count() as u32,
+        num_removed: candidate
+            .iter()
+            .zip(&instance)
+            .filter(|(c, i)| **c && **i == 0)
+            .count() as u32,
         instance,
         instances,
         timings,
@@ -360,6 +378,9 @@ fn label_scene(
     let mut candidate = vec![false; n];
     let mut in_view = vec![false; n];
     let mut contexts: Vec<Context> = Vec::new();
+    // Per view, which points its image shows: only for views with a box at the image
+    // border, whose object may go on past it (see `beyond`).
+    let mut in_image: Vec<Option<Vec<bool>>> = vec![None; views.len()];
     let m = dn.box_margin;
     for (vi, view) in views.iter().enumerate() {
         if view.detections.is_empty() {
@@ -368,6 +389,19 @@ fn label_scene(
         let projected = project(xyz, view.calib, fusion.min_depth);
         for p in &projected {
             in_view[p.index as usize] = true;
+        }
+        let (w, h) = (view.calib.model.width, view.calib.model.height);
+        if dn.method == DenoiseMethod::Geometric
+            && view
+                .detections
+                .iter()
+                .any(|d| at_border(&d.bbox, w, h, BORDER_PX))
+        {
+            let mut mask = vec![false; n];
+            for p in &projected {
+                mask[p.index as usize] = true;
+            }
+            in_image[vi] = Some(mask);
         }
         for (di, det) in view.detections.iter().enumerate() {
             let b = &det.bbox;
@@ -421,7 +455,17 @@ fn label_scene(
             .iter()
             .fold((0f32, 0f32), |a, p| (a.0 + p[0] / nn, a.1 + p[1] / nn));
         let gz = ground.as_ref().map(|g| g.z_at(cx, cy));
-        fit_lshape(&obj, prior_of(vi, di), gz)
+        let name = class_names
+            .get(views[vi].detections[di].class_id)
+            .map(String::as_str);
+        let prior = match name {
+            Some(name) if vehicle(name) => {
+                let measured = measured_height(&obj, &views[vi], di, gz);
+                Some(vehicle_prior(name, measured))
+            }
+            _ => prior_of(vi, di),
+        };
+        fit_lshape(&obj, prior, gz)
     };
     if geometric {
         // Front to back: the lowest bottom edge first; then the larger box.
@@ -542,10 +586,35 @@ fn label_scene(
             }));
         }
         let mut added: Vec<u32> = added.iter().map(|&j| c.idx[free[j]]).collect();
+        // A box at the image border: the object goes on past it, in points the camera does
+        // not see; refit with them.
+        let model = &views[c.view].calib.model;
+        let mut box3d = box3d;
+        if let (Some(mask), Some(p)) = (&in_image[c.view], prior_of(ov, od)) {
+            if at_border(&det.bbox, model.width, model.height, BORDER_PX) {
+                let pool = Pool {
+                    xyz,
+                    in_image: mask,
+                    instance: &instance,
+                    ground: ground.as_ref(),
+                    ground_threshold: dn.ground_threshold,
+                    radius: Radius {
+                        min: dn.cluster_radius,
+                        per_m: dn.cluster_radius_per_m,
+                        max: dn.cluster_radius.max(2.0),
+                    },
+                };
+                let beyond = grow_out_of_view(&pool, &all, p, PRIOR_SLACK);
+                if !beyond.is_empty() {
+                    all.extend_from_slice(&beyond);
+                    added.extend_from_slice(&beyond);
+                    box3d = fit(&all, ov, od);
+                }
+            }
+        }
         added.sort_unstable();
         added.dedup();
         // The box holds all its points: lower its bottom to the lowest one added.
-        let mut box3d = box3d;
         let bottom = box3d.center[2] - box3d.height / 2.0;
         let low = added
             .iter()
@@ -650,6 +719,84 @@ type Merged = (
     Vec<(usize, usize)>,
     Vec<Vec<usize>>,
 );
+
+/// How tall an object is, m: the larger of what its 2D box says at the depth of its points
+/// (box height × depth / f_y; not for a box cut by the top or bottom of the image) and what
+/// its points say (highest point above the ground). The box sees the whole height even far
+/// away, where few rings reach the object and the ground under it is uncertain; the points
+/// see it when the box is cut or occluded.
+fn measured_height(
+    obj: &[[f32; 3]],
+    view: &CameraView<'_>,
+    det: usize,
+    ground_z: Option<f32>,
+) -> Option<f32> {
+    let d = &view.detections[det];
+    let model = &view.calib.model;
+    let fy = match model.distortion {
+        Distortion::None => model.p[5],
+        _ => model.k[4],
+    } as f32;
+    let from_points = ground_z.map(|g| {
+        obj.iter()
+            .map(|p| p[2] - g)
+            .fold(f32::NEG_INFINITY, f32::max)
+    });
+    let cut = d.bbox[1] <= BORDER_PX || d.bbox[3] >= model.height as f32 - BORDER_PX;
+    let from_box = (!cut && fy > 0.0 && !obj.is_empty()).then(|| {
+        let iso = &view.calib.cam_from_lidar;
+        let mut depth: Vec<f32> = obj
+            .iter()
+            .map(|p| {
+                let q = iso * nalgebra::Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+                q.z as f32
+            })
+            .collect();
+        let mid = depth.len() / 2;
+        let z = *depth.select_nth_unstable_by(mid, f32::total_cmp).1;
+        (d.bbox[3] - d.bbox[1]) * z / fy
+    });
+    match (from_box, from_points) {
+        (Some(a), Some(b)) => Some(a.max(b)),
+        (a, b) => a.or(b).filter(|h| h.is_finite()),
+    }
+}
+
+/// The size prior of a road vehicle, from its class and its measured height. Detectors
+/// confuse vans, trucks and buses (a van called `truck` or `bus` would get a box 8–11 m
+/// long), but height tells them apart: the prior is the vehicle size class whose mean
+/// height is nearest the measured one, with the boundaries halfway between the class means
+/// (car 1.63 m, van 2.21 m, truck 3.05 m). Buses and trucks are alike in height, so a
+/// vehicle taller than a van keeps the detector's `truck` or `bus`.
+fn vehicle_prior(name: &str, height: Option<f32>) -> crate::boxfit::SizePrior {
+    let car = size_prior("car").expect("car has a prior");
+    let own = size_prior(name).unwrap_or(car);
+    let Some(h) = height else {
+        return own;
+    };
+    let van = van_prior();
+    let truck = size_prior("truck").expect("truck has a prior");
+    if h < (car.height + van.height) / 2.0 {
+        car
+    } else if h < (van.height + truck.height) / 2.0 {
+        van
+    } else if name == "car" {
+        truck
+    } else {
+        own
+    }
+}
+
+/// KITTI's `Van` class mean (5.06 × 1.90 × 2.21 m): no COCO class, but a third of the
+/// vehicles a detector calls `truck` or `bus` on European streets.
+fn van_prior() -> crate::boxfit::SizePrior {
+    crate::boxfit::SizePrior {
+        length: 5.06,
+        width: 1.90,
+        height: 2.21,
+        compact: false,
+    }
+}
 
 /// Road vehicles: a detector often calls one vehicle `car` in one view and `truck` in the
 /// other, so these merge with each other across cameras.

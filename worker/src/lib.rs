@@ -6,6 +6,7 @@
 //! [`boxfit`]) → [`dataset`] (Parquet). This crate knows nothing of HTTP or SQL.
 
 pub mod bag;
+pub mod beyond;
 pub mod boxfit;
 pub mod calib;
 pub mod calib_file;

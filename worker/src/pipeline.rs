@@ -630,7 +630,7 @@ pub fn run(
             max_skew_ms: 0.0,
         })
         .collect();
-    let mut agg = (0u64, 0u64, 0u64, 0u64);
+    let mut agg = (0u64, 0u64, 0u64, 0u64, 0u64);
     let mut per_class: BTreeMap<String, u64> = BTreeMap::new();
 
     let ctx = RunContext {
@@ -759,6 +759,7 @@ pub fn run(
                 agg.0 += res.cloud.len() as u64;
                 agg.1 += res.labels.num_candidates as u64;
                 agg.2 += res.labels.num_labelled as u64;
+                agg.4 += res.labels.num_removed as u64;
                 for inst in &res.labels.instances {
                     *per_class
                         .entry(class_names[inst.class_id].clone())
@@ -823,7 +824,7 @@ pub fn run(
         points: agg.0,
         points_in_frustums: agg.1,
         points_labelled: agg.2,
-        points_removed: agg.1 - agg.2,
+        points_removed: agg.4,
         objects: per_class.values().sum(),
         objects_per_class: per_class,
         class_names,
