@@ -12,7 +12,7 @@ frames; then each frame is scored with the value that does best on the *other* 1
 kinds of 2D boxes). The pooled figures of those held-out frames are compared with the
 in-sample figures of the default values.
 
-    scripts/quality.py [--bin target/debug/lidarlabel] [--quick]
+    scripts/quality.sh [--quick] [--only denoise.merge_gap]   (builds, then runs this)
 """
 import argparse
 import json

@@ -239,6 +239,7 @@ mod tests {
         // A tight prior keeps the nearest part only.
         let tight = SizePrior {
             length: 2.8,
+            width: 1.9,
             ..prior
         };
         let some = grow_out_of_view(&pool, &object, tight, 1.0);

@@ -253,6 +253,14 @@ pub struct GtObject {
 }
 
 impl GtObject {
+    /// The 2D box of the annotation, where the dataset has one.
+    pub fn bbox2d(&self) -> Option<[f64; 4]> {
+        match &self.region {
+            Region::Kitti { object, .. } => Some(object.bbox),
+            Region::Lidar(_) => None,
+        }
+    }
+
     pub fn contains(&self, p: [f64; 3]) -> bool {
         match &self.region {
             Region::Kitti {
@@ -637,6 +645,8 @@ pub struct ObjectMatch {
     pub instance: Option<u32>,
     /// The ground-truth box in the LiDAR frame.
     pub gt_box: Obb,
+    /// The ground-truth 2D box (KITTI: in image 2), x1 y1 x2 y2.
+    pub gt_bbox2d: Option<[f64; 4]>,
     /// The matched predicted box.
     pub pred_box: Option<Obb>,
 }
@@ -886,6 +896,7 @@ pub fn evaluate(pred: &[PredFrame], gt: &[FrameGt]) -> Result<EvalReport, EvalEr
                         yaw_error_deg: Some(yaw_error(b.obb.yaw, o.lidar_box.yaw).to_degrees()),
                         instance: Some(b.instance),
                         gt_box: o.lidar_box,
+                        gt_bbox2d: o.bbox2d(),
                         pred_box: Some(b.obb),
                     }
                 }
@@ -901,6 +912,7 @@ pub fn evaluate(pred: &[PredFrame], gt: &[FrameGt]) -> Result<EvalReport, EvalEr
                     yaw_error_deg: None,
                     instance: None,
                     gt_box: o.lidar_box,
+                    gt_bbox2d: o.bbox2d(),
                     pred_box: None,
                 },
             };

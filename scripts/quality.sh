@@ -1,0 +1,8 @@
+#!/usr/bin/env bash
+# The leave-one-frame-out check of the labelling method's tuned constants on the 14 KITTI dev
+# frames (README "Label quality"); about 6 minutes on 2 cores, so not part of CI.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+./scripts/setup.sh
+cargo build --locked --bin lidarlabel
+python3 scripts/quality.py "$@"
