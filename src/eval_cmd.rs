@@ -165,12 +165,17 @@ pub fn run(args: EvalArgs) -> Result<()> {
         });
         let f = eval::read_dataset(pred)
             .with_context(|| format!("reading the dataset {}", pred.display()))?;
-        if f.len() != gt.len() - frames.len() {
+        let own = &gt[frames.len()..];
+        if f.len() != own.len() {
             bail!(
-                "{}: the dataset has {} frame(s) but its ground truth {}",
+                "the dataset {} has {} frame(s) but the ground truth {} ({})",
                 pred.display(),
                 f.len(),
-                gt.len() - frames.len()
+                own.len(),
+                own.iter()
+                    .map(|g| g.id.as_str())
+                    .collect::<Vec<_>>()
+                    .join(", ")
             );
         }
         frames.extend(f);

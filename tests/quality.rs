@@ -244,7 +244,7 @@ fn print_groups(title: &str, r: &Value) {
     }
 }
 
-fn get<'a>(rows: &'a [(&str, Value)], m: &str) -> Row {
+fn get(rows: &[(&str, Value)], m: &str) -> Row {
     row(&rows.iter().find(|r| r.0 == m).unwrap().1)
 }
 
