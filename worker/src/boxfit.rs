@@ -130,6 +130,12 @@ pub fn fit_box(points: &[[f32; 3]]) -> Box3d {
     }
 }
 
+/// How far past its class size prior an object may grow (the fragments of
+/// [`crate::denoise::object_points`], the points beyond the image border, the union of two
+/// cameras' views): a quarter, for vehicles a little larger than the class mean (KITTI's car
+/// lengths reach about 1.2 × their mean).
+pub const PRIOR_SLACK: f32 = 1.25;
+
 /// Typical extents of a class (length ≥ width, height), m.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SizePrior {

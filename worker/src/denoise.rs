@@ -1,6 +1,6 @@
 //! Denoising of a box's frustum points: which of the points behind a 2D box are the object.
 
-use crate::boxfit::{convex_hull, min_area_rect, Box3d, SizePrior};
+use crate::boxfit::{convex_hull, min_area_rect, Box3d, SizePrior, PRIOR_SLACK};
 use crate::cluster::{euclidean, Radius};
 use crate::config::{DenoiseConfig, DenoiseMethod};
 
@@ -363,7 +363,7 @@ pub fn object_points(
         let union = convex_hull(&union);
         if let Some(p) = prior {
             let (_, l, w, _) = min_area_rect(&union);
-            if l as f32 > 1.25 * p.length || w as f32 > 1.25 * p.width {
+            if l as f32 > PRIOR_SLACK * p.length || w as f32 > PRIOR_SLACK * p.width {
                 continue;
             }
         }

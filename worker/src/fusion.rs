@@ -8,7 +8,7 @@ use std::collections::{HashMap, HashSet};
 use std::time::{Duration, Instant};
 
 use crate::beyond::{at_border, grow_out_of_view, Pool};
-use crate::boxfit::{fit_box, fit_lshape, size_prior, Box3d};
+use crate::boxfit::{fit_box, fit_lshape, size_prior, Box3d, SizePrior, PRIOR_SLACK};
 use crate::calib::{CameraCalib, Distortion};
 use crate::cluster::Radius;
 use crate::config::{DenoiseConfig, DenoiseMethod, FusionConfig};
@@ -18,11 +18,6 @@ use crate::ground::{Ground, GroundParams};
 
 /// A 2D box this close to the image edge may be cut by it, px.
 const BORDER_PX: f32 = 2.0;
-
-/// How far past the class size prior an object may grow (the fragments of `object_points`
-/// and the points beyond the image alike): a quarter, for vehicles a little larger than the
-/// class mean.
-const PRIOR_SLACK: f32 = 1.25;
 
 /// A point that lands inside a camera image.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -445,11 +440,9 @@ fn label_scene(
             .get(views[vi].detections[di].class_id)
             .and_then(|n| size_prior(n))
     };
-    let fit = |points: &[u32], vi: usize, di: usize| -> Box3d {
-        let obj: Vec<[f32; 3]> = points.iter().map(|&i| xyz[i as usize]).collect();
-        if !geometric {
-            return fit_box(&obj);
-        }
+    // The ground under an object and the prior its box is fitted to: a road vehicle's by
+    // its measured height, else its class's.
+    let shape = |obj: &[[f32; 3]], vi: usize, di: usize| -> (Option<f32>, Option<SizePrior>) {
         let nn = obj.len().max(1) as f32;
         let (cx, cy) = obj
             .iter()
@@ -460,11 +453,19 @@ fn label_scene(
             .map(String::as_str);
         let prior = match name {
             Some(name) if vehicle(name) => {
-                let measured = measured_height(&obj, &views[vi], di, gz);
+                let measured = measured_height(obj, &views[vi], di, gz);
                 Some(vehicle_prior(name, measured))
             }
             _ => prior_of(vi, di),
         };
+        (gz, prior)
+    };
+    let fit = |points: &[u32], vi: usize, di: usize| -> Box3d {
+        let obj: Vec<[f32; 3]> = points.iter().map(|&i| xyz[i as usize]).collect();
+        if !geometric {
+            return fit_box(&obj);
+        }
+        let (gz, prior) = shape(&obj, vi, di);
         fit_lshape(&obj, prior, gz)
     };
     if geometric {
@@ -590,8 +591,12 @@ fn label_scene(
         // not see; refit with them.
         let model = &views[c.view].calib.model;
         let mut box3d = box3d;
-        if let (Some(mask), Some(p)) = (&in_image[c.view], prior_of(ov, od)) {
-            if at_border(&det.bbox, model.width, model.height, BORDER_PX) {
+        if let Some(mask) = in_image[c.view]
+            .as_ref()
+            .filter(|_| at_border(&det.bbox, model.width, model.height, BORDER_PX))
+        {
+            let obj: Vec<[f32; 3]> = all.iter().map(|&i| xyz[i as usize]).collect();
+            if let (_, Some(p)) = shape(&obj, ov, od) {
                 let pool = Pool {
                     xyz,
                     in_image: mask,
@@ -987,7 +992,7 @@ fn merge_groups(
                     .flat_map(|&k| members[k].iter().map(|&i| xyz[i as usize]))
                     .collect();
                 let b = fit_box(&pts);
-                b.length <= 1.25 * prior.length + md && b.width <= 1.5 * prior.width + md
+                b.length <= PRIOR_SLACK * prior.length + md && b.width <= 1.5 * prior.width + md
             }
             None => {
                 let foot = |g: &[usize]| {
