@@ -4,9 +4,10 @@
 //! car rather than to the slice inside the image.
 
 use std::collections::HashMap;
+use std::hash::BuildHasherDefault;
 
 use crate::boxfit::{convex_hull, min_area_rect, SizePrior};
-use crate::cluster::Radius;
+use crate::cluster::{euclidean, CellHasher, Radius};
 use crate::ground::Ground;
 
 /// Whether a 2D box reaches the edge of its `width` × `height` image (within `margin` px):
@@ -42,26 +43,40 @@ pub fn grow_out_of_view(pool: &Pool<'_>, object: &[u32], prior: SizePrior, slack
     }
     let xyz = pool.xyz;
     let (mut lo, mut hi) = ([f32::INFINITY; 3], [f32::NEG_INFINITY; 3]);
+    // The object's points of least and greatest x and y.
+    let mut extreme = [xyz[object[0] as usize]; 4];
     for &i in object {
         let p = xyz[i as usize];
         for a in 0..3 {
             lo[a] = lo[a].min(p[a]);
             hi[a] = hi[a].max(p[a]);
         }
+        for (k, e) in extreme.iter_mut().enumerate() {
+            let (a, low) = (k / 2, k % 2 == 0);
+            if (low && p[a] < e[a]) || (!low && p[a] > e[a]) {
+                *e = p;
+            }
+        }
     }
-    let reach = prior.length * slack;
+    // Any two points of an object that fits the prior are at most its slack diagonal
+    // apart (in the ground plane), so a candidate lies within that of each of the object's
+    // extreme points.
+    let reach = slack * prior.length.hypot(prior.width);
     let candidates: Vec<u32> = (0..xyz.len() as u32)
         .filter(|&i| {
             let k = i as usize;
             let p = xyz[k];
             !pool.in_image[k]
                 && pool.instance[k] == 0
-                && p[0] >= lo[0] - reach
-                && p[0] <= hi[0] + reach
-                && p[1] >= lo[1] - reach
-                && p[1] <= hi[1] + reach
+                && p[0] >= hi[0] - reach
+                && p[0] <= lo[0] + reach
+                && p[1] >= hi[1] - reach
+                && p[1] <= lo[1] + reach
                 && p[2] >= lo[2] - 0.5
                 && p[2] <= hi[2] + 0.5
+                && extreme
+                    .iter()
+                    .all(|e| (p[0] - e[0]).powi(2) + (p[1] - e[1]).powi(2) <= reach * reach)
                 && pool
                     .ground
                     .is_none_or(|g| g.height(&p) >= pool.ground_threshold)
@@ -70,80 +85,88 @@ pub fn grow_out_of_view(pool: &Pool<'_>, object: &[u32], prior: SizePrior, slack
     if candidates.is_empty() {
         return Vec::new();
     }
-    let range = |p: &[f32; 3]| (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
-    // One grid as coarse as the largest radius in play: the region is a few metres across.
-    let cell = candidates
-        .iter()
-        .chain(object)
-        .map(|&i| pool.radius.at(range(&xyz[i as usize])))
-        .fold(pool.radius.min, f32::max)
-        .max(1e-3);
-    let key = |p: &[f32; 3]| {
-        [
-            (p[0] / cell).floor() as i32,
-            (p[1] / cell).floor() as i32,
-            (p[2] / cell).floor() as i32,
-        ]
-    };
-    let mut grid: HashMap<[i32; 3], Vec<u32>> = HashMap::new();
-    for (j, &i) in candidates.iter().enumerate() {
-        grid.entry(key(&xyz[i as usize]))
-            .or_default()
-            .push(j as u32);
-    }
-    let mut taken = vec![false; candidates.len()];
-    let mut frontier: Vec<[f32; 3]> = object.iter().map(|&i| xyz[i as usize]).collect();
-    let mut grown: Vec<u32> = Vec::new();
-    while let Some(p) = frontier.pop() {
-        let k = key(&p);
-        let rp = range(&p);
-        for dx in -1..=1 {
-            for dy in -1..=1 {
-                for dz in -1..=1 {
-                    let Some(v) = grid.get(&[k[0] + dx, k[1] + dy, k[2] + dz]) else {
-                        continue;
-                    };
-                    for &j in v {
-                        if taken[j as usize] {
-                            continue;
-                        }
-                        let q = xyz[candidates[j as usize] as usize];
-                        // A pair is judged by its farther point's radius, as in clustering.
-                        let r = pool.radius.at(rp.max(range(&q)));
-                        let d2 =
-                            (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2);
-                        if d2 <= r * r {
-                            taken[j as usize] = true;
-                            grown.push(j);
-                            frontier.push(q);
-                        }
-                    }
-                }
-            }
+    // Connected = one Euclidean cluster with the object (the clustering of the boxes, with
+    // its range-adaptive radius). Only the object's points within reach of a candidate can
+    // connect one, so only those are clustered with them.
+    let (mut clo, mut chi) = ([f32::INFINITY; 3], [f32::NEG_INFINITY; 3]);
+    for &i in &candidates {
+        let p = xyz[i as usize];
+        for a in 0..3 {
+            clo[a] = clo[a].min(p[a]);
+            chi[a] = chi[a].max(p[a]);
         }
     }
+    let r = pool.radius.max.max(pool.radius.min);
+    let near: Vec<[f32; 3]> = object
+        .iter()
+        .map(|&i| xyz[i as usize])
+        .filter(|p| (0..3).all(|a| p[a] >= clo[a] - r && p[a] <= chi[a] + r))
+        .collect();
+    if near.is_empty() {
+        return Vec::new();
+    }
+    // Near the sensor a car's side holds thousands of points per square metre, far more
+    // than connectivity at the clustering radius needs: the points are thinned to one per
+    // voxel of half the smallest radius, the thinned points clustered, and every point
+    // takes its voxel's cluster.
+    let voxel = (pool.radius.min / 2.0).max(1e-3);
+    let key = |p: &[f32; 3]| {
+        let k = |v: f32| ((v / voxel).floor() as i64 & 0x1F_FFFF) as u64;
+        (k(p[0]) << 42) | (k(p[1]) << 21) | k(p[2])
+    };
+    let mut rep_of: HashMap<u64, u32, BuildHasherDefault<CellHasher>> =
+        HashMap::with_capacity_and_hasher(candidates.len() / 4, Default::default());
+    let mut reps: Vec<[f32; 3]> = Vec::new();
+    let voxel_of: Vec<u32> = candidates
+        .iter()
+        .map(|&i| {
+            let p = xyz[i as usize];
+            *rep_of.entry(key(&p)).or_insert_with(|| {
+                reps.push(p);
+                reps.len() as u32 - 1
+            })
+        })
+        .collect();
+    let n_reps = reps.len();
+    let mut seen: std::collections::HashSet<u64, BuildHasherDefault<CellHasher>> =
+        Default::default();
+    reps.extend(near.iter().filter(|p| seen.insert(key(p))));
+    let (cluster, nc) = euclidean(&reps, &pool.radius);
+    let mut joined = vec![false; nc];
+    for &c in &cluster[n_reps..] {
+        joined[c as usize] = true;
+    }
+    // The voxels (by their points) that joined the object.
+    let mut grown: Vec<u32> = (0..n_reps as u32)
+        .filter(|&v| joined[cluster[v as usize] as usize])
+        .collect();
     if grown.is_empty() {
         return Vec::new();
     }
-    // Nearest to the object's own points first, then as many as keep it within the prior.
+    // Nearest to the object's own points first, then as many as keep it within the prior
+    // (voxel by voxel: the rectangle's extent needs no more detail than that).
     let n = object.len() as f32;
     let c = object.iter().fold([0f32; 2], |m, &i| {
         let p = xyz[i as usize];
         [m[0] + p[0] / n, m[1] + p[1] / n]
     });
-    let d2c = |j: u32| {
-        let q = xyz[candidates[j as usize] as usize];
+    let d2c = |v: u32| {
+        let q = reps[v as usize];
         (q[0] - c[0]).powi(2) + (q[1] - c[1]).powi(2)
     };
     grown.sort_by(|&a, &b| d2c(a).total_cmp(&d2c(b)));
-    let xy = |i: u32| {
-        let p = xyz[i as usize];
-        [p[0] as f64, p[1] as f64]
-    };
-    let base: Vec<[f64; 2]> = convex_hull(&object.iter().map(|&i| xy(i)).collect::<Vec<_>>());
+    let base: Vec<[f64; 2]> = convex_hull(
+        &object
+            .iter()
+            .map(|&i| [xyz[i as usize][0] as f64, xyz[i as usize][1] as f64])
+            .collect::<Vec<_>>(),
+    );
     let fits = |k: usize| {
         let mut pts = base.clone();
-        pts.extend(grown[..k].iter().map(|&j| xy(candidates[j as usize])));
+        pts.extend(grown[..k].iter().map(|&v| {
+            let q = reps[v as usize];
+            [q[0] as f64, q[1] as f64]
+        }));
         let (_, l, w, _) = min_area_rect(&pts);
         l as f32 <= prior.length * slack && w as f32 <= prior.width * slack
     };
@@ -161,12 +184,14 @@ pub fn grow_out_of_view(pool: &Pool<'_>, object: &[u32], prior: SizePrior, slack
             }
         }
     }
-    let mut out: Vec<u32> = grown[..ok]
-        .iter()
-        .map(|&j| candidates[j as usize])
-        .collect();
-    out.sort_unstable();
-    out
+    let mut kept = vec![false; n_reps];
+    for &v in &grown[..ok] {
+        kept[v as usize] = true;
+    }
+    (0..candidates.len())
+        .filter(|&j| kept[voxel_of[j] as usize])
+        .map(|j| candidates[j])
+        .collect()
 }
 
 #[cfg(test)]

@@ -32,7 +32,7 @@ fn find(parent: &mut [u32], mut i: u32) -> u32 {
 /// A multiplicative hash for packed cell keys: SipHash (the std default) costs more than the
 /// distance tests it guards.
 #[derive(Default)]
-struct CellHasher(u64);
+pub(crate) struct CellHasher(u64);
 
 impl std::hash::Hasher for CellHasher {
     fn finish(&self) -> u64 {
