@@ -15,7 +15,9 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use common::service::serve;
-use common::{bag, kitti_velodyne, read_boxes, read_frames, root, scratch, KittiCalib};
+use common::{
+    bag, kitti_velodyne, read_boxes, read_candidates, read_frames, root, scratch, KittiCalib,
+};
 use serde_json::{json, Value};
 
 /// A topic name no ROS tool would allow, and a config value no user should type; the
@@ -253,6 +255,40 @@ fn the_dashboard_in_a_real_browser() {
             );
         }
     }
+    // Every 2D box of frame 0 that made no object of its own is drawn too, dashed, with its
+    // fate and reason (frame 0, KITTI 000001, has a far car with no LiDAR point in its box).
+    let others: Vec<_> = read_candidates(&ds)
+        .into_iter()
+        .filter(|c| c.frame == 0 && c.fate != "object")
+        .collect();
+    assert!(
+        others.iter().any(|c| c.fate == "rejected"),
+        "frame 0 has a rejected 2D box: {others:?}"
+    );
+    let drawn: Vec<&Value> = cameras
+        .iter()
+        .flat_map(|c| c["others"].as_array().unwrap())
+        .collect();
+    assert_eq!(drawn.len(), others.len(), "{drawn:?}");
+    for c in &others {
+        let d = drawn
+            .iter()
+            .find(|d| {
+                ["x1", "y1", "x2", "y2"]
+                    .iter()
+                    .zip(c.bbox)
+                    .all(|(k, want)| within(d[*k].as_f64().unwrap(), want as f64, 2.0))
+            })
+            .unwrap_or_else(|| panic!("{c:?} not drawn: {drawn:?}"));
+        assert_eq!(d["fate"], c.fate.as_str());
+        assert_eq!(d["reason"], c.reason.clone().unwrap_or_default().as_str());
+        assert_eq!(d["label"], c.label.as_str());
+        assert_eq!(d["dashed"], true);
+        if let Some(r) = &c.reason {
+            let text = d["text"].as_str().unwrap();
+            assert!(text.contains(&r.replace('_', " ")), "{text}");
+        }
+    }
     let bev = res["frame0"]["bev"]["boxes"].as_array().unwrap();
     assert_eq!(bev.len(), f0.len(), "one box from above per 3D box");
     for b in &f0 {
@@ -358,6 +394,21 @@ fn the_frame_view_is_kitti_000001_projected() {
         assert_eq!(a["instance"], b.instance);
         assert!(within(a["x1"].as_f64().unwrap(), b.bbox[0] as f64, 1e-4));
         assert!(within(a["x"].as_f64().unwrap(), b.xyz[0] as f64, 1e-4));
+    }
+    // And its 2D boxes' fates are candidates.parquet's, in order.
+    let c0: Vec<_> = read_candidates(&ds)
+        .into_iter()
+        .filter(|c| c.frame == 0)
+        .collect();
+    let vc = v["candidates"].as_array().unwrap();
+    assert_eq!(vc.len(), c0.len());
+    assert!(c0.len() > f0.len(), "frame 0 has a box that made no object");
+    for (a, c) in vc.iter().zip(&c0) {
+        assert_eq!(a["fate"], c.fate.as_str());
+        assert_eq!(a["reason"].as_str(), c.reason.as_deref());
+        assert_eq!(a["instance"].as_u64(), c.instance.map(u64::from));
+        assert_eq!(a["num_in_box"], c.num_in_box);
+        assert!(within(a["y2"].as_f64().unwrap(), c.bbox[3] as f64, 1e-4));
     }
 
     // The camera image is KITTI's image_2/000001.png, pixel for pixel.

@@ -64,6 +64,7 @@ fn write_dataset(out: &Path, frames: &[(Vec<[f32; 3]>, Vec<Object>)], labelled: 
             num_candidates: num_labelled,
             num_labelled,
             num_removed: 0,
+            candidates: Vec::new(),
             timings: Default::default(),
         };
         w.write_frame(f as u32, &cloud, &labels, &names, &["cam".to_string()])

@@ -418,3 +418,103 @@ fn camera_fov_crops_label_like_full_scans() {
         f.f1
     );
 }
+
+/// The fate of every 2D box (`candidates.parquet`), on the 13 dev frames that share a
+/// calibration with their ground-truth 2D boxes: each box of `boxes.parquet` is led by one
+/// 2D box, the 2D boxes' labelled points add up to the frame's, and every ground-truth object
+/// with points has its 2D box there with a fate, so none vanishes without a reason.
+#[test]
+fn every_2d_box_has_a_fate_and_no_object_vanishes_silently() {
+    let dir = scratch("candidates");
+    let pred = dir.path().join("dev13");
+    let bag = dev_bags().remove(0);
+    let mut args = vec![
+        "eval".to_string(),
+        "--json".into(),
+        "--bag".into(),
+        bag.to_str().unwrap().into(),
+        "--pred".into(),
+        pred.to_str().unwrap().into(),
+    ];
+    args.extend(gt_args());
+    let o = lidarlabel(&refs(&args));
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r: Value = serde_json::from_slice(&o.stdout).unwrap();
+
+    let cands = common::read_candidates(&pred);
+    let boxes = common::read_boxes(&pred);
+    let frames = common::read_frames(&pred);
+    assert_eq!(frames.len(), 13);
+    for b in &boxes {
+        let leads: Vec<_> = cands
+            .iter()
+            .filter(|c| c.frame == b.frame && c.instance == Some(b.instance) && c.fate == "object")
+            .collect();
+        assert_eq!(leads.len(), 1, "frame {} instance {}", b.frame, b.instance);
+        let c = leads[0];
+        assert_eq!((&c.label, &c.camera, c.bbox), (&b.label, &b.camera, b.bbox));
+        assert!(c.num_points <= b.num_points && c.num_points > 0);
+    }
+    for c in &cands {
+        match c.fate.as_str() {
+            "rejected" => {
+                assert!(
+                    c.reason.is_some() && c.instance.is_none() && c.num_points == 0,
+                    "{c:?}"
+                )
+            }
+            "object" | "second_detection" => {
+                assert!(c.reason.is_none(), "{c:?}");
+                let i = c.instance.expect("an instance");
+                assert!(boxes.iter().any(|b| b.frame == c.frame && b.instance == i));
+            }
+            f => panic!("fate {f}"),
+        }
+        assert!(c.num_points <= c.num_in_box || c.fate != "rejected");
+    }
+    // One camera: every labelled point was labelled by exactly one 2D box.
+    for &(f, _, _, labelled, _) in &frames {
+        let by_boxes: u32 = cands
+            .iter()
+            .filter(|c| c.frame == f)
+            .map(|c| c.num_points)
+            .sum();
+        assert_eq!(by_boxes, labelled, "frame {f}");
+    }
+    // Every object with points has its own 2D box, and a missed one says what became of it.
+    let objects = r["boxes"]["objects"].as_array().unwrap();
+    println!("{} GT objects", objects.len());
+    assert_eq!(objects.len(), 39);
+    for o in objects {
+        let b = &o["box2d"];
+        assert!(
+            b["iou_2d"].as_f64().unwrap_or(0.0) > 0.99,
+            "{} {}: {b}",
+            o["frame_id"],
+            o["name"]
+        );
+    }
+    let missed = objects
+        .iter()
+        .filter(|o| o["bev_iou"].as_f64().unwrap() < 0.5)
+        .count() as u64;
+    let by_fate: u64 = r["missed"]
+        .as_object()
+        .unwrap()
+        .values()
+        .map(|v| v.as_u64().unwrap())
+        .sum();
+    println!(
+        "2D boxes: {}\nmissed by fate: {}",
+        r["candidates"], r["missed"]
+    );
+    assert_eq!(by_fate, missed);
+    assert!(r["missed"].get("no 2D box").is_none());
+    let total: u64 = r["candidates"]
+        .as_object()
+        .unwrap()
+        .values()
+        .map(|v| v.as_u64().unwrap())
+        .sum();
+    assert_eq!(total as usize, cands.len());
+}

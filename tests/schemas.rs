@@ -4,7 +4,7 @@ mod common;
 
 use arrow_schema::DataType;
 use lidarlabel_worker::config::Config;
-use lidarlabel_worker::dataset::{boxes_schema, frames_schema, points_schema};
+use lidarlabel_worker::dataset::{boxes_schema, candidates_schema, frames_schema, points_schema};
 use serde_json::Value;
 
 fn load(name: &str) -> Value {
@@ -66,6 +66,7 @@ fn dataset_schema_matches_the_parquet_writer() {
         ("points", points_schema()),
         ("boxes", boxes_schema()),
         ("frames", frames_schema()),
+        ("candidates", candidates_schema()),
     ] {
         let cols = schema["tables"][table]["columns"].as_array().unwrap();
         assert_eq!(cols.len(), arrow.fields().len(), "{table}");
@@ -102,6 +103,7 @@ fn written_files_have_the_schema() {
         ("points.parquet", points_schema()),
         ("boxes.parquet", boxes_schema()),
         ("frames.parquet", frames_schema()),
+        ("candidates.parquet", candidates_schema()),
     ] {
         let f = std::fs::File::open(out.join(file)).unwrap();
         let b = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(f).unwrap();

@@ -655,19 +655,21 @@ async fn succeeded(s: &Shared, id: &str) -> Result<Job, ApiError> {
     Ok(job)
 }
 
-/// Download a file of the dataset: points.parquet, boxes.parquet, frames.parquet or summary.json.
-#[utoipa::path(get, path = "/api/v1/jobs/{id}/{file}", params(("id" = String, Path), ("file" = String, Path, description = "points.parquet | boxes.parquet | frames.parquet | summary.json")),
+/// Download a file of the dataset: points.parquet, boxes.parquet, frames.parquet, candidates.parquet (the fate of every 2D box) or summary.json.
+#[utoipa::path(get, path = "/api/v1/jobs/{id}/{file}", params(("id" = String, Path), ("file" = String, Path, description = "points.parquet | boxes.parquet | frames.parquet | candidates.parquet | summary.json")),
     responses((status = 200, content_type = "application/vnd.apache.parquet"), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody)), tag = "results")]
 async fn job_file(
     State(s): State<Shared>,
     Path((id, file)): Path<(String, String)>,
 ) -> Result<Response, ApiError> {
     let content_type = match file.as_str() {
-        "points.parquet" | "boxes.parquet" | "frames.parquet" => "application/vnd.apache.parquet",
+        "points.parquet" | "boxes.parquet" | "frames.parquet" | "candidates.parquet" => {
+            "application/vnd.apache.parquet"
+        }
         "summary.json" => "application/json",
         _ => {
             return Err(ApiError::not_found(format!(
-                "no file {file}: points.parquet, boxes.parquet, frames.parquet or summary.json"
+                "no file {file}: points.parquet, boxes.parquet, frames.parquet, candidates.parquet or summary.json"
             )))
         }
     };
@@ -680,9 +682,16 @@ async fn job_file(
         .local_dataset(&dir)
         .await
         .map_err(ApiError::internal)?;
-    let f = tokio::fs::File::open(local.join(&file))
-        .await
-        .map_err(|e| ApiError::internal(format!("{file}: {e}")))?;
+    let f = match tokio::fs::File::open(local.join(&file)).await {
+        Ok(f) => f,
+        // Datasets of earlier versions have no candidates.parquet.
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound && file == "candidates.parquet" => {
+            return Err(ApiError::not_found(format!(
+                "job {id}'s dataset has no {file}: it was made by a lidarlabel that did not write it"
+            )))
+        }
+        Err(e) => return Err(ApiError::internal(format!("{file}: {e}"))),
+    };
     let len = f.metadata().await.map(|m| m.len()).ok();
     let mut headers = HeaderMap::new();
     headers.insert(header::CONTENT_TYPE, content_type.parse().expect("static"));

@@ -247,6 +247,32 @@ struct FrameView {
     bev: BevView,
     /// The frame's labelled objects: 3D boxes in the LiDAR frame and the 2D boxes they came from.
     boxes: Vec<Box3>,
+    /// Every 2D box of the frame and what became of it (`candidates.parquet`); empty for
+    /// datasets written before that table.
+    candidates: Vec<Candidate2d>,
+}
+
+/// A 2D box of the frame and its fate.
+#[derive(Serialize, ToSchema)]
+struct Candidate2d {
+    /// The camera's name, as `boxes[].camera`.
+    camera: String,
+    label: String,
+    score: f32,
+    x1: f32,
+    y1: f32,
+    x2: f32,
+    y2: f32,
+    /// `object`, `second_detection` or `rejected`.
+    fate: String,
+    /// Why it was rejected (see `schemas/dataset.schema.json`); null otherwise.
+    reason: Option<String>,
+    /// The instance it went to; null when rejected.
+    instance: Option<u32>,
+    /// LiDAR points whose pixel lies in the box.
+    num_in_box: u32,
+    /// Points it labelled.
+    num_points: u32,
 }
 
 /// Values to `1 / per_unit` (10 = 0.1), as the nearest f32, so they print short.
@@ -273,7 +299,7 @@ async fn frame_view(
     }
     let (v, deleted) = viewer(&s, &id).await?;
     let frames = v.num_frames();
-    let view = tokio::task::spawn_blocking(move || v.frame(frame, cell))
+    let mut view = tokio::task::spawn_blocking(move || v.frame(frame, cell))
         .await
         .map_err(ApiError::internal)?
         .map_err(view_error)?;
@@ -283,6 +309,23 @@ async fn frame_view(
         .await?
         .map(|(_, b)| b)
         .unwrap_or_default();
+    let candidates = std::mem::take(&mut view.candidates)
+        .into_iter()
+        .map(|c| Candidate2d {
+            camera: c.camera,
+            label: c.label,
+            score: c.score,
+            x1: c.bbox[0],
+            y1: c.bbox[1],
+            x2: c.bbox[2],
+            y2: c.bbox[3],
+            fate: c.fate,
+            reason: c.reason,
+            instance: c.instance,
+            num_in_box: c.num_in_box,
+            num_points: c.num_points,
+        })
+        .collect();
     let cameras = view
         .cameras
         .into_iter()
@@ -326,6 +369,7 @@ async fn frame_view(
             label: view.bev.label,
         },
         boxes,
+        candidates,
     };
     let ms = t0.elapsed().as_secs_f64() * 1e3;
     let timing = HeaderValue::from_str(&format!("view;dur={ms:.1}")).map_err(ApiError::internal)?;

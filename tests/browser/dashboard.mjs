@@ -297,6 +297,12 @@ try {
             const r = g.querySelector("rect").getBoundingClientRect();
             cam.boxes.push({ instance: Number(g.dataset.instance), label: g.dataset.label, x1: (r.left - ir.left) * sx, y1: (r.top - ir.top) * sy, x2: (r.right - ir.left) * sx, y2: (r.bottom - ir.top) * sy });
           }
+          cam.others = [];
+          for (const g of view.querySelectorAll("g.box2d-rejected, g.box2d-second")) {
+            const r = g.querySelector("rect").getBoundingClientRect();
+            const style = getComputedStyle(g.querySelector("rect"));
+            cam.others.push({ fate: g.dataset.fate, reason: g.dataset.reason, label: g.dataset.label, text: g.querySelector("text").textContent, dashed: style.strokeDasharray !== "none", x1: (r.left - ir.left) * sx, y1: (r.top - ir.top) * sy, x2: (r.right - ir.left) * sx, y2: (r.bottom - ir.top) * sy });
+          }
         }
         out.cameras.push(cam);
       }

@@ -153,6 +153,49 @@ pub fn read_boxes(dir: &Path) -> Vec<BoxRowT> {
     out
 }
 
+#[derive(Debug, Clone, PartialEq)]
+pub struct CandidateRowT {
+    pub frame: u32,
+    pub camera: String,
+    pub label: String,
+    pub score: f32,
+    pub bbox: [f32; 4],
+    pub fate: String,
+    pub reason: Option<String>,
+    pub instance: Option<u32>,
+    pub num_in_box: u32,
+    pub num_points: u32,
+}
+
+pub fn read_candidates(dir: &Path) -> Vec<CandidateRowT> {
+    let mut out = Vec::new();
+    for b in read_table(&dir.join("candidates.parquet")) {
+        let f = |n| col::<Float32Array>(&b, n);
+        let u = |n| col::<UInt32Array>(&b, n);
+        let s = |n| col::<StringArray>(&b, n);
+        for i in 0..b.num_rows() {
+            out.push(CandidateRowT {
+                frame: u("frame").value(i),
+                camera: s("camera").value(i).to_string(),
+                label: s("label").value(i).to_string(),
+                score: f("score").value(i),
+                bbox: [
+                    f("x1").value(i),
+                    f("y1").value(i),
+                    f("x2").value(i),
+                    f("y2").value(i),
+                ],
+                fate: s("fate").value(i).to_string(),
+                reason: (!s("reason").is_null(i)).then(|| s("reason").value(i).to_string()),
+                instance: (!u("instance").is_null(i)).then(|| u("instance").value(i)),
+                num_in_box: u("num_in_box").value(i),
+                num_points: u("num_points").value(i),
+            });
+        }
+    }
+    out
+}
+
 /// (frame, stamp_ns, num_points, num_labelled, num_removed)
 pub fn read_frames(dir: &Path) -> Vec<(u32, i64, u32, u32, u32)> {
     let mut out = Vec::new();

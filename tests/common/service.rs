@@ -386,7 +386,12 @@ impl Server {
         std::fs::write(dir.join(file), &r.body).unwrap();
     }
     pub fn download_dataset(&self, job: &str, dir: &Path) {
-        for f in ["points.parquet", "boxes.parquet", "frames.parquet"] {
+        for f in [
+            "points.parquet",
+            "boxes.parquet",
+            "frames.parquet",
+            "candidates.parquet",
+        ] {
             self.download(job, f, dir);
         }
     }
@@ -409,7 +414,7 @@ pub fn cli_dataset(bag: &Path, config: &Value, out: &Path) {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
 }
 
-/// The three Parquet tables of two datasets are equal.
+/// The Parquet tables of two datasets are equal.
 pub fn same_dataset(a: &Path, b: &Path) {
     assert_eq!(
         super::read_points(a),
@@ -421,5 +426,10 @@ pub fn same_dataset(a: &Path, b: &Path) {
         super::read_frames(a),
         super::read_frames(b),
         "frames differ"
+    );
+    assert_eq!(
+        super::read_candidates(a),
+        super::read_candidates(b),
+        "candidates differ"
     );
 }

@@ -1,5 +1,6 @@
 //! The dataset on disk: `points.parquet`, `boxes.parquet`, `frames.parquet` (the layout of
-//! `shared/dataset-contract.md`, schema in `schemas/dataset.schema.json`) and `summary.json`.
+//! `shared/dataset-contract.md`, schema in `schemas/dataset.schema.json`), the fate of every
+//! 2D box in `candidates.parquet`, and `summary.json`.
 //!
 //! Everything is written into a hidden temporary directory beside the output and renamed
 //! into place by [`DatasetWriter::finish`]; dropping the writer (an error, a cancel, a
@@ -30,6 +31,8 @@ pub enum DatasetError {
         #[source]
         source: parquet::errors::ParquetError,
     },
+    #[error("reading {path}: {message}")]
+    Read { path: PathBuf, message: String },
     #[error("building {file} rows: {source}")]
     Arrow {
         file: &'static str,
@@ -75,6 +78,26 @@ pub fn boxes_schema() -> SchemaRef {
     ]))
 }
 
+/// The fate of every 2D box ([`crate::candidates`]): beside the contract's three tables.
+pub fn candidates_schema() -> SchemaRef {
+    let f = |n: &str| Field::new(n, DataType::Float32, false);
+    Arc::new(Schema::new(vec![
+        Field::new("frame", DataType::UInt32, false),
+        Field::new("camera", DataType::Utf8, false),
+        Field::new("label", DataType::Utf8, false),
+        f("score"),
+        f("x1"),
+        f("y1"),
+        f("x2"),
+        f("y2"),
+        Field::new("fate", DataType::Utf8, false),
+        Field::new("reason", DataType::Utf8, true),
+        Field::new("instance", DataType::UInt32, true),
+        Field::new("num_in_box", DataType::UInt32, false),
+        Field::new("num_points", DataType::UInt32, false),
+    ]))
+}
+
 pub fn frames_schema() -> SchemaRef {
     Arc::new(Schema::new(vec![
         Field::new("frame", DataType::UInt32, false),
@@ -100,6 +123,24 @@ pub struct BoxRow {
     pub bbox: [f32; 4],
 }
 
+/// One row of `candidates.parquet`, as stored.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct CandidateRow {
+    pub frame: u32,
+    pub camera: String,
+    pub label: String,
+    pub score: f32,
+    pub bbox: [f32; 4],
+    /// `object`, `second_detection` or `rejected`.
+    pub fate: String,
+    /// Why it was rejected ([`crate::candidates::Reject::as_str`]).
+    pub reason: Option<String>,
+    /// The instance of `boxes.parquet` it went to.
+    pub instance: Option<u32>,
+    pub num_in_box: u32,
+    pub num_points: u32,
+}
+
 /// One frame row, as stored.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct FrameRow {
@@ -116,6 +157,7 @@ pub struct DatasetWriter {
     points: Option<ArrowWriter<File>>,
     boxes: Vec<BoxRow>,
     frames: Vec<FrameRow>,
+    candidates: Vec<CandidateRow>,
     metadata: Vec<KeyValue>,
     overwrite: bool,
     /// Further files of the dataset (a split run's `part.json`), written by `finish`.
@@ -188,6 +230,7 @@ impl DatasetWriter {
             points: Some(points),
             boxes: Vec::new(),
             frames: Vec::new(),
+            candidates: Vec::new(),
             metadata,
             overwrite,
             extra: Vec::new(),
@@ -264,6 +307,24 @@ impl DatasetWriter {
                 bbox: inst.bbox2d,
             });
         }
+        for c in &labels.candidates {
+            let d = &c.detection;
+            self.candidates.push(CandidateRow {
+                frame,
+                camera: camera_names[c.camera].clone(),
+                label: class_names
+                    .get(d.class_id)
+                    .cloned()
+                    .unwrap_or_else(|| d.class_id.to_string()),
+                score: d.score,
+                bbox: d.bbox,
+                fate: c.fate.as_str().to_string(),
+                reason: c.fate.reason().map(|r| r.as_str().to_string()),
+                instance: (c.instance > 0).then_some(c.instance),
+                num_in_box: c.num_in_box,
+                num_points: c.num_points,
+            });
+        }
         let row = FrameRow {
             frame,
             stamp_ns: cloud.stamp_ns,
@@ -286,10 +347,17 @@ impl DatasetWriter {
         Ok(())
     }
 
-    /// Appends rows of `frames.parquet` and `boxes.parquet`, in frame order.
-    pub fn push_rows(&mut self, frames: Vec<FrameRow>, boxes: Vec<BoxRow>) {
+    /// Appends rows of `frames.parquet`, `boxes.parquet` and `candidates.parquet`, in frame
+    /// order.
+    pub fn push_rows(
+        &mut self,
+        frames: Vec<FrameRow>,
+        boxes: Vec<BoxRow>,
+        candidates: Vec<CandidateRow>,
+    ) {
         self.frames.extend(frames);
         self.boxes.extend(boxes);
+        self.candidates.extend(candidates);
     }
 
     /// One more file of the dataset, written beside the tables by `finish`.
@@ -380,6 +448,40 @@ impl DatasetWriter {
             source,
         })?;
         self.write_table("frames.parquet", frames)?;
+        let c = &self.candidates;
+        let f32col = |f: &dyn Fn(&CandidateRow) -> f32| -> ArrayRef {
+            Arc::new(Float32Array::from_iter_values(c.iter().map(f)))
+        };
+        let strcol = |f: &dyn Fn(&CandidateRow) -> Option<&str>| -> ArrayRef {
+            Arc::new(c.iter().map(f).collect::<StringArray>())
+        };
+        let candidates = RecordBatch::try_new(
+            candidates_schema(),
+            vec![
+                Arc::new(UInt32Array::from_iter_values(c.iter().map(|r| r.frame))),
+                strcol(&|r| Some(r.camera.as_str())),
+                strcol(&|r| Some(r.label.as_str())),
+                f32col(&|r| r.score),
+                f32col(&|r| r.bbox[0]),
+                f32col(&|r| r.bbox[1]),
+                f32col(&|r| r.bbox[2]),
+                f32col(&|r| r.bbox[3]),
+                strcol(&|r| Some(r.fate.as_str())),
+                strcol(&|r| r.reason.as_deref()),
+                Arc::new(c.iter().map(|r| r.instance).collect::<UInt32Array>()),
+                Arc::new(UInt32Array::from_iter_values(
+                    c.iter().map(|r| r.num_in_box),
+                )),
+                Arc::new(UInt32Array::from_iter_values(
+                    c.iter().map(|r| r.num_points),
+                )),
+            ],
+        )
+        .map_err(|source| DatasetError::Arrow {
+            file: "candidates.parquet",
+            source,
+        })?;
+        self.write_table("candidates.parquet", candidates)?;
 
         let tmp = self.tmp.take().expect("finish runs once");
         let text = serde_json::to_string_pretty(summary).map_err(|e| out_err(tmp.path(), e))?;
@@ -392,6 +494,7 @@ impl DatasetWriter {
             "points.parquet",
             "boxes.parquet",
             "frames.parquet",
+            "candidates.parquet",
             "summary.json",
         ];
         for name in names
@@ -444,6 +547,57 @@ impl DatasetWriter {
         drop(old);
         Ok(self.out.clone())
     }
+}
+
+/// Reads `candidates.parquet` of a dataset directory: the one reader of the table (the split
+/// assembly, the frame view and `eval` go through it).
+pub fn read_candidates(dir: &Path) -> Result<Vec<CandidateRow>, DatasetError> {
+    use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+    let path = dir.join("candidates.parquet");
+    let err = |m: &dyn std::fmt::Display| DatasetError::Read {
+        path: path.clone(),
+        message: m.to_string(),
+    };
+    let file = File::open(&path).map_err(|e| err(&e))?;
+    let reader = ParquetRecordBatchReaderBuilder::try_new(file)
+        .and_then(|b| b.build())
+        .map_err(|e| err(&e))?;
+    let mut out = Vec::new();
+    for b in reader {
+        let b = b.map_err(|e| err(&e))?;
+        fn col<'a, T: 'static>(b: &'a RecordBatch, name: &str) -> Result<&'a T, String> {
+            b.column_by_name(name)
+                .and_then(|c| c.as_any().downcast_ref::<T>())
+                .ok_or_else(|| format!("no column {name} of the expected type"))
+        }
+        let u = |n| col::<UInt32Array>(&b, n).map_err(|e| err(&e));
+        let f = |n| col::<Float32Array>(&b, n).map_err(|e| err(&e));
+        let s = |n| col::<StringArray>(&b, n).map_err(|e| err(&e));
+        let (frame, instance, num_in_box, num_points) = (
+            u("frame")?,
+            u("instance")?,
+            u("num_in_box")?,
+            u("num_points")?,
+        );
+        let (camera, label, fate, reason) = (s("camera")?, s("label")?, s("fate")?, s("reason")?);
+        let (score, x1, y1, x2, y2) = (f("score")?, f("x1")?, f("y1")?, f("x2")?, f("y2")?);
+        use arrow_array::Array;
+        for i in 0..b.num_rows() {
+            out.push(CandidateRow {
+                frame: frame.value(i),
+                camera: camera.value(i).to_string(),
+                label: label.value(i).to_string(),
+                score: score.value(i),
+                bbox: [x1.value(i), y1.value(i), x2.value(i), y2.value(i)],
+                fate: fate.value(i).to_string(),
+                reason: reason.is_valid(i).then(|| reason.value(i).to_string()),
+                instance: instance.is_valid(i).then(|| instance.value(i)),
+                num_in_box: num_in_box.value(i),
+                num_points: num_points.value(i),
+            });
+        }
+    }
+    Ok(out)
 }
 
 fn sync_dir(dir: &Path) -> std::io::Result<()> {

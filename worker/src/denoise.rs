@@ -1,6 +1,7 @@
 //! Denoising of a box's frustum points: which of the points behind a 2D box are the object.
 
 use crate::boxfit::{convex_hull, min_area_rect, Box3d, SizePrior, PRIOR_SLACK};
+use crate::candidates::Reject;
 use crate::cluster::{euclidean, Radius};
 use crate::config::{DenoiseConfig, DenoiseMethod};
 
@@ -170,9 +171,12 @@ impl Explanation {
         let cover =
             ((self.u[1] - self.u[0]) / bw).min(1.0) * ((self.v[1] - self.v[0]) / bh).min(1.0);
         let frac = self.inside as f32 / self.total.max(1) as f32;
-        let plausible =
-            expected_depth.map_or(1.0, |e| ((2.0 - self.depth() / e) / 0.6).clamp(0.0, 1.0));
-        cover * frac * plausible
+        cover * frac * self.plausible(expected_depth)
+    }
+
+    /// 1 up to 1.4 × `expected_depth`, falling to 0 at twice it.
+    pub fn plausible(&self, expected_depth: Option<f32>) -> f32 {
+        expected_depth.map_or(1.0, |e| ((2.0 - self.depth() / e) / 0.6).clamp(0.0, 1.0))
     }
 }
 
@@ -251,14 +255,15 @@ pub struct Found {
 ///    return nothing, and a fixed radius that bridged those gaps would also bridge the car
 ///    to what stands behind it.
 ///
-/// `None` when nothing explains the box.
+/// When nothing explains the box, the reason (the caller knows whether the box holds any
+/// point, or any point still free).
 pub fn object_points(
     ctx: &ContextPoints<'_>,
     bbox: &[f32; 4],
     prior: Option<SizePrior>,
     cfg: &DenoiseConfig,
     seeds: &[Seed],
-) -> Option<Found> {
+) -> Result<Found, Reject> {
     let above: Vec<usize> = (0..ctx.xyz.len())
         .filter(|&i| ctx.height[i] >= cfg.ground_threshold)
         .collect();
@@ -285,7 +290,14 @@ pub fn object_points(
         .max_by(|a, b| a.1.total_cmp(&b.1));
     let free_points = pts.len();
     let (best, seed) = match (best, best_seed) {
-        (None, None) => return None,
+        (None, None) => {
+            return Err(why_nothing(
+                &groups,
+                &inb,
+                cfg.min_points,
+                ctx.expected_depth,
+            ))
+        }
         (Some((b, s)), Some((_, t))) if t < s => (b, None),
         (Some((b, _)), None) => (b, None),
         (_, Some((k, _))) => {
@@ -383,10 +395,33 @@ pub fn object_points(
         .map(|j| above[j])
         .collect();
     points.sort_unstable();
-    Some(Found {
+    Ok(Found {
         points,
         extends: seed,
     })
+}
+
+/// Why no cluster explains a box ([`best_cluster`] found none).
+fn why_nothing(
+    groups: &[Explanation],
+    in_box: &[bool],
+    min_points: usize,
+    expected_depth: Option<f32>,
+) -> Reject {
+    if !in_box.iter().any(|&b| b) {
+        return Reject::OnlyGround;
+    }
+    let enough: Vec<&Explanation> = groups
+        .iter()
+        .filter(|g| g.inside >= min_points.max(1))
+        .collect();
+    if enough.is_empty() {
+        Reject::TooFewPoints
+    } else if enough.iter().all(|g| g.plausible(expected_depth) == 0.0) {
+        Reject::TooFar
+    } else {
+        Reject::NoCluster
+    }
 }
 
 /// An axis-aligned bounding box.
@@ -517,7 +552,7 @@ mod tests {
         };
         let cfg = DenoiseConfig::default();
         let prior = crate::boxfit::size_prior("car");
-        let found = object_points(&ctx, &bbox, prior, &cfg, &[]).unwrap();
+        let found = object_points(&ctx, &bbox, prior, &cfg, &[]).expect("an object");
         let want: Vec<usize> = (0..car).filter(|&i| in_box[i]).collect();
         assert_eq!(found.points, want);
         assert_eq!(found.extends, None);
@@ -526,7 +561,7 @@ mod tests {
             merge_gap: 0.0,
             ..cfg.clone()
         };
-        let found = object_points(&ctx, &bbox, prior, &no_merge, &[]).unwrap();
+        let found = object_points(&ctx, &bbox, prior, &no_merge, &[]).expect("an object");
         assert!(found.points.len() < want.len() && found.points.iter().all(|&i| i < car));
         // An object already labelled that explains the box better takes it: this box only
         // adds to it.
@@ -541,8 +576,52 @@ mod tests {
             },
             points: vec![[20.0, 0.0, -1.3]],
         };
-        let found = object_points(&ctx, &bbox, prior, &cfg, &[seed]).unwrap();
+        let found = object_points(&ctx, &bbox, prior, &cfg, &[seed]).expect("an object");
         assert_eq!(found.extends, Some(7));
+    }
+
+    #[test]
+    fn a_box_nothing_explains_says_why() {
+        let bbox = [480.0, 295.0, 520.0, 335.0];
+        let cfg = DenoiseConfig::default();
+        let prior = crate::boxfit::size_prior("car");
+        let why = |pts: &[[f32; 3]], ground_z: f32| {
+            let uv: Vec<[f32; 2]> = pts.iter().map(pixel).collect();
+            let in_box: Vec<bool> = uv
+                .iter()
+                .map(|p| p[0] >= bbox[0] && p[0] <= bbox[2] && p[1] >= bbox[1] && p[1] <= bbox[3])
+                .collect();
+            assert!(
+                in_box.iter().all(|&b| b),
+                "the test's points are in the box"
+            );
+            let height: Vec<f32> = pts.iter().map(|p| p[2] - ground_z).collect();
+            let depth: Vec<f32> = pts.iter().map(|p| p[0]).collect();
+            let ctx = ContextPoints {
+                xyz: pts,
+                uv: &uv,
+                in_box: &in_box,
+                height: &height,
+                depth: &depth,
+                // A car's height fills the box at about 20 m.
+                expected_depth: Some(500.0 * 1.63 / 40.0),
+            };
+            object_points(&ctx, &bbox, prior, &cfg, &[]).err()
+        };
+        // n points 0.2 m apart across, 0.1 m apart up, from height z.
+        let patch = |x: f32, z: f32, n: usize| -> Vec<[f32; 3]> {
+            (0..n)
+                .map(|i| [x, -0.4 + 0.2 * (i % 5) as f32, z + 0.1 * (i / 5) as f32])
+                .collect()
+        };
+        // Points on the ground only (the ground at their highest).
+        assert_eq!(why(&patch(20.0, -1.2, 20), -0.9), Some(Reject::OnlyGround));
+        // Two points above the ground: fewer than min_points (3).
+        assert_eq!(why(&patch(20.0, -0.8, 2), -1.7), Some(Reject::TooFewPoints));
+        // A wall at 45 m, more than twice as far as a car that fills the box.
+        assert_eq!(why(&patch(45.0, -0.8, 20), -1.7), Some(Reject::TooFar));
+        // The same points at 20 m are the object.
+        assert_eq!(why(&patch(20.0, -0.8, 20), -1.7), None);
     }
 
     #[test]

@@ -15,6 +15,7 @@ use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use parquet::arrow::ProjectionMask;
 use serde::Serialize;
 
+use crate::dataset::{read_candidates, CandidateRow};
 use crate::kitti::{self, Affine, KittiCalib, KittiError};
 
 /// Ground-truth objects with fewer points in view are not counted at box level.
@@ -468,6 +469,8 @@ pub struct PredFrame {
     pub instance: Vec<u32>,
     pub labels: Vec<String>,
     pub boxes: Vec<PredBox>,
+    /// The frame's 2D boxes and their fates (`candidates.parquet`, when the dataset has it).
+    pub candidates: Vec<CandidateRow>,
 }
 
 fn batches(path: &Path, columns: &[&str]) -> Result<Vec<RecordBatch>, EvalError> {
@@ -594,6 +597,18 @@ pub fn read_dataset(dir: &Path) -> Result<Vec<PredFrame>, EvalError> {
             });
         }
     }
+    if dir.join("candidates.parquet").exists() {
+        for c in read_candidates(dir).map_err(|e| format_err(dir, e.to_string()))? {
+            let fi = c.frame as usize;
+            let frame = frames.get_mut(fi).ok_or_else(|| {
+                format_err(
+                    dir,
+                    format!("candidates.parquet: frame {fi} is not in frames.parquet"),
+                )
+            })?;
+            frame.candidates.push(c);
+        }
+    }
     Ok(frames)
 }
 
@@ -649,6 +664,55 @@ pub struct ObjectMatch {
     pub gt_bbox2d: Option<[f64; 4]>,
     /// The matched predicted box.
     pub pred_box: Option<Obb>,
+    /// The run's 2D box that best overlaps the ground-truth 2D box (IoU ≥ 0.3), and what
+    /// became of it: why an object was missed (`candidates.parquet`; KITTI only).
+    pub box2d: Option<Box2dFate>,
+}
+
+/// A 2D box of the run and its fate, as matched to a ground-truth object.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Box2dFate {
+    pub label: String,
+    pub score: f32,
+    pub iou_2d: f64,
+    pub fate: String,
+    pub reason: Option<String>,
+    pub instance: Option<u32>,
+}
+
+/// 2D IoU at which a run's 2D box is taken as a ground-truth object's.
+const BOX2D_IOU: f64 = 0.3;
+
+fn iou_2d(a: &[f64; 4], b: &[f32; 4]) -> f64 {
+    let b = b.map(f64::from);
+    let w = (a[2].min(b[2]) - a[0].max(b[0])).max(0.0);
+    let h = (a[3].min(b[3]) - a[1].max(b[1])).max(0.0);
+    let inter = w * h;
+    let area = |r: &[f64; 4]| (r[2] - r[0]).max(0.0) * (r[3] - r[1]).max(0.0);
+    let union = area(a) + area(&b) - inter;
+    if union > 0.0 {
+        inter / union
+    } else {
+        0.0
+    }
+}
+
+/// The candidate that best overlaps `gt` in 2D (on the object's camera: KITTI's one camera).
+fn box2d_fate(candidates: &[CandidateRow], gt: Option<[f64; 4]>) -> Option<Box2dFate> {
+    let gt = gt?;
+    candidates
+        .iter()
+        .map(|c| (iou_2d(&gt, &c.bbox), c))
+        .filter(|(iou, _)| *iou >= BOX2D_IOU)
+        .max_by(|a, b| a.0.total_cmp(&b.0))
+        .map(|(iou, c)| Box2dFate {
+            label: c.label.clone(),
+            score: c.score,
+            iou_2d: iou,
+            fate: c.fate.clone(),
+            reason: c.reason.clone(),
+            instance: c.instance,
+        })
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -736,6 +800,20 @@ pub struct EvalReport {
     pub predictions: Vec<PredMatch>,
     /// Point counts per frame.
     pub per_frame: Vec<FrameScore>,
+    /// The run's 2D boxes by fate: `object`, `second_detection`, `rejected: REASON`
+    /// (empty without `candidates.parquet`).
+    pub candidates: BTreeMap<String, usize>,
+    /// The ground-truth objects missed at BEV IoU 0.5, by the fate of their 2D box
+    /// (`no 2D box` when no run box overlaps theirs; KITTI only).
+    pub missed: BTreeMap<String, usize>,
+}
+
+/// A candidate's fate as one word: `object`, `second_detection`, `rejected: REASON`.
+fn fate_key(fate: &str, reason: Option<&str>) -> String {
+    match reason {
+        Some(r) => format!("{fate}: {r}"),
+        None => fate.to_string(),
+    }
 }
 
 /// BEV IoU at which a predicted box counts as matching (box precision, errors).
@@ -898,6 +976,7 @@ pub fn evaluate(pred: &[PredFrame], gt: &[FrameGt]) -> Result<EvalReport, EvalEr
                         gt_box: o.lidar_box,
                         gt_bbox2d: o.bbox2d(),
                         pred_box: Some(b.obb),
+                        box2d: box2d_fate(&pf.candidates, o.bbox2d()),
                     }
                 }
                 _ => ObjectMatch {
@@ -914,6 +993,7 @@ pub fn evaluate(pred: &[PredFrame], gt: &[FrameGt]) -> Result<EvalReport, EvalEr
                     gt_box: o.lidar_box,
                     gt_bbox2d: o.bbox2d(),
                     pred_box: None,
+                    box2d: box2d_fate(&pf.candidates, o.bbox2d()),
                 },
             };
             objects.push(m);
@@ -1035,6 +1115,23 @@ pub fn evaluate(pred: &[PredFrame], gt: &[FrameGt]) -> Result<EvalReport, EvalEr
             },
         );
     }
+    let mut candidates = BTreeMap::new();
+    for c in pred.iter().flat_map(|f| &f.candidates) {
+        *candidates
+            .entry(fate_key(&c.fate, c.reason.as_deref()))
+            .or_insert(0) += 1;
+    }
+    let mut missed = BTreeMap::new();
+    if !candidates.is_empty() {
+        for o in boxes.objects.iter().filter(|o| o.bev_iou < 0.5) {
+            let key = match (&o.box2d, o.gt_bbox2d) {
+                (Some(b), _) => fate_key(&b.fate, b.reason.as_deref()),
+                (None, Some(_)) => "no 2D box".to_string(),
+                (None, None) => continue,
+            };
+            *missed.entry(key).or_insert(0) += 1;
+        }
+    }
     Ok(EvalReport {
         frames: pred.len(),
         points,
@@ -1042,6 +1139,8 @@ pub fn evaluate(pred: &[PredFrame], gt: &[FrameGt]) -> Result<EvalReport, EvalEr
         box_groups,
         predictions,
         per_frame,
+        candidates,
+        missed,
     })
 }
 
@@ -1089,9 +1188,29 @@ impl EvalReport {
             fmt(b.median_centre_error_m, 2),
             fmt(b.median_yaw_error_deg, 1)
         );
-        for o in &b.objects {
+        let counts = |m: &BTreeMap<String, usize>| {
+            m.iter()
+                .map(|(k, n)| format!("{n} {k}"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        };
+        if !self.candidates.is_empty() {
+            let n: usize = self.candidates.values().sum();
+            s += &format!("2D boxes    {n}: {}\n", counts(&self.candidates));
+        }
+        if !self.missed.is_empty() {
+            let n: usize = self.missed.values().sum();
             s += &format!(
-                "  frame {} ({}) {:<12} {:>5} pts  BEV IoU {:.3}  3D IoU {:.3}  centre {} m  yaw {} deg\n",
+                "  {n} GT objects below BEV IoU 0.5, by their 2D box: {}\n",
+                counts(&self.missed)
+            );
+        }
+        for o in &b.objects {
+            let fate = o.box2d.as_ref().map_or(String::new(), |f| {
+                format!("  2D box: {}", fate_key(&f.fate, f.reason.as_deref()))
+            });
+            s += &format!(
+                "  frame {} ({}) {:<12} {:>5} pts  BEV IoU {:.3}  3D IoU {:.3}  centre {} m  yaw {} deg{fate}\n",
                 o.frame,
                 o.frame_id,
                 o.name,

@@ -10,6 +10,7 @@ use std::time::{Duration, Instant};
 use crate::beyond::{at_border, grow_out_of_view, Pool};
 use crate::boxfit::{fit_box, fit_lshape, size_prior, Box3d, SizePrior, PRIOR_SLACK};
 use crate::calib::{CameraCalib, Distortion};
+use crate::candidates::{self, Candidate, Reject, Tallies, Tally};
 use crate::cluster::Radius;
 use crate::config::{DenoiseConfig, DenoiseMethod, FusionConfig};
 use crate::denoise::{denoise, in_footprint, object_points, ContextPoints, Explanation, Seed};
@@ -136,6 +137,8 @@ pub struct FrameLabels {
     /// Frustum points that took no label (the object of a box cut by the image border may
     /// also take points outside every frustum, so this is not candidates − labelled).
     pub num_removed: u32,
+    /// Every 2D box of the views and its fate, per view in detection order.
+    pub candidates: Vec<Candidate>,
     pub timings: FusionTimings,
 }
 
@@ -239,6 +242,7 @@ fn label_per_frustum(
     let mut timings = FusionTimings::default();
     let t0 = Instant::now();
     let mut candidate = vec![false; n];
+    let mut tallies = new_tallies(views);
     let mut frustums: Vec<(usize, usize, Vec<u32>)> = Vec::new();
     for (vi, view) in views.iter().enumerate() {
         if view.detections.is_empty() {
@@ -247,6 +251,7 @@ fn label_per_frustum(
         let projected = project(xyz, view.calib, fusion.min_depth);
         for (di, det) in view.detections.iter().enumerate() {
             let f = frustum(&projected, &det.bbox);
+            tallies[vi][di].in_box = f.len() as u32;
             for &i in &f {
                 candidate[i as usize] = true;
             }
@@ -264,11 +269,15 @@ fn label_per_frustum(
         let pts: Vec<[f32; 3]> = f.iter().map(|&i| xyz[i as usize]).collect();
         let kept: Vec<u32> = denoise(&pts, dn).into_iter().map(|k| f[k]).collect();
         if !kept.is_empty() {
+            tallies[vi][di].reason = None;
             claims.push((kept, vi, di));
         }
     }
     let resolved = resolve_by_range(xyz, views, claims);
-    let (instance, members, owners, _) = merge_resolved(xyz, views, fusion, class_names, resolved);
+    settle(&mut tallies, &resolved);
+    let (instance, members, owners, groups) =
+        merge_resolved(xyz, views, fusion, class_names, resolved);
+    let candidates = candidates::resolve(&cameras(views), &tallies, &groups, &owners);
     timings.denoise = t1.elapsed();
 
     let t2 = Instant::now();
@@ -282,7 +291,31 @@ fn label_per_frustum(
         })
         .collect();
     timings.boxes = t2.elapsed();
-    finish(instance, instances, &candidate, timings)
+    finish(instance, instances, &candidate, candidates, timings)
+}
+
+fn new_tallies(views: &[CameraView<'_>]) -> Tallies {
+    views
+        .iter()
+        .map(|v| vec![Tally::default(); v.detections.len()])
+        .collect()
+}
+
+fn cameras<'a>(views: &[CameraView<'a>]) -> Vec<(usize, &'a [Detection])> {
+    views.iter().map(|v| (v.camera, v.detections)).collect()
+}
+
+/// After the overlap rule: each box's object is the resolved claim it leads; a box whose
+/// claim lost every point has none.
+fn settle(tallies: &mut Tallies, (_, members, owners): &Resolved) {
+    for t in tallies.iter_mut().flatten() {
+        t.member = None;
+    }
+    for (r, &(vi, di)) in owners.iter().enumerate() {
+        let t = &mut tallies[vi][di];
+        t.member = Some(r);
+        t.labelled = members[r].len() as u32;
+    }
 }
 
 fn instance_of(
@@ -309,6 +342,7 @@ fn finish(
     instance: Vec<u32>,
     instances: Vec<Instance>,
     candidate: &[bool],
+    candidates: Vec<Candidate>,
     timings: FusionTimings,
 ) -> FrameLabels {
     FrameLabels {
@@ -321,6 +355,7 @@ fn finish(
             .count() as u32,
         instance,
         instances,
+        candidates,
         timings,
     }
 }
@@ -371,6 +406,7 @@ fn label_scene(
     let mut timings = FusionTimings::default();
     let t0 = Instant::now();
     let mut candidate = vec![false; n];
+    let mut tallies = new_tallies(views);
     let mut in_view = vec![false; n];
     let mut contexts: Vec<Context> = Vec::new();
     // Per view, which points its image shows: only for views with a box at the image
@@ -495,10 +531,22 @@ fn label_scene(
         let in_box: Vec<bool> = free.iter().map(|&k| c.in_box[k]).collect();
         let det = &views[c.view].detections[c.det];
         let prior = prior_of(c.view, c.det);
+        let n_in_box = c.in_box.iter().filter(|&&b| b).count() as u32;
+        let n_free = in_box.iter().filter(|&&b| b).count();
+        // Why the box has no object, where the points in it already tell.
+        let emptied = if n_in_box == 0 {
+            Some(Reject::NoPoints)
+        } else if n_free == 0 {
+            Some(Reject::Occluded)
+        } else {
+            None
+        };
+        tallies[c.view][c.det].in_box = n_in_box;
         let (found, extends): (Vec<usize>, Option<usize>) = if dn.method == DenoiseMethod::Ground {
-            let found = (0..free.len())
+            let found: Vec<usize> = (0..free.len())
                 .filter(|&j| in_box[j] && height[j] >= dn.ground_threshold)
                 .collect();
+            tallies[c.view][c.det].reason = emptied.or(Some(Reject::OnlyGround));
             (found, None)
         } else {
             let uv: Vec<[f32; 2]> = free.iter().map(|&k| c.uv[k]).collect();
@@ -549,8 +597,20 @@ fn label_scene(
                 expected_depth,
             };
             match object_points(&ctx, &det.bbox, prior, dn, &seeds) {
-                None => (Vec::new(), None),
-                Some(found) => (found.points, found.extends),
+                Err(why) => {
+                    tallies[c.view][c.det].reason = emptied.or(Some(why));
+                    (Vec::new(), None)
+                }
+                Ok(found) => {
+                    // Nothing new but a second detection: it counts for that object.
+                    let t = &mut tallies[c.view][c.det];
+                    t.member = found.extends;
+                    t.reason = match found.extends {
+                        Some(_) => None,
+                        None => Some(Reject::NoCluster),
+                    };
+                    (found.points, found.extends)
+                }
             }
         };
         if found.is_empty() {
@@ -652,6 +712,12 @@ fn label_scene(
                 instance[i as usize] = o as u32 + 1;
             }
         }
+        tallies[c.view][c.det] = Tally {
+            reason: None,
+            member: Some(o),
+            in_box: n_in_box,
+            labelled: added.len() as u32,
+        };
         let obj = &mut objects[o];
         obj.points.extend(added);
         obj.points.sort_unstable();
@@ -660,12 +726,14 @@ fn label_scene(
 
     let t2 = Instant::now();
     let instances: Vec<Instance>;
+    let candidates: Vec<Candidate>;
     let instance = if geometric {
         let boxes: Vec<Box3d> = objects.iter().map(|o| o.box3d).collect();
         let members = objects.into_iter().map(|o| (o.points, (o.view, o.det)));
         let (members, owners): (Vec<_>, Vec<_>) = members.unzip();
         let (instance, members, owners, groups) =
             merge_resolved(xyz, views, fusion, class_names, (instance, members, owners));
+        candidates = candidates::resolve(&cameras(views), &tallies, &groups, &owners);
         instances = members
             .iter()
             .zip(&owners)
@@ -700,8 +768,10 @@ fn label_scene(
             .map(|o| (o.points, o.view, o.det))
             .collect();
         let resolved = resolve_by_range(xyz, views, claims);
-        let (instance, members, owners, _) =
+        settle(&mut tallies, &resolved);
+        let (instance, members, owners, groups) =
             merge_resolved(xyz, views, fusion, class_names, resolved);
+        candidates = candidates::resolve(&cameras(views), &tallies, &groups, &owners);
         instances = members
             .iter()
             .zip(&owners)
@@ -714,7 +784,7 @@ fn label_scene(
         instance
     };
     timings.boxes = t2.elapsed() + box_time;
-    finish(instance, instances, &candidate, timings)
+    finish(instance, instances, &candidate, candidates, timings)
 }
 
 /// Resolved claims after the cross-camera merge, with the objects each one was made of.
@@ -1034,6 +1104,7 @@ fn merge_groups(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::candidates::Fate;
     use crate::msgs::{CameraInfo, Header, RegionOfInterest};
     use nalgebra::Isometry3;
 
@@ -1219,6 +1290,100 @@ mod tests {
             &[(0, 0), (1, 1)],
         );
         assert_eq!(g.len(), 2, "other class");
+    }
+
+    #[test]
+    fn every_box_has_a_fate() {
+        // A camera looking along the LiDAR's +x (camera x right, y down, z forward).
+        let rot = nalgebra::Rotation3::from_matrix_unchecked(nalgebra::Matrix3::new(
+            0.0, -1.0, 0.0, 0.0, 0.0, -1.0, 1.0, 0.0, 0.0,
+        ));
+        let c = CameraCalib {
+            cam_from_lidar: Isometry3::from_parts(Default::default(), rot.into()),
+            ..calib()
+        };
+        let mut xyz = Vec::new();
+        // Flat ground 1.7 m below the sensor, and a car 10-14 m ahead.
+        for i in 0..=135 {
+            for j in 0..=100 {
+                xyz.push([3.0 + 0.2 * i as f32, -10.0 + 0.2 * j as f32, -1.7]);
+            }
+        }
+        let car: Vec<u32> = {
+            let first = xyz.len() as u32;
+            for i in 0..=20 {
+                for j in 0..=9 {
+                    for k in 0..=7 {
+                        let p = [10.0 + 0.2 * i as f32, -0.9 + 0.2 * j as f32];
+                        xyz.push([p[0], p[1], -1.5 + 0.2 * k as f32]);
+                    }
+                }
+            }
+            (first..xyz.len() as u32).collect()
+        };
+        let boxed = |class_id: usize, score: f32, bbox: [f32; 4]| Detection {
+            class_id,
+            score,
+            bbox,
+        };
+        let dets = [
+            boxed(1, 0.9, [44.0, 49.0, 56.0, 60.0]), // the car
+            boxed(2, 0.6, [44.0, 49.0, 56.0, 60.0]), // the same car called a truck
+            boxed(1, 0.8, [10.0, 5.0, 30.0, 20.0]),  // sky
+            boxed(1, 0.7, [20.0, 66.0, 40.0, 75.0]), // road
+        ];
+        let views = [CameraView {
+            camera: 3,
+            calib: &c,
+            detections: &dets,
+        }];
+        let fates = |method: DenoiseMethod| {
+            let dn = DenoiseConfig {
+                method,
+                ..DenoiseConfig::default()
+            };
+            let labels = label_frame(&xyz, &views, &FusionConfig::default(), &dn, &names());
+            assert_eq!(labels.instances.len(), 1, "{method:?}");
+            let inst = &labels.instances[0];
+            let on_car = car.iter().filter(|&&i| labels.instance[i as usize] == 1);
+            assert!(
+                on_car.count() as u32 > inst.num_points * 9 / 10,
+                "{method:?}"
+            );
+            assert_eq!(labels.candidates.len(), 4);
+            assert!(labels.candidates.iter().all(|c| c.camera == 3));
+            for (c, d) in labels.candidates.iter().zip(&dets) {
+                assert_eq!(&c.detection, d);
+            }
+            let lead = &labels.candidates[0];
+            assert_eq!((lead.fate, lead.instance), (Fate::Object, 1));
+            assert!(lead.num_in_box >= lead.num_points && lead.num_points > 0);
+            labels
+                .candidates
+                .iter()
+                .map(|c| (c.fate, c.instance))
+                .collect::<Vec<_>>()
+        };
+        let rejected = |r| (Fate::Rejected(r), 0);
+        assert_eq!(
+            fates(DenoiseMethod::Geometric),
+            vec![
+                (Fate::Object, 1),
+                (Fate::SecondDetection, 1),
+                rejected(Reject::NoPoints),
+                rejected(Reject::OnlyGround),
+            ]
+        );
+        // Boxes resolved each alone: the truck's claim loses every point to the car's.
+        assert_eq!(
+            fates(DenoiseMethod::Cluster),
+            vec![
+                (Fate::Object, 1),
+                rejected(Reject::Occluded),
+                rejected(Reject::NoPoints),
+                rejected(Reject::OnlyGround),
+            ]
+        );
     }
 
     #[test]

@@ -10,6 +10,7 @@ pub mod beyond;
 pub mod boxfit;
 pub mod calib;
 pub mod calib_file;
+pub mod candidates;
 pub mod cloud;
 pub mod cluster;
 pub mod config;

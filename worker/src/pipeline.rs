@@ -12,6 +12,7 @@ use crossbeam_channel::{bounded, Receiver, Sender};
 use serde::Serialize;
 
 use crate::bag::Bag;
+use crate::candidates::Candidate;
 use crate::cloud::{decode_cloud, Cloud};
 use crate::config::Config;
 use crate::dataset::{BoxRow, DatasetWriter, FrameRow};
@@ -383,15 +384,21 @@ fn process(
         }
     }
     // The paper's large-box filter, on every camera's boxes whatever their source.
+    let mut filtered = Vec::new();
     for (c, img) in images.iter().enumerate() {
         let Some(img) = img else { continue };
         let border = rectifiers[c].as_ref().zip(cfg.detector.max_border_fraction);
-        large_box_filter(
+        let removed = large_box_filter(
             &mut dets[c],
             img.width,
             img.height,
             cfg.detector.max_box_area_fraction,
             border,
+        );
+        filtered.extend(
+            removed
+                .into_iter()
+                .map(|(d, why)| Candidate::filtered(c, d, why)),
         );
     }
     let detect = t1.elapsed();
@@ -407,7 +414,10 @@ fn process(
             detections: d,
         })
         .collect();
-    let labels = label_frame(&cloud.xyz, &views, &cfg.fusion, &cfg.denoise, class_names);
+    let mut labels = label_frame(&cloud.xyz, &views, &cfg.fusion, &cfg.denoise, class_names);
+    // Per camera, the boxes fusion saw and then those the filter removed.
+    labels.candidates.extend(filtered);
+    labels.candidates.sort_by_key(|c| c.camera);
     Ok(FrameResult {
         frame: job.frame,
         cloud,

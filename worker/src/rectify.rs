@@ -9,6 +9,7 @@
 use nalgebra::{Matrix3, Vector3};
 
 use crate::calib::{CameraModel, Distortion};
+use crate::candidates::Reject;
 use crate::detect::Detection;
 use crate::image::RgbImage;
 
@@ -173,18 +174,27 @@ pub fn large_box_filter(
     height: u32,
     max_area_fraction: Option<f32>,
     border: Option<(&Rectifier, f32)>,
-) {
+) -> Vec<(Detection, Reject)> {
     let area = width as f32 * height as f32;
+    let mut removed = Vec::new();
     dets.retain(|d| {
         let a = (d.bbox[2] - d.bbox[0]) * (d.bbox[3] - d.bbox[1]);
-        if max_area_fraction.is_some_and(|f| a > f * area) {
-            return false;
-        }
-        match border {
-            Some((r, f)) => r.border_fraction(&d.bbox) <= f,
+        let why = if max_area_fraction.is_some_and(|f| a > f * area) {
+            Some(Reject::LargeBox)
+        } else {
+            border
+                .filter(|(r, f)| r.border_fraction(&d.bbox) > *f)
+                .map(|_| Reject::RectificationBorder)
+        };
+        match why {
+            Some(why) => {
+                removed.push((d.clone(), why));
+                false
+            }
             None => true,
         }
     });
+    removed
 }
 
 #[cfg(test)]
@@ -261,7 +271,16 @@ mod tests {
             det([60.0, 10.0, 120.0, 40.0]), // no border
             det([50.0, 0.0, 200.0, 100.0]), // 75 % of the image
         ];
-        large_box_filter(&mut dets, 200, 100, Some(0.5), Some((&r, 0.5)));
+        let removed = large_box_filter(&mut dets, 200, 100, Some(0.5), Some((&r, 0.5)));
+        let why: Vec<([f32; 4], Reject)> = removed.iter().map(|(d, r)| (d.bbox, *r)).collect();
+        assert_eq!(
+            why,
+            vec![
+                ([0.0, 0.0, 40.0, 100.0], Reject::RectificationBorder),
+                ([20.0, 10.0, 70.0, 30.0], Reject::RectificationBorder),
+                ([50.0, 0.0, 200.0, 100.0], Reject::LargeBox),
+            ]
+        );
         let kept: Vec<[f32; 4]> = dets.iter().map(|d| d.bbox).collect();
         assert_eq!(
             kept,

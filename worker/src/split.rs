@@ -578,6 +578,7 @@ pub fn assemble(
         }
         let frames = read_frames(dir)?;
         let boxes = read_boxes(dir)?;
+        let candidates = crate::dataset::read_candidates(dir)?;
         if frames.len() != record.frames.len() {
             return Err(part_err(dir, "frames.parquet and part.json disagree"));
         }
@@ -597,7 +598,7 @@ pub fn assemble(
                 fuse: Duration::from_secs_f64(f.fuse_ms.max(0.0) / 1e3),
             });
         }
-        writer.push_rows(frames, boxes);
+        writer.push_rows(frames, boxes, candidates);
     }
     let total = reports.len();
     for r in &mut reports {

@@ -21,6 +21,7 @@ use parquet::arrow::ProjectionMask;
 use crate::bag::{Bag, BagError};
 use crate::config::CameraMode;
 use crate::config::Config;
+use crate::dataset::{read_candidates, CandidateRow};
 use crate::fusion::project;
 use crate::image::{decode_compressed, decode_raw, RgbImage};
 use crate::msgs::{self, types, CompressedImage, Image};
@@ -99,6 +100,9 @@ pub struct FrameView {
     /// Why there are no camera views, when there are none.
     pub cameras_unavailable: Option<String>,
     pub bev: BevPoints,
+    /// Every 2D box of the frame and its fate (`candidates.parquet`; empty for a dataset
+    /// written before that table).
+    pub candidates: Vec<CandidateRow>,
 }
 
 /// One frame's rows of `points.parquet`.
@@ -125,6 +129,8 @@ pub struct FrameViewer {
     frames: Vec<(u64, u32, i64)>,
     min_depth: f64,
     bag: Result<BagView, String>,
+    /// `candidates.parquet` by frame.
+    candidates: HashMap<u32, Vec<CandidateRow>>,
 }
 
 /// The parts of the recorded config that decide topics, pairing and projection. Read
@@ -249,11 +255,18 @@ impl FrameViewer {
                 ))
             }
         });
+        let mut candidates: HashMap<u32, Vec<CandidateRow>> = HashMap::new();
+        if dataset.join("candidates.parquet").exists() {
+            for c in read_candidates(dataset).map_err(|e| ds_err(dataset, e))? {
+                candidates.entry(c.frame).or_default().push(c);
+            }
+        }
         Ok(FrameViewer {
             dataset: dataset.to_path_buf(),
             frames,
             min_depth: cfg.fusion.min_depth,
             bag,
+            candidates,
         })
     }
 
@@ -389,6 +402,7 @@ impl FrameViewer {
             num_points: n,
             num_labelled: pts.label.iter().filter(|&&l| l > 0).count() as u32,
             labels: pts.labels.clone(),
+            candidates: self.candidates.get(&frame).cloned().unwrap_or_default(),
             ..Default::default()
         };
         match &self.bag {

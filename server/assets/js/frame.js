@@ -90,6 +90,34 @@ function cameraPanel(view, cam, boxes, loads) {
     );
     svg.append(g);
   }
+  // The 2D boxes that made no object of their own: rejected ones dashed, with the reason;
+  // second detections dotted, pointing at the instance they joined.
+  const others = (view.candidates || []).filter((c) => c.camera === cam.name && c.fate !== "object");
+  for (const c of others) {
+    const rejected = c.fate === "rejected";
+    const text = rejected ? `${c.label} ${fmtNum(c.score, 2)} ✕ ${c.reason.replaceAll("_", " ")}` : `${c.label} → #${c.instance}`;
+    const g = s("g", { class: rejected ? "box2d-rejected" : "box2d-second", "data-fate": c.fate, "data-reason": c.reason || "", "data-label": c.label, style: rejected ? {} : { color: classColor(c.label) } });
+    g.append(
+      s("rect", {
+        x: c.x1,
+        y: c.y1,
+        width: Math.max(0, c.x2 - c.x1),
+        height: Math.max(0, c.y2 - c.y1),
+        fill: "none",
+        stroke: "currentColor",
+        "stroke-dasharray": rejected ? "6 4" : "2 3",
+        "vector-effect": "non-scaling-stroke",
+        "data-x1": c.x1,
+        "data-y1": c.y1,
+        "data-x2": c.x2,
+        "data-y2": c.y2,
+      }),
+      s("text", { x: c.x1 + 2, y: Math.min(H - 4, c.y2 + 14), fill: "currentColor" }, text),
+      s("title", {}, `${c.label}, score ${fmtNum(c.score, 2)}: ${rejected ? `rejected (${c.reason}), ${fmtInt(c.num_in_box)} points in the box` : `second detection of #${c.instance}, added ${fmtInt(c.num_points)} points`}`),
+    );
+    svg.append(g);
+  }
+  const nRejected = others.filter((c) => c.fate === "rejected").length;
   wrap.append(canvas, svg);
   const skew = cam.image_stamp_ns === null ? null : (cam.image_stamp_ns - view.stamp_ns) / 1e6;
   return h(
@@ -101,7 +129,7 @@ function cameraPanel(view, cam, boxes, loads) {
       h("span", { class: "cam-name" }, cam.name),
       " ",
       h("span", { class: "muted topic" }, cam.topic),
-      h("span", { class: "muted" }, ` · ${W}×${H} · ${fmtInt(p.count)} points in view · ${mine.length} boxes${skew === null ? "" : ` · image ${skew >= 0 ? "+" : ""}${fmtNum(skew, 1)} ms`}`),
+      h("span", { class: "muted" }, ` · ${W}×${H} · ${fmtInt(p.count)} points in view · ${mine.length} boxes${nRejected ? ` · ${nRejected} rejected` : ""}${skew === null ? "" : ` · image ${skew >= 0 ? "+" : ""}${fmtNum(skew, 1)} ms`}`),
     ),
     wrap,
   );

@@ -266,7 +266,7 @@ export function jobPage(id) {
         "p",
         { class: "downloads" },
         "Download: ",
-        ["points.parquet", "boxes.parquet", "frames.parquet", "summary.json"].map((f) => [h("a", { href: `/api/v1/jobs/${enc}/${f}`, download: "" }, f), " "]),
+        ["points.parquet", "boxes.parquet", "frames.parquet", "candidates.parquet", "summary.json"].map((f) => [h("a", { href: `/api/v1/jobs/${enc}/${f}`, download: "" }, f), " "]),
       ),
     ]);
     results.dataset.loaded = "true";
