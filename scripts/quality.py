@@ -40,7 +40,7 @@ GRIDS = {
     "denoise.ground_threshold": [0.2, 0.1, 0.15, 0.25, 0.3],
     "denoise.cluster_radius": [0.3, 0.2, 0.25, 0.4, 0.5],
     "denoise.box_margin": [0.2, 0.1, 0.15, 0.3],
-    "denoise.merge_gap": [1.0, 0.5, 0.75, 1.5],
+    "denoise.merge_gap": [2.0, 1.0, 1.5, 2.5, 3.0],
     "denoise.merge_inside": [0.5, 0.3, 0.7],
     "denoise.object_ground_threshold": [0.05, 0.0, 0.1, 0.15],
     "denoise.min_points": [3, 1, 5, 8],

@@ -386,7 +386,7 @@ impl Default for DenoiseConfig {
             cluster_radius_per_m: 0.015,
             box_margin: 0.2,
             min_points: 3,
-            merge_gap: 1.0,
+            merge_gap: 2.0,
             merge_inside: 0.5,
             object_ground_threshold: 0.05,
         }
