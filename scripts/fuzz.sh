@@ -6,6 +6,8 @@
 #
 #   scripts/fuzz.sh SECONDS [TARGET...]     (default: every target)
 #   FUZZ_NICE=19 FUZZ_JOBS=2 scripts/fuzz.sh 600   two targets at a time, idle CPU only
+#   FUZZ_BUILD=ours scripts/fuzz.sh 5          only our crates instrumented, on the test
+#                                              build's dependencies (CI's quick run)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 secs=${1:?usage: scripts/fuzz.sh SECONDS [TARGET...]}
@@ -19,16 +21,32 @@ jobs=${FUZZ_JOBS:-1}
 python3 fuzz/seeds.py "$shared" fuzz/corpus >/dev/null
 # What `cargo fuzz build --dev --sanitizer none` does, without installing cargo-fuzz (minutes
 # of CI for one command): libFuzzer's coverage instrumentation on the stable compiler, debug
-# assertions on (overflows panic), and an explicit --target so that build scripts and proc
-# macros are built without it. `cargo fuzz run --dev --sanitizer none TARGET` works as well
+# assertions on (overflows panic). `cargo fuzz run --dev --sanitizer none TARGET` works as well
 # where cargo-fuzz is installed. No sanitizer: ASan needs a nightly compiler; panics, aborts,
 # timeouts and the RSS limit are still caught.
-triple=$(rustc -vV | sed -n 's/^host: //p')
-export RUSTFLAGS="--cfg fuzzing -Cpasses=sancov-module -Cllvm-args=-sanitizer-coverage-level=4 \
+flags="--cfg fuzzing -Cpasses=sancov-module -Cllvm-args=-sanitizer-coverage-level=4 \
 -Cllvm-args=-sanitizer-coverage-inline-8bit-counters -Cllvm-args=-sanitizer-coverage-pc-table \
 -Cllvm-args=-sanitizer-coverage-trace-compares -Cdebug-assertions"
-nice -n "$nice_level" cargo build --locked --manifest-path fuzz/Cargo.toml --target "$triple" --bins
-bindir=fuzz/target/$triple/debug
+bins=()
+for t in "${targets[@]}"; do bins+=(--bin "$t"); done
+if [ "${FUZZ_BUILD:-full}" = ours ]; then
+    # Only the project's own crates instrumented (through the workspace's compiler wrapper),
+    # on the dependencies the test build already made: the quick run of CI. Coverage then
+    # guides mutations through our code only, not through the decoders we depend on.
+    # `--workspace` resolves features as the test build did, so that its dependencies are
+    # reused as they are.
+    export FUZZ_RUSTFLAGS=$flags
+    RUSTC_WORKSPACE_WRAPPER=$PWD/scripts/fuzz-rustc.sh nice -n "$nice_level" \
+        cargo build --locked --workspace "${bins[@]}"
+    bindir=target/debug
+else
+    # Every crate instrumented, in a tree of its own (target/fuzz), as cargo-fuzz does; an
+    # explicit --target keeps build scripts and proc macros out of it.
+    triple=$(rustc -vV | sed -n 's/^host: //p')
+    RUSTFLAGS=$flags nice -n "$nice_level" cargo build --locked --workspace "${bins[@]}" \
+        --target "$triple" --target-dir target/fuzz
+    bindir=target/fuzz/$triple/debug
+fi
 
 max_len() {
     case $1 in

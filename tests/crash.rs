@@ -219,6 +219,7 @@ fn check_datasets(c: &Cluster, reference: &Path, scratch_dir: &Path, seed: u64, 
             BTreeSet::from(
                 [
                     "boxes.parquet",
+                    "candidates.parquet",
                     "frames.parquet",
                     "points.parquet",
                     "summary.json"

@@ -1,9 +1,10 @@
 //! An uploaded archive: first byte picks .tar, .tar.gz or .zip, the rest is the file,
-//! unpacked by the server's own code into a temporary directory within small limits.
+//! unpacked by the service's own code (the pipeline crate's `archive`) into a temporary
+//! directory within small limits.
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
-use lidarlabel_server::storage::{unpack_archive, ArchiveLimits, Format};
+use lidarlabel_worker::archive::{unpack, ArchiveKind, ArchiveLimits};
 
 const LIMITS: ArchiveLimits = ArchiveLimits {
     max_entries: 64,
@@ -30,15 +31,19 @@ fuzz_target!(|data: &[u8]| {
     let Some((&sel, rest)) = data.split_first() else {
         return;
     };
-    let format = [Format::Tar, Format::TarGz, Format::Zip][sel as usize % 3];
+    let kind = [ArchiveKind::Tar, ArchiveKind::TarGz, ArchiveKind::Zip][sel as usize % 3];
     let dir = tempfile::tempdir().expect("temp dir");
     let src = dir.path().join("upload");
     std::fs::write(&src, rest).expect("write input");
     let dest = dir.path().join("out");
     std::fs::create_dir(&dest).unwrap();
-    let _ = unpack_archive(format, &src, &dest, LIMITS);
+    let _ = unpack(kind, &src, &dest, LIMITS);
     // Whatever the outcome, nothing beyond the limit was written, and only inside dest.
     assert!(written(&dest) <= LIMITS.max_bytes);
     let siblings: Vec<_> = std::fs::read_dir(dir.path()).unwrap().collect();
-    assert_eq!(siblings.len(), 2, "something was written beside the destination");
+    assert_eq!(
+        siblings.len(),
+        2,
+        "something was written beside the destination"
+    );
 });

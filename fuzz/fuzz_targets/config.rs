@@ -1,5 +1,5 @@
-//! A job config: the pipeline's Config::from_json (with validate) and the server's check
-//! (JSON Schema, then the same Config).
+//! A job config: the pipeline's Config::from_json (with validate) and the service's check
+//! (`job_config`: JSON Schema, then the same Config).
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
@@ -11,7 +11,7 @@ fuzz_target!(|data: &[u8]| {
     };
     let direct = Config::from_json(text);
     if let Ok(value) = serde_json::from_str::<serde_json::Value>(text) {
-        let checked = lidarlabel_server::config_check::check(&value);
+        let checked = lidarlabel_worker::job_config::check(&value);
         // What the API accepts the pipeline accepts too.
         if let Ok(cfg) = checked {
             assert!(cfg.validate().is_ok());

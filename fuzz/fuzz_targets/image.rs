@@ -8,8 +8,21 @@ use lidarlabel_worker::image::{decode_compressed, decode_raw};
 use lidarlabel_worker::msgs::{CompressedImage, Image};
 
 const ENCODINGS: &[&str] = &[
-    "rgb8", "bgr8", "mono8", "rgba8", "bgra8", "8UC1", "8UC3", "8UC4", "mono16", "16UC1",
-    "32FC1", "bayer_rggb8", "yuv422", "", "rgb16",
+    "rgb8",
+    "bgr8",
+    "mono8",
+    "rgba8",
+    "bgra8",
+    "8UC1",
+    "8UC3",
+    "8UC4",
+    "mono16",
+    "16UC1",
+    "32FC1",
+    "bayer_rggb8",
+    "yuv422",
+    "",
+    "rgb16",
 ];
 
 fn u32_at(d: &[u8], i: usize) -> u32 {

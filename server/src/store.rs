@@ -12,8 +12,66 @@ use std::time::Duration;
 use lidarlabel_worker::jobs::{Control, JobResult};
 use serde::Serialize;
 use sqlx::any::{AnyPoolOptions, AnyRow};
+use sqlx::migrate::{Migration, MigrationSource, MigrationType, Migrator};
 use sqlx::{AnyPool, Executor, Row};
 use utoipa::ToSchema;
+
+/// `migrations/<backend>/` as (file name, SQL), embedded in the binary. This is what
+/// `sqlx::migrate!` does, without sqlx's proc-macro crate: that one builds a second sqlx, with
+/// its own SQLite, for the compiler. The names and SQL are the files', so the checksums in
+/// existing databases match.
+macro_rules! embedded {
+    ($dir:literal: $($file:literal),+ $(,)?) => {
+        &[$(($file, include_str!(concat!("../../migrations/", $dir, "/", $file)))),+]
+    };
+}
+
+const SQLITE_MIGRATIONS: &[(&str, &str)] = embedded!("sqlite":
+    "20261212000001_init.sql",
+    "20261212000002_datasets.sql",
+    "20261212000003_tokens.sql",
+    "20261212000004_parts.sql",
+);
+
+const POSTGRES_MIGRATIONS: &[(&str, &str)] = embedded!("postgres":
+    "20261212000001_init.sql",
+    "20261212000002_datasets.sql",
+    "20261212000003_tokens.sql",
+    "20261212000004_parts.sql",
+);
+
+/// Embedded migrations as sqlx reads a directory of `VERSION_DESCRIPTION.sql` files.
+#[derive(Debug)]
+struct Embedded(&'static [(&'static str, &'static str)]);
+
+impl MigrationSource<'static> for Embedded {
+    fn resolve(
+        self,
+    ) -> futures_util::future::BoxFuture<'static, Result<Vec<Migration>, sqlx::error::BoxDynError>>
+    {
+        Box::pin(async move {
+            let mut out = Vec::new();
+            for (name, sql) in self.0 {
+                let (version, rest) = name
+                    .split_once('_')
+                    .ok_or_else(|| format!("migration {name}: not VERSION_DESCRIPTION.sql"))?;
+                let description = rest.trim_end_matches(".sql").replace('_', " ");
+                out.push(Migration::new(
+                    version.parse()?,
+                    description.into(),
+                    MigrationType::Simple,
+                    (*sql).into(),
+                    sql.starts_with("-- no-transaction"),
+                ));
+            }
+            Ok(out)
+        })
+    }
+}
+
+async fn migrator(files: &'static [(&'static str, &'static str)]) -> Result<Migrator, StoreError> {
+    Ok(Migrator::new(Embedded(files)).await?)
+}
 
 pub fn now_ms() -> i64 {
     std::time::SystemTime::now()
@@ -457,7 +515,7 @@ impl Store {
                     })
                     .connect(&sqlite_url(path)?)
                     .await?;
-                sqlx::migrate!("../migrations/sqlite").run(&pool).await?;
+                migrator(SQLITE_MIGRATIONS).await?.run(&pool).await?;
                 Ok(Store {
                     pool,
                     backend: Backend::Sqlite,
@@ -470,7 +528,7 @@ impl Store {
                     .acquire_timeout(Duration::from_secs(30))
                     .connect(url)
                     .await?;
-                sqlx::migrate!("../migrations/postgres").run(&pool).await?;
+                migrator(POSTGRES_MIGRATIONS).await?.run(&pool).await?;
                 // One listening connection per process wakes its idle workers when a job is
                 // queued anywhere, instead of every worker polling the table.
                 let mut listener = sqlx::postgres::PgListener::connect(url).await?;
@@ -1592,6 +1650,33 @@ fn box_from_row(r: &AnyRow) -> Box3 {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn every_migration_file_is_embedded() {
+        for (dir, embedded) in [
+            ("sqlite", super::SQLITE_MIGRATIONS),
+            ("postgres", super::POSTGRES_MIGRATIONS),
+        ] {
+            let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join("../migrations")
+                .join(dir);
+            let mut files: Vec<(String, String)> = std::fs::read_dir(&path)
+                .unwrap()
+                .map(|e| e.unwrap().path())
+                .filter(|p| p.extension().is_some_and(|e| e == "sql"))
+                .map(|p| {
+                    let name = p.file_name().unwrap().to_string_lossy().into_owned();
+                    (name, std::fs::read_to_string(&p).unwrap())
+                })
+                .collect();
+            files.sort();
+            let embedded: Vec<(String, String)> = embedded
+                .iter()
+                .map(|(n, s)| (n.to_string(), s.to_string()))
+                .collect();
+            assert_eq!(embedded, files, "migrations/{dir}");
+        }
+    }
+
     use super::*;
 
     #[test]

@@ -5,6 +5,7 @@
 //! → [`detect`] (YOLOX via ONNX Runtime) → [`fusion`] (projection, frustums, [`denoise`],
 //! [`boxfit`]) → [`dataset`] (Parquet). This crate knows nothing of HTTP or SQL.
 
+pub mod archive;
 pub mod bag;
 pub mod beyond;
 pub mod boxfit;
@@ -24,6 +25,7 @@ pub mod external;
 pub mod fusion;
 pub mod ground;
 pub mod image;
+pub mod job_config;
 pub mod jobs;
 pub mod kitti;
 pub mod msgs;
