@@ -311,8 +311,8 @@ fn the_default_beats_kmeans_and_the_frustum_and_meets_the_targets() {
     // change that loses an object fails.
     let d = get(&gt, DEFAULT);
     assert!(d.f1 >= 0.96, "GT boxes: point F1 {}", d.f1);
-    assert!(d.recall_50 >= 0.75, "GT boxes: box recall {}", d.recall_50);
-    assert!(d.mean_iou >= 0.60, "GT boxes: mean BEV IoU {}", d.mean_iou);
+    assert!(d.recall_50 >= 0.8, "GT boxes: box recall {}", d.recall_50);
+    assert!(d.mean_iou >= 0.63, "GT boxes: mean BEV IoU {}", d.mean_iou);
     assert!(
         d.box_precision >= 0.93,
         "GT boxes: box precision {}",
@@ -320,14 +320,14 @@ fn the_default_beats_kmeans_and_the_frustum_and_meets_the_targets() {
     );
     let d = get(&yolox, DEFAULT);
     assert!(d.f1 >= 0.88, "YOLOX: point F1 {}", d.f1);
-    assert!(d.recall_50 >= 0.65, "YOLOX: box recall {}", d.recall_50);
+    assert!(d.recall_50 >= 0.7, "YOLOX: box recall {}", d.recall_50);
     assert!(
         d.box_precision >= 0.66,
         "YOLOX: box precision {}",
         d.box_precision
     );
     let d = get(&nus, DEFAULT);
-    assert!(d.f1 >= 0.80, "nuScenes: point F1 {}", d.f1);
+    assert!(d.f1 >= 0.86, "nuScenes: point F1 {}", d.f1);
     assert!(
         d.box_precision >= 0.9,
         "nuScenes: box precision {}",
@@ -517,4 +517,52 @@ fn every_2d_box_has_a_fate_and_no_object_vanishes_silently() {
         .map(|v| v.as_u64().unwrap())
         .sum();
     assert_eq!(total as usize, cands.len());
+}
+
+/// Objects partly hidden behind another: a box over a labelled object that is not a second
+/// box of the same object (its 2D box overlaps the front one's by IoU 0.3–0.35 and ends a
+/// quarter of its height higher in the image: it stands farther away) makes an object of its
+/// own. The two cars behind other cars in 000010 were taken as second detections of the cars
+/// in front, and lost.
+#[test]
+fn objects_behind_others_are_not_taken_for_second_detections() {
+    let r = default_gt();
+    let objects = r["boxes"]["objects"].as_array().unwrap();
+    let b = |o: &Value| -> Vec<f64> {
+        o["gt_bbox2d"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect()
+    };
+    let iou = |a: &[f64], c: &[f64]| {
+        let w = (a[2].min(c[2]) - a[0].max(c[0])).max(0.0);
+        let h = (a[3].min(c[3]) - a[1].max(c[1])).max(0.0);
+        let area = |r: &[f64]| (r[2] - r[0]) * (r[3] - r[1]);
+        w * h / (area(a) + area(c) - w * h)
+    };
+    let hidden: Vec<&Value> = objects
+        .iter()
+        .filter(|o| {
+            let a = b(o);
+            objects.iter().any(|p| {
+                let c = b(p);
+                p["frame"] == o["frame"]
+                    && iou(&a, &c) >= 0.25
+                    && c[3] - a[3] >= 0.25 * (a[3] - a[1])
+            })
+        })
+        .collect();
+    for o in &hidden {
+        println!(
+            "{} {} {} points: BEV IoU {:.2}, its 2D box: {}",
+            o["frame_id"], o["name"], o["points_in_view"], o["bev_iou"], o["box2d"]["fate"]
+        );
+    }
+    assert_eq!(hidden.len(), 2);
+    for o in &hidden {
+        assert_eq!(o["box2d"]["fate"], "object", "{o}");
+        assert!(o["bev_iou"].as_f64().unwrap() >= 0.5, "{o}");
+    }
 }

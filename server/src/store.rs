@@ -69,6 +69,18 @@ impl MigrationSource<'static> for Embedded {
     }
 }
 
+/// A job read through `ex` (the pool, or a transaction that has just written it).
+async fn job_in<'e, E: sqlx::Executor<'e, Database = sqlx::Any>>(
+    ex: E,
+    id: &str,
+) -> Result<Option<Job>, StoreError> {
+    let r = sqlx::query(&format!("SELECT {JOB_COLUMNS} FROM jobs WHERE id = $1"))
+        .bind(id)
+        .fetch_optional(ex)
+        .await?;
+    Ok(r.as_ref().map(job_from_row))
+}
+
 async fn migrator(files: &'static [(&'static str, &'static str)]) -> Result<Migrator, StoreError> {
     Ok(Migrator::new(Embedded(files)).await?)
 }
@@ -735,19 +747,15 @@ impl Store {
             .bind(now)
             .execute(&mut *tx)
             .await?;
+        // The job as created, read before any worker can claim it.
+        let job = job_in(&mut *tx, id).await?;
         self.notify_work(&mut *tx).await?;
         tx.commit().await?;
-        self.job(id)
-            .await?
-            .ok_or_else(|| StoreError::NotFound(id.into()))
+        job.ok_or_else(|| StoreError::NotFound(id.into()))
     }
 
     pub async fn job(&self, id: &str) -> Result<Option<Job>, StoreError> {
-        let r = sqlx::query(&format!("SELECT {JOB_COLUMNS} FROM jobs WHERE id = $1"))
-            .bind(id)
-            .fetch_optional(&self.pool)
-            .await?;
-        Ok(r.as_ref().map(job_from_row))
+        job_in(&self.pool, id).await
     }
 
     async fn job_or_not_found(&self, id: &str) -> Result<Job, StoreError> {
@@ -842,25 +850,31 @@ impl Store {
 
     /// A failed or canceled job goes back to the queue with a fresh set of attempts.
     pub async fn retry(&self, id: &str) -> Result<Job, StoreError> {
+        let mut tx = self.write_tx().await?;
         // A retried split job is cut again.
         sqlx::query("DELETE FROM job_parts WHERE job_id = $1 AND EXISTS (SELECT 1 FROM jobs WHERE id = $1 AND state IN ('failed', 'canceled'))")
             .bind(id)
-            .execute(&self.pool)
+            .execute(&mut *tx)
             .await?;
         let r = sqlx::query("UPDATE jobs SET state = 'queued', attempts = 0, error = NULL, cancel_requested = 0, worker = NULL, lease_until = NULL, frames_done = 0, frames_per_second = NULL, started_at = NULL, finished_at = NULL, updated_at = $1 WHERE id = $2 AND state IN ('failed', 'canceled')")
             .bind(now_ms())
             .bind(id)
-            .execute(&self.pool)
+            .execute(&mut *tx)
             .await?;
         if r.rows_affected() == 0 {
+            tx.rollback().await?;
             let job = self.job_or_not_found(id).await?;
             return Err(StoreError::Conflict(format!(
                 "job {id} is {}; only failed or canceled jobs can be retried",
                 job.state.as_str()
             )));
         }
-        self.notify_work(&self.pool).await?;
-        self.job_or_not_found(id).await
+        // The job as the retry left it (queued), read before any worker can claim it: with
+        // PostgreSQL's NOTIFY an idle worker claimed it before a read after the commit.
+        let job = job_in(&mut *tx, id).await?;
+        self.notify_work(&mut *tx).await?;
+        tx.commit().await?;
+        job.ok_or_else(|| StoreError::NotFound(format!("no job {id}")))
     }
 
     /// Deletes a job that is not running, with its results.

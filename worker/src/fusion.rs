@@ -20,6 +20,32 @@ use crate::ground::{Ground, GroundParams};
 /// A 2D box this close to the image edge may be cut by it, px.
 const BORDER_PX: f32 = 2.0;
 
+/// Whether two boxes of one image can be one object detected twice (YOLOX calls a vehicle
+/// car and truck, each box a little different): the usual test of detection, IoU ≥ 0.5, or
+/// boxes that still overlap (IoU ≥ 0.25) and stand on the same image row (bottom edges
+/// within a tenth of the smaller box's height). On flat ground the foot's row gives the
+/// depth, so overlapping boxes at one depth are one object; the box of an object hidden
+/// behind another ends higher in the image (KITTI's dev frames: a quarter of its height or
+/// more).
+fn same_object(a: &[f32; 4], b: &[f32; 4]) -> bool {
+    let iou = iou_2d(a, b);
+    let h = (a[3] - a[1]).min(b[3] - b[1]).max(1.0);
+    iou >= 0.5 || (iou >= 0.25 && (a[3] - b[3]).abs() <= 0.1 * h)
+}
+
+fn iou_2d(a: &[f32; 4], b: &[f32; 4]) -> f32 {
+    let w = (a[2].min(b[2]) - a[0].max(b[0])).max(0.0);
+    let h = (a[3].min(b[3]) - a[1].max(b[1])).max(0.0);
+    let inter = w * h;
+    let area = |r: &[f32; 4]| (r[2] - r[0]).max(0.0) * (r[3] - r[1]).max(0.0);
+    let union = area(a) + area(b) - inter;
+    if union > 0.0 {
+        inter / union
+    } else {
+        0.0
+    }
+}
+
 /// A point that lands inside a camera image.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Projected {
@@ -577,6 +603,14 @@ fn label_scene(
                 };
                 taken[at].1.add(true, c.uv[k], c.depth[k]);
             }
+            // Only a box of the same object can be a second detection of it ([`same_object`]);
+            // another box over a labelled object is another object, partly hidden behind it.
+            // Objects of other cameras stay candidates (their boxes are in another image;
+            // the cross-camera merge decides).
+            taken.retain(|(o, _)| {
+                let ob = &objects[*o];
+                ob.view != c.view || same_object(&views[ob.view].detections[ob.det].bbox, &det.bbox)
+            });
             let seeds: Vec<Seed> = taken
                 .into_iter()
                 .map(|(o, mut e)| {
@@ -1290,6 +1324,30 @@ mod tests {
             &[(0, 0), (1, 1)],
         );
         assert_eq!(g.len(), 2, "other class");
+    }
+
+    #[test]
+    fn a_second_box_of_the_same_object_is_nearly_the_same_box() {
+        // YOLOX's car and truck boxes of one van.
+        assert!(same_object(
+            &[100., 50., 200., 120.],
+            &[95., 40., 205., 121.]
+        ));
+        // Wider and taller, but on the same row: one object.
+        assert!(same_object(
+            &[100., 50., 200., 120.],
+            &[100., 30., 260., 122.]
+        ));
+        // 000010: a car behind a car, its box ending 21 px (0.4 of its height) higher.
+        assert!(!same_object(
+            &[600., 170., 660., 200.],
+            &[570., 160., 670., 221.]
+        ));
+        // Side by side, barely overlapping.
+        assert!(!same_object(
+            &[100., 50., 200., 120.],
+            &[180., 50., 280., 120.]
+        ));
     }
 
     #[test]
