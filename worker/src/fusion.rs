@@ -636,7 +636,8 @@ fn label_scene(
                     (Vec::new(), None)
                 }
                 Ok(found) => {
-                    // Nothing new but a second detection: it counts for that object.
+                    // A second detection that adds no point still counts for its object;
+                    // a box that makes or grows an object is tallied again below.
                     let t = &mut tallies[c.view][c.det];
                     t.member = found.extends;
                     t.reason = match found.extends {
