@@ -43,17 +43,6 @@ impl Reject {
             Reject::RectificationBorder => "rectification_border",
         }
     }
-
-    pub const ALL: [Reject; 8] = [
-        Reject::NoPoints,
-        Reject::Occluded,
-        Reject::OnlyGround,
-        Reject::TooFewPoints,
-        Reject::TooFar,
-        Reject::NoCluster,
-        Reject::LargeBox,
-        Reject::RectificationBorder,
-    ];
 }
 
 /// What became of a 2D box.

@@ -40,6 +40,24 @@ function drawPoints(ctx, n, xy, label, labels, size, faint) {
   }
 }
 
+/** A 2D box (x1, y1, x2, y2 in image pixels) as an SVG rect, its corners kept as data. */
+function rect2d(b, attrs) {
+  return s("rect", {
+    x: b.x1,
+    y: b.y1,
+    width: Math.max(0, b.x2 - b.x1),
+    height: Math.max(0, b.y2 - b.y1),
+    fill: "none",
+    stroke: "currentColor",
+    "vector-effect": "non-scaling-stroke",
+    "data-x1": b.x1,
+    "data-y1": b.y1,
+    "data-x2": b.x2,
+    "data-y2": b.y2,
+    ...attrs,
+  });
+}
+
 function cameraPanel(view, cam, boxes, loads) {
   const W = cam.width;
   const H = cam.height;
@@ -71,20 +89,7 @@ function cameraPanel(view, cam, boxes, loads) {
     const color = classColor(b.label);
     const g = s("g", { class: "box2d", "data-instance": b.instance, "data-label": b.label, style: { color } });
     g.append(
-      s("rect", {
-        class: "box2d-rect",
-        x: b.x1,
-        y: b.y1,
-        width: Math.max(0, b.x2 - b.x1),
-        height: Math.max(0, b.y2 - b.y1),
-        fill: "none",
-        stroke: "currentColor",
-        "vector-effect": "non-scaling-stroke",
-        "data-x1": b.x1,
-        "data-y1": b.y1,
-        "data-x2": b.x2,
-        "data-y2": b.y2,
-      }),
+      rect2d(b, { class: "box2d-rect" }),
       s("text", { class: "box2d-label", x: b.x1 + 2, y: Math.max(12, b.y1 - 4), fill: "currentColor" }, `${b.label} #${b.instance} ${fmtNum(b.score, 2)}`),
       s("title", {}, `${b.label} #${b.instance}: score ${fmtNum(b.score, 2)}, ${fmtInt(b.num_points)} points`),
     );
@@ -98,20 +103,7 @@ function cameraPanel(view, cam, boxes, loads) {
     const text = rejected ? `${c.label} ${fmtNum(c.score, 2)} ✕ ${c.reason.replaceAll("_", " ")}` : `${c.label} → #${c.instance}`;
     const g = s("g", { class: rejected ? "box2d-rejected" : "box2d-second", "data-fate": c.fate, "data-reason": c.reason || "", "data-label": c.label, style: rejected ? {} : { color: classColor(c.label) } });
     g.append(
-      s("rect", {
-        x: c.x1,
-        y: c.y1,
-        width: Math.max(0, c.x2 - c.x1),
-        height: Math.max(0, c.y2 - c.y1),
-        fill: "none",
-        stroke: "currentColor",
-        "stroke-dasharray": rejected ? "6 4" : "2 3",
-        "vector-effect": "non-scaling-stroke",
-        "data-x1": c.x1,
-        "data-y1": c.y1,
-        "data-x2": c.x2,
-        "data-y2": c.y2,
-      }),
+      rect2d(c, { "stroke-dasharray": rejected ? "6 4" : "2 3" }),
       s("text", { x: c.x1 + 2, y: Math.min(H - 4, c.y2 + 14), fill: "currentColor" }, text),
       s("title", {}, `${c.label}, score ${fmtNum(c.score, 2)}: ${rejected ? `rejected (${c.reason}), ${fmtInt(c.num_in_box)} points in the box` : `second detection of #${c.instance}, added ${fmtInt(c.num_points)} points`}`),
     );
