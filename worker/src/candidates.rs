@@ -20,6 +20,13 @@ pub enum Reject {
     /// Every cluster with enough points is more than twice as far as the depth at which
     /// the class's typical height fills the box: background seen through it.
     TooFar,
+    /// Every cluster with enough points is over twice the class's size
+    /// ([`crate::denoise::OVERSIZE`]): background, or the object joined to it.
+    TooLarge,
+    /// A bicycle or motorcycle nobody rides (`geometric`, unless `denoise.riderless_cycles`):
+    /// its points stay below a rider's height and no person box sits on it. A cyclist is a
+    /// rider on a cycle (KITTI's `Cyclist`); a parked bicycle is none.
+    NoRider,
     /// Clusters are there, but none explains the box (none covers it while staying inside it).
     NoCluster,
     /// Removed before fusion by `detector.max_box_area_fraction` (the paper's large-box
@@ -38,6 +45,8 @@ impl Reject {
             Reject::OnlyGround => "only_ground",
             Reject::TooFewPoints => "too_few_points",
             Reject::TooFar => "too_far",
+            Reject::TooLarge => "too_large",
+            Reject::NoRider => "no_rider",
             Reject::NoCluster => "no_cluster",
             Reject::LargeBox => "large_box",
             Reject::RectificationBorder => "rectification_border",

@@ -182,18 +182,19 @@ impl Explanation {
 
 /// The cluster that best explains a 2D box ([`Explanation::score`]), among the clusters of
 /// the context points (the points in the box and in a margin around it) as the camera sees
-/// them. Of two clusters that explain it equally, the nearer wins: the object is in front
-/// of what it hides. Returns the cluster and its score; `None` when no cluster has
-/// `min_points` inside the box and a positive score.
+/// them, but those `oversize` marks. Of two clusters that explain it equally, the nearer
+/// wins: the object is in front of what it hides. Returns the cluster and its score; `None`
+/// when no cluster has `min_points` inside the box and a positive score.
 pub fn best_cluster(
     groups: &[Explanation],
+    oversize: &[bool],
     bbox: &[f32; 4],
     min_points: usize,
     expected_depth: Option<f32>,
 ) -> Option<(u32, f32)> {
     let mut best: Option<(f32, f32, u32)> = None;
     for (c, g) in groups.iter().enumerate() {
-        if g.inside < min_points.max(1) {
+        if g.inside < min_points.max(1) || oversize.get(c).copied().unwrap_or(false) {
             continue;
         }
         let score = g.score(bbox, expected_depth);
@@ -281,7 +282,8 @@ pub fn object_points(
     for (i, &c) in cl.iter().enumerate() {
         groups[c as usize].add(inb[i], uv[i], depth[i]);
     }
-    let best = best_cluster(&groups, bbox, cfg.min_points, ctx.expected_depth);
+    let oversize = oversize_clusters(&pts, &cl, &groups, cfg.min_points, prior);
+    let best = best_cluster(&groups, &oversize, bbox, cfg.min_points, ctx.expected_depth);
     let best_seed = seeds
         .iter()
         .enumerate()
@@ -293,6 +295,7 @@ pub fn object_points(
         (None, None) => {
             return Err(why_nothing(
                 &groups,
+                &oversize,
                 &inb,
                 cfg.min_points,
                 ctx.expected_depth,
@@ -401,9 +404,45 @@ pub fn object_points(
     })
 }
 
+/// No object of a class is twice the class's typical length or width: a cluster that is
+/// (a hedge or a wall behind a far car, a building under a false "bus") is background, or
+/// the object joined to it, and not the object.
+pub const OVERSIZE: f32 = 2.0;
+
+/// Per cluster, whether its ground-plane footprint (minimum-area rectangle) exceeds
+/// [`OVERSIZE`] × the class prior; only clusters with `min_points` inside the box are
+/// measured, and nothing is without a prior.
+fn oversize_clusters(
+    pts: &[[f32; 3]],
+    cl: &[u32],
+    groups: &[Explanation],
+    min_points: usize,
+    prior: Option<SizePrior>,
+) -> Vec<bool> {
+    let mut out = vec![false; groups.len()];
+    let Some(p) = prior else {
+        return out;
+    };
+    let mut xy: Vec<Vec<[f64; 2]>> = vec![Vec::new(); groups.len()];
+    for (j, &c) in cl.iter().enumerate() {
+        if groups[c as usize].inside >= min_points.max(1) {
+            xy[c as usize].push([pts[j][0] as f64, pts[j][1] as f64]);
+        }
+    }
+    for (c, v) in xy.iter().enumerate() {
+        if v.len() < 3 {
+            continue;
+        }
+        let (_, l, w, _) = min_area_rect(&convex_hull(v));
+        out[c] = l as f32 > OVERSIZE * p.length || w as f32 > OVERSIZE * p.width;
+    }
+    out
+}
+
 /// Why no cluster explains a box ([`best_cluster`] found none).
 fn why_nothing(
     groups: &[Explanation],
+    oversize: &[bool],
     in_box: &[bool],
     min_points: usize,
     expected_depth: Option<f32>,
@@ -411,13 +450,19 @@ fn why_nothing(
     if !in_box.iter().any(|&b| b) {
         return Reject::OnlyGround;
     }
-    let enough: Vec<&Explanation> = groups
+    let enough: Vec<(usize, &Explanation)> = groups
         .iter()
-        .filter(|g| g.inside >= min_points.max(1))
+        .enumerate()
+        .filter(|(_, g)| g.inside >= min_points.max(1))
         .collect();
     if enough.is_empty() {
         Reject::TooFewPoints
-    } else if enough.iter().all(|g| g.plausible(expected_depth) == 0.0) {
+    } else if enough.iter().all(|(c, _)| oversize[*c]) {
+        Reject::TooLarge
+    } else if enough
+        .iter()
+        .all(|(c, g)| oversize[*c] || g.plausible(expected_depth) == 0.0)
+    {
         Reject::TooFar
     } else {
         Reject::NoCluster
@@ -622,6 +667,56 @@ mod tests {
         assert_eq!(why(&patch(45.0, -0.8, 20), -1.7), Some(Reject::TooFar));
         // The same points at 20 m are the object.
         assert_eq!(why(&patch(20.0, -0.8, 20), -1.7), None);
+        // A hedge straight ahead, 20-30 m: 10 m deep, over twice a car's length.
+        let hedge: Vec<[f32; 3]> = (0..=40)
+            .flat_map(|i| [-0.8, -0.6].map(|z| [20.0 + 0.25 * i as f32, 0.0, z]))
+            .collect();
+        assert_eq!(why(&hedge, -1.7), Some(Reject::TooLarge));
+    }
+
+    #[test]
+    fn a_cluster_larger_than_the_class_is_not_the_object() {
+        // A car's rear at 20 m (a few rings) in front of a hedge 22-32 m deep that covers
+        // more of the box: the hedge explains the box better, but no car is 10 m long.
+        let bbox = [480.0, 295.0, 520.0, 335.0];
+        let car: Vec<[f32; 3]> = (0..10)
+            .map(|i| {
+                [
+                    20.0,
+                    -0.4 + 0.2 * (i % 5) as f32,
+                    -0.8 + 0.1 * (i / 5) as f32,
+                ]
+            })
+            .collect();
+        let hedge: Vec<[f32; 3]> = (0..=40)
+            .flat_map(|i| {
+                [-1.2, -1.0, -0.8, -0.6, -0.4, -0.2, 0.0, 0.2]
+                    .map(|z| [22.0 + 0.25 * i as f32, -0.5 + 0.025 * i as f32, z])
+            })
+            .collect();
+        let pts: Vec<[f32; 3]> = car.iter().chain(&hedge).copied().collect();
+        let uv: Vec<[f32; 2]> = pts.iter().map(pixel).collect();
+        let in_box: Vec<bool> = uv
+            .iter()
+            .map(|p| p[0] >= bbox[0] && p[0] <= bbox[2] && p[1] >= bbox[1] && p[1] <= bbox[3])
+            .collect();
+        let height: Vec<f32> = pts.iter().map(|p| p[2] + 1.7).collect();
+        let depth: Vec<f32> = pts.iter().map(|p| p[0]).collect();
+        let ctx = ContextPoints {
+            xyz: &pts,
+            uv: &uv,
+            in_box: &in_box,
+            height: &height,
+            depth: &depth,
+            expected_depth: Some(500.0 * 1.63 / 40.0),
+        };
+        let cfg = DenoiseConfig::default();
+        let found = object_points(&ctx, &bbox, crate::boxfit::size_prior("car"), &cfg, &[])
+            .expect("the car's rear explains the box");
+        assert_eq!(found.points, (0..car.len()).collect::<Vec<_>>());
+        // Without a prior nothing is too large: the hedge, which covers more, wins.
+        let found = object_points(&ctx, &bbox, None, &cfg, &[]).unwrap();
+        assert!(found.points.iter().all(|&i| i >= car.len()), "{found:?}");
     }
 
     #[test]
