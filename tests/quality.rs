@@ -164,6 +164,12 @@ fn default_gt() -> &'static Value {
     R.get_or_init(|| report(&dev_bags(), DEFAULT, &refs(&gt_args())))
 }
 
+/// The default method on the 14 dev frames with YOLOX-Nano.
+fn default_yolox() -> &'static Value {
+    static R: OnceLock<Value> = OnceLock::new();
+    R.get_or_init(|| report(&dev_bags(), DEFAULT, &refs(&yolox_args())))
+}
+
 #[derive(Debug, Clone)]
 struct Row {
     f1: f64,
@@ -285,7 +291,14 @@ fn the_default_beats_kmeans_and_the_frustum_and_meets_the_targets() {
     print_groups(&title, &gt.iter().find(|r| r.0 == DEFAULT).unwrap().1);
     let yolox: Vec<(&str, Value)> = METHODS
         .iter()
-        .map(|m| (*m, report(&bags, m, &refs(&yolox_args()))))
+        .map(|m| {
+            let r = if *m == DEFAULT {
+                default_yolox().clone()
+            } else {
+                report(&bags, m, &refs(&yolox_args()))
+            };
+            (*m, r)
+        })
         .collect();
     let title = format!("KITTI dev frames (14), YOLOX-Nano ({n} objects)");
     print_table(&title, &yolox);
@@ -312,17 +325,17 @@ fn the_default_beats_kmeans_and_the_frustum_and_meets_the_targets() {
     let d = get(&gt, DEFAULT);
     assert!(d.f1 >= 0.96, "GT boxes: point F1 {}", d.f1);
     assert!(d.recall_50 >= 0.8, "GT boxes: box recall {}", d.recall_50);
-    assert!(d.mean_iou >= 0.63, "GT boxes: mean BEV IoU {}", d.mean_iou);
+    assert!(d.mean_iou >= 0.64, "GT boxes: mean BEV IoU {}", d.mean_iou);
     assert!(
-        d.box_precision >= 0.93,
+        d.box_precision >= 0.95,
         "GT boxes: box precision {}",
         d.box_precision
     );
     let d = get(&yolox, DEFAULT);
-    assert!(d.f1 >= 0.88, "YOLOX: point F1 {}", d.f1);
+    assert!(d.f1 >= 0.9, "YOLOX: point F1 {}", d.f1);
     assert!(d.recall_50 >= 0.7, "YOLOX: box recall {}", d.recall_50);
     assert!(
-        d.box_precision >= 0.66,
+        d.box_precision >= 0.72,
         "YOLOX: box precision {}",
         d.box_precision
     );
@@ -565,4 +578,50 @@ fn objects_behind_others_are_not_taken_for_second_detections() {
         assert_eq!(o["box2d"]["fate"], "object", "{o}");
         assert!(o["bev_iou"].as_f64().unwrap() >= 0.5, "{o}");
     }
+}
+
+/// Parked bicycles and a scooter in 000015 (KITTI labels no cyclist there) were labelled
+/// cyclists by YOLOX's `bicycle` and `motorcycle` boxes: 712 cyclist points of which 20 were
+/// right. A cyclist is a rider on a cycle: a cycle box whose points stay below a rider's
+/// height with no person box on it is rejected (`no_rider`), and its points go to no one.
+#[test]
+fn cycles_nobody_rides_are_not_cyclists() {
+    let r = default_yolox();
+    let cyc = &r["points"]["cyclist"];
+    let labelled = cyc["labelled"].as_u64().unwrap();
+    let correct = cyc["correct"].as_u64().unwrap();
+    println!("YOLOX cyclist points: {correct} right of {labelled}");
+    assert!(
+        correct >= 15,
+        "the 000001 and 000007 cyclists keep their points"
+    );
+    assert!(
+        correct as f64 >= 0.9 * labelled as f64,
+        "cyclist point precision {correct}/{labelled}"
+    );
+    let no_rider = r["candidates"]["rejected: no_rider"].as_u64().unwrap_or(0);
+    assert!(no_rider >= 2, "{}", r["candidates"]);
+    // The parked cycles' points went to no pedestrian either.
+    let ped = &r["points"]["pedestrian"];
+    assert!(ped["precision"].as_f64().unwrap() >= 0.85, "{ped}");
+}
+
+/// 000017's car, 48 m ahead, shows a few rings of its rear; a hedge 58-70 m away, 13 m
+/// long, covers more of its 2D box, and took it (a 13 m "car", BEV IoU 0). No car is twice
+/// the class's length: such a cluster is not the object.
+#[test]
+fn background_larger_than_the_class_is_not_the_object() {
+    let r = default_gt();
+    let car = r["boxes"]["objects"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|o| o["frame_id"] == "000017" && o["name"] == "Car")
+        .expect("000017 has one car");
+    println!("{car}");
+    let pred = &car["pred_box"];
+    let lwh = pred["lwh"].as_array().unwrap();
+    assert!(lwh[0].as_f64().unwrap() < 6.0, "{pred}");
+    assert!(car["bev_iou"].as_f64().unwrap() >= 0.25, "{car}");
+    assert!(car["centre_error_m"].as_f64().unwrap() < 1.5, "{car}");
 }

@@ -372,6 +372,9 @@ pub struct DenoiseConfig {
     /// Under the object's footprint, points this far above the local ground are the
     /// object's (tyres, sills), m; below `ground_threshold` elsewhere they are ground.
     pub object_ground_threshold: f32,
+    /// `geometric`: label bicycles and motorcycles nobody rides too. Off, a cyclist is a
+    /// rider on a cycle, as KITTI's `Cyclist` (and the KITTI and OpenPCDet exports) mean it.
+    pub riderless_cycles: bool,
 }
 
 impl Default for DenoiseConfig {
@@ -389,6 +392,7 @@ impl Default for DenoiseConfig {
             merge_gap: 2.0,
             merge_inside: 0.5,
             object_ground_threshold: 0.05,
+            riderless_cycles: false,
         }
     }
 }

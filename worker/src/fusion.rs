@@ -397,6 +397,7 @@ struct Context {
 }
 
 /// An object of the scene being built.
+#[derive(Clone)]
 struct SceneObject {
     points: Vec<u32>,
     view: usize,
@@ -542,12 +543,17 @@ fn label_scene(
         });
     }
     let mut instance = vec![0u32; n];
+    // The points of cycles nobody rides (`Reject::NoRider`): unlabelled, and no one's.
+    let mut parked = vec![false; n];
     let mut objects: Vec<SceneObject> = Vec::new();
     let mut box_time = Duration::ZERO;
     for c in &contexts {
         // The context points still free (front to back) and their height above the ground.
         let free: Vec<usize> = (0..c.idx.len())
-            .filter(|&k| !geometric || instance[c.idx[k] as usize] == 0)
+            .filter(|&k| {
+                let i = c.idx[k] as usize;
+                !geometric || (instance[i] == 0 && !parked[i])
+            })
             .collect();
         let pts: Vec<[f32; 3]> = free.iter().map(|&k| xyz[c.idx[k] as usize]).collect();
         let height: Vec<f32> = pts
@@ -650,6 +656,38 @@ fn label_scene(
         };
         if found.is_empty() {
             continue;
+        }
+        // Two vehicles cannot stand in one place: a vehicle box whose points lie mostly in
+        // the footprint of a vehicle already boxed found a part of that vehicle (a second,
+        // smaller box of it that the same-object test let through), and grows it.
+        let is_vehicle = class_names.get(det.class_id).is_some_and(|n| vehicle(n));
+        let extends = match extends {
+            None if geometric && is_vehicle => {
+                inside_vehicle(&objects, views, class_names, &pts, &found)
+            }
+            e => e,
+        };
+        if let Some(o) = extends {
+            tallies[c.view][c.det].member = Some(o);
+            tallies[c.view][c.det].reason = None;
+        }
+        if geometric && extends.is_none() && !dn.riderless_cycles {
+            let name = class_names.get(det.class_id).map(String::as_str);
+            let top = found
+                .iter()
+                .map(|&j| height[j])
+                .fold(f32::NEG_INFINITY, f32::max);
+            if matches!(name, Some("bicycle" | "motorcycle"))
+                && top < RIDDEN_HEIGHT
+                && !has_rider(views[c.view].detections, class_names, &det.bbox)
+            {
+                // Its points are a parked cycle's: no later box may take them for a person.
+                for &j in &found {
+                    parked[c.idx[free[j]] as usize] = true;
+                }
+                tallies[c.view][c.det].reason = Some(Reject::NoRider);
+                continue;
+            }
         }
         let tb = Instant::now();
         // The detection that leads an object is its highest-scoring one (the contract's
@@ -820,6 +858,54 @@ fn label_scene(
     };
     timings.boxes = t2.elapsed() + box_time;
     finish(instance, instances, &candidate, candidates, timings)
+}
+
+/// The vehicle already boxed whose footprint holds most of `found` (indices into `pts`).
+fn inside_vehicle(
+    objects: &[SceneObject],
+    views: &[CameraView<'_>],
+    class_names: &[String],
+    pts: &[[f32; 3]],
+    found: &[usize],
+) -> Option<usize> {
+    objects
+        .iter()
+        .enumerate()
+        .filter(|(_, o)| {
+            let id = views[o.view].detections[o.det].class_id;
+            class_names.get(id).is_some_and(|n| vehicle(n))
+        })
+        .map(|(k, o)| {
+            let n = found
+                .iter()
+                .filter(|&&j| in_footprint(&o.box3d, &pts[j]))
+                .count();
+            (k, n)
+        })
+        .filter(|&(_, n)| 2 * n > found.len())
+        .max_by_key(|&(_, n)| n)
+        .map(|(k, _)| k)
+}
+
+/// A cycle with its rider reaches higher than this above the ground, m; one nobody rides
+/// does not: halfway between KITTI's cyclist mean height (1.74 m, rider included) and a
+/// bicycle's or motorcycle's own (about 1.1 m: a 0.7 m wheel, the frame, the bars).
+const RIDDEN_HEIGHT: f32 = 1.42;
+
+/// Whether a person box in the same image sits on the cycle box `cycle`: its centre over
+/// the cycle, its top above the cycle's, its bottom in the cycle's lower half (the feet on
+/// the pedals). A detector boxes the rider apart from the bicycle, so the cycle's own points
+/// stop at the bars.
+fn has_rider(detections: &[Detection], class_names: &[String], cycle: &[f32; 4]) -> bool {
+    detections.iter().any(|d| {
+        let b = &d.bbox;
+        let cu = (b[0] + b[2]) / 2.0;
+        class_names.get(d.class_id).is_some_and(|n| n == "person")
+            && cu >= cycle[0]
+            && cu <= cycle[2]
+            && b[1] < cycle[1]
+            && b[3] > (cycle[1] + cycle[3]) / 2.0
+    })
 }
 
 /// Resolved claims after the cross-camera merge, with the objects each one was made of.
@@ -1497,5 +1583,135 @@ mod tests {
             &[(0, 1), (1, 1)],
         );
         assert_eq!(g, vec![vec![0, 1]]);
+    }
+
+    /// A camera looking along the LiDAR's +x (camera x right, y down, z forward), 100 × 100
+    /// pixels, f = 50: pixel (50 − 50 y/x, 50 − 50 z/x).
+    fn forward() -> CameraCalib {
+        let rot = nalgebra::Rotation3::from_matrix_unchecked(nalgebra::Matrix3::new(
+            0.0, -1.0, 0.0, 0.0, 0.0, -1.0, 1.0, 0.0, 0.0,
+        ));
+        CameraCalib {
+            cam_from_lidar: Isometry3::from_parts(Default::default(), rot.into()),
+            ..calib()
+        }
+    }
+
+    #[test]
+    fn a_cycle_nobody_rides_is_no_cyclist() {
+        let c = forward();
+        let names: Vec<String> = ["person", "bicycle"].map(String::from).to_vec();
+        // Flat ground 1.7 m below the sensor; a bicycle 10 m ahead, 1.6 m long across the
+        // view, its points up to `top` above the ground.
+        let scene = |top: f32| {
+            let mut xyz = Vec::new();
+            for i in 0..=60 {
+                for j in 0..=40 {
+                    xyz.push([5.0 + 0.2 * i as f32, -4.0 + 0.2 * j as f32, -1.7]);
+                }
+            }
+            let first = xyz.len();
+            for j in 0..=16 {
+                for k in 0..=((top - 0.2) / 0.1).round() as usize {
+                    xyz.push([10.0, -0.8 + 0.1 * j as f32, -1.5 + 0.1 * k as f32]);
+                }
+            }
+            (xyz, first)
+        };
+        let bicycle = Detection {
+            class_id: 1,
+            score: 0.8,
+            bbox: [44.0, 47.0, 56.0, 59.0],
+        };
+        let rider = Detection {
+            class_id: 0,
+            score: 0.7,
+            bbox: [47.0, 38.0, 53.0, 57.0],
+        };
+        let run = |top: f32, dets: &[Detection], riderless: bool| {
+            let (xyz, first) = scene(top);
+            let views = [CameraView {
+                camera: 0,
+                calib: &c,
+                detections: dets,
+            }];
+            let dn = DenoiseConfig {
+                riderless_cycles: riderless,
+                ..DenoiseConfig::default()
+            };
+            let labels = label_frame(&xyz, &views, &FusionConfig::default(), &dn, &names);
+            let on_bicycle = labels.instance[first..].iter().filter(|&&i| i > 0).count();
+            (labels, on_bicycle)
+        };
+        // Parked (its points stop at 1.0 m, nobody on it): rejected, its points no one's.
+        let (labels, on) = run(1.0, std::slice::from_ref(&bicycle), false);
+        assert!(labels.instances.is_empty());
+        assert_eq!(on, 0);
+        assert_eq!(labels.candidates[0].fate, Fate::Rejected(Reject::NoRider));
+        // ... unless the config asks for cycles nobody rides.
+        let (labels, on) = run(1.0, std::slice::from_ref(&bicycle), true);
+        assert_eq!(labels.instances.len(), 1);
+        assert!(on > 100, "{on}");
+        // A rider's points reach 1.6 m: a cyclist.
+        let (labels, _) = run(1.6, std::slice::from_ref(&bicycle), false);
+        assert_eq!(labels.candidates[0].fate, Fate::Object);
+        assert_eq!(labels.instances[0].class_id, 1);
+        // A detector boxes the rider apart from the bicycle: a person box on it says ridden.
+        let (labels, on) = run(1.0, &[bicycle.clone(), rider.clone()], false);
+        assert_eq!(
+            labels.candidates[0].fate,
+            Fate::Object,
+            "{:?}",
+            labels.candidates
+        );
+        assert!(on > 100, "{on}");
+        // A person beside it is no rider.
+        let beside = Detection {
+            bbox: [60.0, 38.0, 66.0, 57.0],
+            ..rider
+        };
+        let (labels, _) = run(1.0, &[bicycle, beside], false);
+        assert_eq!(labels.candidates[0].fate, Fate::Rejected(Reject::NoRider));
+    }
+
+    #[test]
+    fn a_vehicle_box_on_a_vehicle_already_boxed_grows_it() {
+        let c = forward();
+        let dets = [Detection {
+            class_id: 1,
+            score: 0.9,
+            bbox: [40.0, 45.0, 60.0, 60.0],
+        }];
+        let views = [CameraView {
+            camera: 0,
+            calib: &c,
+            detections: &dets,
+        }];
+        let car = SceneObject {
+            points: vec![0],
+            view: 0,
+            det: 0,
+            box3d: Box3d {
+                center: [12.0, 0.0, -0.9],
+                length: 4.2,
+                width: 1.8,
+                height: 1.6,
+                yaw: 0.0,
+            },
+        };
+        // Points 11-13 m ahead are in its footprint; points at 15-16 m are not.
+        let pts: Vec<[f32; 3]> = (0..10)
+            .map(|i| [11.0 + 0.2 * i as f32, 0.5, -0.5])
+            .chain((0..10).map(|i| [15.0 + 0.1 * i as f32, 0.5, -0.5]))
+            .collect();
+        let names = names();
+        let inside: Vec<usize> = (0..10).collect();
+        let car = [car];
+        assert_eq!(inside_vehicle(&car, &views, &names, &pts, &inside), Some(0));
+        let outside: Vec<usize> = (10..20).collect();
+        assert_eq!(inside_vehicle(&car, &views, &names, &pts, &outside), None);
+        // Half in and half out is not "mostly".
+        let half: Vec<usize> = (5..15).collect();
+        assert_eq!(inside_vehicle(&car, &views, &names, &pts, &half), None);
     }
 }
