@@ -44,6 +44,9 @@ GRIDS = {
     "denoise.merge_inside": [0.5, 0.3, 0.7],
     "denoise.object_ground_threshold": [0.05, 0.0, 0.1, 0.15],
     "denoise.min_points": [3, 1, 5, 8],
+    # Each set is dataset-wide class statistics, but which one is the default was chosen
+    # looking at these frames: checked like the tuned constants.
+    "denoise.size_priors": ["kitti", "nuscenes", "mean"],
 }
 
 

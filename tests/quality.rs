@@ -320,12 +320,13 @@ fn the_default_beats_kmeans_and_the_frustum_and_meets_the_targets() {
     beats_the_paper(&gt);
     beats_the_paper(&yolox);
 
-    // Held a little below what the default reaches (README "Label quality"), so that a
-    // change that loses an object fails.
+    // The targets where the default meets them (GT box recall >= 0.85, YOLOX box
+    // recall >= 0.75); elsewhere held a little below what the default reaches (README
+    // "Label quality"), so that a change that loses an object fails.
     let d = get(&gt, DEFAULT);
     assert!(d.f1 >= 0.96, "GT boxes: point F1 {}", d.f1);
-    assert!(d.recall_50 >= 0.8, "GT boxes: box recall {}", d.recall_50);
-    assert!(d.mean_iou >= 0.64, "GT boxes: mean BEV IoU {}", d.mean_iou);
+    assert!(d.recall_50 >= 0.85, "GT boxes: box recall {}", d.recall_50);
+    assert!(d.mean_iou >= 0.67, "GT boxes: mean BEV IoU {}", d.mean_iou);
     assert!(
         d.box_precision >= 0.95,
         "GT boxes: box precision {}",
@@ -333,7 +334,7 @@ fn the_default_beats_kmeans_and_the_frustum_and_meets_the_targets() {
     );
     let d = get(&yolox, DEFAULT);
     assert!(d.f1 >= 0.9, "YOLOX: point F1 {}", d.f1);
-    assert!(d.recall_50 >= 0.7, "YOLOX: box recall {}", d.recall_50);
+    assert!(d.recall_50 >= 0.75, "YOLOX: box recall {}", d.recall_50);
     assert!(
         d.box_precision >= 0.72,
         "YOLOX: box precision {}",

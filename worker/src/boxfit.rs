@@ -1,6 +1,8 @@
 //! Oriented 3D boxes from an instance's points: the minimum-area rectangle in the ground
 //! plane and the z extent, gravity-aligned.
 
+use crate::config::SizePriors;
+
 /// A gravity-aligned box in the LiDAR frame; `yaw` is the heading of `length`.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct Box3d {
@@ -148,33 +150,49 @@ pub struct SizePrior {
     pub compact: bool,
 }
 
-/// The size prior of a COCO class name; `None` for classes without one.
+/// The size prior of a COCO class name in the prior set `set`; `None` for classes without
+/// one.
 ///
-/// Each is the mean of the KITTI mean size of the class (as Frustum PointNets tabulates it:
-/// Car 3.88 × 1.63 × 1.53, Truck 10.14 × 2.59 × 3.25, Pedestrian 0.84 × 0.66 × 1.76, Cyclist
-/// 1.76 × 0.60 × 1.74, Tram 16.17 × 2.53 × 3.53) and of the nuScenes one (mmdetection3d: car
-/// 4.63 × 1.97 × 1.74, truck 6.93 × 2.51 × 2.84, pedestrian 0.73 × 0.67 × 1.77, bicycle 1.68
-/// × 0.60 × 1.29); bus and motorcycle have only nuScenes means (11.19 × 2.94 × 3.47, 2.11 ×
-/// 0.77 × 1.47), train only the KITTI tram. Taking the middle favours neither dataset.
-pub fn size_prior(class: &str) -> Option<SizePrior> {
-    let p = |length, width, height, compact| {
-        Some(SizePrior {
-            length,
-            width,
-            height,
-            compact,
-        })
+/// KITTI's class means as Frustum PointNets tabulates them (Car 3.88 × 1.63 × 1.53, Truck
+/// 10.14 × 2.59 × 3.25, Pedestrian 0.84 × 0.66 × 1.76, Cyclist 1.76 × 0.60 × 1.74, Tram
+/// 16.17 × 2.53 × 3.53); nuScenes' as mmdetection3d does (car 4.63 × 1.97 × 1.74, truck 6.93
+/// × 2.51 × 2.84, bus 11.19 × 2.94 × 3.47, pedestrian 0.73 × 0.67 × 1.77, bicycle 1.68 ×
+/// 0.60 × 1.29, motorcycle 2.11 × 0.77 × 1.47). A class one dataset lacks takes the other's
+/// (KITTI has no bus or motorcycle, nuScenes no tram); `Mean` is the mean of the two.
+pub fn size_prior(class: &str, set: SizePriors) -> Option<SizePrior> {
+    let p = |length, width, height, compact| SizePrior {
+        length,
+        width,
+        height,
+        compact,
     };
-    match class {
-        "car" => p(4.26, 1.80, 1.63, false),
-        "truck" => p(8.53, 2.55, 3.05, false),
+    let kitti = match class {
+        "car" => p(3.88, 1.63, 1.53, false),
+        "truck" => p(10.14, 2.59, 3.25, false),
         "bus" => p(11.19, 2.94, 3.47, false),
         "train" => p(16.17, 2.53, 3.53, false),
-        "person" => p(0.79, 0.66, 1.77, true),
-        "bicycle" => p(1.72, 0.60, 1.52, true),
+        "person" => p(0.84, 0.66, 1.76, true),
+        "bicycle" => p(1.76, 0.60, 1.74, true),
         "motorcycle" => p(2.11, 0.77, 1.47, true),
-        _ => None,
-    }
+        _ => return None,
+    };
+    let nuscenes = match class {
+        "car" => p(4.63, 1.97, 1.74, false),
+        "truck" => p(6.93, 2.51, 2.84, false),
+        "person" => p(0.73, 0.67, 1.77, true),
+        "bicycle" => p(1.68, 0.60, 1.29, true),
+        _ => kitti,
+    };
+    Some(match set {
+        SizePriors::Kitti => kitti,
+        SizePriors::Nuscenes => nuscenes,
+        SizePriors::Mean => p(
+            (kitti.length + nuscenes.length) / 2.0,
+            (kitti.width + nuscenes.width) / 2.0,
+            (kitti.height + nuscenes.height) / 2.0,
+            kitti.compact,
+        ),
+    })
 }
 
 /// The heading search of [`fit_lshape`]: the rectangle orientation, in [0, π/2), whose
@@ -431,7 +449,7 @@ mod tests {
     fn an_l_shaped_view_gives_the_heading_and_the_box() {
         let yaw = 25f32.to_radians();
         let pts = visible_outline([15.0, 4.0], yaw);
-        let b = fit_lshape(&pts, size_prior("car"), Some(-1.7));
+        let b = fit_lshape(&pts, size_prior("car", SizePriors::Kitti), Some(-1.7));
         assert!(
             angle_diff_half_pi(b.yaw, yaw) < 1.5f32.to_radians(),
             "{b:?}"
@@ -451,16 +469,17 @@ mod tests {
 
     #[test]
     fn a_rear_view_grows_to_the_prior_away_from_the_sensor() {
-        // Only the rear face of a car straight ahead, 1.7 m wide at x = 20 m.
-        let pts: Vec<[f32; 3]> = (0..=17)
+        // Only the rear face of a car straight ahead, 1.5 m wide (the prior's 1.63 m less
+        // what the outermost rings miss) at x = 20 m.
+        let pts: Vec<[f32; 3]> = (0..=15)
             .flat_map(|i| {
                 [
-                    [20.0, i as f32 * 0.1 - 0.85, -1.0],
-                    [20.0, i as f32 * 0.1 - 0.85, -0.6],
+                    [20.0, i as f32 * 0.1 - 0.75, -1.0],
+                    [20.0, i as f32 * 0.1 - 0.75, -0.6],
                 ]
             })
             .collect();
-        let prior = size_prior("car").unwrap();
+        let prior = size_prior("car", SizePriors::Kitti).unwrap();
         let b = fit_lshape(&pts, Some(prior), None);
         // Heading along the viewing ray, length grown behind the seen face.
         assert!(angle_diff_half_pi(b.yaw, 0.0) < 1e-3, "{b:?}");

@@ -308,6 +308,20 @@ pub enum DenoiseMethod {
     Geometric,
 }
 
+/// Whose class statistics the size priors are ([`crate::boxfit::size_prior`]): boxes follow
+/// the convention (and the vehicles) of the dataset the labels will train beside. KITTI's
+/// European cars are 0.75 m shorter than nuScenes' (3.88 against 4.63 m).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SizePriors {
+    /// KITTI's class means (bus and motorcycle, which KITTI lacks, from nuScenes).
+    Kitti,
+    /// nuScenes' class means (train, which nuScenes lacks, KITTI's tram).
+    Nuscenes,
+    /// The mean of the two.
+    Mean,
+}
+
 impl DenoiseMethod {
     pub const ALL: [DenoiseMethod; 5] = [
         DenoiseMethod::None,
@@ -375,6 +389,8 @@ pub struct DenoiseConfig {
     /// `geometric`: label bicycles and motorcycles nobody rides too. Off, a cyclist is a
     /// rider on a cycle, as KITTI's `Cyclist` (and the KITTI and OpenPCDet exports) mean it.
     pub riderless_cycles: bool,
+    /// `geometric`: the class size priors the boxes are grown to.
+    pub size_priors: SizePriors,
 }
 
 impl Default for DenoiseConfig {
@@ -393,6 +409,7 @@ impl Default for DenoiseConfig {
             merge_inside: 0.5,
             object_ground_threshold: 0.05,
             riderless_cycles: false,
+            size_priors: SizePriors::Kitti,
         }
     }
 }

@@ -596,7 +596,7 @@ mod tests {
             expected_depth: Some(500.0 * 1.63 / 40.0),
         };
         let cfg = DenoiseConfig::default();
-        let prior = crate::boxfit::size_prior("car");
+        let prior = crate::boxfit::size_prior("car", crate::config::SizePriors::Kitti);
         let found = object_points(&ctx, &bbox, prior, &cfg, &[]).expect("an object");
         let want: Vec<usize> = (0..car).filter(|&i| in_box[i]).collect();
         assert_eq!(found.points, want);
@@ -629,7 +629,7 @@ mod tests {
     fn a_box_nothing_explains_says_why() {
         let bbox = [480.0, 295.0, 520.0, 335.0];
         let cfg = DenoiseConfig::default();
-        let prior = crate::boxfit::size_prior("car");
+        let prior = crate::boxfit::size_prior("car", crate::config::SizePriors::Kitti);
         let why = |pts: &[[f32; 3]], ground_z: f32| {
             let uv: Vec<[f32; 2]> = pts.iter().map(pixel).collect();
             let in_box: Vec<bool> = uv
@@ -711,8 +711,14 @@ mod tests {
             expected_depth: Some(500.0 * 1.63 / 40.0),
         };
         let cfg = DenoiseConfig::default();
-        let found = object_points(&ctx, &bbox, crate::boxfit::size_prior("car"), &cfg, &[])
-            .expect("the car's rear explains the box");
+        let found = object_points(
+            &ctx,
+            &bbox,
+            crate::boxfit::size_prior("car", crate::config::SizePriors::Kitti),
+            &cfg,
+            &[],
+        )
+        .expect("the car's rear explains the box");
         assert_eq!(found.points, (0..car.len()).collect::<Vec<_>>());
         // Without a prior nothing is too large: the hedge, which covers more, wins.
         let found = object_points(&ctx, &bbox, None, &cfg, &[]).unwrap();

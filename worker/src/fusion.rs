@@ -12,7 +12,7 @@ use crate::boxfit::{fit_box, fit_lshape, size_prior, Box3d, SizePrior, PRIOR_SLA
 use crate::calib::{CameraCalib, Distortion};
 use crate::candidates::{self, Candidate, Reject, Tallies, Tally};
 use crate::cluster::Radius;
-use crate::config::{DenoiseConfig, DenoiseMethod, FusionConfig};
+use crate::config::{DenoiseConfig, DenoiseMethod, FusionConfig, SizePriors};
 use crate::denoise::{denoise, in_footprint, object_points, ContextPoints, Explanation, Seed};
 use crate::detect::Detection;
 use crate::ground::{Ground, GroundParams};
@@ -302,7 +302,7 @@ fn label_per_frustum(
     let resolved = resolve_by_range(xyz, views, claims);
     settle(&mut tallies, &resolved);
     let (instance, members, owners, groups) =
-        merge_resolved(xyz, views, fusion, class_names, resolved);
+        merge_resolved(xyz, views, fusion, class_names, dn.size_priors, resolved);
     let candidates = candidates::resolve(&cameras(views), &tallies, &groups, &owners);
     timings.denoise = t1.elapsed();
 
@@ -501,7 +501,7 @@ fn label_scene(
     let prior_of = |vi: usize, di: usize| {
         class_names
             .get(views[vi].detections[di].class_id)
-            .and_then(|n| size_prior(n))
+            .and_then(|n| size_prior(n, dn.size_priors))
     };
     // The ground under an object and the prior its box is fitted to: a road vehicle's by
     // its measured height, else its class's.
@@ -517,7 +517,7 @@ fn label_scene(
         let prior = match name {
             Some(name) if vehicle(name) => {
                 let measured = measured_height(obj, &views[vi], di, gz);
-                Some(vehicle_prior(name, measured))
+                Some(vehicle_prior(name, measured, dn.size_priors))
             }
             _ => prior_of(vi, di),
         };
@@ -804,8 +804,14 @@ fn label_scene(
         let boxes: Vec<Box3d> = objects.iter().map(|o| o.box3d).collect();
         let members = objects.into_iter().map(|o| (o.points, (o.view, o.det)));
         let (members, owners): (Vec<_>, Vec<_>) = members.unzip();
-        let (instance, members, owners, groups) =
-            merge_resolved(xyz, views, fusion, class_names, (instance, members, owners));
+        let (instance, members, owners, groups) = merge_resolved(
+            xyz,
+            views,
+            fusion,
+            class_names,
+            dn.size_priors,
+            (instance, members, owners),
+        );
         candidates = candidates::resolve(&cameras(views), &tallies, &groups, &owners);
         instances = members
             .iter()
@@ -843,7 +849,7 @@ fn label_scene(
         let resolved = resolve_by_range(xyz, views, claims);
         settle(&mut tallies, &resolved);
         let (instance, members, owners, groups) =
-            merge_resolved(xyz, views, fusion, class_names, resolved);
+            merge_resolved(xyz, views, fusion, class_names, dn.size_priors, resolved);
         candidates = candidates::resolve(&cameras(views), &tallies, &groups, &owners);
         instances = members
             .iter()
@@ -962,16 +968,16 @@ fn measured_height(
 /// confuse vans, trucks and buses (a van called `truck` or `bus` would get a box 8–11 m
 /// long), but height tells them apart: the prior is the vehicle size class whose mean
 /// height is nearest the measured one, with the boundaries halfway between the class means
-/// (car 1.63 m, van 2.21 m, truck 3.05 m). Buses and trucks are alike in height, so a
+/// of the prior set (KITTI: car 1.53 m, van 2.21 m, truck 3.25 m). Buses and trucks are alike in height, so a
 /// vehicle taller than a van keeps the detector's `truck` or `bus`.
-fn vehicle_prior(name: &str, height: Option<f32>) -> crate::boxfit::SizePrior {
-    let car = size_prior("car").expect("car has a prior");
-    let own = size_prior(name).unwrap_or(car);
+fn vehicle_prior(name: &str, height: Option<f32>, set: SizePriors) -> crate::boxfit::SizePrior {
+    let car = size_prior("car", set).expect("car has a prior");
+    let own = size_prior(name, set).unwrap_or(car);
     let Some(h) = height else {
         return own;
     };
     let van = van_prior();
-    let truck = size_prior("truck").expect("truck has a prior");
+    let truck = size_prior("truck", set).expect("truck has a prior");
     if h < (car.height + van.height) / 2.0 {
         car
     } else if h < (van.height + truck.height) / 2.0 {
@@ -1009,9 +1015,10 @@ fn merge_resolved(
     views: &[CameraView<'_>],
     fusion: &FusionConfig,
     class_names: &[String],
+    priors: SizePriors,
     (mut instance, members, owners): Resolved,
 ) -> Merged {
-    let groups = merge_groups(xyz, views, fusion, class_names, &members, &owners);
+    let groups = merge_groups(xyz, views, fusion, class_names, priors, &members, &owners);
     if groups.len() == members.len() {
         let singles = (0..members.len()).map(|k| vec![k]).collect();
         return (instance, members, owners, singles);
@@ -1058,6 +1065,7 @@ fn merge_groups(
     views: &[CameraView<'_>],
     fusion: &FusionConfig,
     class_names: &[String],
+    priors: SizePriors,
     members: &[Vec<u32>],
     owners: &[(usize, usize)],
 ) -> Vec<Vec<usize>> {
@@ -1175,7 +1183,7 @@ fn merge_groups(
         } else {
             lb
         };
-        let fits = match class_name(lead).and_then(size_prior) {
+        let fits = match class_name(lead).and_then(|n| size_prior(n, priors)) {
             Some(prior) => {
                 let pts: Vec<[f32; 3]> = group[ra]
                     .iter()
@@ -1307,6 +1315,7 @@ mod tests {
             &views,
             &fusion,
             &names(),
+            SizePriors::Kitti,
             &[front.clone(), back.clone()],
             &[(0, 0), (1, 0)],
         );
@@ -1320,6 +1329,7 @@ mod tests {
             &views,
             &fusion,
             &names(),
+            SizePriors::Kitti,
             (
                 instance,
                 vec![front.clone(), back.clone()],
@@ -1343,6 +1353,7 @@ mod tests {
             &views,
             &off,
             &names(),
+            SizePriors::Kitti,
             &[front, back],
             &[(0, 0), (1, 0)],
         );
@@ -1375,6 +1386,7 @@ mod tests {
             &views,
             &fusion,
             &names(),
+            SizePriors::Kitti,
             &[a.clone(), far],
             &[(0, 0), (1, 0)],
         );
@@ -1386,6 +1398,7 @@ mod tests {
             &views,
             &fusion,
             &names(),
+            SizePriors::Kitti,
             &[a.clone(), behind.clone()],
             &[(0, 0), (1, 0)],
         );
@@ -1397,6 +1410,7 @@ mod tests {
             &views,
             &fusion,
             &names(),
+            SizePriors::Kitti,
             &[a.clone(), half.clone()],
             &[(0, 0), (0, 1)],
         );
@@ -1407,6 +1421,7 @@ mod tests {
             &views,
             &fusion,
             &names(),
+            SizePriors::Kitti,
             &[a, half],
             &[(0, 0), (1, 1)],
         );
@@ -1556,6 +1571,7 @@ mod tests {
             &views,
             &fusion,
             &names(),
+            SizePriors::Kitti,
             &[car, truck],
             &[(0, 0), (1, 0)],
         );
@@ -1568,6 +1584,7 @@ mod tests {
             &views,
             &fusion,
             &names(),
+            SizePriors::Kitti,
             &[c1.clone(), c2],
             &[(0, 1), (1, 1)],
         );
@@ -1579,6 +1596,7 @@ mod tests {
             &views,
             &fusion,
             &names(),
+            SizePriors::Kitti,
             &[c1, c3],
             &[(0, 1), (1, 1)],
         );
