@@ -468,6 +468,21 @@ mod tests {
     }
 
     #[test]
+    fn the_prior_sets_are_the_datasets_class_means() {
+        let car = |set| size_prior("car", set).unwrap();
+        assert_eq!(car(SizePriors::Kitti).length, 3.88);
+        assert_eq!(car(SizePriors::Nuscenes).length, 4.63);
+        assert!((car(SizePriors::Mean).length - 4.255).abs() < 1e-5);
+        // What one dataset lacks comes from the other.
+        for set in [SizePriors::Kitti, SizePriors::Nuscenes, SizePriors::Mean] {
+            assert_eq!(size_prior("bus", set).unwrap().length, 11.19);
+            assert_eq!(size_prior("train", set).unwrap().length, 16.17);
+            assert!(size_prior("person", set).unwrap().compact);
+            assert_eq!(size_prior("chair", set), None);
+        }
+    }
+
+    #[test]
     fn a_rear_view_grows_to_the_prior_away_from_the_sensor() {
         // Only the rear face of a car straight ahead, 1.5 m wide (the prior's 1.63 m less
         // what the outermost rings miss) at x = 20 m.

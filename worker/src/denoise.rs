@@ -405,7 +405,7 @@ pub fn object_points(
 }
 
 /// No object of a class is twice the class's typical length or width: a cluster that is
-/// (a hedge or a wall behind a far car, a building under a false "bus") is background, or
+/// (a hedge or a wall behind a far car) is background, or
 /// the object joined to it, and not the object.
 pub const OVERSIZE: f32 = 2.0;
 
