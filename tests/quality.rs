@@ -272,34 +272,28 @@ fn beats_the_paper(rows: &[(&str, Value)]) {
 #[test]
 fn the_default_beats_kmeans_and_the_frustum_and_meets_the_targets() {
     let bags = dev_bags();
-    let gt: Vec<(&str, Value)> = METHODS
-        .iter()
-        .map(|m| {
-            let r = if *m == DEFAULT {
-                default_gt().clone()
-            } else {
-                report(&bags, m, &refs(&gt_args()))
-            };
-            (*m, r)
-        })
-        .collect();
+    // Every method's report; the default's is the one the other tests share.
+    let all = |args: &[String], default: &Value| -> Vec<(&str, Value)> {
+        METHODS
+            .iter()
+            .map(|m| {
+                let r = if *m == DEFAULT {
+                    default.clone()
+                } else {
+                    report(&bags, m, &refs(args))
+                };
+                (*m, r)
+            })
+            .collect()
+    };
+    let gt = all(&gt_args(), default_gt());
     let n = get(&gt, DEFAULT).objects;
     assert_eq!(n, 44, "the dev frames hold 44 objects with >= 10 points");
     let title =
         format!("KITTI dev frames (14), ground-truth 2D boxes ({n} objects with >= 10 points)");
     print_table(&title, &gt);
     print_groups(&title, &gt.iter().find(|r| r.0 == DEFAULT).unwrap().1);
-    let yolox: Vec<(&str, Value)> = METHODS
-        .iter()
-        .map(|m| {
-            let r = if *m == DEFAULT {
-                default_yolox().clone()
-            } else {
-                report(&bags, m, &refs(&yolox_args()))
-            };
-            (*m, r)
-        })
-        .collect();
+    let yolox = all(&yolox_args(), default_yolox());
     let title = format!("KITTI dev frames (14), YOLOX-Nano ({n} objects)");
     print_table(&title, &yolox);
     print_groups(&title, &yolox.iter().find(|r| r.0 == DEFAULT).unwrap().1);

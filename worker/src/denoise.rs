@@ -560,6 +560,36 @@ mod tests {
         [500.0 - 500.0 * p[1] / p[0], 300.0 - 500.0 * p[2] / p[0]]
     }
 
+    /// [`object_points`] for `pts` seen through [`pixel`], the ground at `ground_z`, and a
+    /// car's height filling a 40 px box at about 20 m.
+    fn explain(
+        pts: &[[f32; 3]],
+        bbox: &[f32; 4],
+        ground_z: f32,
+        prior: Option<SizePrior>,
+    ) -> Result<Found, Reject> {
+        let uv: Vec<[f32; 2]> = pts.iter().map(pixel).collect();
+        let in_box: Vec<bool> = uv
+            .iter()
+            .map(|p| p[0] >= bbox[0] && p[0] <= bbox[2] && p[1] >= bbox[1] && p[1] <= bbox[3])
+            .collect();
+        let height: Vec<f32> = pts.iter().map(|p| p[2] - ground_z).collect();
+        let depth: Vec<f32> = pts.iter().map(|p| p[0]).collect();
+        let ctx = ContextPoints {
+            xyz: pts,
+            uv: &uv,
+            in_box: &in_box,
+            height: &height,
+            depth: &depth,
+            expected_depth: Some(500.0 * 1.63 / 40.0),
+        };
+        object_points(&ctx, bbox, prior, &DenoiseConfig::default(), &[])
+    }
+
+    fn car_prior() -> Option<SizePrior> {
+        crate::boxfit::size_prior("car", crate::config::SizePriors::Kitti)
+    }
+
     #[test]
     fn the_object_is_the_cluster_that_explains_the_box_with_its_fragments() {
         let mut pts: Vec<[f32; 3]> = Vec::new();
@@ -628,30 +658,16 @@ mod tests {
     #[test]
     fn a_box_nothing_explains_says_why() {
         let bbox = [480.0, 295.0, 520.0, 335.0];
-        let cfg = DenoiseConfig::default();
-        let prior = crate::boxfit::size_prior("car", crate::config::SizePriors::Kitti);
+        let prior = car_prior();
         let why = |pts: &[[f32; 3]], ground_z: f32| {
-            let uv: Vec<[f32; 2]> = pts.iter().map(pixel).collect();
-            let in_box: Vec<bool> = uv
-                .iter()
-                .map(|p| p[0] >= bbox[0] && p[0] <= bbox[2] && p[1] >= bbox[1] && p[1] <= bbox[3])
-                .collect();
             assert!(
-                in_box.iter().all(|&b| b),
+                pts.iter().map(pixel).all(|p| p[0] >= bbox[0]
+                    && p[0] <= bbox[2]
+                    && p[1] >= bbox[1]
+                    && p[1] <= bbox[3]),
                 "the test's points are in the box"
             );
-            let height: Vec<f32> = pts.iter().map(|p| p[2] - ground_z).collect();
-            let depth: Vec<f32> = pts.iter().map(|p| p[0]).collect();
-            let ctx = ContextPoints {
-                xyz: pts,
-                uv: &uv,
-                in_box: &in_box,
-                height: &height,
-                depth: &depth,
-                // A car's height fills the box at about 20 m.
-                expected_depth: Some(500.0 * 1.63 / 40.0),
-            };
-            object_points(&ctx, &bbox, prior, &cfg, &[]).err()
+            explain(pts, &bbox, ground_z, prior).err()
         };
         // n points 0.2 m apart across, 0.1 m apart up, from height z.
         let patch = |x: f32, z: f32, n: usize| -> Vec<[f32; 3]> {
@@ -695,33 +711,11 @@ mod tests {
             })
             .collect();
         let pts: Vec<[f32; 3]> = car.iter().chain(&hedge).copied().collect();
-        let uv: Vec<[f32; 2]> = pts.iter().map(pixel).collect();
-        let in_box: Vec<bool> = uv
-            .iter()
-            .map(|p| p[0] >= bbox[0] && p[0] <= bbox[2] && p[1] >= bbox[1] && p[1] <= bbox[3])
-            .collect();
-        let height: Vec<f32> = pts.iter().map(|p| p[2] + 1.7).collect();
-        let depth: Vec<f32> = pts.iter().map(|p| p[0]).collect();
-        let ctx = ContextPoints {
-            xyz: &pts,
-            uv: &uv,
-            in_box: &in_box,
-            height: &height,
-            depth: &depth,
-            expected_depth: Some(500.0 * 1.63 / 40.0),
-        };
-        let cfg = DenoiseConfig::default();
-        let found = object_points(
-            &ctx,
-            &bbox,
-            crate::boxfit::size_prior("car", crate::config::SizePriors::Kitti),
-            &cfg,
-            &[],
-        )
-        .expect("the car's rear explains the box");
+        let found =
+            explain(&pts, &bbox, -1.7, car_prior()).expect("the car's rear explains the box");
         assert_eq!(found.points, (0..car.len()).collect::<Vec<_>>());
         // Without a prior nothing is too large: the hedge, which covers more, wins.
-        let found = object_points(&ctx, &bbox, None, &cfg, &[]).unwrap();
+        let found = explain(&pts, &bbox, -1.7, None).unwrap();
         assert!(found.points.iter().all(|&i| i >= car.len()), "{found:?}");
     }
 
