@@ -790,7 +790,8 @@ impl Bag {
                 type_name,
                 count: 0,
             });
-            t.count += n;
+            // Counts come from the file's statistics: a hostile one may sum past u64.
+            t.count = t.count.saturating_add(n);
         };
         for f in &self.files {
             let m = match &f.storage {
