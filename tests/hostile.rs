@@ -645,7 +645,7 @@ fn archive_regressions_are_typed_errors() {
             // A regular file named "./": File::create on the destination, an I/O error (500).
             "file-entry-naming-the-root.tar" => {
                 assert!(
-                    matches!(&r, Err(UploadError::Archive(m)) if m.contains("has no name")),
+                    matches!(&r, Err(e @ UploadError::Archive(_)) if e.to_string().contains("has no name")),
                     "{r:?}"
                 )
             }

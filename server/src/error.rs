@@ -7,6 +7,7 @@ use utoipa::ToSchema;
 
 use crate::storage::UploadError;
 use crate::store::StoreError;
+use lidarlabel_worker::archive::ArchiveError;
 
 #[derive(Debug, Serialize, ToSchema)]
 pub struct ErrorBody {
@@ -92,13 +93,12 @@ impl From<UploadError> for ApiError {
         use UploadError::*;
         let (status, code) = match &e {
             Empty => (StatusCode::BAD_REQUEST, "empty_body"),
-            TooLarge { .. } | UnpackedTooLarge(_) | TooManyEntries(_) => {
+            TooLarge { .. }
+            | Archive(ArchiveError::UnpackedTooLarge(_) | ArchiveError::TooManyEntries(_)) => {
                 (StatusCode::PAYLOAD_TOO_LARGE, "too_large")
             }
             UnknownFormat => (StatusCode::UNSUPPORTED_MEDIA_TYPE, "unknown_format"),
-            UnsafeEntry(_) | Archive(_) | NoBagInArchive => {
-                (StatusCode::UNPROCESSABLE_ENTITY, "invalid_archive")
-            }
+            Archive(_) | NoBagInArchive => (StatusCode::UNPROCESSABLE_ENTITY, "invalid_archive"),
             Bag(_) => (StatusCode::UNPROCESSABLE_ENTITY, "invalid_bag"),
             Body(_) => (StatusCode::BAD_REQUEST, "bad_body"),
             InsufficientStorage { .. } | DiskFull { .. } => {

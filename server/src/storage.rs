@@ -26,14 +26,9 @@ pub enum UploadError {
         "not a bag: expected an MCAP file, a ROS 1 bag, a rosbag2 SQLite3 file, or a rosbag2 directory packed as .tar, .tar.gz or .zip"
     )]
     UnknownFormat,
-    #[error("unsafe archive entry '{0}': absolute paths, '..' and links are refused")]
-    UnsafeEntry(String),
-    #[error("the archive has more than {0} entries")]
-    TooManyEntries(usize),
-    #[error("the archive unpacks to more than {0} bytes")]
-    UnpackedTooLarge(u64),
-    #[error("bad archive: {0}")]
-    Archive(String),
+    /// What unpacking refused ([`ArchiveError`], never its `Io`, which is [`UploadError::Io`]).
+    #[error(transparent)]
+    Archive(ArchiveError),
     #[error("the archive holds no bag (no metadata.yaml and no MCAP, ROS 1 or SQLite3 file)")]
     NoBagInArchive,
     #[error("invalid bag: {0}")]
@@ -341,11 +336,8 @@ use lidarlabel_worker::archive::{ArchiveError, ArchiveKind};
 impl From<ArchiveError> for UploadError {
     fn from(e: ArchiveError) -> Self {
         match e {
-            ArchiveError::UnsafeEntry(n) => UploadError::UnsafeEntry(n),
-            ArchiveError::TooManyEntries(n) => UploadError::TooManyEntries(n),
-            ArchiveError::UnpackedTooLarge(n) => UploadError::UnpackedTooLarge(n),
-            ArchiveError::Bad(m) => UploadError::Archive(m),
             ArchiveError::Io(e) => UploadError::Io(e),
+            other => UploadError::Archive(other),
         }
     }
 }
