@@ -204,9 +204,15 @@ struct ServiceArgs {
     /// PostgreSQL a new job wakes it at once [default: 0.2 on SQLite, 2 on PostgreSQL]
     #[arg(long, env = "LIDARLABEL_CLAIM_POLL_SECS")]
     claim_poll_secs: Option<f64>,
-    /// Detector model for jobs whose config names none [default: ../shared/models/yolox_nano.onnx]
+    /// Detector model for jobs whose config names none, offered by its file stem too
+    /// [default: ../shared/models/yolox_nano.onnx]
     #[arg(long, env = "LIDARLABEL_MODEL")]
     model: Option<PathBuf>,
+    /// Directory of the other detectors the workers offer: each NAME.onnx is the detector
+    /// NAME for jobs (`detector.model`), with NAME.names (one class name a line) when the
+    /// model's metadata has none
+    #[arg(long, env = "LIDARLABEL_MODELS")]
+    models: Option<PathBuf>,
     /// libonnxruntime.so [default: $ORT_DYLIB_PATH, then .ort/]
     #[arg(long, env = "LIDARLABEL_ORT_LIB")]
     ort_lib: Option<PathBuf>,
@@ -366,7 +372,8 @@ fn service_settings(a: ServiceArgs) -> Result<lidarlabel_server::Settings> {
             .transpose()?,
         ort_lib: a.ort_lib.or(file.ort_lib),
         // Absolute, so worker processes started elsewhere find the same file.
-        default_model: Some(std::fs::canonicalize(&model).unwrap_or(model)),
+        model: std::fs::canonicalize(&model).unwrap_or(model),
+        models_dir: a.models.or(file.models),
         require_tokens: a.require_tokens || file.require_tokens,
         public_read: a.public_read || file.public_read,
         insecure_no_auth: a.insecure_no_auth || file.insecure_no_auth,
@@ -896,6 +903,7 @@ fn run(args: RunArgs) -> Result<()> {
         overwrite: args.overwrite,
         write_detections: args.write_detections.clone(),
         part: None,
+        model: None,
     };
     let res = lidarlabel_worker::run(&args.bag, &args.out, &cfg, &opts, &bar);
     bar.0.finish_and_clear();

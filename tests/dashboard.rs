@@ -469,7 +469,7 @@ fn the_frame_view_is_kitti_000001_projected() {
     assert!(page.into_string().unwrap().contains("/assets/js/app.js"));
     assert_eq!(restarted.get("/assets/js/frame.js").status, 200);
     assert_eq!(
-        restarted.get("/assets/config.schema.json").json()["type"],
+        restarted.get("/assets/job_config.schema.json").json()["type"],
         "object"
     );
     assert_eq!(restarted.get("/assets/nope.js").status, 404);

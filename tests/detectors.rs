@@ -496,15 +496,21 @@ fn bad_sidecars_are_refused_naming_the_entry() {
 fn job_configs_may_name_topics_but_not_files() {
     use lidarlabel_server::config_check::check;
     let ok = check(&serde_json::json!({"detections": {"topics": {}}})).unwrap();
-    assert_eq!(ok.detections.unwrap().topics, Some(Default::default()));
-    for bad in [
-        serde_json::json!({"detections": {"file": "/etc/passwd"}}),
-        serde_json::json!({"detections": {"kitti_label2": "/etc"}}),
+    assert_eq!(ok.detections.unwrap().topics, Default::default());
+    for (bad, field) in [
+        (
+            serde_json::json!({"detections": {"file": "/etc/passwd"}}),
+            "/detections/file",
+        ),
+        (
+            serde_json::json!({"detections": {"kitti_label2": "/etc"}}),
+            "/detections/kitti_label2",
+        ),
     ] {
         let e = check(&bad).err().unwrap();
         let body = format!("{e:?}");
         assert!(
-            body.contains("/detections") && body.contains("command line"),
+            body.contains(field) && body.contains("command line"),
             "{body}"
         );
     }
@@ -512,5 +518,5 @@ fn job_configs_may_name_topics_but_not_files() {
     let e = check(&serde_json::json!({"detections": {"topics": {}, "frames": ["1"]}})).err();
     assert!(e.is_some());
     let e = check(&serde_json::json!({"detections": {}})).err();
-    assert!(format!("{e:?}").contains("exactly one"), "{e:?}");
+    assert!(format!("{e:?}").contains("topics"), "{e:?}");
 }

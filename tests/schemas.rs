@@ -60,6 +60,91 @@ fn config_schema_matches_the_config() {
 }
 
 #[test]
+fn job_config_schema_matches_the_job_config_and_takes_no_path() {
+    use lidarlabel_worker::job_config::JobConfig;
+    let schema = load("job_config.schema.json");
+    let value = serde_json::to_value(JobConfig::default()).unwrap();
+    walk(&schema, &value, "job_config");
+    // Every string a job config can hold, found by walking the schema: topics, names and
+    // enums. A new string field fails here until someone decides it cannot name a file.
+    fn strings(schema: &Value, root: &Value, path: &str, out: &mut Vec<String>) {
+        if let Some(r) = schema.get("$ref").and_then(|r| r.as_str()) {
+            let target = root.pointer(r.trim_start_matches('#')).unwrap();
+            return strings(target, root, path, out);
+        }
+        let types: Vec<&str> = match &schema["type"] {
+            Value::String(t) => vec![t.as_str()],
+            Value::Array(a) => a.iter().filter_map(|t| t.as_str()).collect(),
+            _ => vec![],
+        };
+        if types.contains(&"string") && schema.get("enum").is_none() {
+            let pattern = schema["pattern"].as_str().unwrap_or("");
+            out.push(format!("{path} {pattern}").trim_end().to_string());
+        }
+        if let Some(props) = schema.get("properties").and_then(|p| p.as_object()) {
+            for (k, v) in props {
+                strings(v, root, &format!("{path}/{k}"), out);
+            }
+        }
+        if let Some(v) = schema.get("additionalProperties").filter(|v| v.is_object()) {
+            strings(v, root, &format!("{path}/*"), out);
+        }
+        if let Some(v) = schema.get("items").filter(|v| v.is_object()) {
+            strings(v, root, &format!("{path}/[]"), out);
+        }
+    }
+    let mut found = Vec::new();
+    strings(&schema, &schema, "", &mut found);
+    found.sort();
+    assert_eq!(
+        found,
+        [
+            "/calibration/cameras/[]/topic",
+            "/camera_info/*",
+            "/cameras/[]",
+            "/detections/topics/*",
+            "/detector/classes/[]",
+            "/detector/model ^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$",
+            "/lidar",
+        ],
+        "string fields of the job config: each must be a topic, a name or an enum, never a path"
+    );
+    // The run config's path fields are unknown to a job.
+    let cfg = load("config.schema.json");
+    for (ptr, field) in [
+        ("/properties/detector/properties", "class_names"),
+        ("/properties/detections/properties", "kitti_label2"),
+        ("/properties/detections/properties", "file"),
+        ("/properties/calibration/properties", "files"),
+    ] {
+        assert!(
+            cfg.pointer(ptr).unwrap().get(field).is_some(),
+            "{ptr}/{field}"
+        );
+        assert!(
+            schema.pointer(ptr).unwrap().get(field).is_none(),
+            "{ptr}/{field}"
+        );
+    }
+    // Everything else is the run config's, word for word.
+    let mut a = schema.clone();
+    let mut b = cfg.clone();
+    for v in [&mut a, &mut b] {
+        let o = v.as_object_mut().unwrap();
+        for k in ["$id", "title", "description"] {
+            o.remove(k);
+        }
+        let props = o["properties"].as_object_mut().unwrap();
+        props.remove("detections");
+        props.remove("calibration");
+        let det = props["detector"]["properties"].as_object_mut().unwrap();
+        det.remove("model");
+        det.remove("class_names");
+    }
+    assert_eq!(a, b, "the job config schema drifted from the run config's");
+}
+
+#[test]
 fn dataset_schema_matches_the_parquet_writer() {
     let schema = load("dataset.schema.json");
     for (table, arrow) in [

@@ -579,7 +579,7 @@ fn bad_uploads_and_configs_are_4xx_and_leave_nothing() {
         )
         .json();
     assert_eq!(
-        r["error"]["field"], "/detections",
+        r["error"]["field"], "/detections/kitti_label2",
         "server files are not for remote clients: {r}"
     );
     check(
@@ -622,6 +622,132 @@ fn bad_uploads_and_configs_are_4xx_and_leave_nothing() {
     );
     let r = s.post(&format!("/api/v1/jobs/{id}/retry")).json();
     assert_eq!(r["state"], "queued");
+}
+
+/// The SHA-256 of a file as `sha256sum` prints it.
+fn sha256sum(path: &Path) -> String {
+    let o = Command::new("sha256sum").arg(path).output().unwrap();
+    assert!(o.status.success());
+    String::from_utf8(o.stdout).unwrap()[..64].to_string()
+}
+
+#[test]
+fn job_configs_name_detectors_never_server_files() {
+    let _g = serial();
+    let dir = scratch("svc-detectors");
+    // The operator's models directory: the shared model once more, under another name.
+    let models = dir.path().join("models");
+    std::fs::create_dir_all(&models).unwrap();
+    let nano = common::shared().join("models/yolox_nano.onnx");
+    std::os::unix::fs::symlink(&nano, models.join("nano_copy.onnx")).unwrap();
+    let s = serve(
+        &dir.path().join("data"),
+        &["--workers", "1", "--models", models.to_str().unwrap()],
+    );
+    let offered = s.get("/api/v1/detectors").json();
+    let sha = sha256sum(&nano);
+    assert_eq!(
+        offered,
+        json!({"detectors": [
+            {"name": "nano_copy", "sha256": sha},
+            {"name": "yolox_nano", "sha256": sha},
+        ]})
+    );
+    let b = upload(&s, &bag("kitti_dev").join("kitti_dev.mcap"), "dev");
+    let bid = b["id"].as_str().unwrap();
+    // A server file, by any field, is refused with the field named; so is a name no
+    // worker offers.
+    for (config, field, says) in [
+        (
+            json!({"detector": {"class_names": "/etc/passwd"}}),
+            "/detector/class_names",
+            "names no server file",
+        ),
+        (
+            json!({"detector": {"model": "/etc/hostname"}}),
+            "/detector/model",
+            "not a detector name",
+        ),
+        (
+            json!({"detector": {"model": "../models/nano_copy"}}),
+            "/detector/model",
+            "not a detector name",
+        ),
+        (
+            json!({"detector": {"model": "yolov3"}}),
+            "/detector/model",
+            "no worker offers a detector named 'yolov3'",
+        ),
+        (
+            json!({"calibration": {"files": [{"path": "/etc/passwd"}]}}),
+            "/calibration/files",
+            "names no server file",
+        ),
+        (
+            json!({"detections": {"file": "/etc/passwd"}}),
+            "/detections/file",
+            "names no server file",
+        ),
+    ] {
+        let r = s.post_json("/api/v1/jobs", &json!({"bag": bid, "config": config}));
+        assert_eq!(
+            r.status,
+            422,
+            "{config}: {}",
+            String::from_utf8_lossy(&r.body)
+        );
+        let e = &r.json()["error"];
+        assert_eq!(e["field"], field, "{config}: {e}");
+        assert!(
+            e["message"].as_str().unwrap().contains(says),
+            "{config}: {e}"
+        );
+    }
+    assert_eq!(
+        s.get("/api/v1/jobs").json()["total"],
+        0,
+        "nothing was queued"
+    );
+
+    // By name: the job runs the worker's file of that name and records the name and hash,
+    // never a path of the worker.
+    let id = s.create_job(bid, json!({"detector": {"model": "nano_copy"}}));
+    let j = s.wait_final(&id, MIN);
+    assert_eq!(j["state"], "succeeded", "{j}");
+    assert_eq!(s.job(&id)["config"]["detector"]["model"], "nano_copy");
+    let text = String::from_utf8(s.get(&format!("/api/v1/jobs/{id}/summary.json")).body).unwrap();
+    let summary: Value = serde_json::from_str(&text).unwrap();
+    assert_eq!(
+        summary["model"],
+        json!({"name": "nano_copy", "sha256": sha})
+    );
+    assert_eq!(summary["config"]["detector"]["model"], "nano_copy");
+    assert!(summary["detections_source"]
+        .as_str()
+        .unwrap()
+        .starts_with(&format!("detector: nano_copy (sha256 {sha}")));
+    assert!(!text.contains(".onnx"), "{text}");
+    let got = dir.path().join("got");
+    s.download_dataset(&id, &got);
+    // The same labels as the CLI's run of the same model.
+    let want = dir.path().join("want");
+    cli_dataset(&bag("kitti_dev"), &json!({}), &want);
+    same_dataset(&got, &want);
+    for f in ["points.parquet", "boxes.parquet", "frames.parquet"] {
+        let file = std::fs::File::open(got.join(f)).unwrap();
+        let reader = parquet::file::reader::SerializedFileReader::new(file).unwrap();
+        use parquet::file::reader::FileReader;
+        let kv = reader
+            .metadata()
+            .file_metadata()
+            .key_value_metadata()
+            .unwrap()
+            .clone();
+        let config = kv.iter().find(|k| k.key == "config").unwrap();
+        let config = config.value.as_deref().unwrap();
+        assert!(config.contains("\"model\":\"nano_copy\""), "{f}: {config}");
+        assert!(!config.contains(".onnx"), "{f}: {config}");
+    }
 }
 
 #[test]

@@ -71,6 +71,7 @@ pub fn router(state: Shared) -> axum::Router {
     let (router, api) = OpenApiRouter::with_openapi(ApiDoc::openapi())
         .routes(routes!(upload_bag_put, upload_bag_post))
         .routes(routes!(list_bags))
+        .routes(routes!(list_detectors))
         .routes(routes!(get_bag, delete_bag))
         .routes(routes!(create_job, list_jobs))
         .routes(routes!(get_job, delete_job))
@@ -407,6 +408,37 @@ struct BagList {
     bags: Vec<Bag>,
 }
 
+/// A detector the workers offer: jobs choose it by name (`detector.model`).
+#[derive(Debug, Serialize, ToSchema)]
+struct Detector {
+    name: String,
+    /// SHA-256 of the model file, hex.
+    sha256: String,
+}
+
+#[derive(Debug, Serialize, ToSchema)]
+struct DetectorList {
+    detectors: Vec<Detector>,
+}
+
+/// The detectors the workers have registered, by name: what `detector.model` of a job config
+/// may name (none = the workers' default).
+#[utoipa::path(get, path = "/api/v1/detectors", responses((status = 200, body = DetectorList)), tag = "jobs")]
+async fn list_detectors(State(s): State<Shared>) -> Result<Json<DetectorList>, ApiError> {
+    Ok(Json(DetectorList {
+        detectors: s
+            .store
+            .detectors()
+            .await?
+            .into_iter()
+            .map(|m| Detector {
+                name: m.name,
+                sha256: m.sha256,
+            })
+            .collect(),
+    }))
+}
+
 /// All stored bags, oldest first.
 #[utoipa::path(get, path = "/api/v1/bags", responses((status = 200, body = BagList)), tag = "bags")]
 async fn list_bags(State(s): State<Shared>) -> Result<Json<BagList>, ApiError> {
@@ -446,7 +478,8 @@ async fn delete_bag(
 pub struct NewJob {
     /// Bag id.
     bag: String,
-    /// The run config (schemas/config.schema.json); `{}` = all defaults.
+    /// The job config (schemas/job_config.schema.json): the run config less every field that
+    /// names a server file, the detector chosen by name; `{}` = all defaults.
     #[serde(default)]
     #[schema(value_type = Object)]
     config: serde_json::Value,
@@ -477,7 +510,8 @@ async fn create_job(
     } else {
         req.config
     };
-    crate::config_check::check(&config)?;
+    let job = crate::config_check::check(&config)?;
+    crate::config_check::check_detector(&job, &s.store.detectors().await?)?;
     let parts = req.parts.unwrap_or(1);
     let max = lidarlabel_worker::split::MAX_PARTS as i64;
     if !(1..=max).contains(&parts) {

@@ -1,16 +1,35 @@
 //! Job configs are checked by the pipeline crate's [`lidarlabel_worker::job_config`] (JSON
-//! Schema, then the same `Config`); here the refusal becomes the API's 422.
+//! Schema, then the typed `JobConfig`); here the refusal becomes the API's 422, and a named
+//! detector is checked against those the workers have registered.
 
-use lidarlabel_worker::Config;
+use lidarlabel_worker::job_config::JobConfig;
+use lidarlabel_worker::models::ModelRecord;
 
 use crate::error::ApiError;
 
-pub use lidarlabel_worker::job_config::CONFIG_SCHEMA;
+pub use lidarlabel_worker::job_config::JOB_CONFIG_SCHEMA;
 
 /// Checks a submitted config; the error names the first offending field as a JSON pointer.
-pub fn check(value: &serde_json::Value) -> Result<Config, ApiError> {
+pub fn check(value: &serde_json::Value) -> Result<JobConfig, ApiError> {
     lidarlabel_worker::job_config::check(value)
         .map_err(|e| ApiError::invalid_config(e.field, e.message))
+}
+
+/// Refuses a job whose detector no worker offers (`offered`: the job store's registry).
+pub fn check_detector(job: &JobConfig, offered: &[ModelRecord]) -> Result<(), ApiError> {
+    match &job.detector.model {
+        Some(name) if !offered.iter().any(|m| &m.name == name) => {
+            let names: Vec<&str> = offered.iter().map(|m| m.name.as_str()).collect();
+            Err(ApiError::invalid_config(
+                Some("/detector/model".into()),
+                format!(
+                    "/detector/model: no worker offers a detector named '{name}' (offered: {}; GET /api/v1/detectors)",
+                    if names.is_empty() { "none yet".to_string() } else { names.join(", ") }
+                ),
+            ))
+        }
+        _ => Ok(()),
+    }
 }
 
 #[cfg(test)]

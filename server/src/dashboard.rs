@@ -52,9 +52,9 @@ const ASSETS: &[(&str, &str, &[u8])] = &[
         include_bytes!("../assets/js/datasets.js"),
     ),
     (
-        "config.schema.json",
+        "job_config.schema.json",
         "application/json",
-        crate::config_check::CONFIG_SCHEMA.as_bytes(),
+        crate::config_check::JOB_CONFIG_SCHEMA.as_bytes(),
     ),
 ];
 const JS: &str = "text/javascript";

@@ -47,7 +47,10 @@ pub struct Settings {
     /// Longest wait of an idle worker between claims (`None`: the store's default).
     pub claim_poll: Option<Duration>,
     pub ort_lib: Option<PathBuf>,
-    pub default_model: Option<PathBuf>,
+    /// The workers' default detector (jobs that name none), and the directory of the other
+    /// models they offer by name (`NAME.onnx`, with `NAME.names` for class names).
+    pub model: PathBuf,
+    pub models_dir: Option<PathBuf>,
     // Access (auth.rs): tokens are on off loopback unless `insecure_no_auth`, and wherever
     // `require_tokens`; `public_read` opens GET requests while they are on.
     pub require_tokens: bool,
@@ -146,18 +149,37 @@ fn limit_address_space(bytes: u64) -> anyhow::Result<()> {
 }
 
 /// Starts `n` worker threads on the store; they stop when `shutdown` is set.
-pub fn spawn_workers(
+pub async fn spawn_workers(
     settings: &Settings,
     layout: &Layout,
     store: &Store,
     shutdown: Arc<AtomicBool>,
 ) -> Vec<std::thread::JoinHandle<()>> {
+    if settings.workers == 0 {
+        // An API node: the detectors are its workers' to offer.
+        return Vec::new();
+    }
+    let models =
+        lidarlabel_worker::models::Models::new(&settings.model, settings.models_dir.as_deref())
+            .map(Arc::new)
+            .map_err(|e| e.to_string());
+    match &models {
+        Ok(m) => {
+            let records = m.records();
+            let names: Vec<&str> = records.iter().map(|r| r.name.as_str()).collect();
+            tracing::info!(detectors = ?names, default = %m.default_model().record.name, "detectors offered");
+            if let Err(e) = store.register_detectors(&records).await {
+                tracing::error!("cannot register the detectors in the job store: {e}");
+            }
+        }
+        Err(e) => tracing::error!("no detector: {e}; every job this worker claims fails"),
+    }
     let queue = Arc::new(queue::SqlQueue {
         store: store.clone(),
         layout: layout.clone(),
         rt: tokio::runtime::Handle::current(),
         lease_ms: settings.lease.as_millis() as i64,
-        default_model: settings.default_model.clone(),
+        models,
         poll: settings
             .claim_poll
             .unwrap_or_else(|| queue::default_poll(store.backend())),
@@ -263,7 +285,7 @@ pub async fn serve(settings: Settings) -> anyhow::Result<()> {
         }
     });
     let shutdown = Arc::new(AtomicBool::new(false));
-    let workers = spawn_workers(&settings, &layout, &store, shutdown.clone());
+    let workers = spawn_workers(&settings, &layout, &store, shutdown.clone()).await;
     let listener = tokio::net::TcpListener::bind(settings.listen)
         .await
         .with_context(|| format!("listen on {}", settings.listen))?;
@@ -301,7 +323,7 @@ pub async fn work(settings: Settings) -> anyhow::Result<()> {
     }
     let (layout, store) = open_data(&settings).await?;
     let shutdown = Arc::new(AtomicBool::new(false));
-    let workers = spawn_workers(&settings, &layout, &store, shutdown.clone());
+    let workers = spawn_workers(&settings, &layout, &store, shutdown.clone()).await;
     eprintln!(
         "lidarlabel worker on {} ({} thread(s))",
         settings.data_dir.display(),

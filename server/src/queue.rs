@@ -4,7 +4,9 @@
 use std::path::PathBuf;
 use std::time::Duration;
 
+use lidarlabel_worker::job_config::JobConfig;
 use lidarlabel_worker::jobs::{Claim, Control, JobQueue, JobResult, QueueError, Work};
+use lidarlabel_worker::models::Models;
 use lidarlabel_worker::split::Part;
 use lidarlabel_worker::Config;
 
@@ -17,8 +19,9 @@ pub struct SqlQueue {
     pub layout: Layout,
     pub rt: tokio::runtime::Handle,
     pub lease_ms: i64,
-    /// The detector model used when a job's config names none.
-    pub default_model: Option<PathBuf>,
+    /// The detectors this worker offers; a job names one or takes the default. `Err` says
+    /// why there are none (the default model is missing): every job then fails with it.
+    pub models: Result<std::sync::Arc<Models>, String>,
     /// Longest wait of an idle worker before it looks at the queue again.
     pub poll: Duration,
 }
@@ -269,8 +272,7 @@ impl JobQueue for SqlQueue {
             else {
                 return Ok(None);
             };
-            let raw: serde_json::Value = serde_json::from_str(&row.config).map_err(q)?;
-            let mut config: Config = match serde_json::from_value(raw.clone()) {
+            let job: JobConfig = match serde_json::from_str(&row.config) {
                 Ok(c) => c,
                 Err(e) => {
                     // Checked at submission; a config the pipeline no longer reads fails the job.
@@ -279,15 +281,40 @@ impl JobQueue for SqlQueue {
                     return Ok(None);
                 }
             };
-            let names_model = raw.get("detector").and_then(|d| d.get("model")).is_some();
-            if let (false, Some(m)) = (names_model, &self.default_model) {
-                config.detector.model = m.clone();
-            }
+            // The job names a detector; this worker's file of that name runs it.
+            let model = match &self.models {
+                Ok(models) => models
+                    .get(job.detector.model.as_deref())
+                    .cloned()
+                    .ok_or_else(|| {
+                        format!(
+                            "this worker offers no detector named '{}' (it has: {})",
+                            job.detector.model.as_deref().unwrap_or_default(),
+                            models
+                                .records()
+                                .iter()
+                                .map(|r| r.name.as_str())
+                                .collect::<Vec<_>>()
+                                .join(", ")
+                        )
+                    }),
+                Err(e) => Err(format!("this worker has no detector: {e}")),
+            };
+            let model = match model {
+                Ok(m) => m,
+                Err(reason) => {
+                    self.fail_row(&row, worker, &reason)?;
+                    return Ok(None);
+                }
+            };
+            let record = model.record.clone();
+            let config = job.into_config(&model);
             let claim = |bag: PathBuf, out_rel: String, work: Work, fetched: Option<u64>| Claim {
                 job_id: row.job_id.clone(),
                 attempt: row.attempt,
                 bag,
                 config: config.clone(),
+                model: Some(record.clone()),
                 out_dir: self.layout.abs(&out_rel),
                 work,
                 fetched_bytes: fetched,

@@ -31,6 +31,7 @@ const SQLITE_MIGRATIONS: &[(&str, &str)] = embedded!("sqlite":
     "20261212000002_datasets.sql",
     "20261212000003_tokens.sql",
     "20261212000004_parts.sql",
+    "20261218000001_detectors.sql",
 );
 
 const POSTGRES_MIGRATIONS: &[(&str, &str)] = embedded!("postgres":
@@ -38,6 +39,7 @@ const POSTGRES_MIGRATIONS: &[(&str, &str)] = embedded!("postgres":
     "20261212000002_datasets.sql",
     "20261212000003_tokens.sql",
     "20261212000004_parts.sql",
+    "20261218000001_detectors.sql",
 );
 
 /// Embedded migrations as sqlx reads a directory of `VERSION_DESCRIPTION.sql` files.
@@ -617,6 +619,40 @@ impl Store {
             Backend::Sqlite => self.pool.begin_with("BEGIN IMMEDIATE").await?,
             Backend::Postgres => self.pool.begin().await?,
         })
+    }
+
+    // ---- detectors ----
+
+    /// Records the detectors a worker offers; a name registered again takes the newer file's
+    /// hash (the operator replaced the model).
+    pub async fn register_detectors(
+        &self,
+        models: &[lidarlabel_worker::models::ModelRecord],
+    ) -> Result<(), StoreError> {
+        let now = now_ms();
+        for m in models {
+            sqlx::query("INSERT INTO detectors (name, sha256, registered_at) VALUES ($1, $2, $3) ON CONFLICT (name) DO UPDATE SET sha256 = excluded.sha256, registered_at = excluded.registered_at")
+                .bind(&m.name)
+                .bind(&m.sha256)
+                .bind(now)
+                .execute(&self.pool)
+                .await?;
+        }
+        Ok(())
+    }
+
+    /// The detectors the workers have registered, by name.
+    pub async fn detectors(
+        &self,
+    ) -> Result<Vec<lidarlabel_worker::models::ModelRecord>, StoreError> {
+        let rows: Vec<(String, String)> =
+            sqlx::query_as("SELECT name, sha256 FROM detectors ORDER BY name")
+                .fetch_all(&self.pool)
+                .await?;
+        Ok(rows
+            .into_iter()
+            .map(|(name, sha256)| lidarlabel_worker::models::ModelRecord { name, sha256 })
+            .collect())
     }
 
     // ---- bags ----

@@ -19,6 +19,8 @@ pub struct Claim {
     pub attempt: u32,
     pub bag: PathBuf,
     pub config: Config,
+    /// The named detector of `config` (the service's), recorded in place of its file.
+    pub model: Option<crate::models::ModelRecord>,
     /// Where this attempt writes its dataset; each attempt has its own directory, so a worker
     /// that lost its lease can never mix its files into another attempt's.
     pub out_dir: PathBuf,
@@ -298,6 +300,7 @@ pub fn run_claim(
         let run_opts = RunOptions {
             runtime: opts.runtime.clone(),
             overwrite: true,
+            model: claim.model.clone(),
             ..Default::default()
         };
         let r = match &claim.work {

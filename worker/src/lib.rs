@@ -28,6 +28,7 @@ pub mod image;
 pub mod job_config;
 pub mod jobs;
 pub mod kitti;
+pub mod models;
 pub mod msgs;
 pub mod pipeline;
 pub mod plan;

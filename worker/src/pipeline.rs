@@ -40,6 +40,9 @@ pub struct RunOptions {
     /// Label only this part of the bag (a split run, `crate::split`): its frames keep the
     /// whole bag's numbers and the dataset gets the part's record (`part.json`).
     pub part: Option<crate::split::Part>,
+    /// The detector as the service names it (`crate::models`): recorded in place of the
+    /// model's file, so that nothing a job returns names a path of the worker.
+    pub model: Option<crate::models::ModelRecord>,
 }
 
 /// What a finished frame reports, in frame order.
@@ -127,6 +130,9 @@ pub struct Summary {
     pub stage_seconds: StageTimes,
     pub wall_seconds: f64,
     pub frames_per_second: f64,
+    /// The named detector of a service job (its file is not recorded).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub model: Option<crate::models::ModelRecord>,
     pub config: Config,
 }
 
@@ -530,12 +536,25 @@ pub fn run(
     let (class_names, detections_source): (Vec<String>, String) = match detectors.first() {
         Some(Some(d)) => (
             d.class_names().to_vec(),
-            format!(
-                "detector: {} ({:?}, class names: {})",
-                cfg.detector.model.display(),
-                d.family(),
-                d.class_names_source()
-            ),
+            match &opts.model {
+                Some(m) => format!(
+                    "detector: {} (sha256 {}, {:?}, class names: {})",
+                    m.name,
+                    m.sha256,
+                    d.family(),
+                    match (&cfg.detector.class_names, d.class_names_source()) {
+                        (Some(_), _) => "the model's names file",
+                        (None, "COCO") => "COCO",
+                        (None, _) => "the model's metadata",
+                    }
+                ),
+                None => format!(
+                    "detector: {} ({:?}, class names: {})",
+                    cfg.detector.model.display(),
+                    d.family(),
+                    d.class_names_source()
+                ),
+            },
         ),
         _ => (
             external_names,
@@ -595,6 +614,11 @@ pub fn run(
             }
         }
     }
+    // A service job's detector by name: its files are the worker's, not the job's.
+    if let Some(m) = &opts.model {
+        recorded.detector.model = m.name.clone().into();
+        recorded.detector.class_names = None;
+    }
     let method = serde_json::to_string(&cfg.denoise).unwrap_or_default();
     let mut writer = DatasetWriter::create(
         out,
@@ -606,7 +630,8 @@ pub fn run(
             ("method".into(), method),
             (
                 "config".into(),
-                serde_json::to_string(cfg).unwrap_or_default(),
+                serde_json::to_string(if opts.model.is_some() { &recorded } else { cfg })
+                    .unwrap_or_default(),
             ),
         ],
     )?;
@@ -846,6 +871,7 @@ pub fn run(
         } else {
             0.0
         },
+        model: opts.model.clone(),
         config: recorded,
     };
     let json = serde_json::to_value(&summary).map_err(|e| Error::Thread(e.to_string()))?;

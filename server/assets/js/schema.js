@@ -1,12 +1,12 @@
 // The run config checked in the browser against the server's own JSON Schema
-// (/assets/config.schema.json, the file the API checks with), so most mistakes show while
+// (/assets/job_config.schema.json, the file the API checks with), so most mistakes show while
 // typing. The server still has the last word: its 422 is shown the same way.
 
 let schemaPromise = null;
 
 export function configSchema() {
   if (!schemaPromise) {
-    schemaPromise = fetch("/assets/config.schema.json").then((r) => {
+    schemaPromise = fetch("/assets/job_config.schema.json").then((r) => {
       if (!r.ok) throw new Error(`config schema: HTTP ${r.status}`);
       return r.json();
     });

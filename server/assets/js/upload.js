@@ -349,7 +349,7 @@ export function uploadPage() {
       { class: "step" },
       h("h2", {}, "2. The config"),
       h("label", { class: "row" }, "Preset ", preset),
-      h("div", { class: "editor" }, h("label", { for: "config", class: "muted" }, "Config JSON (every field optional; see schemas/config.schema.json)"), editor, fieldError),
+      h("div", { class: "editor" }, h("label", { for: "config", class: "muted" }, "Config JSON (every field optional; see schemas/job_config.schema.json)"), editor, fieldError),
     ),
     h(
       "section",
