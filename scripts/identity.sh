@@ -25,13 +25,15 @@ record)
   python3 - "$out" <<'PY'
 import hashlib, json, os, re, sys
 out = sys.argv[1]
-# Wall-clock figures differ run to run; everything else in summary.json must not.
+# Wall-clock figures differ run to run, and `output` is where the record was written;
+# everything else in summary.json must not differ.
 TIMING = re.compile(r"(_ms|_s|_seconds|seconds|elapsed|timings?|per_second|fps|started|finished|duration)$")
-def strip(v):
+def strip(v, top=True):
     if isinstance(v, dict):
-        return {k: strip(x) for k, x in v.items() if not TIMING.search(k)}
+        return {k: strip(x, False) for k, x in v.items()
+                if not TIMING.search(k) and not (top and k == "output")}
     if isinstance(v, list):
-        return [strip(x) for x in v]
+        return [strip(x, False) for x in v]
     return v
 lines = []
 for bag in sorted(os.listdir(out)):
