@@ -87,7 +87,7 @@ fn frame_ids(args: &EvalArgs, pred: &Path, bag: Option<&Path>) -> Result<Vec<Str
             pred.display()
         ),
     };
-    let b = lidarlabel_worker::bag::Bag::open(&bag)
+    let b = lidarlabel_worker::input::bag::Bag::open(&bag)
         .with_context(|| format!("reading the KITTI ids of {}", bag.display()))?;
     match b.custom_data.get("kitti_frame_ids") {
         Some(ids) => Ok(ids.split_whitespace().map(String::from).collect()),
@@ -216,7 +216,13 @@ fn label(args: &EvalArgs, bag: &Path, pred: &Path) -> Result<()> {
         overwrite: args.overwrite,
         ..Default::default()
     };
-    lidarlabel_worker::run(bag, pred, &cfg, &opts, &lidarlabel_worker::pipeline::Quiet)
-        .with_context(|| format!("labelling {}", bag.display()))?;
+    lidarlabel_worker::run(
+        bag,
+        pred,
+        &cfg,
+        &opts,
+        &lidarlabel_worker::run::pipeline::Quiet,
+    )
+    .with_context(|| format!("labelling {}", bag.display()))?;
     Ok(())
 }

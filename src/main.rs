@@ -384,7 +384,7 @@ fn service_settings(a: ServiceArgs) -> Result<lidarlabel_server::Settings> {
             .disk_reserve_bytes
             .or(file.disk_reserve_bytes)
             .unwrap_or(1 << 30),
-        job_budget: lidarlabel_worker::jobs::Budget {
+        job_budget: lidarlabel_worker::run::jobs::Budget {
             time: (!job_time.is_zero()).then_some(job_time),
             memory: (job_memory_mb > 0).then(|| job_memory_mb.saturating_mul(1_000_000)),
         },
@@ -917,7 +917,7 @@ fn run(args: RunArgs) -> Result<()> {
 }
 
 fn topics(bag: PathBuf) -> Result<()> {
-    let b = lidarlabel_worker::bag::Bag::open(&bag)?;
+    let b = lidarlabel_worker::input::bag::Bag::open(&bag)?;
     for t in b.topics()? {
         println!("{:<50} {:<32} {}", t.name, t.type_name, t.count);
     }

@@ -5,10 +5,10 @@ mod common;
 use std::collections::HashSet;
 
 use common::{bag, kitti_velodyne, KittiCalib};
-use lidarlabel_worker::bag::Bag;
-use lidarlabel_worker::cloud::{decode_cloud, Cloud};
-use lidarlabel_worker::image::{decode_compressed, decode_raw, RgbImage};
-use lidarlabel_worker::msgs::{decode, types, CompressedImage, Image, PointCloud2};
+use lidarlabel_worker::input::bag::Bag;
+use lidarlabel_worker::input::cloud::{decode_cloud, Cloud};
+use lidarlabel_worker::input::image::{decode_compressed, decode_raw, RgbImage};
+use lidarlabel_worker::input::msgs::{decode, types, CompressedImage, Image, PointCloud2};
 use lidarlabel_worker::plan::plan;
 
 fn clouds(name: &str) -> Vec<Cloud> {
@@ -17,7 +17,7 @@ fn clouds(name: &str) -> Vec<Cloud> {
     let mut out = Vec::new();
     b.read(
         &topics,
-        |m| -> Result<(), lidarlabel_worker::bag::BagError> {
+        |m| -> Result<(), lidarlabel_worker::input::bag::BagError> {
             let msg: PointCloud2 = decode(types::POINT_CLOUD2, m.data).unwrap();
             out.push(decode_cloud(&msg).unwrap());
             Ok(())
@@ -39,7 +39,7 @@ fn images(name: &str) -> Vec<RgbImage> {
     let mut out = Vec::new();
     b.read(
         &topics,
-        |m| -> Result<(), lidarlabel_worker::bag::BagError> {
+        |m| -> Result<(), lidarlabel_worker::input::bag::BagError> {
             out.push(if m.type_name == types::IMAGE {
                 decode_raw(&decode::<Image>(types::IMAGE, m.data).unwrap()).unwrap()
             } else {
@@ -114,7 +114,7 @@ fn images_decode_to_their_sizes() {
         }
     }
     // The raw images are the KITTI PNGs, pixel for pixel.
-    let png = lidarlabel_worker::image::load_file(
+    let png = lidarlabel_worker::input::image::load_file(
         &common::shared().join("data/kitti/training/image_2/000003.png"),
     )
     .unwrap();

@@ -7,13 +7,13 @@ mod common;
 use std::path::{Path, PathBuf};
 
 use common::{bag, lidarlabel, read_boxes, read_frames, read_points, scratch, shared};
-use lidarlabel_worker::bag::Bag;
+use lidarlabel_worker::calib::file as calib_file;
+use lidarlabel_worker::calib::rectify::Rectifier;
 use lidarlabel_worker::calib::CameraModel;
-use lidarlabel_worker::calib_file;
 use lidarlabel_worker::config::{CalibrationConfig, CalibrationFileRef, CameraMode, Config};
 use lidarlabel_worker::fusion::{project, Projected};
+use lidarlabel_worker::input::bag::Bag;
 use lidarlabel_worker::plan::{plan, Plan};
-use lidarlabel_worker::rectify::Rectifier;
 use serde_json::{json, Value};
 
 const KITTI_IMAGE: &str = "/kitti/camera_color_left/image_raw";
@@ -651,18 +651,19 @@ fn rectified_mode_end_to_end_keeps_boxes_in_the_rectified_image_off_the_border()
         .image(0, 0)
         .unwrap()
         .expect("the sweep has its image");
-    let pj = lidarlabel_worker::bag::Bag::open(&bag("pjlab_distorted")).unwrap();
+    let pj = lidarlabel_worker::input::bag::Bag::open(&bag("pjlab_distorted")).unwrap();
     let mut raw = None;
     let topics = ["/center_camera/image_raw/compressed".to_string()].into();
     pj.read(
         &topics,
-        |m| -> Result<(), lidarlabel_worker::bag::BagError> {
-            let msg: lidarlabel_worker::msgs::CompressedImage = lidarlabel_worker::msgs::decode(
-                lidarlabel_worker::msgs::types::COMPRESSED_IMAGE,
-                m.data,
-            )
-            .unwrap();
-            raw = Some(lidarlabel_worker::image::decode_compressed(&msg).unwrap());
+        |m| -> Result<(), lidarlabel_worker::input::bag::BagError> {
+            let msg: lidarlabel_worker::input::msgs::CompressedImage =
+                lidarlabel_worker::input::msgs::decode(
+                    lidarlabel_worker::input::msgs::types::COMPRESSED_IMAGE,
+                    m.data,
+                )
+                .unwrap();
+            raw = Some(lidarlabel_worker::input::image::decode_compressed(&msg).unwrap());
             Ok(())
         },
     )
@@ -688,7 +689,7 @@ fn rectified_mode_end_to_end_keeps_boxes_in_the_rectified_image_off_the_border()
         .expect("one image")
         .unwrap()
         .path();
-    let exported = lidarlabel_worker::image::load_file(&png).unwrap();
+    let exported = lidarlabel_worker::input::image::load_file(&png).unwrap();
     assert_eq!(exported.data, shown.data);
 }
 

@@ -4,7 +4,7 @@ mod common;
 
 use common::shared;
 use lidarlabel_worker::detect::{iou, letterbox, Detection, Detector, COCO_CLASSES};
-use lidarlabel_worker::image::load_file;
+use lidarlabel_worker::input::image::load_file;
 use serde_json::Value;
 
 fn reference() -> Value {

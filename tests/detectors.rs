@@ -10,11 +10,11 @@ use std::sync::OnceLock;
 
 use common::{bag, lidarlabel, read_boxes, read_points, root, scratch, shared};
 use lidarlabel_worker::config::DetectorFamily;
+use lidarlabel_worker::detect::external::{sidecar_batch, SidecarEntry};
 use lidarlabel_worker::detect::{
     letterbox_with, push_planes, Detection, Detector, Head, Preprocess, COCO_CLASSES,
 };
-use lidarlabel_worker::external::{sidecar_batch, SidecarEntry};
-use lidarlabel_worker::image::load_file;
+use lidarlabel_worker::input::image::load_file;
 use serde_json::Value;
 
 const V3: &str = "yolov3-tiny-416.onnx";

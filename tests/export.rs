@@ -150,10 +150,11 @@ fn kitti_export_reads_back_through_openpcdet_s_convention() {
             matched += 1;
         }
         // The image is the bag's, the calib projects like the KITTI file does.
-        let png =
-            lidarlabel_worker::image::load_file(&out.join(format!("training/image_2/{id}.png")))
-                .unwrap();
-        let orig = lidarlabel_worker::image::load_file(
+        let png = lidarlabel_worker::input::image::load_file(
+            &out.join(format!("training/image_2/{id}.png")),
+        )
+        .unwrap();
+        let orig = lidarlabel_worker::input::image::load_file(
             &common::shared().join(format!("data/kitti/training/image_2/{:06}.png", f + 1)),
         )
         .unwrap();

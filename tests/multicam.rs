@@ -9,12 +9,12 @@ mod common;
 
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 
-use lidarlabel_worker::bag::Bag;
-use lidarlabel_worker::cloud::decode_cloud;
 use lidarlabel_worker::config::DenoiseMethod;
 use lidarlabel_worker::detect::Detection;
 use lidarlabel_worker::fusion::{label_frame, project, CameraView, FrameLabels};
-use lidarlabel_worker::msgs::{self, types, PointCloud2};
+use lidarlabel_worker::input::bag::Bag;
+use lidarlabel_worker::input::cloud::decode_cloud;
+use lidarlabel_worker::input::msgs::{self, types, PointCloud2};
 use lidarlabel_worker::plan::{plan, Plan};
 use lidarlabel_worker::Config;
 use serde_json::Value;
@@ -61,7 +61,7 @@ fn sweep() -> Sweep {
     let topics = [plan.lidar_topic.clone()].into_iter().collect();
     bag.read(
         &topics,
-        |m| -> Result<(), lidarlabel_worker::bag::BagError> {
+        |m| -> Result<(), lidarlabel_worker::input::bag::BagError> {
             let pc: PointCloud2 = msgs::decode(types::POINT_CLOUD2, m.data).unwrap();
             cloud = Some(decode_cloud(&pc).unwrap());
             Ok(())

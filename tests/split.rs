@@ -1,4 +1,4 @@
-//! A bag cut into parts (`lidarlabel_worker::split`), each labelled on its own window of the
+//! A bag cut into parts (`lidarlabel_worker::run::split`), each labelled on its own window of the
 //! bag, assembles into the dataset of one whole run; the parts read a fraction of the bag;
 //! parts that do not add up are refused.
 
@@ -7,8 +7,9 @@ mod common;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-use lidarlabel_worker::bag::{self, Bag};
-use lidarlabel_worker::split::{self, AssembleError, Part, PartRecord, PART_RECORD};
+use lidarlabel_worker::input::bag::{self, Bag};
+use lidarlabel_worker::plan::part::{Part, PartRecord, PART_RECORD};
+use lidarlabel_worker::run::split::{self, AssembleError};
 use lidarlabel_worker::{run, Config, RunOptions};
 
 fn seq20() -> PathBuf {
@@ -35,7 +36,7 @@ fn run_parts(parts: &[Part], out: &Path) -> Vec<PathBuf> {
                 &dir,
                 &cfg(),
                 &opts,
-                &lidarlabel_worker::pipeline::Quiet,
+                &lidarlabel_worker::run::pipeline::Quiet,
             )
             .unwrap_or_else(|e| panic!("part {}: {e}", p.index));
             assert!(s.frames > 0, "part {} labelled nothing", p.index);
@@ -53,7 +54,7 @@ fn three_parts_assemble_into_the_whole_run_and_read_a_third_of_the_bag_each() {
         &whole,
         &cfg(),
         &RunOptions::default(),
-        &lidarlabel_worker::pipeline::Quiet,
+        &lidarlabel_worker::run::pipeline::Quiet,
     )
     .expect("whole run");
     assert_eq!(summary.frames, 20);

@@ -4,7 +4,7 @@
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
-use lidarlabel_worker::archive::{unpack, ArchiveKind, ArchiveLimits};
+use lidarlabel_worker::input::archive::{unpack, ArchiveKind, ArchiveLimits};
 
 const LIMITS: ArchiveLimits = ArchiveLimits {
     max_entries: 64,

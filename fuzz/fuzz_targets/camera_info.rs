@@ -4,7 +4,7 @@
 
 use libfuzzer_sys::fuzz_target;
 use lidarlabel_worker::calib::CameraModel;
-use lidarlabel_worker::msgs::{self, types, CameraInfo};
+use lidarlabel_worker::input::msgs::{self, types, CameraInfo};
 
 fuzz_target!(|data: &[u8]| {
     let Ok(info) = msgs::decode::<CameraInfo>(types::CAMERA_INFO, data) else {

@@ -3,7 +3,7 @@
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
-use lidarlabel_worker::models::{Model, ModelRecord};
+use lidarlabel_worker::detect::models::{Model, ModelRecord};
 use lidarlabel_worker::Config;
 
 fuzz_target!(|data: &[u8]| {
@@ -18,7 +18,10 @@ fuzz_target!(|data: &[u8]| {
         // What the API accepts names no file: a detector by name, never a path, and the run
         // config it becomes reads only the model file the worker has under that name.
         if let Some(name) = &job.detector.model {
-            assert!(lidarlabel_worker::models::is_model_name(name), "{text}");
+            assert!(
+                lidarlabel_worker::detect::models::is_model_name(name),
+                "{text}"
+            );
         }
         let model = Model {
             record: ModelRecord {

@@ -389,7 +389,7 @@ impl Remote {
             .await?;
         let file = path.to_path_buf();
         let chunks = tokio::task::spawn_blocking(move || {
-            use lidarlabel_worker::bag;
+            use lidarlabel_worker::input::bag;
             match how {
                 Fetch::Split => bag::mcap_split_records(&file),
                 Fetch::Window(first, last) => bag::mcap_window_records(&file, first, last),

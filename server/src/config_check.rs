@@ -2,8 +2,8 @@
 //! Schema, then the typed `JobConfig`); here the refusal becomes the API's 422, and a named
 //! detector is checked against those the workers have registered.
 
+use lidarlabel_worker::detect::models::ModelRecord;
 use lidarlabel_worker::job_config::JobConfig;
-use lidarlabel_worker::models::ModelRecord;
 
 use crate::error::ApiError;
 

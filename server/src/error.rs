@@ -7,7 +7,7 @@ use utoipa::ToSchema;
 
 use crate::storage::UploadError;
 use crate::store::StoreError;
-use lidarlabel_worker::archive::ArchiveError;
+use lidarlabel_worker::input::archive::ArchiveError;
 
 #[derive(Debug, Serialize, ToSchema)]
 pub struct ErrorBody {

@@ -20,7 +20,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::Context;
-use lidarlabel_worker::jobs::WorkerOptions;
+use lidarlabel_worker::run::jobs::WorkerOptions;
 
 use crate::api::{AppState, Limits};
 use crate::storage::{ArchiveLimits, Layout};
@@ -64,7 +64,7 @@ pub struct Settings {
     pub upload_idle_timeout: Duration,
     /// Free bytes of the data directory's disk that an upload may not take.
     pub disk_reserve_bytes: u64,
-    pub job_budget: lidarlabel_worker::jobs::Budget,
+    pub job_budget: lidarlabel_worker::run::jobs::Budget,
     /// RLIMIT_AS of a `worker` process: a hard backstop behind the memory budget.
     pub worker_address_space_bytes: Option<u64>,
 }
@@ -159,10 +159,12 @@ pub async fn spawn_workers(
         // An API node: the detectors are its workers' to offer.
         return Vec::new();
     }
-    let models =
-        lidarlabel_worker::models::Models::new(&settings.model, settings.models_dir.as_deref())
-            .map(Arc::new)
-            .map_err(|e| e.to_string());
+    let models = lidarlabel_worker::detect::models::Models::new(
+        &settings.model,
+        settings.models_dir.as_deref(),
+    )
+    .map(Arc::new)
+    .map_err(|e| e.to_string());
     match &models {
         Ok(m) => {
             let records = m.records();
@@ -201,7 +203,7 @@ pub async fn spawn_workers(
             std::thread::Builder::new()
                 .name(name.clone())
                 .spawn(move || {
-                    lidarlabel_worker::jobs::work(queue.as_ref(), &name, &shutdown, &opts)
+                    lidarlabel_worker::run::jobs::work(queue.as_ref(), &name, &shutdown, &opts)
                 })
                 .expect("spawn a worker thread")
         })

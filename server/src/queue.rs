@@ -4,10 +4,10 @@
 use std::path::PathBuf;
 use std::time::Duration;
 
+use lidarlabel_worker::detect::models::Models;
 use lidarlabel_worker::job_config::JobConfig;
-use lidarlabel_worker::jobs::{Claim, Control, JobQueue, JobResult, QueueError, Work};
-use lidarlabel_worker::models::Models;
-use lidarlabel_worker::split::Part;
+use lidarlabel_worker::plan::part::Part;
+use lidarlabel_worker::run::jobs::{Claim, Control, JobQueue, JobResult, QueueError, Work};
 use lidarlabel_worker::Config;
 
 use crate::blobs::Fetch;
@@ -224,9 +224,11 @@ impl SqlQueue {
             Fetched::Ok(p, n) => (p, n),
             Fetched::Done => return Ok(None),
         };
-        let cut = lidarlabel_worker::bag::Bag::open(&path)
+        let cut = lidarlabel_worker::input::bag::Bag::open(&path)
             .map_err(|e| e.to_string())
-            .and_then(|bag| lidarlabel_worker::split::plan_split(&bag, config, parts as usize));
+            .and_then(|bag| {
+                lidarlabel_worker::run::split::plan_split(&bag, config, parts as usize)
+            });
         let _ = std::fs::remove_dir_all(self.layout.abs(&dest));
         let mut cut = match cut {
             Ok(c) => c,

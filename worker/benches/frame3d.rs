@@ -9,12 +9,12 @@ use std::collections::HashSet;
 use std::path::PathBuf;
 
 use criterion::{criterion_group, criterion_main, Criterion};
-use lidarlabel_worker::bag::{Bag, BagError};
-use lidarlabel_worker::cloud::{decode_cloud, Cloud};
 use lidarlabel_worker::config::{Config, DenoiseMethod};
 use lidarlabel_worker::detect::{Detection, COCO_CLASSES};
 use lidarlabel_worker::fusion::{label_frame, project, CameraView};
-use lidarlabel_worker::msgs::{decode, types, PointCloud2};
+use lidarlabel_worker::input::bag::{Bag, BagError};
+use lidarlabel_worker::input::cloud::{decode_cloud, Cloud};
+use lidarlabel_worker::input::msgs::{decode, types, PointCloud2};
 use lidarlabel_worker::plan::plan;
 
 fn shared() -> PathBuf {

@@ -36,7 +36,7 @@ pub struct Config {
 #[serde(default, deny_unknown_fields)]
 pub struct CalibrationConfig {
     pub files: Vec<CalibrationFileRef>,
-    pub cameras: Vec<crate::calib_file::CameraCalibration>,
+    pub cameras: Vec<crate::calib::file::CameraCalibration>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -308,7 +308,7 @@ pub enum DenoiseMethod {
     Geometric,
 }
 
-/// Whose class statistics the size priors are ([`crate::boxfit::size_prior`]): boxes follow
+/// Whose class statistics the size priors are ([`crate::fusion::boxfit::size_prior`]): boxes follow
 /// the convention (and the vehicles) of the dataset the labels will train beside. KITTI's
 /// European cars are 0.75 m shorter than nuScenes' (3.88 against 4.63 m).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]

@@ -16,7 +16,7 @@ use parquet::arrow::ProjectionMask;
 use serde::Serialize;
 
 use crate::dataset::{read_candidates, CandidateRow};
-use crate::kitti::{self, Affine, KittiCalib, KittiError};
+use crate::detect::kitti::{self, Affine, KittiCalib, KittiError};
 
 /// Ground-truth objects with fewer points in view are not counted at box level.
 pub const MIN_POINTS: usize = 10;

@@ -12,12 +12,12 @@ use std::sync::OnceLock;
 use jsonschema::error::ValidationErrorKind;
 use serde::{Deserialize, Serialize};
 
-use crate::calib_file::CameraCalibration;
+use crate::calib::file::CameraCalibration;
 use crate::config::{
     CalibrationConfig, CameraOptions, Config, ConfigError, DenoiseConfig, DetectionsConfig,
     DetectorConfig, DetectorFamily, FusionConfig, SyncConfig, Tiling,
 };
-use crate::models::Model;
+use crate::detect::models::Model;
 
 pub const JOB_CONFIG_SCHEMA: &str = include_str!("../../schemas/job_config.schema.json");
 
@@ -44,7 +44,7 @@ pub struct JobConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct JobDetector {
-    /// A detector the workers offer (`crate::models`); `None` = their default.
+    /// A detector the workers offer (`crate::detect::models`); `None` = their default.
     pub model: Option<String>,
     pub family: DetectorFamily,
     pub anchors: Option<Vec<Vec<[f32; 2]>>>,
@@ -183,7 +183,7 @@ pub fn check(value: &serde_json::Value) -> Result<JobConfig, JobConfigError> {
         }
     }
     if let Some(m) = value.pointer("/detector/model").and_then(|m| m.as_str()) {
-        if !crate::models::is_model_name(m) {
+        if !crate::detect::models::is_model_name(m) {
             return Err(refuse(
                 Some("/detector/model".into()),
                 format!("/detector/model: '{m}' is not a detector name: a job chooses a detector the workers offer by name (GET /api/v1/detectors), never a file"),
@@ -217,7 +217,7 @@ pub fn check(value: &serde_json::Value) -> Result<JobConfig, JobConfigError> {
     })?;
     // The run config's own bounds, on the config this job becomes (any model: none is read).
     let placeholder = Model {
-        record: crate::models::ModelRecord {
+        record: crate::detect::models::ModelRecord {
             name: String::new(),
             sha256: String::new(),
         },

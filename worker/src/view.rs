@@ -18,15 +18,15 @@ use parquet::arrow::arrow_reader::{
 };
 use parquet::arrow::ProjectionMask;
 
-use crate::bag::{Bag, BagError};
+use crate::calib::rectify::Rectifier;
 use crate::config::CameraMode;
 use crate::config::Config;
 use crate::dataset::{read_candidates, CandidateRow};
 use crate::fusion::project;
-use crate::image::{decode_compressed, decode_raw, RgbImage};
-use crate::msgs::{self, types, CompressedImage, Image};
+use crate::input::bag::{Bag, BagError};
+use crate::input::image::{decode_compressed, decode_raw, RgbImage};
+use crate::input::msgs::{self, types, CompressedImage, Image};
 use crate::plan::{plan, Plan};
-use crate::rectify::Rectifier;
 
 #[derive(Debug, thiserror::Error)]
 pub enum ViewError {
@@ -42,6 +42,8 @@ pub enum ViewError {
     Bag(#[from] BagError),
     #[error(transparent)]
     Pipeline(#[from] crate::Error),
+    #[error(transparent)]
+    Plan(#[from] crate::plan::PlanError),
     #[error("{topic}: {message}")]
     Image { topic: String, message: String },
 }

@@ -13,7 +13,7 @@ use std::collections::{BTreeMap, BTreeSet, HashSet};
 use serde::Serialize;
 
 use super::{ExportError, FrameReader, JobBag, Request, Sink, Stats};
-use crate::msgs::{self, datatype, types, Header, PointCloud2, PointField, Time};
+use crate::input::msgs::{self, datatype, types, Header, PointCloud2, PointField, Time};
 
 const MARKER_ARRAY_DEF: &str = include_str!("msgdefs/MarkerArray.msg");
 const DETECTION2D_ARRAY_DEF: &str = include_str!("msgdefs/Detection2DArray.msg");

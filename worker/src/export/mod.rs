@@ -17,11 +17,11 @@ use arrow_array::{Array, Float32Array, StringArray, UInt32Array};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use serde::{Deserialize, Serialize};
 
-use crate::bag::Bag;
 use crate::calib::CameraCalib;
 use crate::config::Config;
-use crate::image::RgbImage;
-use crate::msgs::{self, types};
+use crate::input::bag::Bag;
+use crate::input::image::RgbImage;
+use crate::input::msgs::{self, types};
 use crate::plan::{plan, Plan};
 
 #[derive(Debug, thiserror::Error)]
@@ -426,7 +426,7 @@ impl JobBag {
             source: Box::new(e),
         };
         let bag = Bag::open(&job.bag).map_err(|e| perr(e.into()))?;
-        let plan = plan(&bag, &job.config).map_err(perr)?;
+        let plan = plan(&bag, &job.config).map_err(|e| perr(e.into()))?;
         Ok(JobBag { bag, plan })
     }
     pub fn camera(&self, job: &str, name: Option<&str>) -> Result<usize, ExportError> {
@@ -462,7 +462,7 @@ impl JobBag {
             .calibs_at(stamp)
             .map_err(|e| ExportError::Pipeline {
                 job: job.into(),
-                source: Box::new(e),
+                source: Box::new(e.into()),
             })?;
         Ok(c.swap_remove(cam))
     }
@@ -481,11 +481,11 @@ impl JobBag {
             .collect();
         let mut count = vec![0usize; self.plan.cameras.len()];
         // A rectified-mode camera's labels and calibration are those of the rectified image.
-        let mut rectifiers: Vec<Option<crate::rectify::Rectifier>> = Vec::new();
+        let mut rectifiers: Vec<Option<crate::calib::rectify::Rectifier>> = Vec::new();
         for (c, cam) in self.plan.cameras.iter().enumerate() {
             let r = match cam.mode {
                 crate::config::CameraMode::Rectified if cams.contains(&c) => Some(
-                    crate::rectify::Rectifier::new(&cam.raw_model).ok_or_else(|| {
+                    crate::calib::rectify::Rectifier::new(&cam.raw_model).ok_or_else(|| {
                         ExportError::Pipeline {
                             job: job.into(),
                             source: Box::new(crate::Error::Topics(format!(
@@ -522,9 +522,11 @@ impl JobBag {
                         topic: m.topic.into(),
                         source,
                     })?;
-                crate::image::decode_compressed(&msg).map_err(|source| crate::Error::Image {
-                    topic: m.topic.into(),
-                    source,
+                crate::input::image::decode_compressed(&msg).map_err(|source| {
+                    crate::Error::Image {
+                        topic: m.topic.into(),
+                        source,
+                    }
                 })?
             } else {
                 let msg: msgs::Image =
@@ -532,7 +534,7 @@ impl JobBag {
                         topic: m.topic.into(),
                         source,
                     })?;
-                crate::image::decode_raw(&msg).map_err(|source| crate::Error::Image {
+                crate::input::image::decode_raw(&msg).map_err(|source| crate::Error::Image {
                     topic: m.topic.into(),
                     source,
                 })?

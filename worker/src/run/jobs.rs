@@ -8,7 +8,7 @@ use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
 use crate::dataset::BoxRow;
-use crate::pipeline::{FrameReport, Progress, RunOptions};
+use crate::run::pipeline::{FrameReport, Progress, RunOptions};
 use crate::{Config, Error};
 
 /// A job this worker holds the lease of.
@@ -20,7 +20,7 @@ pub struct Claim {
     pub bag: PathBuf,
     pub config: Config,
     /// The named detector of `config` (the service's), recorded in place of its file.
-    pub model: Option<crate::models::ModelRecord>,
+    pub model: Option<crate::detect::models::ModelRecord>,
     /// Where this attempt writes its dataset; each attempt has its own directory, so a worker
     /// that lost its lease can never mix its files into another attempt's.
     pub out_dir: PathBuf,
@@ -34,8 +34,8 @@ pub struct Claim {
 pub enum Work {
     /// Label the bag.
     Run,
-    /// Label one part of the bag (`crate::split`); `attempt` is the part's.
-    Part(crate::split::Part),
+    /// Label one part of the bag (`crate::run::split`); `attempt` is the part's.
+    Part(crate::plan::part::Part),
     /// Assemble a split job from its parts' datasets (in part order); the job has taken
     /// `wall` so far. The claim's `bag` is the bag's path as a whole run would record it.
     Assemble { parts: Vec<PathBuf>, wall: Duration },
@@ -243,16 +243,16 @@ impl Progress for JobProgress<'_> {
 
 enum Ran {
     Run(Box<crate::Summary>),
-    Assembled(crate::split::Assembled),
+    Assembled(crate::run::split::Assembled),
 }
 
 enum Failure {
     Run(Error),
-    Assemble(crate::split::AssembleError),
+    Assemble(crate::run::split::AssembleError),
 }
 
-impl From<crate::split::AssembleError> for Failure {
-    fn from(e: crate::split::AssembleError) -> Self {
+impl From<crate::run::split::AssembleError> for Failure {
+    fn from(e: crate::run::split::AssembleError) -> Self {
         Failure::Assemble(e)
     }
 }
@@ -305,7 +305,7 @@ pub fn run_claim(
         };
         let r = match &claim.work {
             Work::Assemble { parts, wall } => {
-                crate::split::assemble(parts, &claim.bag, &claim.out_dir, *wall)
+                crate::run::split::assemble(parts, &claim.bag, &claim.out_dir, *wall)
                     .map(Ran::Assembled)
                     .map_err(Failure::from)
             }
@@ -355,7 +355,7 @@ pub fn run_claim(
                 },
             )
         }
-        (Err(Failure::Assemble(crate::split::AssembleError::Mismatch(m))), _) => {
+        (Err(Failure::Assemble(crate::run::split::AssembleError::Mismatch(m))), _) => {
             tracing::warn!("parts do not add up ({m}); the bag is labelled whole");
             queue.unsplit(claim, worker, &m)
         }

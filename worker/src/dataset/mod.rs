@@ -18,8 +18,8 @@ use parquet::basic::{Compression, ZstdLevel};
 use parquet::file::metadata::KeyValue;
 use parquet::file::properties::WriterProperties;
 
-use crate::cloud::Cloud;
 use crate::fusion::FrameLabels;
+use crate::input::cloud::Cloud;
 
 #[derive(Debug, thiserror::Error)]
 pub enum DatasetError {
@@ -78,7 +78,7 @@ pub fn boxes_schema() -> SchemaRef {
     ]))
 }
 
-/// The fate of every 2D box ([`crate::candidates`]): beside the contract's three tables.
+/// The fate of every 2D box ([`crate::detect::candidates`]): beside the contract's three tables.
 pub fn candidates_schema() -> SchemaRef {
     let f = |n: &str| Field::new(n, DataType::Float32, false);
     Arc::new(Schema::new(vec![
@@ -133,7 +133,7 @@ pub struct CandidateRow {
     pub bbox: [f32; 4],
     /// `object`, `second_detection` or `rejected`.
     pub fate: String,
-    /// Why it was rejected ([`crate::candidates::Reject::as_str`]).
+    /// Why it was rejected ([`crate::detect::candidates::Reject::as_str`]).
     pub reason: Option<String>,
     /// The instance of `boxes.parquet` it went to.
     pub instance: Option<u32>,

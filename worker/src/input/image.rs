@@ -2,7 +2,7 @@
 
 use image::ImageDecoder;
 
-use crate::msgs::{CompressedImage, Image};
+use crate::input::msgs::{CompressedImage, Image};
 
 /// A packed 8-bit RGB image, row-major, `width * height * 3` bytes.
 #[derive(Debug, Clone, PartialEq)]

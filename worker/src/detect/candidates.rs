@@ -21,7 +21,7 @@ pub enum Reject {
     /// the class's typical height fills the box: background seen through it.
     TooFar,
     /// Every cluster with enough points is over twice the class's size
-    /// ([`crate::denoise::OVERSIZE`]): background, or the object joined to it.
+    /// ([`crate::fusion::denoise::OVERSIZE`]): background, or the object joined to it.
     TooLarge,
     /// A bicycle or motorcycle nobody rides (`geometric`, unless `denoise.riderless_cycles`):
     /// its points stay below a rider's height and no person box sits on it. A cyclist is a

@@ -12,7 +12,7 @@ use std::sync::Mutex;
 
 use rusqlite::{types::ValueRef, Connection, OpenFlags};
 
-use crate::bag::BagError;
+use crate::input::bag::BagError;
 
 pub const MAGIC: &[u8] = b"SQLite format 3\0";
 

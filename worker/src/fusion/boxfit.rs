@@ -133,7 +133,7 @@ pub fn fit_box(points: &[[f32; 3]]) -> Box3d {
 }
 
 /// How far past its class size prior an object may grow (the fragments of
-/// [`crate::denoise::object_points`], the points beyond the image border, the union of two
+/// [`crate::fusion::denoise::object_points`], the points beyond the image border, the union of two
 /// cameras' views): a quarter, for vehicles a little larger than the class mean (KITTI's car
 /// lengths reach about 1.2 × their mean).
 pub const PRIOR_SLACK: f32 = 1.25;
@@ -317,7 +317,7 @@ pub fn fit_lshape(points: &[[f32; 3]], prior: Option<SizePrior>, ground_z: Optio
     let along1 = if end_on {
         theta = ray.rem_euclid(std::f32::consts::FRAC_PI_2);
         [a0, a1, b0, b1] = variance_score(&xy, theta, &mut scratch).1;
-        crate::boxfit::angle_diff_half_pi(theta, ray) <= std::f32::consts::FRAC_PI_4
+        crate::fusion::boxfit::angle_diff_half_pi(theta, ray) <= std::f32::consts::FRAC_PI_4
     } else {
         e1 >= e2
     };

@@ -18,77 +18,14 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
-use serde::{Deserialize, Serialize};
+use serde::Deserialize;
 
-use crate::bag::Bag;
 use crate::config::Config;
 use crate::dataset::{BoxRow, DatasetWriter, FrameRow};
-use crate::msgs::types;
-use crate::pipeline::FrameReport;
-
-/// The most parts one bag is cut into.
-pub const MAX_PARTS: usize = 64;
-
-/// A message every part reads before its window (stored with the part, CDR).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct ContextMessage {
-    pub topic: String,
-    pub type_name: String,
-    pub log_time: u64,
-    pub data: Vec<u8>,
-}
-
-/// One part of a split run.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Part {
-    pub index: u32,
-    pub count: u32,
-    /// The number of the part's first frame: sweeps of the bag before its window.
-    pub frame_offset: u32,
-    /// Log times of the part's sweeps, inclusive.
-    pub clouds: (u64, u64),
-    /// Log times of the images the part reads, inclusive: its sweeps' ± the pairing margin,
-    /// and up to the next part's, so that the parts together read every image of the bag.
-    pub images: (u64, u64),
-    pub context: Vec<ContextMessage>,
-    /// Which cut of the job this part is of (a retried job is cut again): set by the caller,
-    /// so that the files of parts of different cuts never share a name.
-    #[serde(default)]
-    pub cut: u64,
-}
-
-/// What a part records beside its dataset (`part.json`), for [`assemble`].
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct PartRecord {
-    pub index: u32,
-    pub count: u32,
-    pub frame_offset: u32,
-    pub tolerance_ns: i64,
-    pub cameras: Vec<PartCamera>,
-    pub frames: Vec<PartFrame>,
-}
-
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct PartCamera {
-    pub topic: String,
-    pub time_offset_ns: i64,
-    /// (log time, header stamp) of every image the part read.
-    pub seen: Vec<(u64, i64)>,
-}
-
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct PartFrame {
-    pub frame: u32,
-    pub stamp_ns: i64,
-    /// Per camera, (log time, header stamp) of the paired image.
-    pub images: Vec<Option<(u64, i64)>>,
-    pub cameras: Vec<String>,
-    pub decode_ms: f64,
-    pub detect_ms: f64,
-    pub fuse_ms: f64,
-}
-
-pub const PART_RECORD: &str = "part.json";
+use crate::input::bag::Bag;
+use crate::input::msgs::types;
+use crate::plan::part::{ContextMessage, Part, PartRecord, MAX_PARTS, PART_RECORD};
+use crate::run::pipeline::FrameReport;
 
 /// Cuts `bag` into at most `parts` parts of about as many sweeps each. `Err` says why the
 /// bag is labelled whole instead (the caller runs it as one job).
@@ -146,15 +83,16 @@ pub fn plan_split(bag: &Bag, cfg: &Config, parts: usize) -> Result<Vec<Part>, St
     let margin = ((cfg.sync.tolerance_ms + max_offset) * 1e6).ceil() as u64;
 
     let mut context = Vec::new();
-    let mut keep = |m: crate::bag::MessageRef<'_>| -> Result<(), crate::bag::BagError> {
-        context.push(ContextMessage {
-            topic: m.topic.to_string(),
-            type_name: m.type_name.to_string(),
-            log_time: m.log_time,
-            data: m.data.to_vec(),
-        });
-        Ok(())
-    };
+    let mut keep =
+        |m: crate::input::bag::MessageRef<'_>| -> Result<(), crate::input::bag::BagError> {
+            context.push(ContextMessage {
+                topic: m.topic.to_string(),
+                type_name: m.type_name.to_string(),
+                log_time: m.log_time,
+                data: m.data.to_vec(),
+            });
+            Ok(())
+        };
     if topics.iter().any(|t| t.name == "/tf_static") {
         bag.read(&HashSet::from(["/tf_static".to_string()]), &mut keep)
             .map_err(|e| e.to_string())?;
@@ -165,7 +103,7 @@ pub fn plan_split(bag: &Bag, cfg: &Config, parts: usize) -> Result<Vec<Part>, St
             &HashSet::from([t.name.clone()]),
             0,
             bag.first_message_bound(&t.name),
-            |m| -> Result<(), crate::bag::BagError> {
+            |m| -> Result<(), crate::input::bag::BagError> {
                 if first.is_none() {
                     first = Some(ContextMessage {
                         topic: m.topic.to_string(),

@@ -24,7 +24,7 @@ use std::path::{Path, PathBuf};
 
 use memmap2::Mmap;
 
-use crate::bag::BagError;
+use crate::input::bag::BagError;
 
 pub const MAGIC: &[u8] = b"#ROSBAG V2.0\n";
 

@@ -4,18 +4,26 @@
 //! Everything here is a pure function over in-memory data: the cloud, the calibration and
 //! the detections in, per-point instances and boxes out.
 
+pub mod beyond;
+pub mod boxfit;
+pub mod cluster;
+pub mod denoise;
+pub mod ground;
+
 use std::collections::{HashMap, HashSet};
 use std::time::{Duration, Instant};
 
-use crate::beyond::{at_border, grow_out_of_view, Pool};
-use crate::boxfit::{fit_box, fit_lshape, size_prior, Box3d, SizePrior, PRIOR_SLACK};
 use crate::calib::{CameraCalib, Distortion};
-use crate::candidates::{self, Candidate, Reject, Tallies, Tally};
-use crate::cluster::Radius;
 use crate::config::{DenoiseConfig, DenoiseMethod, FusionConfig, SizePriors};
-use crate::denoise::{denoise, in_footprint, object_points, ContextPoints, Explanation, Seed};
+use crate::detect::candidates::{self, Candidate, Reject, Tallies, Tally};
 use crate::detect::Detection;
-use crate::ground::{Ground, GroundParams};
+use crate::fusion::beyond::{at_border, grow_out_of_view, Pool};
+use crate::fusion::boxfit::{fit_box, fit_lshape, size_prior, Box3d, SizePrior, PRIOR_SLACK};
+use crate::fusion::cluster::Radius;
+use crate::fusion::denoise::{
+    denoise, in_footprint, object_points, ContextPoints, Explanation, Seed,
+};
+use crate::fusion::ground::{Ground, GroundParams};
 
 /// A 2D box this close to the image edge may be cut by it, px.
 const BORDER_PX: f32 = 2.0;
@@ -970,7 +978,11 @@ fn measured_height(
 /// height is nearest the measured one, with the boundaries halfway between the class means
 /// of the prior set (KITTI: car 1.53 m, van 2.21 m, truck 3.25 m). Buses and trucks are alike in height, so a
 /// vehicle taller than a van keeps the detector's `truck` or `bus`.
-fn vehicle_prior(name: &str, height: Option<f32>, set: SizePriors) -> crate::boxfit::SizePrior {
+fn vehicle_prior(
+    name: &str,
+    height: Option<f32>,
+    set: SizePriors,
+) -> crate::fusion::boxfit::SizePrior {
     let car = size_prior("car", set).expect("car has a prior");
     let own = size_prior(name, set).unwrap_or(car);
     let Some(h) = height else {
@@ -991,8 +1003,8 @@ fn vehicle_prior(name: &str, height: Option<f32>, set: SizePriors) -> crate::box
 
 /// KITTI's `Van` class mean (5.06 × 1.90 × 2.21 m): no COCO class, but a third of the
 /// vehicles a detector calls `truck` or `bus` on European streets.
-fn van_prior() -> crate::boxfit::SizePrior {
-    crate::boxfit::SizePrior {
+fn van_prior() -> crate::fusion::boxfit::SizePrior {
+    crate::fusion::boxfit::SizePrior {
         length: 5.06,
         width: 1.90,
         height: 2.21,
@@ -1233,8 +1245,8 @@ fn merge_groups(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::candidates::Fate;
-    use crate::msgs::{CameraInfo, Header, RegionOfInterest};
+    use crate::detect::candidates::Fate;
+    use crate::input::msgs::{CameraInfo, Header, RegionOfInterest};
     use nalgebra::Isometry3;
 
     fn calib() -> CameraCalib {

@@ -5,13 +5,13 @@
 //! MCAP and ROS 1 files are memory-mapped, so the resident memory is bounded by the chunks
 //! being decoded, not by the bag. MCAP: with a summary section messages come in log-time order
 //! through the chunk index; without one (an unindexed or streamed file) in file order. ROS 1:
-//! see [`crate::ros1`]; SQLite3: see [`crate::db3`].
+//! see [`crate::input::ros1`]; SQLite3: see [`crate::input::db3`].
 //!
 //! Every message reaches the rest of the crate as the same types: ROS 1 messages of the types
 //! the pipeline reads (PointCloud2, Image, CompressedImage, CameraInfo, TFMessage) are
 //! re-encoded as CDR here and named as in ROS 2 (`sensor_msgs/msg/PointCloud2`); other ROS 1
 //! messages keep their ROS 1 type name and payload, marked [`Wire::Ros1`] in
-//! [`MessageRef::wire`], for [`crate::msgs::decode_wire`].
+//! [`MessageRef::wire`], for [`crate::input::msgs::decode_wire`].
 
 use std::collections::{BTreeMap, HashMap, HashSet};
 use std::path::{Path, PathBuf};
@@ -20,9 +20,9 @@ use std::sync::Arc;
 use mcap::sans_io::indexed_reader::{IndexedReadEvent, IndexedReader, IndexedReaderOptions};
 use memmap2::Mmap;
 
-use crate::msgs::{self, DecodeError};
-pub use crate::wire::Wire;
-use crate::{db3, ros1};
+use crate::input::msgs::{self, DecodeError};
+pub use crate::input::wire::Wire;
+use crate::input::{db3, ros1};
 
 #[derive(Debug, thiserror::Error)]
 pub enum BagError {
@@ -428,7 +428,7 @@ fn message_index_range(c: &mcap::records::ChunkIndex) -> Option<(u64, u64)> {
     Some((*start, c.message_index_length))
 }
 
-/// The chunks a part of a split run reads (see `crate::split`): those whose log times overlap
+/// The chunks a part of a split run reads (see `crate::run::split`): those whose log times overlap
 /// `first..=last`, as (offset, length). `None` as for [`mcap_chunk_records`].
 pub fn mcap_window_records(
     path: &Path,
@@ -444,7 +444,7 @@ pub fn mcap_window_records(
     }))
 }
 
-/// What splitting a bag reads (see `crate::split`), as (offset, length): every chunk's message
+/// What splitting a bag reads (see `crate::run::split`), as (offset, length): every chunk's message
 /// index records, the chunks holding `/tf_static`, and for each CameraInfo topic the chunks
 /// that can hold its first message. `None` as for [`mcap_chunk_records`].
 pub fn mcap_split_records(path: &Path) -> Result<Option<Vec<(u64, u64)>>, BagError> {

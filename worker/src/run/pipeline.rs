@@ -11,19 +11,20 @@ use std::time::{Duration, Instant};
 use crossbeam_channel::{bounded, Receiver, Sender};
 use serde::Serialize;
 
-use crate::bag::Bag;
-use crate::candidates::Candidate;
-use crate::cloud::{decode_cloud, Cloud};
+use crate::calib::rectify::Rectifier;
 use crate::config::Config;
 use crate::dataset::{BoxRow, DatasetWriter, FrameRow};
+use crate::detect::candidates::Candidate;
+use crate::detect::external::{ExternalBoxes, SidecarWriter};
+use crate::detect::filter::large_box_filter;
+use crate::detect::kitti::Label2Boxes;
 use crate::detect::{Detection, Detector, COCO_CLASSES};
-use crate::external::{ExternalBoxes, SidecarWriter};
 use crate::fusion::{label_frame, CameraView, FrameLabels};
-use crate::image::{decode_compressed, decode_raw};
-use crate::kitti::Label2Boxes;
-use crate::msgs::{self, types, CompressedImage, Image, PointCloud2};
+use crate::input::bag::Bag;
+use crate::input::cloud::{decode_cloud, Cloud};
+use crate::input::image::{decode_compressed, decode_raw};
+use crate::input::msgs::{self, types, CompressedImage, Image, PointCloud2};
 use crate::plan::Plan;
-use crate::rectify::{large_box_filter, Rectifier};
 use crate::Error;
 
 /// What a run needs besides the config.
@@ -37,12 +38,12 @@ pub struct RunOptions {
     /// file (`.json` or `.parquet`, `schemas/detections.schema.json`), to replace the
     /// detector later with `detections.file`.
     pub write_detections: Option<PathBuf>,
-    /// Label only this part of the bag (a split run, `crate::split`): its frames keep the
+    /// Label only this part of the bag (a split run, `crate::run::split`): its frames keep the
     /// whole bag's numbers and the dataset gets the part's record (`part.json`).
-    pub part: Option<crate::split::Part>,
-    /// The detector as the service names it (`crate::models`): recorded in place of the
+    pub part: Option<crate::plan::part::Part>,
+    /// The detector as the service names it (`crate::detect::models`): recorded in place of the
     /// model's file, so that nothing a job returns names a path of the worker.
-    pub model: Option<crate::models::ModelRecord>,
+    pub model: Option<crate::detect::models::ModelRecord>,
 }
 
 /// What a finished frame reports, in frame order.
@@ -132,7 +133,7 @@ pub struct Summary {
     pub frames_per_second: f64,
     /// The named detector of a service job (its file is not recorded).
     #[serde(skip_serializing_if = "Option::is_none")]
-    pub model: Option<crate::models::ModelRecord>,
+    pub model: Option<crate::detect::models::ModelRecord>,
     pub config: Config,
 }
 
@@ -361,7 +362,7 @@ fn process(
     let t1 = Instant::now();
     let mut dets: Vec<Vec<Detection>> = vec![Vec::new(); images.len()];
     let fp = &plan.frames[job.frame as usize];
-    let mut to_detect: Vec<(usize, &crate::image::RgbImage)> = Vec::new();
+    let mut to_detect: Vec<(usize, &crate::input::image::RgbImage)> = Vec::new();
     for (c, img) in images.iter().enumerate() {
         let Some(img) = img else { continue };
         let cam = &plan.cameras[c];
@@ -384,7 +385,7 @@ fn process(
             .ok_or_else(|| Error::Thread("no detector".into()))?;
         // All of the sweep's images (and their tiles) in one session call where the model
         // allows it.
-        let imgs: Vec<&crate::image::RgbImage> = to_detect.iter().map(|(_, i)| *i).collect();
+        let imgs: Vec<&crate::input::image::RgbImage> = to_detect.iter().map(|(_, i)| *i).collect();
         for ((c, _), found) in to_detect.iter().zip(d.detect_many(&imgs)?) {
             dets[*c] = found;
         }
@@ -637,7 +638,7 @@ pub fn run(
     )?;
 
     let frame_offset = plan.window.map_or(0, |w| w.frame_offset);
-    let mut part_frames: Vec<crate::split::PartFrame> = Vec::new();
+    let mut part_frames: Vec<crate::plan::part::PartFrame> = Vec::new();
     let abort = Abort(AtomicBool::new(false));
     let (job_tx, job_rx): (Sender<FrameJob>, Receiver<FrameJob>) = bounded(threads * 2);
     let (res_tx, res_rx) = bounded::<Result<FrameResult, Error>>(threads * 2);
@@ -776,7 +777,7 @@ pub fn run(
                     .collect();
                 if opts.part.is_some() {
                     let t = &res.labels.timings;
-                    part_frames.push(crate::split::PartFrame {
+                    part_frames.push(crate::plan::part::PartFrame {
                         frame: row.frame,
                         stamp_ns: fp.stamp_ns,
                         images: fp
@@ -881,7 +882,7 @@ pub fn run(
         None => None,
     };
     if let Some(part) = &opts.part {
-        let record = crate::split::PartRecord {
+        let record = crate::plan::part::PartRecord {
             index: part.index,
             count: part.count,
             frame_offset: part.frame_offset,
@@ -889,7 +890,7 @@ pub fn run(
             cameras: plan
                 .cameras
                 .iter()
-                .map(|c| crate::split::PartCamera {
+                .map(|c| crate::plan::part::PartCamera {
                     topic: c.topic.clone(),
                     time_offset_ns: c.time_offset_ns,
                     seen: c
@@ -903,7 +904,7 @@ pub fn run(
             frames: std::mem::take(&mut part_frames),
         };
         let data = serde_json::to_vec(&record).map_err(|e| Error::Thread(e.to_string()))?;
-        writer.add_file(crate::split::PART_RECORD, data);
+        writer.add_file(crate::plan::part::PART_RECORD, data);
     }
     writer.finish(&json)?;
     if let Some(p) = pending {

@@ -2,6 +2,12 @@
 //! and the anchor-free YOLOv8/YOLO11 layout, each with its own exact letterbox (`shared/models/MODELS.md`),
 //! grid decoding, per-class NMS and tiling of wide images.
 
+pub mod candidates;
+pub mod external;
+pub mod filter;
+pub mod kitti;
+pub mod models;
+
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
@@ -9,7 +15,7 @@ use ort::session::Session;
 use ort::value::Tensor;
 
 use crate::config::{DetectorConfig, DetectorFamily, Tiling};
-use crate::image::RgbImage;
+use crate::input::image::RgbImage;
 
 /// A detection in original-image pixels.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]

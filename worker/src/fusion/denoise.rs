@@ -1,11 +1,11 @@
 //! Denoising of a box's frustum points: which of the points behind a 2D box are the object.
 
-use crate::boxfit::{convex_hull, min_area_rect, Box3d, SizePrior, PRIOR_SLACK};
-use crate::candidates::Reject;
-use crate::cluster::{euclidean, Radius};
 use crate::config::{DenoiseConfig, DenoiseMethod};
+use crate::detect::candidates::Reject;
+use crate::fusion::boxfit::{convex_hull, min_area_rect, Box3d, SizePrior, PRIOR_SLACK};
+use crate::fusion::cluster::{euclidean, Radius};
 
-use crate::ground::SplitMix64;
+use crate::fusion::ground::SplitMix64;
 
 impl SplitMix64 {
     /// Uniform in [0, 1).
@@ -587,7 +587,7 @@ mod tests {
     }
 
     fn car_prior() -> Option<SizePrior> {
-        crate::boxfit::size_prior("car", crate::config::SizePriors::Kitti)
+        crate::fusion::boxfit::size_prior("car", crate::config::SizePriors::Kitti)
     }
 
     #[test]
@@ -626,7 +626,7 @@ mod tests {
             expected_depth: Some(500.0 * 1.63 / 40.0),
         };
         let cfg = DenoiseConfig::default();
-        let prior = crate::boxfit::size_prior("car", crate::config::SizePriors::Kitti);
+        let prior = crate::fusion::boxfit::size_prior("car", crate::config::SizePriors::Kitti);
         let found = object_points(&ctx, &bbox, prior, &cfg, &[]).expect("an object");
         let want: Vec<usize> = (0..car).filter(|&i| in_box[i]).collect();
         assert_eq!(found.points, want);

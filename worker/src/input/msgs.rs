@@ -1,12 +1,12 @@
 //! ROS 2 message types the pipeline reads, as serde structs decoded from CDR (or from ROS 1
-//! serialization, which has the same field order) by the bounded deserializer of [`crate::wire`].
+//! serialization, which has the same field order) by the bounded deserializer of [`crate::input::wire`].
 //!
 //! Only the fields we need are declared where a message ends in fields we ignore;
 //! serde stops reading once the struct is complete, so trailing bytes are fine.
 
 use serde::{Deserialize, Serialize};
 
-use crate::wire::{Wire, WireError};
+use crate::input::wire::{Wire, WireError};
 
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
 pub struct Time {
@@ -220,7 +220,7 @@ pub struct DecodeError {
 }
 
 /// Decodes a CDR-encapsulated ROS 2 message. Every length prefix is checked against the
-/// bytes left before anything is allocated (see [`crate::wire`]).
+/// bytes left before anything is allocated (see [`crate::input::wire`]).
 pub fn decode<'de, T: Deserialize<'de>>(
     type_name: &'static str,
     bytes: &'de [u8],
@@ -228,14 +228,14 @@ pub fn decode<'de, T: Deserialize<'de>>(
     decode_wire(Wire::Cdr, type_name, bytes)
 }
 
-/// As [`decode`], for a payload of either wire format ([`crate::bag::MessageRef::wire`]).
+/// As [`decode`], for a payload of either wire format ([`crate::input::bag::MessageRef::wire`]).
 /// In ROS 1 mode a struct named `Header` reads the ROS 1 header (its `seq` skipped).
 pub fn decode_wire<'de, T: Deserialize<'de>>(
     wire: Wire,
     type_name: &'static str,
     bytes: &'de [u8],
 ) -> Result<T, DecodeError> {
-    crate::wire::from_bytes(wire, bytes).map_err(|source| DecodeError { type_name, source })
+    crate::input::wire::from_bytes(wire, bytes).map_err(|source| DecodeError { type_name, source })
 }
 
 /// Encodes a message as little-endian CDR with its encapsulation header (for tests and exports).

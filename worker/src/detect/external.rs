@@ -23,12 +23,11 @@ use arrow_array::{Array, ArrayRef, Float32Array, Int64Array, RecordBatch, String
 use arrow_schema::{DataType, Field, Schema};
 use serde::{Deserialize, Serialize};
 
-use crate::bag::Bag;
 use crate::config::DetectionsConfig;
 use crate::detect::Detection;
-use crate::msgs::{self, Header};
+use crate::input::bag::Bag;
+use crate::input::msgs::{self, Header};
 use crate::plan::CameraPlan;
-use crate::Error;
 
 pub const DETECTION2D_ARRAY: &str = "vision_msgs/msg/Detection2DArray";
 
@@ -52,6 +51,8 @@ pub enum ExternalError {
     Topics(String),
     #[error("cannot write detections {path}: {message}")]
     Write { path: PathBuf, message: String },
+    #[error(transparent)]
+    Bag(#[from] crate::input::bag::BagError),
 }
 
 // vision_msgs/msg/Detection2DArray (vision_msgs 4.x, ROS 2 Humble), fields in definition
@@ -285,12 +286,12 @@ impl ExternalBoxes {
         cameras: &[CameraPlan],
         class_names: &[String],
         keep: &[String],
-    ) -> Result<Self, Error> {
+    ) -> Result<Self, ExternalError> {
         let checker = Checker::new(cameras, class_names, keep);
         match (&cfg.file, &cfg.topics) {
-            (Some(path), _) => Ok(Self::from_file(path, &checker)?),
+            (Some(path), _) => Self::from_file(path, &checker),
             (None, Some(map)) => Self::from_topics(bag, map, &checker),
-            (None, None) => Err(ExternalError::Topics("no file and no topics".into()).into()),
+            (None, None) => Err(ExternalError::Topics("no file and no topics".into())),
         }
     }
 
@@ -359,7 +360,7 @@ impl ExternalBoxes {
         bag: &Bag,
         map: &BTreeMap<String, String>,
         checker: &Checker<'_>,
-    ) -> Result<Self, Error> {
+    ) -> Result<Self, ExternalError> {
         let det_topics: Vec<String> = bag
             .topics()?
             .into_iter()
@@ -367,7 +368,7 @@ impl ExternalBoxes {
             .map(|t| t.name)
             .collect();
         let cams = checker.cameras;
-        let topics_err = |m: String| Error::from(ExternalError::Topics(m));
+        let topics_err = ExternalError::Topics;
         if det_topics.is_empty() {
             return Err(topics_err(format!(
                 "the bag has no {DETECTION2D_ARRAY} topic"
@@ -391,29 +392,18 @@ impl ExternalBoxes {
             chosen.iter().flatten().cloned().collect()
         };
         let mut msgs_of: BTreeMap<String, Vec<Detection2DArray>> = BTreeMap::new();
-        let mut failure: Option<ExternalError> = None;
         let mut counts: HashMap<String, usize> = HashMap::new();
-        bag.read(&wanted, |m| -> Result<(), Error> {
+        bag.read(&wanted, |m| -> Result<(), ExternalError> {
             let index = counts.entry(m.topic.to_string()).or_default();
             *index += 1;
-            match msgs::decode::<Detection2DArray>("vision_msgs/msg/Detection2DArray", m.data) {
-                Ok(a) => {
-                    msgs_of.entry(m.topic.to_string()).or_default().push(a);
-                    Ok(())
-                }
-                Err(e) => {
-                    failure = Some(ExternalError::Message {
-                        topic: m.topic.to_string(),
-                        index: *index - 1,
-                        message: e.to_string(),
-                    });
-                    Err(Error::Canceled)
-                }
-            }
-        })
-        .map_err(|e| match failure.take() {
-            Some(f) => f.into(),
-            None => e,
+            let a = msgs::decode::<Detection2DArray>("vision_msgs/msg/Detection2DArray", m.data)
+                .map_err(|e| ExternalError::Message {
+                    topic: m.topic.to_string(),
+                    index: *index - 1,
+                    message: e.to_string(),
+                })?;
+            msgs_of.entry(m.topic.to_string()).or_default().push(a);
+            Ok(())
         })?;
         if map.is_empty() {
             // Pairing by convention: the topic whose arrays carry the image's frame_id, else
@@ -496,8 +486,7 @@ impl ExternalBoxes {
                         return Err(msg_err(format!(
                             "detection {j}: rotated boxes (theta {}) are not supported",
                             d.bbox.center.theta
-                        ))
-                        .into());
+                        )));
                     }
                     let (cx, cy) = (d.bbox.center.position.x, d.bbox.center.position.y);
                     let (hw, hh) = (d.bbox.size_x / 2.0, d.bbox.size_y / 2.0);

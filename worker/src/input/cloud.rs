@@ -1,6 +1,6 @@
 //! PointCloud2 → a flat cloud of xyz + intensity, for any field layout.
 
-use crate::msgs::{datatype, PointCloud2, PointField};
+use crate::input::msgs::{datatype, PointCloud2, PointField};
 
 /// One LiDAR sweep. Points keep the row order of the message: index `i` here is the
 /// contract's `point` column. Points with a non-finite coordinate stay in place (they are
@@ -206,7 +206,7 @@ pub fn decode_cloud(msg: &PointCloud2) -> Result<Cloud, CloudError> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::msgs::Header;
+    use crate::input::msgs::Header;
 
     fn xyz_fields() -> Vec<PointField> {
         ["x", "y", "z"]

@@ -1,17 +1,18 @@
 //! The first pass over a bag: choose the topics, read the calibration, order the sweeps and
 //! pair each with the nearest image of every camera. Only message headers are decoded here.
 
+pub mod part;
+
 use std::collections::{BTreeMap, HashSet};
 
 use nalgebra::Isometry3;
 use serde::Deserialize;
 
-use crate::bag::{Bag, TopicInfo};
+use crate::calib::file::{self as calib_file, Entry, RunCamera};
 use crate::calib::{CameraCalib, CameraModel, TfTree};
-use crate::calib_file::{self, Entry, RunCamera};
 use crate::config::{CameraMode, Config};
-use crate::msgs::{self, types, CameraInfo, HeaderOnly, TFMessage};
-use crate::Error;
+use crate::input::bag::{Bag, TopicInfo};
+use crate::input::msgs::{self, types, CameraInfo, HeaderOnly, TFMessage};
 
 /// One camera of the run.
 #[derive(Debug, Clone)]
@@ -75,7 +76,7 @@ pub struct Plan {
     pub frame_of_cloud: Vec<u32>,
     pub frames: Vec<FramePlan>,
     pub topics: Vec<TopicInfo>,
-    /// In a part of a split run: its window, read instead of the whole bag (`crate::split`).
+    /// In a part of a split run: its window, read instead of the whole bag (`crate::run::split`).
     pub window: Option<Window>,
 }
 
@@ -89,7 +90,7 @@ pub struct Window {
 }
 
 impl Window {
-    pub fn of(part: &crate::split::Part) -> Window {
+    pub fn of(part: &crate::plan::part::Part) -> Window {
         Window {
             clouds: part.clouds,
             images: part.images,
@@ -124,6 +125,28 @@ pub fn camera_info_topic_for(image_topic: &str) -> String {
         Some(i) => format!("{}/camera_info", &t[..i]),
     }
 }
+
+/// Why a bag cannot be planned: what it lacks, or what of it cannot be read.
+#[derive(Debug, thiserror::Error)]
+pub enum PlanError {
+    #[error(transparent)]
+    Bag(#[from] crate::input::bag::BagError),
+    #[error("{topic}: {source}")]
+    Decode {
+        topic: String,
+        #[source]
+        source: msgs::DecodeError,
+    },
+    #[error(transparent)]
+    Calib(#[from] crate::calib::CalibError),
+    #[error(transparent)]
+    CalibFile(#[from] calib_file::CalibFileError),
+    /// The bag lacks what the run needs (no LiDAR topic, no camera, no CameraInfo, ...).
+    #[error("{0}")]
+    Topics(String),
+}
+
+type Error = PlanError;
 
 fn decode_err(topic: &str) -> impl FnOnce(msgs::DecodeError) -> Error + '_ {
     move |source| Error::Decode {
@@ -162,7 +185,7 @@ pub fn plan(bag: &Bag, cfg: &Config) -> Result<Plan, Error> {
 pub fn plan_part(
     bag: &Bag,
     cfg: &Config,
-    part: Option<&crate::split::Part>,
+    part: Option<&crate::plan::part::Part>,
 ) -> Result<Plan, Error> {
     let window = part.map(Window::of);
     let topics = bag.topics()?;
@@ -316,7 +339,7 @@ pub fn plan_part(
     let mut cam_info: BTreeMap<String, CameraInfo> = BTreeMap::new();
     let mut tf = TfTree::default();
     let mut img_log: Vec<Vec<u64>> = vec![Vec::new(); camera_topics.len()];
-    let mut handle = |m: crate::bag::MessageRef<'_>| -> Result<(), Error> {
+    let mut handle = |m: crate::input::bag::MessageRef<'_>| -> Result<(), Error> {
         if m.topic == lidar_topic {
             let h: HeaderOnly =
                 msgs::decode(types::POINT_CLOUD2, m.data).map_err(decode_err(m.topic))?;
@@ -365,12 +388,12 @@ pub fn plan_part(
     match (part, window) {
         (Some(part), Some(w)) => {
             for c in &part.context {
-                handle(crate::bag::MessageRef {
+                handle(crate::input::bag::MessageRef {
                     topic: &c.topic,
                     type_name: &c.type_name,
                     log_time: c.log_time,
                     data: &c.data,
-                    wire: crate::bag::Wire::Cdr,
+                    wire: crate::input::bag::Wire::Cdr,
                 })?;
             }
             let mut own: HashSet<String> = camera_topics.iter().map(|t| t.name.clone()).collect();

@@ -1,10 +1,13 @@
 //! Calibration: the TF tree (extrinsics) and camera models (intrinsics + lens distortion).
 
+pub mod file;
+pub mod rectify;
+
 use std::collections::{HashMap, HashSet};
 
 use nalgebra::{Isometry3, Matrix3x4, Point3, Quaternion, Translation3, UnitQuaternion};
 
-use crate::msgs::{CameraInfo, TransformStamped};
+use crate::input::msgs::{CameraInfo, TransformStamped};
 
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum CalibError {
@@ -601,7 +604,7 @@ impl CameraCalib {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::msgs::{Header, Quaternion as Q, Time, Transform, Vector3};
+    use crate::input::msgs::{Header, Quaternion as Q, Time, Transform, Vector3};
 
     fn tf(parent: &str, child: &str, stamp: i64, t: [f64; 3], yaw: f64) -> TransformStamped {
         let (s, c) = (yaw / 2.0).sin_cos();

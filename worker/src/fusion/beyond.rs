@@ -6,9 +6,9 @@
 use std::collections::HashMap;
 use std::hash::BuildHasherDefault;
 
-use crate::boxfit::{convex_hull, min_area_rect, SizePrior};
-use crate::cluster::{euclidean, CellHasher, Radius};
-use crate::ground::Ground;
+use crate::fusion::boxfit::{convex_hull, min_area_rect, SizePrior};
+use crate::fusion::cluster::{euclidean, CellHasher, Radius};
+use crate::fusion::ground::Ground;
 
 /// Whether a 2D box reaches the edge of its `width` × `height` image (within `margin` px):
 /// the object may go on past it.
@@ -34,7 +34,7 @@ pub struct Pool<'a> {
 
 /// The free, non-ground points outside the camera's image that are connected to `object`
 /// (chains of neighbours within the clustering radius) and keep the object within the class
-/// size `prior` grown by `slack` (as the fragments of [`crate::denoise::object_points`]
+/// size `prior` grown by `slack` (as the fragments of [`crate::fusion::denoise::object_points`]
 /// are). When the connected points would make the object too large, the ones nearest the
 /// object's points inside the image are kept.
 pub fn grow_out_of_view(pool: &Pool<'_>, object: &[u32], prior: SizePrior, slack: f32) -> Vec<u32> {

@@ -387,7 +387,7 @@ impl<'de> SeqAccess<'de> for Elements<'_, 'de> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::msgs::*;
+    use crate::input::msgs::*;
 
     fn cdr_le<T: serde::Serialize>(m: &T) -> Vec<u8> {
         cdr::serialize::<_, _, cdr::CdrLe>(m, cdr::Infinite).unwrap()
