@@ -6,4 +6,4 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 iterations="${1:?usage: scripts/kill-loop.sh ITERATIONS}"
-LIDARLABEL_CRASH_ITERATIONS="$iterations" exec cargo test --test crash -- --nocapture
+LIDARLABEL_CRASH_ITERATIONS="$iterations" exec cargo test --test it -- crash:: --nocapture

@@ -28,4 +28,4 @@ for _ in $(seq 150); do
 done
 curl -sf "http://127.0.0.1:$port/" >/dev/null || { echo "moto's S3 server did not start; see target/moto.log" >&2; exit 1; }
 LIDARLABEL_TEST_POSTGRES=$pg LIDARLABEL_TEST_S3=http://127.0.0.1:$port \
-    cargo test --locked --test service --test access "$@"
+    cargo test --locked --test it "$@" -- service:: access::

@@ -1,5 +1,5 @@
 //! Helpers shared by the end-to-end tests: paths into ../shared, the dataset reader and the
-//! KITTI ground truth. Each test binary uses a different subset.
+//! KITTI ground truth. Each test module uses a different subset.
 #![allow(dead_code)]
 
 use std::collections::HashMap;

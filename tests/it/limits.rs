@@ -1,7 +1,7 @@
 //! Resource limits of the service, black box: the real binary on loopback, real uploads of the
 //! shared bags, raw TCP where a client has to misbehave (hold a body open, stall, lie).
 
-mod common;
+use crate::common;
 
 use std::io::{Read, Write};
 use std::net::TcpStream;

@@ -2,7 +2,7 @@
 //! the shared models' shapes, batching) and 2D boxes from outside the run (sidecar JSON and
 //! Parquet, Detection2DArray topics) reproducing the detector run they were made from.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 use std::process::Command;

@@ -7,7 +7,7 @@
 //! Needs /usr/bin/chromium and tests/browser/node_modules (`scripts/setup-browser.sh`, which
 //! `scripts/test.sh` runs); without them the test fails and says so.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 use std::process::Command;

@@ -1,6 +1,6 @@
 //! `lidarlabel run` on the real demo bag, checked against the KITTI files and ground truth.
 
-mod common;
+use crate::common;
 
 use common::{
     bag, kitti_point_counts, kitti_velodyne, lidarlabel, read_boxes, read_frames, read_points,

@@ -5,7 +5,7 @@
 //! (`sample_info.json` `cam_instances`), so every camera has boxes and the objects that straddle
 //! two views are known to be seen by both.
 
-mod common;
+use crate::common;
 
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 

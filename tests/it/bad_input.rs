@@ -1,6 +1,6 @@
 //! Bad input: each gets a non-zero exit with a one-line reason, and nothing at --out.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 

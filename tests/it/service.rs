@@ -1,6 +1,6 @@
 //! The service, black box: the real binary on an ephemeral port, real SQLite files, real HTTP.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 use std::process::Command;

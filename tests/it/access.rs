@@ -1,7 +1,7 @@
 //! Who may do what, black box: the real `lidarlabel serve` over loopback (and on 0.0.0.0), API
 //! tokens made by the real `lidarlabel token` against the same SQLite file, real HTTP.
 
-mod common;
+use crate::common;
 
 use std::io::{BufRead, BufReader, Read};
 use std::path::Path;

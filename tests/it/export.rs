@@ -1,7 +1,7 @@
 //! Exports read back by independent readers: OpenPCDet's KITTI convention written out here,
 //! numpy, pyarrow and rosbags (Python).
 
-mod common;
+use crate::common;
 
 use std::path::Path;
 use std::process::Command;

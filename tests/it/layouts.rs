@@ -9,7 +9,7 @@
 //! through the library and its dataset compared with the plain bag's, point by point.
 
 // tests/common/mod.rs is shared by every test binary; its `!(w > 0.0)` (NaN-aware) trips this lint.
-mod common;
+use crate::common;
 
 use std::collections::{BTreeMap, HashMap};
 use std::fs::File;

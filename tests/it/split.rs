@@ -2,7 +2,7 @@
 //! bag, assembles into the dataset of one whole run; the parts read a fraction of the bag;
 //! parts that do not add up are refused.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 use std::time::Duration;

@@ -1,7 +1,7 @@
 //! `lidarlabel eval` on datasets whose right answer is known: the ground truth itself, the
 //! ground truth with every label removed, and a hand-computed two-box case.
 
-mod common;
+use crate::common;
 
 use std::path::Path;
 

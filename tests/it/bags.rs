@@ -1,6 +1,6 @@
 //! Reading the shared bags: point counts, image sizes, calibration against the KITTI files.
 
-mod common;
+use crate::common;
 
 use std::collections::HashSet;
 

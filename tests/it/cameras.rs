@@ -2,7 +2,7 @@
 //! projections against the models' equations written out here, datasets of a bag without
 //! calibration plus a file against the bag with it, and bad calibration refused by field.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 

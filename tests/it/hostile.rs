@@ -3,7 +3,7 @@
 //! and no allocation or disk use beyond the configured limits. Inputs the fuzzers found are
 //! replayed from tests/regressions/.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 use std::process::Command;

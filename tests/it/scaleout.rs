@@ -4,7 +4,7 @@
 //! `postgres://postgres@127.0.0.1:5432`, the one `.ci/run` uses) and moto (`pip install
 //! 'moto[server]'`); each test makes a database and a bucket of its own.
 
-mod common;
+use crate::common;
 
 use std::io::BufRead;
 use std::path::{Path, PathBuf};

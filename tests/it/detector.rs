@@ -1,6 +1,6 @@
 //! The Rust YOLOX port against the reference detections of shared/models/MODELS.md.
 
-mod common;
+use crate::common;
 
 use common::shared;
 use lidarlabel_worker::detect::{iou, letterbox, Detection, Detector, COCO_CLASSES};

@@ -9,7 +9,7 @@
 //! calibration of its own; the other 13 share one), pooled into one report by giving
 //! `eval` both.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 use std::process::Command;

@@ -1,6 +1,6 @@
 //! The JSON Schemas in schemas/ describe what the code reads and writes.
 
-mod common;
+use crate::common;
 
 use arrow_schema::DataType;
 use lidarlabel_worker::config::Config;

@@ -3,7 +3,7 @@
 //! names lie. Each gives the dataset of the MCAP kitti_dev bag. The compressed and split bags
 //! are written by `tests/python/write_bags.py` with the independent `rosbags` library.
 
-mod common;
+use crate::common;
 
 use std::collections::HashSet;
 use std::path::{Path, PathBuf};

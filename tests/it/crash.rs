@@ -7,7 +7,7 @@
 //! Seeded: the seed is printed; `LIDARLABEL_CRASH_SEED=N` replays a run and
 //! `LIDARLABEL_CRASH_ITERATIONS=N` sets its length (default 8; `scripts/kill-loop.sh N`).
 
-mod common;
+use crate::common;
 
 use std::collections::BTreeSet;
 use std::io::Write;
