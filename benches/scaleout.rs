@@ -11,7 +11,7 @@ use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use lidarlabel_server::store::{Database, Store};
+use lidarlabel_server::job_db::{Database, Store};
 
 fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -220,7 +220,7 @@ fn main() {
     rt.block_on(async {
         let url = fresh_database("llbench_claims");
         let store = Store::connect(&Database::Postgres(url)).await.unwrap();
-        let bag = lidarlabel_server::store::NewBag {
+        let bag = lidarlabel_server::job_db::NewBag {
             id: "bag_bench".into(),
             name: "bench".into(),
             sha256: "0".repeat(64),

@@ -28,9 +28,9 @@ use axum::response::{IntoResponse, Response};
 use sha2::{Digest, Sha256};
 use sqlx::{AnyPool, Row};
 
-use crate::api::Shared;
 use crate::error::ApiError;
-use crate::store::{now_ms, StoreError};
+use crate::job_db::{now_ms, StoreError};
+use crate::state::Shared;
 
 /// What a token allows. `Admin` includes everything `Read` allows.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]

@@ -5,8 +5,8 @@ use axum::response::{IntoResponse, Response};
 use serde::Serialize;
 use utoipa::ToSchema;
 
-use crate::storage::UploadError;
-use crate::store::StoreError;
+use crate::data_dir::UploadError;
+use crate::job_db::StoreError;
 use lidarlabel_worker::input::archive::ArchiveError;
 
 #[derive(Debug, Serialize, ToSchema)]

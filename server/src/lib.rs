@@ -4,14 +4,15 @@
 
 pub mod api;
 pub mod auth;
-pub mod blobs;
+pub mod bucket;
 pub mod config_check;
-pub mod dashboard;
-pub mod datasets;
+pub mod data_dir;
 pub mod error;
+pub mod job_db;
 pub mod queue;
-pub mod storage;
-pub mod store;
+pub mod routes;
+pub mod settings;
+pub mod state;
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -22,9 +23,9 @@ use std::time::Duration;
 use anyhow::Context;
 use lidarlabel_worker::run::jobs::WorkerOptions;
 
-use crate::api::{AppState, Limits};
-use crate::storage::{ArchiveLimits, Layout};
-use crate::store::{Database, Store};
+use crate::data_dir::{ArchiveLimits, Layout};
+use crate::job_db::{Database, Store};
+use crate::state::{AppState, Limits};
 
 /// Settings of `serve` and `worker`.
 #[derive(Debug, Clone)]
@@ -32,7 +33,7 @@ pub struct Settings {
     pub listen: SocketAddr,
     pub data_dir: PathBuf,
     /// The job store: `None` is the SQLite file in the data directory.
-    pub database: Option<store::Database>,
+    pub database: Option<job_db::Database>,
     /// Object storage for bags and outputs (`s3://…`): `None` is the data directory.
     pub storage: Option<String>,
     /// In-process worker threads (`serve`), or worker threads of a `worker` process.
@@ -74,7 +75,7 @@ pub async fn open_data(settings: &Settings) -> anyhow::Result<(Layout, Store)> {
     let mut layout = Layout::new(&settings.data_dir)
         .with_context(|| format!("data directory {}", settings.data_dir.display()))?;
     if let Some(url) = &settings.storage {
-        layout.blobs = blobs::Blobs::parse(url).with_context(|| format!("storage {url}"))?;
+        layout.blobs = bucket::Blobs::parse(url).with_context(|| format!("storage {url}"))?;
         layout
             .blobs
             .check()
@@ -103,7 +104,7 @@ async fn remove_orphans(layout: &Layout, store: &Store, grace: Duration) -> anyh
         .collect();
     for e in std::fs::read_dir(layout.root.join("bags"))?.flatten() {
         let name = e.file_name().to_string_lossy().into_owned();
-        if !known.contains(&name) && storage::is_stale(&e, grace) {
+        if !known.contains(&name) && data_dir::is_stale(&e, grace) {
             tracing::info!("removing unrecorded bag directory {name}");
             let _ = std::fs::remove_dir_all(e.path());
         }
@@ -111,7 +112,7 @@ async fn remove_orphans(layout: &Layout, store: &Store, grace: Duration) -> anyh
     let jobs: std::collections::HashSet<String> = store.job_ids().await?.into_iter().collect();
     for e in std::fs::read_dir(layout.root.join("jobs"))?.flatten() {
         let name = e.file_name().to_string_lossy().into_owned();
-        if !jobs.contains(&name) && storage::is_stale(&e, grace) {
+        if !jobs.contains(&name) && data_dir::is_stale(&e, grace) {
             let _ = std::fs::remove_dir_all(e.path());
         }
     }
@@ -244,8 +245,8 @@ pub async fn serve(settings: Settings) -> anyhow::Result<()> {
     // what no upload has touched for a while is a crash's leftover. An SQLite data directory
     // has one API server.
     let grace = match store.backend() {
-        store::Backend::Sqlite => Duration::ZERO,
-        store::Backend::Postgres => {
+        job_db::Backend::Sqlite => Duration::ZERO,
+        job_db::Backend::Postgres => {
             (settings.upload_idle_timeout * 2).max(Duration::from_secs(600))
         }
     };
@@ -267,7 +268,7 @@ pub async fn serve(settings: Settings) -> anyhow::Result<()> {
             max_concurrent_uploads: settings.max_concurrent_uploads,
             request_timeout: settings.request_timeout,
             upload_idle_timeout: settings.upload_idle_timeout,
-            disk: storage::DiskGuard {
+            disk: data_dir::DiskGuard {
                 dir: layout.root.clone(),
                 reserve: settings.disk_reserve_bytes,
             },
@@ -277,7 +278,7 @@ pub async fn serve(settings: Settings) -> anyhow::Result<()> {
         uploads_total: AtomicU64::new(0),
         auth,
     });
-    tokio::spawn(api::watch_jobs(state.clone()));
+    tokio::spawn(routes::events::watch_jobs(state.clone()));
     // Leases of jobs whose worker died are returned even when no worker is claiming.
     let reaper = store.clone();
     tokio::spawn(async move {

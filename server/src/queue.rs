@@ -10,9 +10,9 @@ use lidarlabel_worker::plan::part::Part;
 use lidarlabel_worker::run::jobs::{Claim, Control, JobQueue, JobResult, QueueError, Work};
 use lidarlabel_worker::Config;
 
-use crate::blobs::Fetch;
-use crate::storage::Layout;
-use crate::store::{Backend, ClaimKind, ClaimRow, FrameProgress, JobState, Store};
+use crate::bucket::Fetch;
+use crate::data_dir::Layout;
+use crate::job_db::{Backend, ClaimKind, ClaimRow, FrameProgress, JobState, Store};
 
 pub struct SqlQueue {
     pub store: Store,
@@ -242,7 +242,7 @@ impl SqlQueue {
             }
         };
         // Unique per cut of this job: the clock of the cut.
-        let id = crate::store::now_ms().max(0) as u64;
+        let id = crate::job_db::now_ms().max(0) as u64;
         for p in &mut cut {
             p.cut = id;
         }
@@ -380,7 +380,7 @@ impl JobQueue for SqlQueue {
                         }
                     }
                     let wall =
-                        Duration::from_millis((crate::store::now_ms() - started_at).max(0) as u64);
+                        Duration::from_millis((crate::job_db::now_ms() - started_at).max(0) as u64);
                     let out = self.layout.attempt_dir(&row.job_id, row.attempt);
                     // The bag's path as a whole run on this node would record it.
                     let bag = self.layout.abs(&row.bag_path);

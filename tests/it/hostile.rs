@@ -627,7 +627,7 @@ fn cloud_regressions_decode_without_panicking() {
 /// tests/regressions/archive/: first byte 0 tar, 1 tar.gz, 2 zip, as the `archive` target.
 #[test]
 fn archive_regressions_are_typed_errors() {
-    use lidarlabel_server::storage::{unpack_archive, ArchiveLimits, Format, UploadError};
+    use lidarlabel_server::data_dir::{unpack_archive, ArchiveLimits, Format, UploadError};
     for (name, data) in regression_inputs("archive") {
         let (&sel, rest) = data.split_first().unwrap();
         let format = [Format::Tar, Format::TarGz, Format::Zip][sel as usize % 3];

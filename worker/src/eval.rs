@@ -15,7 +15,8 @@ use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use parquet::arrow::ProjectionMask;
 use serde::Serialize;
 
-use crate::dataset::{read_candidates, CandidateRow};
+use crate::dataset::read::read_candidates;
+use crate::dataset::CandidateRow;
 use crate::detect::kitti::{self, Affine, KittiCalib, KittiError};
 
 /// Ground-truth objects with fewer points in view are not counted at box level.

@@ -21,7 +21,8 @@ use parquet::arrow::ProjectionMask;
 use crate::calib::rectify::Rectifier;
 use crate::config::CameraMode;
 use crate::config::Config;
-use crate::dataset::{read_candidates, CandidateRow};
+use crate::dataset::read::read_candidates;
+use crate::dataset::CandidateRow;
 use crate::fusion::project;
 use crate::input::bag::{Bag, BagError};
 use crate::input::image::{decode_compressed, decode_raw, RgbImage};
@@ -169,27 +170,14 @@ fn recorded_config(summary: &serde_json::Value) -> Config {
 
 fn read_frame_index(dataset: &Path) -> Result<Vec<(u64, u32, i64)>, ViewError> {
     let path = dataset.join("frames.parquet");
-    let f = File::open(&path).map_err(|e| ds_err(&path, e))?;
-    let reader = ParquetRecordBatchReaderBuilder::try_new(f)
-        .and_then(|b| b.build())
-        .map_err(|e| ds_err(&path, e))?;
     let mut out = Vec::new();
     let mut row = 0u64;
-    for batch in reader {
-        let batch = batch.map_err(|e| ds_err(&path, e))?;
-        let frame = column::<UInt32Array>(&batch, "frame", &path)?;
-        let n = column::<UInt32Array>(&batch, "num_points", &path)?;
-        let stamp = batch
-            .column_by_name("stamp_ns")
-            .and_then(|c| c.as_any().downcast_ref::<arrow_array::Int64Array>())
-            .ok_or_else(|| ds_err(&path, "no Int64 column stamp_ns"))?;
-        for i in 0..batch.num_rows() {
-            if frame.value(i) as usize != out.len() {
-                return Err(ds_err(&path, "frames are not numbered 0, 1, 2, ..."));
-            }
-            out.push((row, n.value(i), stamp.value(i)));
-            row += n.value(i) as u64;
+    for f in crate::dataset::read::read_frames(dataset).map_err(|e| ds_err(&e.path, e.message))? {
+        if f.frame as usize != out.len() {
+            return Err(ds_err(&path, "frames are not numbered 0, 1, 2, ..."));
         }
+        out.push((row, f.num_points, f.stamp_ns));
+        row += f.num_points as u64;
     }
     Ok(out)
 }
@@ -199,10 +187,7 @@ fn column<'a, T: 'static>(
     name: &str,
     path: &Path,
 ) -> Result<&'a T, ViewError> {
-    batch
-        .column_by_name(name)
-        .and_then(|c| c.as_any().downcast_ref::<T>())
-        .ok_or_else(|| ds_err(path, format!("column {name} is missing or of another type")))
+    crate::dataset::read::column(batch, name, path).map_err(|e| ds_err(path, e.message))
 }
 
 impl BagView {

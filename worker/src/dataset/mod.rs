@@ -6,6 +6,8 @@
 //! into place by [`DatasetWriter::finish`]; dropping the writer (an error, a cancel, a
 //! panic unwinding) removes the temporary directory, so `--out` never holds half a dataset.
 
+pub mod read;
+
 use std::fs::File;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -31,8 +33,6 @@ pub enum DatasetError {
         #[source]
         source: parquet::errors::ParquetError,
     },
-    #[error("reading {path}: {message}")]
-    Read { path: PathBuf, message: String },
     #[error("building {file} rows: {source}")]
     Arrow {
         file: &'static str,
@@ -547,57 +547,6 @@ impl DatasetWriter {
         drop(old);
         Ok(self.out.clone())
     }
-}
-
-/// Reads `candidates.parquet` of a dataset directory: the one reader of the table (the split
-/// assembly, the frame view and `eval` go through it).
-pub fn read_candidates(dir: &Path) -> Result<Vec<CandidateRow>, DatasetError> {
-    use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
-    let path = dir.join("candidates.parquet");
-    let err = |m: &dyn std::fmt::Display| DatasetError::Read {
-        path: path.clone(),
-        message: m.to_string(),
-    };
-    let file = File::open(&path).map_err(|e| err(&e))?;
-    let reader = ParquetRecordBatchReaderBuilder::try_new(file)
-        .and_then(|b| b.build())
-        .map_err(|e| err(&e))?;
-    let mut out = Vec::new();
-    for b in reader {
-        let b = b.map_err(|e| err(&e))?;
-        fn col<'a, T: 'static>(b: &'a RecordBatch, name: &str) -> Result<&'a T, String> {
-            b.column_by_name(name)
-                .and_then(|c| c.as_any().downcast_ref::<T>())
-                .ok_or_else(|| format!("no column {name} of the expected type"))
-        }
-        let u = |n| col::<UInt32Array>(&b, n).map_err(|e| err(&e));
-        let f = |n| col::<Float32Array>(&b, n).map_err(|e| err(&e));
-        let s = |n| col::<StringArray>(&b, n).map_err(|e| err(&e));
-        let (frame, instance, num_in_box, num_points) = (
-            u("frame")?,
-            u("instance")?,
-            u("num_in_box")?,
-            u("num_points")?,
-        );
-        let (camera, label, fate, reason) = (s("camera")?, s("label")?, s("fate")?, s("reason")?);
-        let (score, x1, y1, x2, y2) = (f("score")?, f("x1")?, f("y1")?, f("x2")?, f("y2")?);
-        use arrow_array::Array;
-        for i in 0..b.num_rows() {
-            out.push(CandidateRow {
-                frame: frame.value(i),
-                camera: camera.value(i).to_string(),
-                label: label.value(i).to_string(),
-                score: score.value(i),
-                bbox: [x1.value(i), y1.value(i), x2.value(i), y2.value(i)],
-                fate: fate.value(i).to_string(),
-                reason: reason.is_valid(i).then(|| reason.value(i).to_string()),
-                instance: instance.is_valid(i).then(|| instance.value(i)),
-                num_in_box: num_in_box.value(i),
-                num_points: num_points.value(i),
-            });
-        }
-    }
-    Ok(out)
 }
 
 fn sync_dir(dir: &Path) -> std::io::Result<()> {

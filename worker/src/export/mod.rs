@@ -13,7 +13,7 @@ use std::collections::{BTreeMap, HashSet};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
-use arrow_array::{Array, Float32Array, StringArray, UInt32Array};
+use arrow_array::{Array, Float32Array, UInt32Array};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use serde::{Deserialize, Serialize};
 
@@ -254,69 +254,9 @@ fn ds_err(job: &str, e: impl std::fmt::Display) -> ExportError {
     }
 }
 
+/// `boxes.parquet` of a job's dataset, its errors named by the job.
 pub fn read_boxes(job: &str, dir: &Path) -> Result<Vec<crate::dataset::BoxRow>, ExportError> {
-    let f = std::fs::File::open(dir.join("boxes.parquet")).map_err(|e| ds_err(job, e))?;
-    let reader = ParquetRecordBatchReaderBuilder::try_new(f)
-        .map_err(|e| ds_err(job, e))?
-        .build()
-        .map_err(|e| ds_err(job, e))?;
-    let mut out = Vec::new();
-    for b in reader {
-        let b = b.map_err(|e| ds_err(job, e))?;
-        let c = |n: &str| {
-            b.column_by_name(n)
-                .ok_or_else(|| ds_err(job, format!("boxes.parquet has no column {n}")))
-        };
-        let f32c = |n: &str| -> Result<Float32Array, ExportError> {
-            c(n)?
-                .as_any()
-                .downcast_ref::<Float32Array>()
-                .cloned()
-                .ok_or_else(|| ds_err(job, format!("boxes.parquet column {n} is not float32")))
-        };
-        let u32c = |n: &str| -> Result<UInt32Array, ExportError> {
-            c(n)?
-                .as_any()
-                .downcast_ref::<UInt32Array>()
-                .cloned()
-                .ok_or_else(|| ds_err(job, format!("boxes.parquet column {n} is not uint32")))
-        };
-        let strc = |n: &str| -> Result<StringArray, ExportError> {
-            c(n)?
-                .as_any()
-                .downcast_ref::<StringArray>()
-                .cloned()
-                .ok_or_else(|| ds_err(job, format!("boxes.parquet column {n} is not utf8")))
-        };
-        let (frame, inst, np) = (u32c("frame")?, u32c("instance")?, u32c("num_points")?);
-        let (label, camera) = (strc("label")?, strc("camera")?);
-        let fs: Vec<Float32Array> = [
-            "score", "x", "y", "z", "length", "width", "height", "yaw", "x1", "y1", "x2", "y2",
-        ]
-        .iter()
-        .map(|n| f32c(n))
-        .collect::<Result<_, _>>()?;
-        for i in 0..b.num_rows() {
-            out.push(crate::dataset::BoxRow {
-                frame: frame.value(i),
-                instance: inst.value(i),
-                label: label.value(i).to_string(),
-                score: fs[0].value(i),
-                xyz: [fs[1].value(i), fs[2].value(i), fs[3].value(i)],
-                lwh: [fs[4].value(i), fs[5].value(i), fs[6].value(i)],
-                yaw: fs[7].value(i),
-                num_points: np.value(i),
-                camera: camera.value(i).to_string(),
-                bbox: [
-                    fs[8].value(i),
-                    fs[9].value(i),
-                    fs[10].value(i),
-                    fs[11].value(i),
-                ],
-            });
-        }
-    }
-    Ok(out)
+    crate::dataset::read::read_boxes(dir).map_err(|e| ds_err(job, e))
 }
 
 impl FrameReader {

@@ -21,7 +21,8 @@ use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use serde::Deserialize;
 
 use crate::config::Config;
-use crate::dataset::{BoxRow, DatasetWriter, FrameRow};
+use crate::dataset::read::{read_boxes, read_candidates, read_frames};
+use crate::dataset::{BoxRow, DatasetWriter};
 use crate::input::bag::Bag;
 use crate::input::msgs::types;
 use crate::plan::part::{ContextMessage, Part, PartRecord, MAX_PARTS, PART_RECORD};
@@ -172,6 +173,8 @@ pub enum AssembleError {
     Part { path: PathBuf, message: String },
     #[error(transparent)]
     Dataset(#[from] crate::dataset::DatasetError),
+    #[error(transparent)]
+    Read(#[from] crate::dataset::read::ReadError),
 }
 
 fn part_err(path: &Path, e: impl std::fmt::Display) -> AssembleError {
@@ -179,85 +182,6 @@ fn part_err(path: &Path, e: impl std::fmt::Display) -> AssembleError {
         path: path.to_path_buf(),
         message: e.to_string(),
     }
-}
-
-/// The rows of a Parquet table of a part, batch by batch.
-fn batches(dir: &Path, name: &str) -> Result<Vec<arrow_array::RecordBatch>, AssembleError> {
-    let path = dir.join(name);
-    let file = File::open(&path).map_err(|e| part_err(&path, e))?;
-    ParquetRecordBatchReaderBuilder::try_new(file)
-        .and_then(|b| b.build())
-        .map_err(|e| part_err(&path, e))?
-        .collect::<Result<Vec<_>, _>>()
-        .map_err(|e| part_err(&path, e))
-}
-
-fn col<'a, T: 'static>(
-    b: &'a arrow_array::RecordBatch,
-    name: &str,
-    path: &Path,
-) -> Result<&'a T, AssembleError> {
-    b.column_by_name(name)
-        .and_then(|c| c.as_any().downcast_ref::<T>())
-        .ok_or_else(|| part_err(path, format!("no column {name} of the expected type")))
-}
-
-fn read_frames(dir: &Path) -> Result<Vec<FrameRow>, AssembleError> {
-    use arrow_array::{Int64Array, UInt32Array};
-    let path = dir.join("frames.parquet");
-    let mut out = Vec::new();
-    for b in batches(dir, "frames.parquet")? {
-        let frame = col::<UInt32Array>(&b, "frame", &path)?;
-        let stamp = col::<Int64Array>(&b, "stamp_ns", &path)?;
-        let np = col::<UInt32Array>(&b, "num_points", &path)?;
-        let nl = col::<UInt32Array>(&b, "num_labelled", &path)?;
-        let nr = col::<UInt32Array>(&b, "num_removed", &path)?;
-        for i in 0..b.num_rows() {
-            out.push(FrameRow {
-                frame: frame.value(i),
-                stamp_ns: stamp.value(i),
-                num_points: np.value(i),
-                num_labelled: nl.value(i),
-                num_removed: nr.value(i),
-            });
-        }
-    }
-    Ok(out)
-}
-
-fn read_boxes(dir: &Path) -> Result<Vec<BoxRow>, AssembleError> {
-    use arrow_array::{Float32Array, StringArray, UInt32Array};
-    let path = dir.join("boxes.parquet");
-    let mut out = Vec::new();
-    for b in batches(dir, "boxes.parquet")? {
-        let u = |n| col::<UInt32Array>(&b, n, &path);
-        let f = |n| col::<Float32Array>(&b, n, &path);
-        let s = |n| col::<StringArray>(&b, n, &path);
-        let (frame, instance, num_points) = (u("frame")?, u("instance")?, u("num_points")?);
-        let (label, camera) = (s("label")?, s("camera")?);
-        let fs: Vec<&Float32Array> = [
-            "score", "x", "y", "z", "length", "width", "height", "yaw", "x1", "y1", "x2", "y2",
-        ]
-        .into_iter()
-        .map(f)
-        .collect::<Result<_, _>>()?;
-        for i in 0..b.num_rows() {
-            let v = |k: usize| fs[k].value(i);
-            out.push(BoxRow {
-                frame: frame.value(i),
-                instance: instance.value(i),
-                label: label.value(i).to_string(),
-                score: v(0),
-                xyz: [v(1), v(2), v(3)],
-                lwh: [v(4), v(5), v(6)],
-                yaw: v(7),
-                num_points: num_points.value(i),
-                camera: camera.value(i).to_string(),
-                bbox: [v(8), v(9), v(10), v(11)],
-            });
-        }
-    }
-    Ok(out)
 }
 
 fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T, AssembleError> {
@@ -516,7 +440,7 @@ pub fn assemble(
         }
         let frames = read_frames(dir)?;
         let boxes = read_boxes(dir)?;
-        let candidates = crate::dataset::read_candidates(dir)?;
+        let candidates = read_candidates(dir)?;
         if frames.len() != record.frames.len() {
             return Err(part_err(dir, "frames.parquet and part.json disagree"));
         }

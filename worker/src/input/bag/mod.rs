@@ -17,12 +17,18 @@ use std::collections::{BTreeMap, HashMap, HashSet};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use mcap::sans_io::indexed_reader::{IndexedReadEvent, IndexedReader, IndexedReaderOptions};
 use memmap2::Mmap;
 
 use crate::input::msgs::{self, DecodeError};
 pub use crate::input::wire::Wire;
 use crate::input::{db3, ros1};
+
+mod mcap_file;
+mod ranges;
+
+use self::mcap_file::{linear_messages, mcap_type_name, plain_summary, read_mcap};
+use self::ranges::first_bound;
+pub use self::ranges::{mcap_chunk_records, mcap_split_records, mcap_window_records};
 
 #[derive(Debug, thiserror::Error)]
 pub enum BagError {
@@ -160,356 +166,11 @@ struct Rosbag2Info {
     custom_data: Option<BTreeMap<String, String>>,
 }
 
-fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> BagError + '_ {
+pub(super) fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> BagError + '_ {
     move |source| BagError::Io {
         path: path.to_path_buf(),
         source,
     }
-}
-
-/// Every message of an MCAP file in file order, without its summary: what `mcap::MessageStream`
-/// does, done here because mcap 0.26 panics on hostile input there: it reads the records
-/// inside a chunk with no length limit, so a record declaring a length near 2^64 overflows its
-/// arithmetic, and it parses every record, of which a short attachment slices out of bounds
-/// (both found by `fuzz/bag`; `tests/regressions/bag/`). File records are read with the file's length as the
-/// limit, a chunk's records with its decompressed length; a chunk's declared size is capped
-/// at [`ros1::MAX_CHUNK`] before anything is allocated.
-fn linear_messages<E: From<BagError>>(
-    path: &Path,
-    buf: &[u8],
-    mut f: impl FnMut(&Arc<mcap::Channel<'static>>, u64, &[u8]) -> Result<(), E>,
-) -> Result<(), E> {
-    use mcap::records::Record;
-    use std::borrow::Cow;
-    let err = |source: mcap::McapError| BagError::Mcap {
-        path: path.to_path_buf(),
-        source,
-    };
-    let mut schemas: HashMap<u16, Arc<mcap::Schema<'static>>> = HashMap::new();
-    let mut channels: HashMap<u16, Arc<mcap::Channel<'static>>> = HashMap::new();
-    let mut handle = |rec: Record<'_>| -> Result<(), E> {
-        match rec {
-            Record::Schema { header, data } => {
-                schemas.insert(
-                    header.id,
-                    Arc::new(mcap::Schema {
-                        id: header.id,
-                        name: header.name,
-                        encoding: header.encoding,
-                        data: Cow::Owned(data.into_owned()),
-                    }),
-                );
-            }
-            Record::Channel(c) => {
-                let schema =
-                    match c.schema_id {
-                        0 => None,
-                        id => Some(schemas.get(&id).cloned().ok_or_else(|| {
-                            err(mcap::McapError::UnknownSchema(c.topic.clone(), id))
-                        })?),
-                    };
-                channels.insert(
-                    c.id,
-                    Arc::new(mcap::Channel {
-                        id: c.id,
-                        topic: c.topic,
-                        schema,
-                        message_encoding: c.message_encoding,
-                        metadata: c.metadata,
-                    }),
-                );
-            }
-            Record::Message { header, data } => {
-                let c = channels.get(&header.channel_id).ok_or_else(|| {
-                    err(mcap::McapError::UnknownChannel(
-                        header.sequence,
-                        header.channel_id,
-                    ))
-                })?;
-                f(c, header.log_time, &data)?;
-            }
-            _ => {}
-        }
-        Ok(())
-    };
-    use mcap::records::op;
-    use mcap::sans_io::LinearReaderOptions;
-    // Only the records read here are parsed: mcap's parser panics on some others (an
-    // attachment shorter than its own header slices out of bounds; fuzz/bag again).
-    let wanted = |opcode: u8| matches!(opcode, op::SCHEMA | op::CHANNEL | op::MESSAGE);
-    let file = LinearReaderOptions::default()
-        .with_record_length_limit(buf.len())
-        .with_emit_chunks(true);
-    raw_records::<E>(path, buf, file, |opcode, body| {
-        match opcode {
-            op::CHUNK => {
-                let Record::Chunk { header, data } =
-                    mcap::parse_record(opcode, body).map_err(err)?
-                else {
-                    return Ok(true);
-                };
-                let raw = decompress_chunk(&header, &data).map_err(err)?;
-                // A chunk inside a chunk is emitted whole (and skipped), never read as one.
-                let inner = LinearReaderOptions::default()
-                    .with_skip_start_magic(true)
-                    .with_skip_end_magic(true)
-                    .with_emit_chunks(true)
-                    .with_record_length_limit(raw.len());
-                raw_records::<E>(path, &raw, inner, |opcode, body| {
-                    if wanted(opcode) {
-                        handle(mcap::parse_record(opcode, body).map_err(err)?)?;
-                    }
-                    Ok(true)
-                })?;
-            }
-            // The summary repeats schemas and channels; nothing after it is a message.
-            op::DATA_END => return Ok(false),
-            o if wanted(o) => handle(mcap::parse_record(opcode, body).map_err(err)?)?,
-            _ => {}
-        }
-        Ok(true)
-    })?;
-    Ok(())
-}
-
-/// Checks that an MCAP's summary section holds only summary records, each within the section,
-/// before `mcap::Summary::read` parses it: mcap 0.26 reads a chunk record found there as a
-/// chunk and underflows its arithmetic on one whose record runs past the chunk (a panic, found
-/// by `fuzz/bag`). Files without a footer or summary are left to mcap's own errors.
-fn plain_summary(map: &[u8]) -> Result<(), String> {
-    use mcap::records::op;
-    const FOOTER: usize = 1 + 8 + 8 + 8 + 4 + 8;
-    let n = map.len();
-    if n < 8 + FOOTER || map[n - FOOTER] != op::FOOTER {
-        return Ok(());
-    }
-    let u64_at = |i: usize| u64::from_le_bytes(map[i..i + 8].try_into().expect("8 bytes"));
-    let start = u64_at(n - FOOTER + 9);
-    let end = (n - FOOTER) as u64;
-    if start == 0 {
-        return Ok(());
-    }
-    if start < 8 || start > end {
-        return Err(format!(
-            "summary section starts at {start}, outside the file"
-        ));
-    }
-    let mut pos = start;
-    while pos < end {
-        if end - pos < 9 {
-            return Err(format!("summary record at {pos} is cut off"));
-        }
-        let opcode = map[pos as usize];
-        let len = u64_at(pos as usize + 1);
-        if len > end - pos - 9 {
-            return Err(format!(
-                "summary record at {pos} runs past the summary section"
-            ));
-        }
-        let summary_kind = matches!(
-            opcode,
-            op::SCHEMA
-                | op::CHANNEL
-                | op::CHUNK_INDEX
-                | op::ATTACHMENT_INDEX
-                | op::METADATA_INDEX
-                | op::STATISTICS
-                | op::SUMMARY_OFFSET
-        ) || opcode >= 0x80;
-        if !summary_kind {
-            return Err(format!(
-                "record with opcode {opcode:#04x} in the summary section"
-            ));
-        }
-        pos += 9 + len;
-    }
-    Ok(())
-}
-
-/// Calls `f` with the opcode and body of each record of `buf`, read by mcap's sans-io reader
-/// (bounded by `opts`' record length limit), until `f` returns false.
-fn raw_records<E: From<BagError>>(
-    path: &Path,
-    buf: &[u8],
-    opts: mcap::sans_io::LinearReaderOptions,
-    mut f: impl FnMut(u8, &[u8]) -> Result<bool, E>,
-) -> Result<(), E> {
-    use mcap::sans_io::LinearReadEvent;
-    let mut reader = mcap::sans_io::LinearReader::new_with_options(opts);
-    let mut rest = buf;
-    while let Some(event) = reader.next_event() {
-        let event = event.map_err(|source| BagError::Mcap {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        match event {
-            LinearReadEvent::ReadRequest(need) => {
-                let n = need.min(rest.len());
-                reader.insert(n).copy_from_slice(&rest[..n]);
-                reader.notify_read(n);
-                rest = &rest[n..];
-            }
-            LinearReadEvent::Record { data, opcode } => {
-                if !f(opcode, data)? {
-                    break;
-                }
-            }
-        }
-    }
-    Ok(())
-}
-
-/// A chunk's records, decompressed to exactly the size its header declares.
-fn decompress_chunk<'a>(
-    header: &mcap::records::ChunkHeader,
-    data: &'a [u8],
-) -> Result<std::borrow::Cow<'a, [u8]>, mcap::McapError> {
-    use std::io::Read;
-    let size = header.uncompressed_size;
-    if size > ros1::MAX_CHUNK {
-        return Err(mcap::McapError::ChunkBufferTooLarge(size));
-    }
-    let out = match header.compression.as_str() {
-        "" => std::borrow::Cow::Borrowed(data),
-        "zstd" => std::borrow::Cow::Owned(
-            zstd::bulk::decompress(data, size as usize)
-                .map_err(|e| mcap::McapError::DecompressionError(e.to_string()))?,
-        ),
-        "lz4" => {
-            let mut out = Vec::new();
-            lz4::Decoder::new(data)
-                .map_err(|e| mcap::McapError::DecompressionError(e.to_string()))?
-                .take(size)
-                .read_to_end(&mut out)
-                .map_err(|e| mcap::McapError::DecompressionError(e.to_string()))?;
-            std::borrow::Cow::Owned(out)
-        }
-        other => return Err(mcap::McapError::UnsupportedCompression(other.into())),
-    };
-    if out.len() as u64 != size {
-        return Err(mcap::McapError::DecompressionError(format!(
-            "chunk declares {size} bytes, decompresses to {}",
-            out.len()
-        )));
-    }
-    Ok(out)
-}
-
-/// The byte ranges of an MCAP file that [`Bag::read`] touches besides its head, summary and
-/// footer: the chunk records its chunk index lists, as (offset, length). `path` needs only its
-/// first 8 bytes, its summary section and its footer to be there (the rest may be a hole of a
-/// sparse file), so a bag in object storage can be fetched by ranges: those parts first, then
-/// these. `None` when the file has no chunk index or no statistics (it is then read from end
-/// to end).
-pub fn mcap_chunk_records(path: &Path) -> Result<Option<Vec<(u64, u64)>>, BagError> {
-    let file = std::fs::File::open(path).map_err(io_err(path))?;
-    // SAFETY: read-only map of a file this process just wrote; see `Bag::open`.
-    let map = unsafe { Mmap::map(&file) }.map_err(io_err(path))?;
-    let summary = mcap::Summary::read(&map).map_err(|source| BagError::Mcap {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    // Without statistics `Bag::topics` counts messages by reading the file from end to end,
-    // so such a file must be fetched whole.
-    Ok(summary
-        .filter(|s| !s.chunk_indexes.is_empty() && s.stats.is_some())
-        .map(|s| {
-            s.chunk_indexes
-                .iter()
-                .map(|c| (c.chunk_start_offset, c.chunk_length))
-                .collect()
-        }))
-}
-
-/// A chunk's message index records (every channel's), as (offset, length): they lie right
-/// after the chunk and give each message's log time without reading the chunk.
-fn message_index_range(c: &mcap::records::ChunkIndex) -> Option<(u64, u64)> {
-    let start = c.message_index_offsets.values().min()?;
-    Some((*start, c.message_index_length))
-}
-
-/// The chunks a part of a split run reads (see `crate::run::split`): those whose log times overlap
-/// `first..=last`, as (offset, length). `None` as for [`mcap_chunk_records`].
-pub fn mcap_window_records(
-    path: &Path,
-    first: u64,
-    last: u64,
-) -> Result<Option<Vec<(u64, u64)>>, BagError> {
-    Ok(indexed_summary(path)?.map(|s| {
-        s.chunk_indexes
-            .iter()
-            .filter(|c| c.message_end_time >= first && c.message_start_time <= last)
-            .map(|c| (c.chunk_start_offset, c.chunk_length))
-            .collect()
-    }))
-}
-
-/// What splitting a bag reads (see `crate::run::split`), as (offset, length): every chunk's message
-/// index records, the chunks holding `/tf_static`, and for each CameraInfo topic the chunks
-/// that can hold its first message. `None` as for [`mcap_chunk_records`].
-pub fn mcap_split_records(path: &Path) -> Result<Option<Vec<(u64, u64)>>, BagError> {
-    let Some(s) = indexed_summary(path)? else {
-        return Ok(None);
-    };
-    // A chunk without message indexes cannot be cut from the index: the bag is labelled whole.
-    if s.chunk_indexes
-        .iter()
-        .any(|c| c.message_index_offsets.is_empty())
-    {
-        return Ok(None);
-    }
-    let mut out: Vec<(u64, u64)> = s
-        .chunk_indexes
-        .iter()
-        .filter_map(message_index_range)
-        .collect();
-    for c in s.channels.values() {
-        let info = c.schema.as_ref().map(|s| s.name.as_str()) == Some(msgs::types::CAMERA_INFO)
-            || c.schema.as_ref().map(|s| s.name.as_str()) == Some("sensor_msgs/CameraInfo");
-        if c.topic == "/tf_static" {
-            out.extend(chunks_with(&s, c.id, u64::MAX));
-        } else if info {
-            if let Some(bound) = first_bound(&s, c.id) {
-                out.extend(chunks_with(&s, c.id, bound));
-            }
-        }
-    }
-    Ok(Some(out))
-}
-
-/// The summary of an MCAP file read by ranges: `None` without a chunk index or statistics.
-fn indexed_summary(path: &Path) -> Result<Option<mcap::Summary>, BagError> {
-    let file = std::fs::File::open(path).map_err(io_err(path))?;
-    // SAFETY: read-only map of a file this process just wrote; see `Bag::open`.
-    let map = unsafe { Mmap::map(&file) }.map_err(io_err(path))?;
-    plain_summary(&map).map_err(|message| BagError::McapSummary {
-        path: path.to_path_buf(),
-        message,
-    })?;
-    let summary = mcap::Summary::read(&map).map_err(|source| BagError::Mcap {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    Ok(summary.filter(|s| !s.chunk_indexes.is_empty() && s.stats.is_some()))
-}
-
-/// The chunks holding channel `id` that start at or before `until`.
-fn chunks_with(s: &mcap::Summary, id: u16, until: u64) -> Vec<(u64, u64)> {
-    s.chunk_indexes
-        .iter()
-        .filter(|c| c.message_index_offsets.contains_key(&id) && c.message_start_time <= until)
-        .map(|c| (c.chunk_start_offset, c.chunk_length))
-        .collect()
-}
-
-/// A log time no earlier than channel `id`'s first message: the earliest end of a chunk
-/// holding it (every such chunk has one of its messages at or before its end).
-fn first_bound(s: &mcap::Summary, id: u16) -> Option<u64> {
-    s.chunk_indexes
-        .iter()
-        .filter(|c| c.message_index_offsets.contains_key(&id))
-        .map(|c| c.message_end_time)
-        .min()
 }
 
 impl Bag {
@@ -892,7 +553,7 @@ impl Bag {
 
 /// The name a ROS 1 type is handed out under: the ROS 2 name for the types that are
 /// re-encoded as CDR, the ROS 1 name for the others (whose payload stays ROS 1).
-fn ros1_type_name(ros1_type: &str) -> String {
+pub(super) fn ros1_type_name(ros1_type: &str) -> String {
     let ros2 = msgs::ros2_type_name(ros1_type);
     if msgs::ros2_definition(&ros2).is_some() {
         ros2
@@ -901,18 +562,9 @@ fn ros1_type_name(ros1_type: &str) -> String {
     }
 }
 
-fn mcap_type_name(c: &mcap::Channel<'_>) -> String {
-    let name = c.schema.as_ref().map(|s| s.name.as_str()).unwrap_or("");
-    if c.message_encoding == "ros1" {
-        ros1_type_name(name)
-    } else {
-        name.to_string()
-    }
-}
-
 /// Hands a ROS 1 message on: re-encoded as CDR for the types the pipeline reads, as it is
 /// (with its ROS 1 type name) for the others.
-fn emit_ros1<E: From<BagError>>(
+pub(super) fn emit_ros1<E: From<BagError>>(
     topic: &str,
     ros1_type: &str,
     log_time: u64,
@@ -942,80 +594,4 @@ fn emit_ros1<E: From<BagError>>(
             wire: Wire::Ros1,
         }),
     }
-}
-
-fn read_mcap<E: From<BagError>>(
-    path: &Path,
-    file: &McapFile,
-    topics: &HashSet<String>,
-    first: u64,
-    last: u64,
-    f: &mut impl FnMut(MessageRef<'_>) -> Result<(), E>,
-) -> Result<(), E> {
-    let mcap_err = |source| BagError::Mcap {
-        path: path.to_path_buf(),
-        source,
-    };
-    let mut emit = |c: &mcap::Channel<'_>, log_time: u64, data: &[u8]| -> Result<(), E> {
-        let type_name = c.schema.as_ref().map(|s| s.name.as_str()).unwrap_or("");
-        match c.message_encoding.as_str() {
-            "cdr" => f(MessageRef {
-                topic: &c.topic,
-                type_name,
-                log_time,
-                data,
-                wire: Wire::Cdr,
-            }),
-            // MCAP's ros1 profile (e.g. a ROS 1 bag converted by `mcap convert`).
-            "ros1" => emit_ros1(&c.topic, type_name, log_time, data, f),
-            other => Err(BagError::Encoding {
-                topic: c.topic.clone(),
-                encoding: other.to_string(),
-            }
-            .into()),
-        }
-    };
-    match &file.summary {
-        Some(summary) if !summary.chunk_indexes.is_empty() => {
-            let opts = IndexedReaderOptions::new()
-                .include_topics(topics.iter().cloned())
-                .starting_at(first)
-                .ending_at(last)
-                .with_record_length_limit(file.map.len());
-            let mut reader = IndexedReader::new_with_options(summary, opts).map_err(mcap_err)?;
-            while let Some(event) = reader.next_event() {
-                match event.map_err(mcap_err)? {
-                    IndexedReadEvent::ReadChunkRequest { offset, length } => {
-                        let start = offset as usize;
-                        let end = start.checked_add(length).filter(|&e| e <= file.map.len());
-                        let Some(end) = end else {
-                            return Err(mcap_err(mcap::McapError::BadIndex).into());
-                        };
-                        reader
-                            .insert_chunk_record_data(offset, &file.map[start..end])
-                            .map_err(mcap_err)?;
-                    }
-                    IndexedReadEvent::Message { header, data } => {
-                        let Some(c) = summary.channels.get(&header.channel_id) else {
-                            return Err(mcap_err(mcap::McapError::UnknownChannel(
-                                header.sequence,
-                                header.channel_id,
-                            ))
-                            .into());
-                        };
-                        emit(c, header.log_time, data)?;
-                    }
-                }
-            }
-        }
-        _ => {
-            linear_messages(path, &file.map, |c, log_time, data| {
-                if !topics.contains(&c.topic) || log_time < first || log_time > last {
-                    return Ok(());
-                }
-                emit(c, log_time, data)
-            })?;
-        }
-    }
-    Ok(())
 }

@@ -19,7 +19,7 @@ use object_store::aws::AmazonS3Builder;
 use object_store::path::Path as Key;
 use object_store::{ObjectStore, WriteMultipart};
 
-use crate::storage::Layout;
+use crate::data_dir::Layout;
 
 #[derive(Debug, thiserror::Error)]
 pub enum BlobError {
@@ -276,7 +276,7 @@ impl Blobs {
         }
         std::fs::create_dir_all(dest.parent().unwrap_or(&layout.root))?;
         let staged = staging.keep();
-        crate::storage::sync_tree(&staged)?;
+        crate::data_dir::sync_tree(&staged)?;
         if let Err(e) = std::fs::rename(&staged, &dest) {
             let _ = std::fs::remove_dir_all(&staged);
             // Another thread or process of this node fetched it meanwhile.

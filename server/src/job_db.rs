@@ -87,6 +87,27 @@ async fn migrator(files: &'static [(&'static str, &'static str)]) -> Result<Migr
     Ok(Migrator::new(Embedded(files)).await?)
 }
 
+/// The lease guard of a job: the row is still this worker's attempt, running. `$first` is the
+/// job id, then the worker and the attempt; every write of a leased job goes through it, so a
+/// worker that lost its lease changes nothing.
+fn job_held(first: usize) -> String {
+    format!(
+        "id = ${first} AND worker = ${} AND attempts = ${} AND state = 'running'",
+        first + 1,
+        first + 2
+    )
+}
+
+/// [`job_held`] of a part: job id, part, worker, attempt from `$first` on.
+fn part_held(first: usize) -> String {
+    format!(
+        "job_id = ${first} AND part = ${} AND worker = ${} AND attempts = ${} AND state = 'running'",
+        first + 1,
+        first + 2,
+        first + 3
+    )
+}
+
 pub fn now_ms() -> i64 {
     std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
@@ -1120,7 +1141,7 @@ impl Store {
     ) -> Result<bool, StoreError> {
         let now = now_ms();
         let mut tx = self.write_tx().await?;
-        let r = sqlx::query("UPDATE jobs SET worker = NULL, lease_until = NULL, parts = $1, split_by = $2, split_fetched_bytes = $3, updated_at = $4 WHERE id = $5 AND worker = $6 AND attempts = $7 AND state = 'running'")
+        let r = sqlx::query(&format!("UPDATE jobs SET worker = NULL, lease_until = NULL, parts = $1, split_by = $2, split_fetched_bytes = $3, updated_at = $4 WHERE {}", job_held(5)))
             .persistent(false)
             .bind(parts.len() as i64)
             .bind(worker)
@@ -1161,13 +1182,16 @@ impl Store {
         worker: &str,
         attempt: u32,
     ) -> Result<bool, StoreError> {
-        let r = sqlx::query("UPDATE jobs SET parts = 1, updated_at = $1 WHERE id = $2 AND worker = $3 AND attempts = $4 AND state = 'running'")
-            .bind(now_ms())
-            .bind(id)
-            .bind(worker)
-            .bind(attempt as i64)
-            .execute(&self.pool)
-            .await?;
+        let r = sqlx::query(&format!(
+            "UPDATE jobs SET parts = 1, updated_at = $1 WHERE {}",
+            job_held(2)
+        ))
+        .bind(now_ms())
+        .bind(id)
+        .bind(worker)
+        .bind(attempt as i64)
+        .execute(&self.pool)
+        .await?;
         Ok(r.rows_affected() > 0)
     }
 
@@ -1176,7 +1200,7 @@ impl Store {
     /// afresh (the cut and the assembly were not tries of a whole run).
     pub async fn unsplit(&self, id: &str, worker: &str, attempt: u32) -> Result<bool, StoreError> {
         let mut tx = self.write_tx().await?;
-        let r = sqlx::query("UPDATE jobs SET parts = 1, state = 'queued', attempts = 0, worker = NULL, lease_until = NULL, frames_done = 0, updated_at = $1 WHERE id = $2 AND worker = $3 AND attempts = $4 AND state = 'running'")
+        let r = sqlx::query(&format!("UPDATE jobs SET parts = 1, state = 'queued', attempts = 0, worker = NULL, lease_until = NULL, frames_done = 0, updated_at = $1 WHERE {}", job_held(2)))
             .bind(now_ms())
             .bind(id)
             .bind(worker)
@@ -1206,10 +1230,10 @@ impl Store {
     ) -> Result<Control, StoreError> {
         let now = now_ms();
         let q = match progress {
-            Some(_) => "UPDATE job_parts SET lease_until = $1, updated_at = $2, frames_done = $3, frames_total = $4 WHERE job_id = $5 AND part = $6 AND worker = $7 AND attempts = $8 AND state = 'running' RETURNING job_id",
-            None => "UPDATE job_parts SET lease_until = $1, updated_at = $2 WHERE job_id = $3 AND part = $4 AND worker = $5 AND attempts = $6 AND state = 'running' RETURNING job_id",
+            Some(_) => format!("UPDATE job_parts SET lease_until = $1, updated_at = $2, frames_done = $3, frames_total = $4 WHERE {} RETURNING job_id", part_held(5)),
+            None => format!("UPDATE job_parts SET lease_until = $1, updated_at = $2 WHERE {} RETURNING job_id", part_held(3)),
         };
-        let mut query = sqlx::query(q).bind(now + lease_ms).bind(now);
+        let mut query = sqlx::query(&q).bind(now + lease_ms).bind(now);
         if let Some(p) = progress {
             query = query.bind(p.done).bind(p.total);
         }
@@ -1278,7 +1302,7 @@ impl Store {
     ) -> Result<bool, StoreError> {
         let now = now_ms();
         let mut tx = self.write_tx().await?;
-        let r = sqlx::query("UPDATE job_parts SET state = 'succeeded', lease_until = NULL, result_dir = $1, fetched_bytes = $2, frames_done = COALESCE(frames_total, frames_done), updated_at = $3 WHERE job_id = $4 AND part = $5 AND worker = $6 AND attempts = $7 AND state = 'running'")
+        let r = sqlx::query(&format!("UPDATE job_parts SET state = 'succeeded', lease_until = NULL, result_dir = $1, fetched_bytes = $2, frames_done = COALESCE(frames_total, frames_done), updated_at = $3 WHERE {}", part_held(4)))
             .persistent(false)
             .bind(result_dir)
             .bind(fetched_bytes.map(|b| b as i64))
@@ -1315,7 +1339,7 @@ impl Store {
     ) -> Result<bool, StoreError> {
         let now = now_ms();
         let mut tx = self.write_tx().await?;
-        let r = sqlx::query("UPDATE job_parts SET state = 'queued', worker = NULL, lease_until = NULL, updated_at = $1 WHERE job_id = $2 AND part = $3 AND worker = $4 AND attempts = $5 AND state = 'running'")
+        let r = sqlx::query(&format!("UPDATE job_parts SET state = 'queued', worker = NULL, lease_until = NULL, updated_at = $1 WHERE {}", part_held(2)))
             .bind(now)
             .bind(id)
             .bind(part as i64)
@@ -1346,7 +1370,7 @@ impl Store {
         worker: &str,
         attempt: u32,
     ) -> Result<bool, StoreError> {
-        let r = sqlx::query("UPDATE job_parts SET state = 'queued', attempts = attempts - 1, worker = NULL, lease_until = NULL, frames_done = 0, updated_at = $1 WHERE job_id = $2 AND part = $3 AND worker = $4 AND attempts = $5 AND state = 'running'")
+        let r = sqlx::query(&format!("UPDATE job_parts SET state = 'queued', attempts = attempts - 1, worker = NULL, lease_until = NULL, frames_done = 0, updated_at = $1 WHERE {}", part_held(2)))
             .bind(now_ms())
             .bind(id)
             .bind(part as i64)
@@ -1407,7 +1431,7 @@ impl Store {
         // data format in bind parameter 5").
         let r = match binds {
             (Some(done), Some(total), Some(fps)) => {
-                sqlx::query("UPDATE jobs SET lease_until = $1, updated_at = $2, frames_done = $3, frames_total = $4, frames_per_second = $5 WHERE id = $6 AND worker = $7 AND attempts = $8 AND state = 'running' RETURNING cancel_requested")
+                sqlx::query(&format!("UPDATE jobs SET lease_until = $1, updated_at = $2, frames_done = $3, frames_total = $4, frames_per_second = $5 WHERE {} RETURNING cancel_requested", job_held(6)))
                     .bind(now + lease_ms)
                     .bind(now)
                     .bind(done)
@@ -1420,7 +1444,7 @@ impl Store {
                     .await?
             }
             _ => {
-                sqlx::query("UPDATE jobs SET lease_until = $1, updated_at = $2 WHERE id = $3 AND worker = $4 AND attempts = $5 AND state = 'running' RETURNING cancel_requested")
+                sqlx::query(&format!("UPDATE jobs SET lease_until = $1, updated_at = $2 WHERE {} RETURNING cancel_requested", job_held(3)))
                     .bind(now + lease_ms)
                     .bind(now)
                     .bind(id)
@@ -1482,7 +1506,7 @@ impl Store {
         let total = r.summary["frames"].as_i64();
         // Not a prepared statement: `fps` may be NULL, which sqlx would fix the statement's
         // parameter type to float4 with (see `control`).
-        let updated = sqlx::query("UPDATE jobs SET state = 'succeeded', worker = NULL, lease_until = NULL, summary = $1, result_dir = $2, error = NULL, frames_done = COALESCE($3, frames_done), frames_total = $4, frames_per_second = $5, finished_at = $6, updated_at = $7 WHERE id = $8 AND worker = $9 AND attempts = $10 AND state = 'running'")
+        let updated = sqlx::query(&format!("UPDATE jobs SET state = 'succeeded', worker = NULL, lease_until = NULL, summary = $1, result_dir = $2, error = NULL, frames_done = COALESCE($3, frames_done), frames_total = $4, frames_per_second = $5, finished_at = $6, updated_at = $7 WHERE {}", job_held(8)))
             .persistent(false)
             .bind(r.summary.to_string())
             .bind(result_dir)
@@ -1561,7 +1585,7 @@ impl Store {
         error: Option<&str>,
     ) -> Result<bool, StoreError> {
         let now = now_ms();
-        let r = sqlx::query("UPDATE jobs SET state = $1, error = $2, worker = NULL, lease_until = NULL, finished_at = $3, updated_at = $4 WHERE id = $5 AND worker = $6 AND attempts = $7 AND state = 'running'")
+        let r = sqlx::query(&format!("UPDATE jobs SET state = $1, error = $2, worker = NULL, lease_until = NULL, finished_at = $3, updated_at = $4 WHERE {}", job_held(5)))
             .bind(state.as_str())
             .bind(error)
             .bind(now)
@@ -1577,7 +1601,7 @@ impl Store {
     /// Hands a held job back to the queue without counting the attempt.
     pub async fn release(&self, id: &str, worker: &str, attempt: u32) -> Result<bool, StoreError> {
         // A split job's assembler hands back only the assembly: the parts stay done.
-        let r = sqlx::query(&format!("UPDATE jobs SET state = CASE WHEN {HAS_PARTS} THEN 'running' ELSE 'queued' END, attempts = attempts - 1, worker = NULL, lease_until = NULL, frames_done = CASE WHEN {HAS_PARTS} THEN frames_done ELSE 0 END, updated_at = $1 WHERE id = $2 AND worker = $3 AND attempts = $4 AND state = 'running'"))
+        let r = sqlx::query(&format!("UPDATE jobs SET state = CASE WHEN {HAS_PARTS} THEN 'running' ELSE 'queued' END, attempts = attempts - 1, worker = NULL, lease_until = NULL, frames_done = CASE WHEN {HAS_PARTS} THEN frames_done ELSE 0 END, updated_at = $1 WHERE {}", job_held(2)))
             .bind(now_ms())
             .bind(id)
             .bind(worker)

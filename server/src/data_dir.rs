@@ -14,7 +14,7 @@ use std::path::{Path, PathBuf};
 use sha2::{Digest, Sha256};
 use tokio::io::AsyncWriteExt;
 
-use crate::store::Topic;
+use crate::job_db::Topic;
 
 #[derive(Debug, thiserror::Error)]
 pub enum UploadError {
@@ -54,7 +54,7 @@ pub struct Layout {
     pub root: PathBuf,
     /// The object store behind `bags/` and `jobs/`, when there is one (then the directory is
     /// this node's cache of it).
-    pub blobs: crate::blobs::Blobs,
+    pub blobs: crate::bucket::Blobs,
 }
 
 impl Layout {
@@ -78,17 +78,17 @@ impl Layout {
     }
     /// The local path of a stored bag (`bags/<id>/...`), fetched from the object store into
     /// this node's cache first where there is one.
-    pub async fn local_bag(&self, bag_path: &str) -> Result<PathBuf, crate::blobs::BlobError> {
+    pub async fn local_bag(&self, bag_path: &str) -> Result<PathBuf, crate::bucket::BlobError> {
         let dir: Vec<&str> = bag_path.splitn(3, '/').take(2).collect();
         self.blobs
-            .local(self, &dir.join("/"), crate::blobs::Fetch::Bag)
+            .local(self, &dir.join("/"), crate::bucket::Fetch::Bag)
             .await?;
         Ok(self.abs(bag_path))
     }
     /// The local path of a committed dataset directory (`jobs/<id>/attempt-N`), likewise.
-    pub async fn local_dataset(&self, rel: &str) -> Result<PathBuf, crate::blobs::BlobError> {
+    pub async fn local_dataset(&self, rel: &str) -> Result<PathBuf, crate::bucket::BlobError> {
         self.blobs
-            .local(self, rel, crate::blobs::Fetch::Whole)
+            .local(self, rel, crate::bucket::Fetch::Whole)
             .await
     }
     pub fn attempt_dir(&self, job: &str, attempt: u32) -> String {

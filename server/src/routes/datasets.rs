@@ -13,10 +13,10 @@ use serde::{Deserialize, Serialize};
 use sqlx::Row;
 use utoipa::{IntoParams, ToSchema};
 
-use crate::api::{new_id, Shared};
+use crate::data_dir::Layout;
 use crate::error::{ApiError, ErrorBody};
-use crate::storage::Layout;
-use crate::store::{now_ms, JobState, Store, StoreError};
+use crate::job_db::{now_ms, JobState, Store, StoreError};
+use crate::state::{new_id, Shared};
 
 #[derive(Debug, Clone, Serialize, Deserialize, ToSchema, PartialEq)]
 #[serde(deny_unknown_fields)]

@@ -18,9 +18,9 @@ use utoipa::{IntoParams, ToSchema};
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
-use crate::api::Shared;
 use crate::error::{ApiError, ErrorBody};
-use crate::store::{Box3, JobState};
+use crate::job_db::{Box3, JobState};
+use crate::state::Shared;
 
 /// The dashboard's routes: `/`, `/assets/...` and the frame viewer's endpoints.
 pub fn router() -> OpenApiRouter<Shared> {
@@ -35,21 +35,45 @@ pub fn router() -> OpenApiRouter<Shared> {
 
 /// The files of `server/assets/`, served under `/assets/`.
 const ASSETS: &[(&str, &str, &[u8])] = &[
-    ("app.css", "text/css", include_bytes!("../assets/app.css")),
-    ("js/app.js", JS, include_bytes!("../assets/js/app.js")),
-    ("js/api.js", JS, include_bytes!("../assets/js/api.js")),
-    ("js/dom.js", JS, include_bytes!("../assets/js/dom.js")),
-    ("js/chart.js", JS, include_bytes!("../assets/js/chart.js")),
-    ("js/colors.js", JS, include_bytes!("../assets/js/colors.js")),
-    ("js/schema.js", JS, include_bytes!("../assets/js/schema.js")),
-    ("js/jobs.js", JS, include_bytes!("../assets/js/jobs.js")),
-    ("js/upload.js", JS, include_bytes!("../assets/js/upload.js")),
-    ("js/job.js", JS, include_bytes!("../assets/js/job.js")),
-    ("js/frame.js", JS, include_bytes!("../assets/js/frame.js")),
+    (
+        "app.css",
+        "text/css",
+        include_bytes!("../../assets/app.css"),
+    ),
+    ("js/app.js", JS, include_bytes!("../../assets/js/app.js")),
+    ("js/api.js", JS, include_bytes!("../../assets/js/api.js")),
+    ("js/dom.js", JS, include_bytes!("../../assets/js/dom.js")),
+    (
+        "js/chart.js",
+        JS,
+        include_bytes!("../../assets/js/chart.js"),
+    ),
+    (
+        "js/colors.js",
+        JS,
+        include_bytes!("../../assets/js/colors.js"),
+    ),
+    (
+        "js/schema.js",
+        JS,
+        include_bytes!("../../assets/js/schema.js"),
+    ),
+    ("js/jobs.js", JS, include_bytes!("../../assets/js/jobs.js")),
+    (
+        "js/upload.js",
+        JS,
+        include_bytes!("../../assets/js/upload.js"),
+    ),
+    ("js/job.js", JS, include_bytes!("../../assets/js/job.js")),
+    (
+        "js/frame.js",
+        JS,
+        include_bytes!("../../assets/js/frame.js"),
+    ),
     (
         "js/datasets.js",
         JS,
-        include_bytes!("../assets/js/datasets.js"),
+        include_bytes!("../../assets/js/datasets.js"),
     ),
     (
         "job_config.schema.json",
@@ -58,7 +82,7 @@ const ASSETS: &[(&str, &str, &[u8])] = &[
     ),
 ];
 const JS: &str = "text/javascript";
-const INDEX: &str = include_str!("../assets/index.html");
+const INDEX: &str = include_str!("../../assets/index.html");
 
 /// Nothing but this server: no inline script, no other origin.
 const CSP: &str = "default-src 'self'; script-src 'self'; style-src 'self'; img-src 'self' data:; connect-src 'self'; object-src 'none'; base-uri 'none'; frame-ancestors 'none'";

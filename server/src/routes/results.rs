@@ -1,0 +1,123 @@
+//! A job's results: per-frame statistics, one frame with its boxes, the dataset's files.
+
+use axum::body::Body;
+use axum::extract::{Path, State};
+use axum::http::{header, HeaderMap, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+use serde::Serialize;
+use utoipa::ToSchema;
+
+use crate::error::{ApiError, ErrorBody};
+use crate::job_db::{Box3, Frame, Job, JobState};
+use crate::routes::jobs::job_or_404;
+use crate::state::Shared;
+
+#[derive(Serialize, ToSchema)]
+pub(crate) struct FrameList {
+    frames: Vec<Frame>,
+}
+
+/// Per-frame statistics of a succeeded job.
+#[utoipa::path(get, path = "/api/v1/jobs/{id}/frames", params(("id" = String, Path)), responses((status = 200, body = FrameList), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody)), tag = "results")]
+pub(crate) async fn job_frames(
+    State(s): State<Shared>,
+    Path(id): Path<String>,
+) -> Result<Json<FrameList>, ApiError> {
+    succeeded(&s, &id).await?;
+    Ok(Json(FrameList {
+        frames: s.store.frames(&id).await?,
+    }))
+}
+
+#[derive(Serialize, ToSchema)]
+pub(crate) struct FrameDetail {
+    #[serde(flatten)]
+    frame: Frame,
+    boxes: Vec<Box3>,
+}
+
+/// One frame of a succeeded job: its counts, cameras and boxes.
+#[utoipa::path(get, path = "/api/v1/jobs/{id}/frames/{frame}", params(("id" = String, Path), ("frame" = i64, Path)), responses((status = 200, body = FrameDetail), (status = 404, body = ErrorBody)), tag = "results")]
+pub(crate) async fn job_frame(
+    State(s): State<Shared>,
+    Path((id, frame)): Path<(String, i64)>,
+) -> Result<Json<FrameDetail>, ApiError> {
+    succeeded(&s, &id).await?;
+    let (frame, boxes) = s
+        .store
+        .frame(&id, frame)
+        .await?
+        .ok_or_else(|| ApiError::not_found(format!("job {id} has no frame {frame}")))?;
+    Ok(Json(FrameDetail { frame, boxes }))
+}
+
+pub(crate) async fn succeeded(s: &Shared, id: &str) -> Result<Job, ApiError> {
+    let job = job_or_404(s, id).await?;
+    if job.state != JobState::Succeeded {
+        return Err(ApiError::new(
+            StatusCode::CONFLICT,
+            "not_finished",
+            format!(
+                "job {id} is {}; results exist once it has succeeded",
+                job.state.as_str()
+            ),
+        ));
+    }
+    Ok(job)
+}
+
+/// Download a file of the dataset: points.parquet, boxes.parquet, frames.parquet, candidates.parquet (the fate of every 2D box) or summary.json.
+#[utoipa::path(get, path = "/api/v1/jobs/{id}/{file}", params(("id" = String, Path), ("file" = String, Path, description = "points.parquet | boxes.parquet | frames.parquet | candidates.parquet | summary.json")),
+    responses((status = 200, content_type = "application/vnd.apache.parquet"), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody)), tag = "results")]
+pub(crate) async fn job_file(
+    State(s): State<Shared>,
+    Path((id, file)): Path<(String, String)>,
+) -> Result<Response, ApiError> {
+    let content_type = match file.as_str() {
+        "points.parquet" | "boxes.parquet" | "frames.parquet" | "candidates.parquet" => {
+            "application/vnd.apache.parquet"
+        }
+        "summary.json" => "application/json",
+        _ => {
+            return Err(ApiError::not_found(format!(
+                "no file {file}: points.parquet, boxes.parquet, frames.parquet, candidates.parquet or summary.json"
+            )))
+        }
+    };
+    let job = succeeded(&s, &id).await?;
+    let dir = job
+        .result_dir
+        .ok_or_else(|| ApiError::internal(format!("job {id} has no result directory")))?;
+    let local = s
+        .layout
+        .local_dataset(&dir)
+        .await
+        .map_err(ApiError::internal)?;
+    let f = match tokio::fs::File::open(local.join(&file)).await {
+        Ok(f) => f,
+        // Datasets of earlier versions have no candidates.parquet.
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound && file == "candidates.parquet" => {
+            return Err(ApiError::not_found(format!(
+                "job {id}'s dataset has no {file}: it was made by a lidarlabel that did not write it"
+            )))
+        }
+        Err(e) => return Err(ApiError::internal(format!("{file}: {e}"))),
+    };
+    let len = f.metadata().await.map(|m| m.len()).ok();
+    let mut headers = HeaderMap::new();
+    headers.insert(header::CONTENT_TYPE, content_type.parse().expect("static"));
+    if let Some(len) = len {
+        headers.insert(header::CONTENT_LENGTH, len.into());
+    }
+    let disposition = format!("attachment; filename=\"{id}-{file}\"");
+    headers.insert(
+        header::CONTENT_DISPOSITION,
+        disposition.parse().map_err(ApiError::internal)?,
+    );
+    Ok((
+        headers,
+        Body::from_stream(tokio_util::io::ReaderStream::new(f)),
+    )
+        .into_response())
+}
