@@ -437,6 +437,161 @@ fn process(
 }
 
 /// Labels `bag` into a dataset at `out`. On any error nothing is left at `out`.
+/// The plan of the bag and `sessions` ONNX sessions, built at once: sessions take a while,
+/// and they exist before any frame is read, so a missing runtime or model fails the run at
+/// once.
+fn plan_and_sessions(
+    bag: &Bag,
+    cfg: &Config,
+    opts: &RunOptions,
+    sessions: usize,
+) -> Result<(Plan, Vec<Detector>), Error> {
+    let (plan, detectors) = std::thread::scope(|s| {
+        let builders: Vec<_> = (0..sessions)
+            .map(|_| s.spawn(|| Detector::new(&cfg.detector, opts.runtime.as_deref())))
+            .collect();
+        let plan = crate::plan::plan_part(bag, cfg, opts.part.as_ref());
+        let detectors: Result<Vec<Detector>, Error> = builders
+            .into_iter()
+            .map(|b| {
+                b.join()
+                    .map_err(|_| Error::Thread("building an ONNX session panicked".into()))?
+                    .map_err(Error::from)
+            })
+            .collect();
+        (plan, detectors)
+    });
+    // The session's failure first: a missing runtime or model says more than the bag does.
+    let detectors = detectors?;
+    Ok((plan?, detectors))
+}
+
+/// The config as recorded: file paths made absolute, so the run repeats from anywhere; a
+/// service job's detector by name (its files are the worker's, not the job's).
+fn recorded_config(cfg: &Config, label2: Option<&Label2Boxes>, opts: &RunOptions) -> Config {
+    let mut recorded = cfg.clone();
+    if let Ok(p) = std::fs::canonicalize(&cfg.detector.model) {
+        recorded.detector.model = p;
+    }
+    if let Some(p) = cfg
+        .detector
+        .class_names
+        .as_ref()
+        .and_then(|p| std::fs::canonicalize(p).ok())
+    {
+        recorded.detector.class_names = Some(p);
+    }
+    recorded.detections = match (label2, &cfg.detections) {
+        (Some(l), _) => Some(l.recorded()),
+        (None, Some(d)) => {
+            let mut d = d.clone();
+            if let Some(p) = d.file.as_ref().and_then(|p| std::fs::canonicalize(p).ok()) {
+                d.file = Some(p);
+            }
+            Some(d)
+        }
+        (None, None) => None,
+    };
+    if let Some(c) = recorded.calibration.as_mut() {
+        for f in &mut c.files {
+            if let Ok(p) = std::fs::canonicalize(&f.path) {
+                f.path = p;
+            }
+        }
+    }
+    if let Some(m) = &opts.model {
+        recorded.detector.model = m.name.clone().into();
+        recorded.detector.class_names = None;
+    }
+    recorded
+}
+
+/// The remap table of every rectified camera (`None` for a raw one).
+fn rectifiers(plan: &Plan) -> Result<Vec<Option<Rectifier>>, Error> {
+    plan.cameras
+        .iter()
+        .map(|c| match c.mode {
+            crate::config::CameraMode::Raw => Ok(None),
+            crate::config::CameraMode::Rectified => {
+                Rectifier::new(&c.raw_model).map(Some).ok_or_else(|| {
+                    Error::Topics(format!(
+                        "{}: P · R is not invertible, the image cannot be rectified",
+                        c.topic
+                    ))
+                })
+            }
+        })
+        .collect()
+}
+
+/// Every camera's summary before any frame: its calibration and mode, no counts yet.
+fn camera_summaries(plan: &Plan) -> Vec<CameraSummary> {
+    plan.cameras
+        .iter()
+        .map(|c| CameraSummary {
+            name: c.name.clone(),
+            topic: c.topic.clone(),
+            camera_info_topic: c.info_topic.clone(),
+            width: c.model.width,
+            height: c.model.height,
+            distortion: c.model.distortion.clone(),
+            calibration_source: c.calibration_source.clone(),
+            mode: c.mode,
+            time_offset_ms: c.time_offset_ns as f64 / 1e6,
+            frames_matched: 0,
+            frames_unmatched: 0,
+            detections: 0,
+            mean_skew_ms: 0.0,
+            max_skew_ms: 0.0,
+        })
+        .collect()
+}
+
+/// The class names of the run's boxes and where the boxes came from, for the summary: the
+/// detector (by file, or by name and hash in a service job), a sidecar file or topics, or
+/// KITTI's labels.
+fn boxes_source(
+    detector: Option<&Detector>,
+    cfg: &Config,
+    opts: &RunOptions,
+    external_names: Vec<String>,
+    external: Option<&ExternalBoxes>,
+    label2: Option<&Label2Boxes>,
+) -> (Vec<String>, String) {
+    match detector {
+        Some(d) => (
+            d.class_names().to_vec(),
+            match &opts.model {
+                Some(m) => format!(
+                    "detector: {} (sha256 {}, {:?}, class names: {})",
+                    m.name,
+                    m.sha256,
+                    d.family(),
+                    match (&cfg.detector.class_names, d.class_names_source()) {
+                        (Some(_), _) => "the model's names file",
+                        (None, "COCO") => "COCO",
+                        (None, _) => "the model's metadata",
+                    }
+                ),
+                None => format!(
+                    "detector: {} ({:?}, class names: {})",
+                    cfg.detector.model.display(),
+                    d.family(),
+                    d.class_names_source()
+                ),
+            },
+        ),
+        _ => (
+            external_names,
+            match (external, label2) {
+                (Some(x), _) => x.source.clone(),
+                (None, Some(l)) => format!("kitti-label2: {}", l.dir.display()),
+                (None, None) => String::new(),
+            },
+        ),
+    }
+}
+
 pub fn run(
     bag_path: &Path,
     out: &Path,
@@ -469,23 +624,7 @@ pub fn run(
         Some(p) => Some(SidecarWriter::new(p)?),
         None => None,
     };
-    let (plan, detectors) = std::thread::scope(|s| {
-        let builders: Vec<_> = (0..sessions)
-            .map(|_| s.spawn(|| Detector::new(&cfg.detector, opts.runtime.as_deref())))
-            .collect();
-        let plan = crate::plan::plan_part(&bag, cfg, opts.part.as_ref());
-        let detectors: Result<Vec<Detector>, Error> = builders
-            .into_iter()
-            .map(|b| {
-                b.join()
-                    .map_err(|_| Error::Thread("building an ONNX session panicked".into()))?
-                    .map_err(Error::from)
-            })
-            .collect();
-        (plan, detectors)
-    });
-    let detectors = detectors?;
-    let plan = plan?;
+    let (plan, detectors) = plan_and_sessions(&bag, cfg, opts, sessions)?;
     let label2 = match &cfg.detections {
         Some(d) if d.kitti_label2.is_some() => {
             if plan.cameras.len() != 1 {
@@ -534,92 +673,19 @@ pub fn run(
     progress.started(total);
     detectors.truncate(total.max(1));
     let threads = detectors.len();
-    let (class_names, detections_source): (Vec<String>, String) = match detectors.first() {
-        Some(Some(d)) => (
-            d.class_names().to_vec(),
-            match &opts.model {
-                Some(m) => format!(
-                    "detector: {} (sha256 {}, {:?}, class names: {})",
-                    m.name,
-                    m.sha256,
-                    d.family(),
-                    match (&cfg.detector.class_names, d.class_names_source()) {
-                        (Some(_), _) => "the model's names file",
-                        (None, "COCO") => "COCO",
-                        (None, _) => "the model's metadata",
-                    }
-                ),
-                None => format!(
-                    "detector: {} ({:?}, class names: {})",
-                    cfg.detector.model.display(),
-                    d.family(),
-                    d.class_names_source()
-                ),
-            },
-        ),
-        _ => (
-            external_names,
-            match (&external, &label2) {
-                (Some(x), _) => x.source.clone(),
-                (None, Some(l)) => format!("kitti-label2: {}", l.dir.display()),
-                (None, None) => String::new(),
-            },
-        ),
-    };
+    let (class_names, detections_source) = boxes_source(
+        detectors.first().and_then(Option::as_ref),
+        cfg,
+        opts,
+        external_names,
+        external.as_ref(),
+        label2.as_ref(),
+    );
     let camera_names: Vec<String> = plan.cameras.iter().map(|c| c.name.clone()).collect();
     // One remap table per rectified camera, shared by the workers.
-    let rectifiers: Vec<Option<Rectifier>> = plan
-        .cameras
-        .iter()
-        .map(|c| match c.mode {
-            crate::config::CameraMode::Raw => Ok(None),
-            crate::config::CameraMode::Rectified => {
-                Rectifier::new(&c.raw_model).map(Some).ok_or_else(|| {
-                    Error::Topics(format!(
-                        "{}: P · R is not invertible, the image cannot be rectified",
-                        c.topic
-                    ))
-                })
-            }
-        })
-        .collect::<Result<_, Error>>()?;
+    let rectifiers = rectifiers(&plan)?;
 
-    // The config as recorded: file paths made absolute, so the run repeats from anywhere.
-    let mut recorded = cfg.clone();
-    if let Ok(p) = std::fs::canonicalize(&cfg.detector.model) {
-        recorded.detector.model = p;
-    }
-    if let Some(p) = cfg
-        .detector
-        .class_names
-        .as_ref()
-        .and_then(|p| std::fs::canonicalize(p).ok())
-    {
-        recorded.detector.class_names = Some(p);
-    }
-    recorded.detections = match (&label2, &cfg.detections) {
-        (Some(l), _) => Some(l.recorded()),
-        (None, Some(d)) => {
-            let mut d = d.clone();
-            if let Some(p) = d.file.as_ref().and_then(|p| std::fs::canonicalize(p).ok()) {
-                d.file = Some(p);
-            }
-            Some(d)
-        }
-        (None, None) => None,
-    };
-    if let Some(c) = recorded.calibration.as_mut() {
-        for f in &mut c.files {
-            if let Ok(p) = std::fs::canonicalize(&f.path) {
-                f.path = p;
-            }
-        }
-    }
-    // A service job's detector by name: its files are the worker's, not the job's.
-    if let Some(m) = &opts.model {
-        recorded.detector.model = m.name.clone().into();
-        recorded.detector.class_names = None;
-    }
+    let recorded = recorded_config(cfg, label2.as_ref(), opts);
     let method = serde_json::to_string(&cfg.denoise).unwrap_or_default();
     let mut writer = DatasetWriter::create(
         out,
@@ -646,26 +712,7 @@ pub fn run(
         plan_s,
         ..Default::default()
     };
-    let mut summary_cams: Vec<CameraSummary> = plan
-        .cameras
-        .iter()
-        .map(|c| CameraSummary {
-            name: c.name.clone(),
-            topic: c.topic.clone(),
-            camera_info_topic: c.info_topic.clone(),
-            width: c.model.width,
-            height: c.model.height,
-            distortion: c.model.distortion.clone(),
-            calibration_source: c.calibration_source.clone(),
-            mode: c.mode,
-            time_offset_ms: c.time_offset_ns as f64 / 1e6,
-            frames_matched: 0,
-            frames_unmatched: 0,
-            detections: 0,
-            mean_skew_ms: 0.0,
-            max_skew_ms: 0.0,
-        })
-        .collect();
+    let mut summary_cams = camera_summaries(&plan);
     let mut agg = (0u64, 0u64, 0u64, 0u64, 0u64);
     let mut per_class: BTreeMap<String, u64> = BTreeMap::new();
 
