@@ -179,24 +179,9 @@ pub fn plan(bag: &Bag, cfg: &Config) -> Result<Plan, Error> {
     plan_part(bag, cfg, None)
 }
 
-/// The plan of one part of a split run (`None`: the whole bag). A part reads the split's
-/// context messages (`/tf_static`, the first CameraInfo of each topic) and then only its
-/// window of the bag.
-pub fn plan_part(
-    bag: &Bag,
-    cfg: &Config,
-    part: Option<&crate::plan::part::Part>,
-) -> Result<Plan, Error> {
-    let window = part.map(Window::of);
-    let topics = bag.topics()?;
-    let of_type = |ty: &[&str]| -> Vec<&TopicInfo> {
-        topics
-            .iter()
-            .filter(|t| ty.contains(&t.type_name.as_str()))
-            .collect()
-    };
-    let clouds = of_type(&[types::POINT_CLOUD2]);
-    let lidar_topic = match &cfg.lidar {
+/// The PointCloud2 topic to label: the configured one, else the bag's only one.
+fn lidar_topic(cfg: &Config, topics: &[TopicInfo], clouds: &[&TopicInfo]) -> Result<String, Error> {
+    Ok(match &cfg.lidar {
         Some(l) => {
             let Some(t) = clouds.iter().find(|t| &t.name == l) else {
                 return Err(Error::Topics(format!(
@@ -206,11 +191,11 @@ pub fn plan_part(
             };
             t.name.clone()
         }
-        None => match clouds.as_slice() {
+        None => match clouds {
             [] => {
                 return Err(Error::Topics(format!(
                     "the bag has no sensor_msgs/msg/PointCloud2 topic (topics: {})",
-                    list(&topics)
+                    list(topics)
                 )))
             }
             [one] => one.name.clone(),
@@ -224,12 +209,18 @@ pub fn plan_part(
                 )))
             }
         },
-    };
+    })
+}
 
-    let images = of_type(&[types::IMAGE, types::COMPRESSED_IMAGE]);
+/// The image topics that are the run's cameras: the configured ones, else every one.
+fn camera_topics<'a>(
+    cfg: &Config,
+    topics: &[TopicInfo],
+    images: &[&'a TopicInfo],
+) -> Result<Vec<&'a TopicInfo>, Error> {
     let mut camera_topics: Vec<&TopicInfo> = Vec::new();
     if cfg.cameras.is_empty() {
-        camera_topics = images.clone();
+        camera_topics = images.to_vec();
     } else {
         for c in &cfg.cameras {
             match images.iter().find(|t| &t.name == c) {
@@ -246,10 +237,14 @@ pub fn plan_part(
     if camera_topics.is_empty() {
         return Err(Error::Topics(format!(
             "the bag has no camera: no sensor_msgs/msg/Image or CompressedImage topic (topics: {})",
-            list(&topics)
+            list(topics)
         )));
     }
-    // Calibration files and inline cameras, each given to its camera.
+    Ok(camera_topics)
+}
+
+/// The calibration entries of the config: its files', then its inline cameras.
+fn calibration_entries(cfg: &Config) -> Result<Vec<Entry>, Error> {
     let mut entries: Vec<Entry> = Vec::new();
     if let Some(c) = &cfg.calibration {
         for f in &c.files {
@@ -268,6 +263,32 @@ pub fn plan_part(
             })?,
         );
     }
+    Ok(entries)
+}
+
+/// The plan of one part of a split run (`None`: the whole bag). A part reads the split's
+/// context messages (`/tf_static`, the first CameraInfo of each topic) and then only its
+/// window of the bag.
+pub fn plan_part(
+    bag: &Bag,
+    cfg: &Config,
+    part: Option<&crate::plan::part::Part>,
+) -> Result<Plan, Error> {
+    let window = part.map(Window::of);
+    let topics = bag.topics()?;
+    let of_type = |ty: &[&str]| -> Vec<&TopicInfo> {
+        topics
+            .iter()
+            .filter(|t| ty.contains(&t.type_name.as_str()))
+            .collect()
+    };
+    let clouds = of_type(&[types::POINT_CLOUD2]);
+    let lidar_topic = lidar_topic(cfg, &topics, &clouds)?;
+
+    let images = of_type(&[types::IMAGE, types::COMPRESSED_IMAGE]);
+    let camera_topics = camera_topics(cfg, &topics, &images)?;
+    // Calibration files and inline cameras, each given to its camera.
+    let entries = calibration_entries(cfg)?;
     let run_cams: Vec<RunCamera<'_>> = camera_topics
         .iter()
         .map(|t| RunCamera {
