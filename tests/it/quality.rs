@@ -334,10 +334,14 @@ fn the_default_beats_kmeans_and_the_frustum_and_meets_the_targets() {
         "YOLOX: box precision {}",
         d.box_precision
     );
+    // nuScenes: tiling by scale (detector.max_shrink) found two more of its 7 objects, and two
+    // "persons" on nothing nuScenes labels (8 of 10 boxes right).
     let d = get(&nus, DEFAULT);
-    assert!(d.f1 >= 0.86, "nuScenes: point F1 {}", d.f1);
+    assert!(d.f1 >= 0.88, "nuScenes: point F1 {}", d.f1);
+    assert!(d.recall_50 >= 0.7, "nuScenes: box recall {}", d.recall_50);
+    assert!(d.mean_iou >= 0.48, "nuScenes: mean BEV IoU {}", d.mean_iou);
     assert!(
-        d.box_precision >= 0.9,
+        d.box_precision >= 0.75,
         "nuScenes: box precision {}",
         d.box_precision
     );

@@ -233,6 +233,9 @@ pub struct DetectorConfig {
     pub tile_aspect: f32,
     /// Smallest overlap between neighbouring tiles, as a share of the tile side.
     pub tile_overlap: f32,
+    /// `auto` also tiles an image the input would shrink more than this many times (objects
+    /// a few pixels tall), into squares of `input_size × max_shrink`; `None` = by aspect only.
+    pub max_shrink: Option<f32>,
     /// The paper's large-box filter: drop boxes covering more than this share of the image
     /// (the paper used 0.25). `None` = off.
     pub max_box_area_fraction: Option<f32>,
@@ -259,6 +262,7 @@ impl Default for DetectorConfig {
             tiling: Tiling::Auto,
             tile_aspect: 2.0,
             tile_overlap: 0.2,
+            max_shrink: Some(2.0),
             max_box_area_fraction: None,
             max_border_fraction: Some(0.5),
             intra_threads: 0,
@@ -494,6 +498,11 @@ impl Config {
                 "detector.tile_aspect",
                 format!("{} is below 1", d.tile_aspect),
             );
+        }
+        if let Some(m) = d.max_shrink {
+            if !(1.0..=16.0).contains(&m) {
+                return bad("detector.max_shrink", format!("{m} is not in [1, 16]"));
+            }
         }
         if let Some(f) = d.max_box_area_fraction {
             if !(f > 0.0 && f <= 1.0) {

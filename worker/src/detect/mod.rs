@@ -886,24 +886,56 @@ pub fn nms_per_class(mut dets: Vec<Detection>, iou_threshold: f32) -> Vec<Detect
     kept
 }
 
+/// The most tiles of one image (the full pass comes on top).
+pub const MAX_TILES: usize = 16;
+
 /// The passes a frame is detected with: regions (x, y, w, h) of the original image, and
 /// whether a side of the region lies inside the image (a box touching it may be cut off).
+///
+/// `auto` tiles a wide image (aspect over `tile_aspect`) into squares of its height, and an
+/// image the input would shrink more than `max_shrink` times into squares of `input_size ×
+/// max_shrink`, in rows and columns overlapping by `tile_overlap`; the full image is the last
+/// pass either way, for objects larger than a tile.
 pub fn passes(width: u32, height: u32, cfg: &DetectorConfig) -> Vec<[u32; 4]> {
     let full = [0, 0, width, height];
+    let shrink = width.max(height) as f32 / cfg.input_size as f32;
+    let by_scale = cfg.max_shrink.is_some_and(|m| shrink > m);
     let tile = match cfg.tiling {
         Tiling::Off => false,
-        Tiling::On => width > height,
-        Tiling::Auto => width as f32 / height as f32 > cfg.tile_aspect,
+        Tiling::On => width > height || by_scale,
+        Tiling::Auto => width as f32 / height as f32 > cfg.tile_aspect || by_scale,
     };
     if !tile {
         return vec![full];
     }
-    let s = height;
-    let usable = s as f64 * (1.0 - cfg.tile_overlap as f64);
-    let n = (((width - s) as f64 / usable).ceil() as u32 + 1).max(2);
-    let step = (width - s) as f64 / (n - 1) as f64;
-    let mut out: Vec<[u32; 4]> = (0..n)
-        .map(|i| [(i as f64 * step).round() as u32, 0, s, s])
+    let mut s = width.min(height);
+    if let Some(m) = cfg.max_shrink {
+        s = s.min((cfg.input_size as f32 * m) as u32).max(1);
+    }
+    // Tile origins along a side of `len` for tiles of `t`: evenly spread, the first at 0 and
+    // the last at the end.
+    let starts = |len: u32, t: u32| -> Vec<u32> {
+        if len <= t {
+            return vec![0];
+        }
+        let usable = (t as f64 * (1.0 - cfg.tile_overlap as f64)).max(1.0);
+        let n = (((len - t) as f64 / usable).ceil() as u32 + 1).max(2);
+        let step = (len - t) as f64 / (n - 1) as f64;
+        (0..n).map(|i| (i as f64 * step).round() as u32).collect()
+    };
+    // However large or thin the image (16384 a side at most), at most MAX_TILES passes: the
+    // tiles grow (the input shrinks them more) until they fit, clipped to the image.
+    let (xs, ys, tw, th) = loop {
+        let (tw, th) = (s.min(width), s.min(height));
+        let (xs, ys) = (starts(width, tw), starts(height, th));
+        if xs.len() * ys.len() <= MAX_TILES || (tw == width && th == height) {
+            break (xs, ys, tw, th);
+        }
+        s = s.saturating_add(s.div_ceil(4));
+    };
+    let mut out: Vec<[u32; 4]> = ys
+        .iter()
+        .flat_map(|&y| xs.iter().map(move |&x| [x, y, tw, th]))
         .collect();
     out.push(full);
     out
@@ -1359,8 +1391,51 @@ mod tests {
             let overlap = t[0][0] + t[0][2] - t[1][0];
             assert!(overlap as f32 >= 0.2 * 375.0, "{overlap}");
         }
-        // nuScenes 1600x900 is not wide enough to tile by default.
-        assert_eq!(passes(1600, 900, &cfg), vec![[0, 0, 1600, 900]]);
+        // Without the scale rule nuScenes' 1600x900 is not wide enough to tile.
+        let aspect_only = DetectorConfig {
+            max_shrink: None,
+            ..DetectorConfig::default()
+        };
+        assert_eq!(passes(1600, 900, &aspect_only), vec![[0, 0, 1600, 900]]);
+    }
+
+    #[test]
+    fn an_image_shrunk_more_than_max_shrink_tiles_in_rows_and_columns() {
+        // nuScenes 1600x900 into 416: 3.8 times smaller. Tiles of 832 = 416 x 2, overlapping
+        // by at least 20 %: three columns, two rows, and the full pass.
+        let cfg = DetectorConfig::default();
+        let p = passes(1600, 900, &cfg);
+        assert_eq!(
+            p,
+            vec![
+                [0, 0, 832, 832],
+                [384, 0, 832, 832],
+                [768, 0, 832, 832],
+                [0, 68, 832, 832],
+                [384, 68, 832, 832],
+                [768, 68, 832, 832],
+                [0, 0, 1600, 900],
+            ]
+        );
+        // An image the input shrinks by 2 at most is one pass.
+        assert_eq!(passes(832, 832, &cfg), vec![[0, 0, 832, 832]]);
+        // The largest image the decoder accepts, and the thinnest: never more than MAX_TILES
+        // tiles, each inside the image.
+        for (w, h) in [(8192, 8192), (16384, 10), (10, 16384), (3840, 2160)] {
+            let p = passes(w, h, &cfg);
+            assert!(p.len() <= MAX_TILES + 1, "{w}x{h}: {} passes", p.len());
+            assert!(
+                p.iter().all(|r| r[0] + r[2] <= w && r[1] + r[3] <= h),
+                "{w}x{h}: {p:?}"
+            );
+            assert_eq!(*p.last().unwrap(), [0, 0, w, h]);
+        }
+        // A bigger input needs no tiles for the same image.
+        let big = DetectorConfig {
+            input_size: 832,
+            ..DetectorConfig::default()
+        };
+        assert_eq!(passes(1600, 900, &big), vec![[0, 0, 1600, 900]]);
     }
 
     #[test]
