@@ -4,7 +4,9 @@
 use std::path::PathBuf;
 use std::time::Duration;
 
-use lidarlabel_worker::detect::models::Models;
+use std::sync::Arc;
+
+use lidarlabel_worker::detect::models::{Model, ModelRecord, Models};
 use lidarlabel_worker::job_config::JobConfig;
 use lidarlabel_worker::plan::part::Part;
 use lidarlabel_worker::run::jobs::{Claim, Control, JobQueue, JobResult, QueueError, Work};
@@ -44,6 +46,39 @@ fn part_dir(job: &str, part: &Part, attempt: u32) -> String {
         "jobs/{job}/part-{}/cut-{}-attempt-{attempt}",
         part.index, part.cut
     )
+}
+
+/// The run config of a claimed job, with the file of the detector it names on this worker,
+/// and the detector it records (name and sha256). A job that `detects` fails without its
+/// model; one that does not takes the model when this worker has it (its class names) and
+/// records none.
+fn run_config(
+    models: &Result<Arc<Models>, String>,
+    job: JobConfig,
+    detects: bool,
+) -> Result<(Config, Option<ModelRecord>), String> {
+    let name = job.detector.model.clone();
+    let found = match models {
+        Ok(models) => models.get(name.as_deref()).cloned().ok_or_else(|| {
+            format!(
+                "this worker offers no detector named '{}' (it has: {})",
+                name.as_deref().unwrap_or_default(),
+                models
+                    .records()
+                    .iter()
+                    .map(|r| r.name.as_str())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            )
+        }),
+        Err(e) => Err(format!("this worker has no detector: {e}")),
+    };
+    match (found, detects) {
+        (Ok(m), true) => Ok((job.into_config(&m), Some(m.record))),
+        (Ok(m), false) => Ok((job.into_config(&m), None)),
+        (Err(reason), true) => Err(reason),
+        (Err(_), false) => Ok((job.into_config(&Model::none()), None)),
+    }
 }
 
 fn q<E: std::fmt::Display>(e: E) -> QueueError {
@@ -283,40 +318,23 @@ impl JobQueue for SqlQueue {
                     return Ok(None);
                 }
             };
-            // The job names a detector; this worker's file of that name runs it.
-            let model = match &self.models {
-                Ok(models) => models
-                    .get(job.detector.model.as_deref())
-                    .cloned()
-                    .ok_or_else(|| {
-                        format!(
-                            "this worker offers no detector named '{}' (it has: {})",
-                            job.detector.model.as_deref().unwrap_or_default(),
-                            models
-                                .records()
-                                .iter()
-                                .map(|r| r.name.as_str())
-                                .collect::<Vec<_>>()
-                                .join(", ")
-                        )
-                    }),
-                Err(e) => Err(format!("this worker has no detector: {e}")),
-            };
-            let model = match model {
-                Ok(m) => m,
+            // A job whose boxes come from the bag's topics, and the assembly of a split job,
+            // run no detector: they need none of this worker's models.
+            let detects =
+                job.detections.is_none() && !matches!(row.kind, ClaimKind::Assemble { .. });
+            let (config, record) = match run_config(&self.models, job, detects) {
+                Ok(c) => c,
                 Err(reason) => {
                     self.fail_row(&row, worker, &reason)?;
                     return Ok(None);
                 }
             };
-            let record = model.record.clone();
-            let config = job.into_config(&model);
             let claim = |bag: PathBuf, out_rel: String, work: Work, fetched: Option<u64>| Claim {
                 job_id: row.job_id.clone(),
                 attempt: row.attempt,
                 bag,
                 config: config.clone(),
-                model: Some(record.clone()),
+                model: record.clone(),
                 out_dir: self.layout.abs(&out_rel),
                 work,
                 fetched_bytes: fetched,
@@ -625,5 +643,49 @@ impl SqlQueue {
             )));
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn job(v: serde_json::Value) -> JobConfig {
+        serde_json::from_value(v).unwrap()
+    }
+
+    #[test]
+    fn only_a_job_that_detects_needs_this_worker_s_model() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join("nano.onnx"), b"weights").unwrap();
+        let models: Result<Arc<Models>, String> = Ok(Arc::new(
+            Models::new(&dir.path().join("nano.onnx"), None).unwrap(),
+        ));
+        let missing: Result<Arc<Models>, String> = Err("cannot read model x.onnx".into());
+        let topics = serde_json::json!({"detections": {"topics": {}}});
+
+        // By name, or the default: the worker's file, recorded by name.
+        let (c, r) = run_config(&models, job(serde_json::json!({})), true).unwrap();
+        assert_eq!(c.detector.model, dir.path().join("nano.onnx"));
+        assert_eq!(r.unwrap().name, "nano");
+        let e = run_config(
+            &models,
+            job(serde_json::json!({"detector": {"model": "yolov3"}})),
+            true,
+        )
+        .unwrap_err();
+        assert!(
+            e.contains("no detector named 'yolov3'") && e.contains("nano"),
+            "{e}"
+        );
+        let e = run_config(&missing, job(serde_json::json!({})), true).unwrap_err();
+        assert!(e.contains("cannot read model x.onnx"), "{e}");
+
+        // Boxes from topics (or an assembly) run no detector: no model needed, none recorded.
+        let (c, r) = run_config(&missing, job(topics.clone()), false).unwrap();
+        assert!(r.is_none());
+        assert_eq!(c.detections.unwrap().topics, Some(Default::default()));
+        let (_, r) = run_config(&models, job(topics), false).unwrap();
+        assert!(r.is_none());
     }
 }

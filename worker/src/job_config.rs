@@ -219,16 +219,8 @@ pub fn check(value: &serde_json::Value) -> Result<JobConfig, JobConfigError> {
         refuse(Some(field.clone()), format!("{field}: {message}"))
     })?;
     // The run config's own bounds, on the config this job becomes (any model: none is read).
-    let placeholder = Model {
-        record: crate::detect::models::ModelRecord {
-            name: String::new(),
-            sha256: String::new(),
-        },
-        path: Default::default(),
-        class_names: None,
-    };
     job.clone()
-        .into_config(&placeholder)
+        .into_config(&Model::none())
         .validate()
         .map_err(|e| match e {
             ConfigError::Invalid { field, message } => {

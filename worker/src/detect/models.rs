@@ -69,6 +69,19 @@ fn sha256_file(path: &Path) -> Result<String, ModelsError> {
 }
 
 impl Model {
+    /// No model: what a run that detects nothing (boxes from the bag's topics), or a check
+    /// that reads no file, is given.
+    pub fn none() -> Model {
+        Model {
+            record: ModelRecord {
+                name: String::new(),
+                sha256: String::new(),
+            },
+            path: PathBuf::new(),
+            class_names: None,
+        }
+    }
+
     /// The model at `path`, named by its file stem.
     pub fn open(path: &Path) -> Result<Model, ModelsError> {
         let name = path
