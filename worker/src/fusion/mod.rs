@@ -413,39 +413,29 @@ struct SceneObject {
     box3d: Box3d,
 }
 
-/// `ground`, `cluster`, `geometric`.
-///
-/// The ground of the sweep is fitted once, over every point in view of a camera with
-/// detections (a RANSAC plane refined by a local grid, [`Ground`]); ground points never
-/// take a label. `ground` keeps the rest of each frustum. `cluster` and `geometric` cluster
-/// each box's non-ground context points (the box and a margin around it) with a
-/// range-adaptive radius and keep the cluster that best explains the box, with the
-/// fragments that belong to it ([`object_points`]).
-///
-/// `geometric` resolves the boxes front to back: sorted by the bottom edge of their 2D box,
-/// lowest first (on flat ground the nearer object's foot is lower in the image), each box
-/// sees only the points no box before it took, so a car seen through a gap cannot take the
-/// points of the car in front. A box that an object already labelled explains better than
-/// any free cluster is a second detection of it (YOLOX often calls one vehicle both car and
-/// truck): it adds to that object what it alone sees, and makes none of its own; the
-/// object's highest-scoring box names it. Its boxes are L-shape fits grown to class size
-/// priors on the local ground ([`fit_lshape`]).
-fn label_scene(
+/// The sweep as the cameras with detections see it.
+struct Projection {
+    /// Per detection, in view and detection order.
+    contexts: Vec<Context>,
+    /// Per point: inside some detection's box.
+    candidate: Vec<bool>,
+    /// Per point: in the image of some camera with detections.
+    in_view: Vec<bool>,
+    /// Per view, which points its image shows: only for views with a box at the image
+    /// border, whose object may go on past it (see `beyond`).
+    in_image: Vec<Option<Vec<bool>>>,
+}
+
+fn project_views(
     xyz: &[[f32; 3]],
     views: &[CameraView<'_>],
     fusion: &FusionConfig,
     dn: &DenoiseConfig,
-    class_names: &[String],
-) -> FrameLabels {
+) -> Projection {
     let n = xyz.len();
-    let mut timings = FusionTimings::default();
-    let t0 = Instant::now();
     let mut candidate = vec![false; n];
-    let mut tallies = new_tallies(views);
     let mut in_view = vec![false; n];
     let mut contexts: Vec<Context> = Vec::new();
-    // Per view, which points its image shows: only for views with a box at the image
-    // border, whose object may go on past it (see `beyond`).
     let mut in_image: Vec<Option<Vec<bool>>> = vec![None; views.len()];
     let m = dn.box_margin;
     for (vi, view) in views.iter().enumerate() {
@@ -496,83 +486,116 @@ fn label_scene(
             contexts.push(c);
         }
     }
-    timings.project = t0.elapsed();
+    Projection {
+        contexts,
+        candidate,
+        in_view,
+        in_image,
+    }
+}
 
-    let t1 = Instant::now();
-    let view_idx: Vec<u32> = (0..n as u32).filter(|&i| in_view[i as usize]).collect();
-    let params = GroundParams {
-        seed: dn.seed,
-        ..GroundParams::default()
-    };
-    let ground = Ground::fit(xyz, &view_idx, &params);
-    let geometric = dn.method == DenoiseMethod::Geometric;
-    let prior_of = |vi: usize, di: usize| {
-        class_names
-            .get(views[vi].detections[di].class_id)
-            .and_then(|n| size_prior(n, dn.size_priors))
-    };
-    // The ground under an object and the prior its box is fitted to: a road vehicle's by
-    // its measured height, else its class's.
-    let shape = |obj: &[[f32; 3]], vi: usize, di: usize| -> (Option<f32>, Option<SizePrior>) {
+/// What every step after the projection reads: the sweep, its views, the config and the
+/// ground.
+struct Scene<'a, 'v> {
+    xyz: &'a [[f32; 3]],
+    views: &'a [CameraView<'v>],
+    fusion: &'a FusionConfig,
+    dn: &'a DenoiseConfig,
+    class_names: &'a [String],
+    ground: Option<Ground>,
+    geometric: bool,
+}
+
+/// The scene as the boxes, front to back, label it.
+struct Labelling {
+    instance: Vec<u32>,
+    /// The points of cycles nobody rides (`Reject::NoRider`): unlabelled, and no one's.
+    parked: Vec<bool>,
+    objects: Vec<SceneObject>,
+    tallies: Tallies,
+    box_time: Duration,
+}
+
+/// The context points of one box that are still free (front to back), as indices into the
+/// context, with their coordinates and their height above the ground.
+struct Free {
+    free: Vec<usize>,
+    pts: Vec<[f32; 3]>,
+    height: Vec<f32>,
+    in_box: Vec<bool>,
+}
+
+impl Scene<'_, '_> {
+    fn detection(&self, vi: usize, di: usize) -> &Detection {
+        &self.views[vi].detections[di]
+    }
+
+    fn class_name(&self, vi: usize, di: usize) -> Option<&str> {
+        self.class_names
+            .get(self.detection(vi, di).class_id)
+            .map(String::as_str)
+    }
+
+    fn prior_of(&self, vi: usize, di: usize) -> Option<SizePrior> {
+        self.class_name(vi, di)
+            .and_then(|n| size_prior(n, self.dn.size_priors))
+    }
+
+    /// The ground under an object and the prior its box is fitted to: a road vehicle's by
+    /// its measured height, else its class's.
+    fn shape(&self, obj: &[[f32; 3]], vi: usize, di: usize) -> (Option<f32>, Option<SizePrior>) {
         let nn = obj.len().max(1) as f32;
         let (cx, cy) = obj
             .iter()
             .fold((0f32, 0f32), |a, p| (a.0 + p[0] / nn, a.1 + p[1] / nn));
-        let gz = ground.as_ref().map(|g| g.z_at(cx, cy));
-        let name = class_names
-            .get(views[vi].detections[di].class_id)
-            .map(String::as_str);
-        let prior = match name {
+        let gz = self.ground.as_ref().map(|g| g.z_at(cx, cy));
+        let prior = match self.class_name(vi, di) {
             Some(name) if vehicle(name) => {
-                let measured = measured_height(obj, &views[vi], di, gz);
-                Some(vehicle_prior(name, measured, dn.size_priors))
+                let measured = measured_height(obj, &self.views[vi], di, gz);
+                Some(vehicle_prior(name, measured, self.dn.size_priors))
             }
-            _ => prior_of(vi, di),
+            _ => self.prior_of(vi, di),
         };
         (gz, prior)
-    };
-    let fit = |points: &[u32], vi: usize, di: usize| -> Box3d {
-        let obj: Vec<[f32; 3]> = points.iter().map(|&i| xyz[i as usize]).collect();
-        if !geometric {
+    }
+
+    fn fit(&self, points: &[u32], vi: usize, di: usize) -> Box3d {
+        let obj: Vec<[f32; 3]> = points.iter().map(|&i| self.xyz[i as usize]).collect();
+        if !self.geometric {
             return fit_box(&obj);
         }
-        let (gz, prior) = shape(&obj, vi, di);
+        let (gz, prior) = self.shape(&obj, vi, di);
         fit_lshape(&obj, prior, gz)
-    };
-    if geometric {
-        // Front to back: the lowest bottom edge first; then the larger box.
-        contexts.sort_by(|a, b| {
-            let (da, db) = (
-                &views[a.view].detections[a.det].bbox,
-                &views[b.view].detections[b.det].bbox,
-            );
-            let area = |d: &[f32; 4]| (d[2] - d[0]) * (d[3] - d[1]);
-            db[3].total_cmp(&da[3]).then(area(db).total_cmp(&area(da)))
-        });
     }
-    let mut instance = vec![0u32; n];
-    // The points of cycles nobody rides (`Reject::NoRider`): unlabelled, and no one's.
-    let mut parked = vec![false; n];
-    let mut objects: Vec<SceneObject> = Vec::new();
-    let mut box_time = Duration::ZERO;
-    for c in &contexts {
-        // The context points still free (front to back) and their height above the ground.
+
+    fn free_points(&self, c: &Context, l: &Labelling) -> Free {
         let free: Vec<usize> = (0..c.idx.len())
             .filter(|&k| {
                 let i = c.idx[k] as usize;
-                !geometric || (instance[i] == 0 && !parked[i])
+                !self.geometric || (l.instance[i] == 0 && !l.parked[i])
             })
             .collect();
-        let pts: Vec<[f32; 3]> = free.iter().map(|&k| xyz[c.idx[k] as usize]).collect();
+        let pts: Vec<[f32; 3]> = free.iter().map(|&k| self.xyz[c.idx[k] as usize]).collect();
         let height: Vec<f32> = pts
             .iter()
-            .map(|p| ground.as_ref().map_or(f32::INFINITY, |g| g.height(p)))
+            .map(|p| self.ground.as_ref().map_or(f32::INFINITY, |g| g.height(p)))
             .collect();
         let in_box: Vec<bool> = free.iter().map(|&k| c.in_box[k]).collect();
-        let det = &views[c.view].detections[c.det];
-        let prior = prior_of(c.view, c.det);
+        Free {
+            free,
+            pts,
+            height,
+            in_box,
+        }
+    }
+
+    /// The points of `c` its object keeps (indices into `f`), and the object it is a
+    /// second detection of; the box's tally says why when it keeps none.
+    fn find(&self, c: &Context, f: &Free, l: &mut Labelling) -> (Vec<usize>, Option<usize>) {
+        let dn = self.dn;
+        let det = self.detection(c.view, c.det);
         let n_in_box = c.in_box.iter().filter(|&&b| b).count() as u32;
-        let n_free = in_box.iter().filter(|&&b| b).count();
+        let n_free = f.in_box.iter().filter(|&&b| b).count();
         // Why the box has no object, where the points in it already tell.
         let emptied = if n_in_box == 0 {
             Some(Reject::NoPoints)
@@ -581,136 +604,132 @@ fn label_scene(
         } else {
             None
         };
-        tallies[c.view][c.det].in_box = n_in_box;
-        let (found, extends): (Vec<usize>, Option<usize>) = if dn.method == DenoiseMethod::Ground {
-            let found: Vec<usize> = (0..free.len())
-                .filter(|&j| in_box[j] && height[j] >= dn.ground_threshold)
+        l.tallies[c.view][c.det].in_box = n_in_box;
+        if dn.method == DenoiseMethod::Ground {
+            let found: Vec<usize> = (0..f.free.len())
+                .filter(|&j| f.in_box[j] && f.height[j] >= dn.ground_threshold)
                 .collect();
-            tallies[c.view][c.det].reason = emptied.or(Some(Reject::OnlyGround));
-            (found, None)
-        } else {
-            let uv: Vec<[f32; 2]> = free.iter().map(|&k| c.uv[k]).collect();
-            let depth: Vec<f32> = free.iter().map(|&k| c.depth[k]).collect();
-            let model = &views[c.view].calib.model;
-            let fy = match model.distortion {
-                Distortion::None => model.p[5],
-                _ => model.k[4],
-            } as f32;
-            let box_h = det.bbox[3] - det.bbox[1];
-            let expected_depth = prior
-                .filter(|_| box_h > 1.0 && fy > 0.0)
-                .map(|p| fy * p.height / box_h);
-            // The objects labelled so far, as they explain this box: every point of an
-            // object counts towards its total, not only those near this box.
-            let mut taken: Vec<(usize, Explanation)> = Vec::new();
-            for k in 0..c.idx.len() {
-                let id = instance[c.idx[k] as usize] as usize;
-                if id == 0 || !c.in_box[k] {
-                    continue;
-                }
-                let at = match taken.iter().position(|t| t.0 == id - 1) {
-                    Some(at) => at,
-                    None => {
-                        taken.push((id - 1, Explanation::empty()));
-                        taken.len() - 1
-                    }
+            l.tallies[c.view][c.det].reason = emptied.or(Some(Reject::OnlyGround));
+            return (found, None);
+        }
+        let uv: Vec<[f32; 2]> = f.free.iter().map(|&k| c.uv[k]).collect();
+        let depth: Vec<f32> = f.free.iter().map(|&k| c.depth[k]).collect();
+        let prior = self.prior_of(c.view, c.det);
+        let model = &self.views[c.view].calib.model;
+        let fy = match model.distortion {
+            Distortion::None => model.p[5],
+            _ => model.k[4],
+        } as f32;
+        let box_h = det.bbox[3] - det.bbox[1];
+        let expected_depth = prior
+            .filter(|_| box_h > 1.0 && fy > 0.0)
+            .map(|p| fy * p.height / box_h);
+        let seeds = self.seeds(c, l);
+        let ctx = ContextPoints {
+            xyz: &f.pts,
+            uv: &uv,
+            in_box: &f.in_box,
+            height: &f.height,
+            depth: &depth,
+            expected_depth,
+        };
+        match object_points(&ctx, &det.bbox, prior, dn, &seeds) {
+            Err(why) => {
+                l.tallies[c.view][c.det].reason = emptied.or(Some(why));
+                (Vec::new(), None)
+            }
+            Ok(found) => {
+                // A second detection that adds no point still counts for its object;
+                // a box that makes or grows an object is tallied again below.
+                let t = &mut l.tallies[c.view][c.det];
+                t.member = found.extends;
+                t.reason = match found.extends {
+                    Some(_) => None,
+                    None => Some(Reject::NoCluster),
                 };
-                taken[at].1.add(true, c.uv[k], c.depth[k]);
+                (found.points, found.extends)
             }
-            // Only a box of the same object can be a second detection of it ([`same_object`]);
-            // another box over a labelled object is another object, partly hidden behind it.
-            // Objects of other cameras stay candidates (their boxes are in another image;
-            // the cross-camera merge decides).
-            taken.retain(|(o, _)| {
-                let ob = &objects[*o];
-                ob.view != c.view || same_object(&views[ob.view].detections[ob.det].bbox, &det.bbox)
-            });
-            let seeds: Vec<Seed> = taken
-                .into_iter()
-                .map(|(o, mut e)| {
-                    e.total = objects[o].points.len();
-                    Seed {
-                        object: o,
-                        explanation: e,
-                        points: objects[o].points.iter().map(|&i| xyz[i as usize]).collect(),
-                    }
-                })
-                .collect();
-            let ctx = ContextPoints {
-                xyz: &pts,
-                uv: &uv,
-                in_box: &in_box,
-                height: &height,
-                depth: &depth,
-                expected_depth,
-            };
-            match object_points(&ctx, &det.bbox, prior, dn, &seeds) {
-                Err(why) => {
-                    tallies[c.view][c.det].reason = emptied.or(Some(why));
-                    (Vec::new(), None)
-                }
-                Ok(found) => {
-                    // A second detection that adds no point still counts for its object;
-                    // a box that makes or grows an object is tallied again below.
-                    let t = &mut tallies[c.view][c.det];
-                    t.member = found.extends;
-                    t.reason = match found.extends {
-                        Some(_) => None,
-                        None => Some(Reject::NoCluster),
-                    };
-                    (found.points, found.extends)
-                }
-            }
-        };
-        if found.is_empty() {
-            continue;
         }
-        // Two vehicles cannot stand in one place: a vehicle box whose points lie mostly in
-        // the footprint of a vehicle already boxed found a part of that vehicle (a second,
-        // smaller box of it that the same-object test let through), and grows it.
-        let is_vehicle = class_names.get(det.class_id).is_some_and(|n| vehicle(n));
-        let extends = match extends {
-            None if geometric && is_vehicle => {
-                inside_vehicle(&objects, views, class_names, &pts, &found)
-            }
-            e => e,
-        };
-        if let Some(o) = extends {
-            tallies[c.view][c.det].member = Some(o);
-            tallies[c.view][c.det].reason = None;
-        }
-        if geometric && extends.is_none() && !dn.riderless_cycles {
-            let name = class_names.get(det.class_id).map(String::as_str);
-            let top = found
-                .iter()
-                .map(|&j| height[j])
-                .fold(f32::NEG_INFINITY, f32::max);
-            if matches!(name, Some("bicycle" | "motorcycle"))
-                && top < RIDDEN_HEIGHT
-                && !has_rider(views[c.view].detections, class_names, &det.bbox)
-            {
-                // Its points are a parked cycle's: no later box may take them for a person.
-                for &j in &found {
-                    parked[c.idx[free[j]] as usize] = true;
-                }
-                tallies[c.view][c.det].reason = Some(Reject::NoRider);
+    }
+
+    /// The objects labelled so far, as they explain the box of `c`: every point of an
+    /// object counts towards its total, not only those near this box.
+    fn seeds(&self, c: &Context, l: &Labelling) -> Vec<Seed> {
+        let det = self.detection(c.view, c.det);
+        let mut taken: Vec<(usize, Explanation)> = Vec::new();
+        for k in 0..c.idx.len() {
+            let id = l.instance[c.idx[k] as usize] as usize;
+            if id == 0 || !c.in_box[k] {
                 continue;
             }
+            let at = match taken.iter().position(|t| t.0 == id - 1) {
+                Some(at) => at,
+                None => {
+                    taken.push((id - 1, Explanation::empty()));
+                    taken.len() - 1
+                }
+            };
+            taken[at].1.add(true, c.uv[k], c.depth[k]);
         }
-        let tb = Instant::now();
-        // The detection that leads an object is its highest-scoring one (the contract's
-        // rule for one object seen in several boxes); it names the class and its prior.
-        let (ov, od) = match extends {
-            Some(o) if views[objects[o].view].detections[objects[o].det].score >= det.score => {
-                (objects[o].view, objects[o].det)
-            }
-            _ => (c.view, c.det),
-        };
-        let mut all: Vec<u32> = found.iter().map(|&j| c.idx[free[j]]).collect();
-        if let Some(o) = extends {
-            all.extend_from_slice(&objects[o].points);
-        }
-        let box3d = fit(&all, ov, od);
+        // Only a box of the same object can be a second detection of it ([`same_object`]);
+        // another box over a labelled object is another object, partly hidden behind it.
+        // Objects of other cameras stay candidates (their boxes are in another image;
+        // the cross-camera merge decides).
+        taken.retain(|(o, _)| {
+            let ob = &l.objects[*o];
+            ob.view != c.view || same_object(&self.detection(ob.view, ob.det).bbox, &det.bbox)
+        });
+        taken
+            .into_iter()
+            .map(|(o, mut e)| {
+                e.total = l.objects[o].points.len();
+                Seed {
+                    object: o,
+                    explanation: e,
+                    points: l.objects[o]
+                        .points
+                        .iter()
+                        .map(|&i| self.xyz[i as usize])
+                        .collect(),
+                }
+            })
+            .collect()
+    }
+
+    /// Whether the points `found` of `c` are a cycle nobody rides: then no later box may
+    /// take them for a person.
+    fn riderless(&self, c: &Context, f: &Free, found: &[usize]) -> bool {
+        let top = found
+            .iter()
+            .map(|&j| f.height[j])
+            .fold(f32::NEG_INFINITY, f32::max);
+        matches!(
+            self.class_name(c.view, c.det),
+            Some("bicycle" | "motorcycle")
+        ) && top < RIDDEN_HEIGHT
+            && !has_rider(
+                self.views[c.view].detections,
+                self.class_names,
+                &self.detection(c.view, c.det).bbox,
+            )
+    }
+
+    /// The box of an object of points `all`, led by (ov, od), and the points of `c` it
+    /// takes: `found`, the low points under its footprint and, for a box at the image
+    /// border, the points of it the camera does not see (added to `all`).
+    #[allow(clippy::too_many_arguments)]
+    fn object_box(
+        &self,
+        c: &Context,
+        f: &Free,
+        found: Vec<usize>,
+        all: &mut Vec<u32>,
+        (ov, od): (usize, usize),
+        in_image: Option<&Vec<bool>>,
+        instance: &[u32],
+    ) -> (Box3d, Vec<u32>) {
+        let (xyz, dn) = (self.xyz, self.dn);
+        let box3d = self.fit(all, ov, od);
         // Under the object's footprint, next to its own points (0.5 m cells: the point's
         // and its 8 neighbours), the low points are its own (tyres, sills) down to
         // `object_ground_threshold`; elsewhere they are ground.
@@ -718,31 +737,31 @@ fn label_scene(
         if dn.method != DenoiseMethod::Ground && dn.object_ground_threshold < dn.ground_threshold {
             let cell = |p: &[f32; 3]| ((p[0] / 0.5).floor() as i32, (p[1] / 0.5).floor() as i32);
             let near: HashSet<(i32, i32)> = all.iter().map(|&i| cell(&xyz[i as usize])).collect();
-            added.extend((0..free.len()).filter(|&j| {
-                let (cx, cy) = cell(&pts[j]);
-                in_box[j]
-                    && height[j] >= dn.object_ground_threshold
-                    && height[j] < dn.ground_threshold
-                    && in_footprint(&box3d, &pts[j])
+            added.extend((0..f.free.len()).filter(|&j| {
+                let (cx, cy) = cell(&f.pts[j]);
+                f.in_box[j]
+                    && f.height[j] >= dn.object_ground_threshold
+                    && f.height[j] < dn.ground_threshold
+                    && in_footprint(&box3d, &f.pts[j])
                     && (-1..=1).any(|dx| (-1..=1).any(|dy| near.contains(&(cx + dx, cy + dy))))
             }));
         }
-        let mut added: Vec<u32> = added.iter().map(|&j| c.idx[free[j]]).collect();
+        let mut added: Vec<u32> = added.iter().map(|&j| c.idx[f.free[j]]).collect();
         // A box at the image border: the object goes on past it, in points the camera does
         // not see; refit with them.
-        let model = &views[c.view].calib.model;
+        let model = &self.views[c.view].calib.model;
+        let det = self.detection(c.view, c.det);
         let mut box3d = box3d;
-        if let Some(mask) = in_image[c.view]
-            .as_ref()
-            .filter(|_| at_border(&det.bbox, model.width, model.height, BORDER_PX))
+        if let Some(mask) =
+            in_image.filter(|_| at_border(&det.bbox, model.width, model.height, BORDER_PX))
         {
             let obj: Vec<[f32; 3]> = all.iter().map(|&i| xyz[i as usize]).collect();
-            if let (_, Some(p)) = shape(&obj, ov, od) {
+            if let (_, Some(p)) = self.shape(&obj, ov, od) {
                 let pool = Pool {
                     xyz,
                     in_image: mask,
-                    instance: &instance,
-                    ground: ground.as_ref(),
+                    instance,
+                    ground: self.ground.as_ref(),
                     ground_threshold: dn.ground_threshold,
                     radius: Radius {
                         min: dn.cluster_radius,
@@ -750,11 +769,11 @@ fn label_scene(
                         max: dn.cluster_radius.max(2.0),
                     },
                 };
-                let beyond = grow_out_of_view(&pool, &all, p, PRIOR_SLACK);
+                let beyond = grow_out_of_view(&pool, all, p, PRIOR_SLACK);
                 if !beyond.is_empty() {
                     all.extend_from_slice(&beyond);
                     added.extend_from_slice(&beyond);
-                    box3d = fit(&all, ov, od);
+                    box3d = self.fit(all, ov, od);
                 }
             }
         }
@@ -771,57 +790,110 @@ fn label_scene(
             box3d.center[2] = (low + top) / 2.0;
             box3d.height = top - low;
         }
-        box_time += tb.elapsed();
+        (box3d, added)
+    }
+
+    /// One box, in front-to-back order: its object made, grown, or none (with the reason).
+    fn label_box(&self, c: &Context, in_image: Option<&Vec<bool>>, l: &mut Labelling) {
+        let dn = self.dn;
+        let f = self.free_points(c, l);
+        let (found, extends) = self.find(c, &f, l);
+        if found.is_empty() {
+            return;
+        }
+        let det = self.detection(c.view, c.det);
+        // Two vehicles cannot stand in one place: a vehicle box whose points lie mostly in
+        // the footprint of a vehicle already boxed found a part of that vehicle (a second,
+        // smaller box of it that the same-object test let through), and grows it.
+        let is_vehicle = self.class_name(c.view, c.det).is_some_and(vehicle);
+        let extends = match extends {
+            None if self.geometric && is_vehicle => {
+                inside_vehicle(&l.objects, self.views, self.class_names, &f.pts, &found)
+            }
+            e => e,
+        };
+        if let Some(o) = extends {
+            l.tallies[c.view][c.det].member = Some(o);
+            l.tallies[c.view][c.det].reason = None;
+        }
+        if self.geometric
+            && extends.is_none()
+            && !dn.riderless_cycles
+            && self.riderless(c, &f, &found)
+        {
+            for &j in &found {
+                l.parked[c.idx[f.free[j]] as usize] = true;
+            }
+            l.tallies[c.view][c.det].reason = Some(Reject::NoRider);
+            return;
+        }
+        let tb = Instant::now();
+        // The detection that leads an object is its highest-scoring one (the contract's
+        // rule for one object seen in several boxes); it names the class and its prior.
+        let objects = &l.objects;
+        let (ov, od) = match extends {
+            Some(o) if self.detection(objects[o].view, objects[o].det).score >= det.score => {
+                (objects[o].view, objects[o].det)
+            }
+            _ => (c.view, c.det),
+        };
+        let mut all: Vec<u32> = found.iter().map(|&j| c.idx[f.free[j]]).collect();
+        if let Some(o) = extends {
+            all.extend_from_slice(&objects[o].points);
+        }
+        let n_in_box = l.tallies[c.view][c.det].in_box;
+        let (box3d, added) =
+            self.object_box(c, &f, found, &mut all, (ov, od), in_image, &l.instance);
+        l.box_time += tb.elapsed();
         let o = match extends {
             Some(o) => {
-                objects[o].box3d = box3d;
-                (objects[o].view, objects[o].det) = (ov, od);
+                l.objects[o].box3d = box3d;
+                (l.objects[o].view, l.objects[o].det) = (ov, od);
                 o
             }
             None => {
-                objects.push(SceneObject {
+                l.objects.push(SceneObject {
                     points: Vec::new(),
                     view: c.view,
                     det: c.det,
                     box3d,
                 });
-                objects.len() - 1
+                l.objects.len() - 1
             }
         };
-        if geometric {
+        if self.geometric {
             for &i in &added {
-                instance[i as usize] = o as u32 + 1;
+                l.instance[i as usize] = o as u32 + 1;
             }
         }
-        tallies[c.view][c.det] = Tally {
+        l.tallies[c.view][c.det] = Tally {
             reason: None,
             member: Some(o),
             in_box: n_in_box,
             labelled: added.len() as u32,
         };
-        let obj = &mut objects[o];
+        let obj = &mut l.objects[o];
         obj.points.extend(added);
         obj.points.sort_unstable();
     }
-    timings.denoise = t1.elapsed().saturating_sub(box_time);
 
-    let t2 = Instant::now();
-    let instances: Vec<Instance>;
-    let candidates: Vec<Candidate>;
-    let instance = if geometric {
-        let boxes: Vec<Box3d> = objects.iter().map(|o| o.box3d).collect();
-        let members = objects.into_iter().map(|o| (o.points, (o.view, o.det)));
+    /// `geometric`'s objects as instances: merged across cameras, each with its box (one box
+    /// over all the points of an object several cameras saw).
+    fn geometric_instances(&self, l: Labelling) -> (Vec<u32>, Vec<Instance>, Vec<Candidate>) {
+        let (xyz, views) = (self.xyz, self.views);
+        let boxes: Vec<Box3d> = l.objects.iter().map(|o| o.box3d).collect();
+        let members = l.objects.into_iter().map(|o| (o.points, (o.view, o.det)));
         let (members, owners): (Vec<_>, Vec<_>) = members.unzip();
         let (instance, members, owners, groups) = merge_resolved(
             xyz,
             views,
-            fusion,
-            class_names,
-            dn.size_priors,
-            (instance, members, owners),
+            self.fusion,
+            self.class_names,
+            self.dn.size_priors,
+            (l.instance, members, owners),
         );
-        candidates = candidates::resolve(&cameras(views), &tallies, &groups, &owners);
-        instances = members
+        let candidates = candidates::resolve(&cameras(views), &l.tallies, &groups, &owners);
+        let instances = members
             .iter()
             .zip(&owners)
             .zip(&groups)
@@ -832,7 +904,7 @@ fn label_scene(
                     // Seen by several cameras: one box over all its points, down to the
                     // lowest (each part's box was lowered to its own lowest point).
                     _ => {
-                        let mut b = fit(pts, vi, di);
+                        let mut b = self.fit(pts, vi, di);
                         let bottom = b.center[2] - b.height / 2.0;
                         let low = pts
                             .iter()
@@ -847,19 +919,30 @@ fn label_scene(
                 instance_of(k, views, vi, di, box3d, pts.len())
             })
             .collect();
-        instance
-    } else {
-        // The overlap rule takes points away from some claims: refit every box.
-        let claims = objects
+        (instance, instances, candidates)
+    }
+
+    /// `ground` and `cluster`: the overlap rule takes points away from some claims, so
+    /// every box is refitted.
+    fn ranged_instances(&self, mut l: Labelling) -> (Vec<u32>, Vec<Instance>, Vec<Candidate>) {
+        let (xyz, views) = (self.xyz, self.views);
+        let claims = l
+            .objects
             .into_iter()
             .map(|o| (o.points, o.view, o.det))
             .collect();
         let resolved = resolve_by_range(xyz, views, claims);
-        settle(&mut tallies, &resolved);
-        let (instance, members, owners, groups) =
-            merge_resolved(xyz, views, fusion, class_names, dn.size_priors, resolved);
-        candidates = candidates::resolve(&cameras(views), &tallies, &groups, &owners);
-        instances = members
+        settle(&mut l.tallies, &resolved);
+        let (instance, members, owners, groups) = merge_resolved(
+            xyz,
+            views,
+            self.fusion,
+            self.class_names,
+            self.dn.size_priors,
+            resolved,
+        );
+        let candidates = candidates::resolve(&cameras(views), &l.tallies, &groups, &owners);
+        let instances = members
             .iter()
             .zip(&owners)
             .enumerate()
@@ -868,7 +951,90 @@ fn label_scene(
                 instance_of(k, views, vi, di, fit_box(&pts), pts.len())
             })
             .collect();
-        instance
+        (instance, instances, candidates)
+    }
+}
+
+/// `ground`, `cluster`, `geometric`.
+///
+/// The ground of the sweep is fitted once, over every point in view of a camera with
+/// detections (a RANSAC plane refined by a local grid, [`Ground`]); ground points never
+/// take a label. `ground` keeps the rest of each frustum. `cluster` and `geometric` cluster
+/// each box's non-ground context points (the box and a margin around it) with a
+/// range-adaptive radius and keep the cluster that best explains the box, with the
+/// fragments that belong to it ([`object_points`]).
+///
+/// `geometric` resolves the boxes front to back: sorted by the bottom edge of their 2D box,
+/// lowest first (on flat ground the nearer object's foot is lower in the image), each box
+/// sees only the points no box before it took, so a car seen through a gap cannot take the
+/// points of the car in front. A box that an object already labelled explains better than
+/// any free cluster is a second detection of it (YOLOX often calls one vehicle both car and
+/// truck): it adds to that object what it alone sees, and makes none of its own; the
+/// object's highest-scoring box names it. Its boxes are L-shape fits grown to class size
+/// priors on the local ground ([`fit_lshape`]).
+fn label_scene(
+    xyz: &[[f32; 3]],
+    views: &[CameraView<'_>],
+    fusion: &FusionConfig,
+    dn: &DenoiseConfig,
+    class_names: &[String],
+) -> FrameLabels {
+    let mut timings = FusionTimings::default();
+    let t0 = Instant::now();
+    let Projection {
+        mut contexts,
+        candidate,
+        in_view,
+        in_image,
+    } = project_views(xyz, views, fusion, dn);
+    timings.project = t0.elapsed();
+
+    let t1 = Instant::now();
+    let view_idx: Vec<u32> = (0..xyz.len() as u32)
+        .filter(|&i| in_view[i as usize])
+        .collect();
+    let params = GroundParams {
+        seed: dn.seed,
+        ..GroundParams::default()
+    };
+    let scene = Scene {
+        xyz,
+        views,
+        fusion,
+        dn,
+        class_names,
+        ground: Ground::fit(xyz, &view_idx, &params),
+        geometric: dn.method == DenoiseMethod::Geometric,
+    };
+    if scene.geometric {
+        // Front to back: the lowest bottom edge first; then the larger box.
+        contexts.sort_by(|a, b| {
+            let (da, db) = (
+                &views[a.view].detections[a.det].bbox,
+                &views[b.view].detections[b.det].bbox,
+            );
+            let area = |d: &[f32; 4]| (d[2] - d[0]) * (d[3] - d[1]);
+            db[3].total_cmp(&da[3]).then(area(db).total_cmp(&area(da)))
+        });
+    }
+    let mut l = Labelling {
+        instance: vec![0u32; xyz.len()],
+        parked: vec![false; xyz.len()],
+        objects: Vec::new(),
+        tallies: new_tallies(views),
+        box_time: Duration::ZERO,
+    };
+    for c in &contexts {
+        scene.label_box(c, in_image[c.view].as_ref(), &mut l);
+    }
+    let box_time = l.box_time;
+    timings.denoise = t1.elapsed().saturating_sub(box_time);
+
+    let t2 = Instant::now();
+    let (instance, instances, candidates) = if scene.geometric {
+        scene.geometric_instances(l)
+    } else {
+        scene.ranged_instances(l)
     };
     timings.boxes = t2.elapsed() + box_time;
     finish(instance, instances, &candidate, candidates, timings)
