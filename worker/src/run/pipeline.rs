@@ -436,7 +436,6 @@ fn process(
     })
 }
 
-/// Labels `bag` into a dataset at `out`. On any error nothing is left at `out`.
 /// The plan of the bag and `sessions` ONNX sessions, built at once: sessions take a while,
 /// and they exist before any frame is read, so a missing runtime or model fails the run at
 /// once.
@@ -592,6 +591,312 @@ fn boxes_source(
     }
 }
 
+/// Boxes from outside the detector, loaded before any frame.
+struct OutsideBoxes {
+    /// KITTI's labels.
+    label2: Option<Label2Boxes>,
+    /// The class names of boxes from outside: the configured file's, else COCO's.
+    names: Vec<String>,
+    /// A sidecar file's or topics' boxes.
+    external: Option<ExternalBoxes>,
+}
+
+fn outside_boxes(bag: &Bag, cfg: &Config, plan: &Plan) -> Result<OutsideBoxes, Error> {
+    let label2 = match &cfg.detections {
+        Some(d) if d.kitti_label2.is_some() => {
+            if plan.cameras.len() != 1 {
+                return Err(Error::Config(crate::config::ConfigError::Invalid {
+                    field: "detections".into(),
+                    message: format!(
+                        "kitti-label2 boxes belong to one camera (KITTI camera 2) but the run has {}; choose it with cameras / --camera",
+                        plan.cameras.len()
+                    ),
+                }));
+            }
+            Some(Label2Boxes::new(d, &bag.custom_data, plan.frames.len())?)
+        }
+        _ => None,
+    };
+    let external_names: Vec<String> = match &cfg.detector.class_names {
+        Some(p) if cfg.detections.is_some() => std::fs::read_to_string(p)
+            .map_err(|e| crate::detect::DetectError::ClassNames {
+                path: p.clone(),
+                message: e.to_string(),
+            })?
+            .lines()
+            .map(|l| l.trim().to_string())
+            .filter(|l| !l.is_empty())
+            .collect(),
+        _ => COCO_CLASSES.iter().map(|c| c.to_string()).collect(),
+    };
+    let external = match &cfg.detections {
+        Some(d) if d.kitti_label2.is_none() => Some(ExternalBoxes::load(
+            d,
+            bag,
+            &plan.cameras,
+            &external_names,
+            &cfg.detector.classes,
+        )?),
+        _ => None,
+    };
+    Ok(OutsideBoxes {
+        label2,
+        names: external_names,
+        external,
+    })
+}
+
+/// What the writer side of a run adds up, in frame order.
+#[derive(Default)]
+struct Totals {
+    times: StageTimes,
+    cameras: Vec<CameraSummary>,
+    points: u64,
+    in_frustums: u64,
+    labelled: u64,
+    removed: u64,
+    without_images: u64,
+    per_class: BTreeMap<String, u64>,
+    /// A split part's frames, for its part record.
+    part_frames: Vec<crate::plan::part::PartFrame>,
+    /// Frames written.
+    done: u32,
+}
+
+/// Where the frames of a run go, in order.
+struct Output<'a> {
+    writer: DatasetWriter,
+    sidecar: Option<SidecarWriter>,
+    plan: &'a Plan,
+    class_names: &'a [String],
+    camera_names: Vec<String>,
+    frame_offset: u32,
+    /// Split parts keep a record of their frames.
+    part: bool,
+    total: usize,
+}
+
+impl Output<'_> {
+    /// Writes the next frame and adds it to the totals: what the progress report says of it.
+    fn write(&mut self, res: FrameResult, totals: &mut Totals) -> Result<FrameReport, Error> {
+        let (plan, class_names) = (self.plan, self.class_names);
+        let t = Instant::now();
+        let (row, boxes) = self.writer.write_frame(
+            res.frame + self.frame_offset,
+            &res.cloud,
+            &res.labels,
+            class_names,
+            &self.camera_names,
+        )?;
+        let times = &mut totals.times;
+        times.write_s += t.elapsed().as_secs_f64();
+        times.decode_s += res.decode.as_secs_f64();
+        times.detect_s += res.detect.as_secs_f64();
+        times.project_s += res.labels.timings.project.as_secs_f64();
+        times.denoise_s += res.labels.timings.denoise.as_secs_f64();
+        times.boxes_s += res.labels.timings.boxes.as_secs_f64();
+        let fp = &plan.frames[res.frame as usize];
+        for (c, img) in fp.images.iter().enumerate() {
+            let cs = &mut totals.cameras[c];
+            match img {
+                Some(i) => {
+                    cs.frames_matched += 1;
+                    let skew = (plan.cameras[c].pairing_stamp(*i) - fp.stamp_ns).abs() as f64 / 1e6;
+                    cs.mean_skew_ms += skew;
+                    cs.max_skew_ms = cs.max_skew_ms.max(skew);
+                }
+                None => cs.frames_unmatched += 1,
+            }
+            cs.detections += res.detections[c] as u64;
+            if let (Some(w), Some(i)) = (self.sidecar.as_mut(), img) {
+                let cam = &plan.cameras[c];
+                w.push(&cam.topic, cam.stamps[*i], &res.boxes2d[c], class_names);
+            }
+        }
+        if fp.images.iter().all(Option::is_none) {
+            totals.without_images += 1;
+        }
+        // Names of the cameras paired with this sweep.
+        let cameras: Vec<String> = fp
+            .images
+            .iter()
+            .zip(&self.camera_names)
+            .filter(|(img, _)| img.is_some())
+            .map(|(_, n)| n.clone())
+            .collect();
+        let t = &res.labels.timings;
+        let fuse = t.project + t.denoise + t.boxes;
+        if self.part {
+            totals.part_frames.push(crate::plan::part::PartFrame {
+                frame: row.frame,
+                stamp_ns: fp.stamp_ns,
+                images: fp
+                    .images
+                    .iter()
+                    .zip(&plan.cameras)
+                    .map(|(i, c)| i.map(|i| (c.log_times[i], c.stamps[i])))
+                    .collect(),
+                cameras: cameras.clone(),
+                decode_ms: res.decode.as_secs_f64() * 1e3,
+                detect_ms: res.detect.as_secs_f64() * 1e3,
+                fuse_ms: fuse.as_secs_f64() * 1e3,
+            });
+        }
+        totals.points += res.cloud.len() as u64;
+        totals.in_frustums += res.labels.num_candidates as u64;
+        totals.labelled += res.labels.num_labelled as u64;
+        totals.removed += res.labels.num_removed as u64;
+        for inst in &res.labels.instances {
+            *totals
+                .per_class
+                .entry(class_names[inst.class_id].clone())
+                .or_default() += 1;
+        }
+        totals.done += 1;
+        Ok(FrameReport {
+            done: totals.done as usize,
+            total: self.total,
+            row,
+            boxes,
+            cameras,
+            decode: res.decode,
+            detect: res.detect,
+            fuse,
+        })
+    }
+}
+
+/// The frames of `plan`: read on one thread, labelled on one per detector, written here in
+/// order. The first error (or a canceled progress) stops every thread.
+fn label_frames(
+    bag: &Bag,
+    ctx: &RunContext<'_>,
+    detectors: Vec<Option<Detector>>,
+    output: &mut Output<'_>,
+    totals: &mut Totals,
+    progress: &dyn Progress,
+) -> Result<(), Error> {
+    let plan = ctx.plan;
+    let threads = detectors.len();
+    let abort = Abort(AtomicBool::new(false));
+    let (job_tx, job_rx): (Sender<FrameJob>, Receiver<FrameJob>) = bounded(threads * 2);
+    let (res_tx, res_rx) = bounded::<Result<FrameResult, Error>>(threads * 2);
+    std::thread::scope(|s| {
+        let reader = {
+            let abort = &abort;
+            s.spawn(move || {
+                let r = read_frames(bag, plan, &job_tx, abort);
+                if r.is_err() {
+                    abort.set();
+                }
+                r
+            })
+        };
+        let mut workers = Vec::new();
+        for mut det in detectors {
+            let (rx, tx, abort) = (job_rx.clone(), res_tx.clone(), &abort);
+            workers.push(s.spawn(move || {
+                for job in rx.iter() {
+                    if abort.is_set() {
+                        break;
+                    }
+                    let r = process(job, ctx, &mut det);
+                    let failed = r.is_err();
+                    if tx.send(r).is_err() || failed {
+                        abort.set();
+                        break;
+                    }
+                }
+            }));
+        }
+        drop(job_rx);
+        drop(res_tx);
+
+        let mut first_err: Option<Error> = None;
+        let mut reorder: BTreeMap<u32, FrameResult> = BTreeMap::new();
+        for r in res_rx.iter() {
+            match r {
+                Err(e) => {
+                    abort.set();
+                    first_err.get_or_insert(e);
+                    break;
+                }
+                Ok(res) => {
+                    reorder.insert(res.frame, res);
+                }
+            }
+            while let Some(res) = reorder.remove(&totals.done) {
+                match output.write(res, totals) {
+                    Ok(report) => {
+                        if !progress.frame_done(&report) {
+                            abort.set();
+                            first_err.get_or_insert(Error::Canceled);
+                        }
+                    }
+                    Err(e) => {
+                        abort.set();
+                        first_err.get_or_insert(e);
+                        break;
+                    }
+                }
+            }
+            if first_err.is_some() {
+                break;
+            }
+        }
+        drop(res_rx);
+        let read = reader
+            .join()
+            .map_err(|_| Error::Thread("reader panicked".into()))?;
+        for w in workers {
+            w.join()
+                .map_err(|_| Error::Thread("worker panicked".into()))?;
+        }
+        if let Some(e) = first_err {
+            return Err(e);
+        }
+        totals.times.read_s = read?.as_secs_f64();
+        if (totals.done as usize) != output.total {
+            return Err(Error::Thread(format!(
+                "only {} of {} frames were processed",
+                totals.done, output.total
+            )));
+        }
+        Ok(())
+    })
+}
+
+/// A split part's record of what it saw, for the assembly.
+fn part_record(
+    part: &crate::plan::part::Part,
+    cfg: &Config,
+    plan: &Plan,
+    frames: Vec<crate::plan::part::PartFrame>,
+) -> crate::plan::part::PartRecord {
+    crate::plan::part::PartRecord {
+        index: part.index,
+        count: part.count,
+        frame_offset: part.frame_offset,
+        tolerance_ns: (cfg.sync.tolerance_ms * 1e6) as i64,
+        cameras: plan
+            .cameras
+            .iter()
+            .map(|c| crate::plan::part::PartCamera {
+                topic: c.topic.clone(),
+                time_offset_ns: c.time_offset_ns,
+                seen: c
+                    .log_times
+                    .iter()
+                    .copied()
+                    .zip(c.stamps.iter().copied())
+                    .collect(),
+            })
+            .collect(),
+        frames,
+    }
+}
+
+/// Labels `bag` into a dataset at `out`. On any error nothing is left at `out`.
 pub fn run(
     bag_path: &Path,
     out: &Path,
@@ -620,49 +925,16 @@ pub fn run(
     // With ground-truth 2D boxes no detector runs, so no session is built.
     let sessions = if cfg.detections.is_some() { 0 } else { threads };
     // A bad sidecar destination fails before any work.
-    let mut sidecar = match &opts.write_detections {
+    let sidecar = match &opts.write_detections {
         Some(p) => Some(SidecarWriter::new(p)?),
         None => None,
     };
     let (plan, detectors) = plan_and_sessions(&bag, cfg, opts, sessions)?;
-    let label2 = match &cfg.detections {
-        Some(d) if d.kitti_label2.is_some() => {
-            if plan.cameras.len() != 1 {
-                return Err(Error::Config(crate::config::ConfigError::Invalid {
-                    field: "detections".into(),
-                    message: format!(
-                        "kitti-label2 boxes belong to one camera (KITTI camera 2) but the run has {}; choose it with cameras / --camera",
-                        plan.cameras.len()
-                    ),
-                }));
-            }
-            Some(Label2Boxes::new(d, &bag.custom_data, plan.frames.len())?)
-        }
-        _ => None,
-    };
-    // Without a detector the class names are the configured file's, else COCO's.
-    let external_names: Vec<String> = match &cfg.detector.class_names {
-        Some(p) if cfg.detections.is_some() => std::fs::read_to_string(p)
-            .map_err(|e| crate::detect::DetectError::ClassNames {
-                path: p.clone(),
-                message: e.to_string(),
-            })?
-            .lines()
-            .map(|l| l.trim().to_string())
-            .filter(|l| !l.is_empty())
-            .collect(),
-        _ => COCO_CLASSES.iter().map(|c| c.to_string()).collect(),
-    };
-    let external = match &cfg.detections {
-        Some(d) if d.kitti_label2.is_none() => Some(ExternalBoxes::load(
-            d,
-            &bag,
-            &plan.cameras,
-            &external_names,
-            &cfg.detector.classes,
-        )?),
-        _ => None,
-    };
+    let OutsideBoxes {
+        label2,
+        names: external_names,
+        external,
+    } = outside_boxes(&bag, cfg, &plan)?;
     let mut detectors: Vec<Option<Detector>> = if cfg.detections.is_some() {
         (0..threads).map(|_| None).collect()
     } else {
@@ -672,7 +944,6 @@ pub fn run(
     let total = plan.frames.len();
     progress.started(total);
     detectors.truncate(total.max(1));
-    let threads = detectors.len();
     let (class_names, detections_source) = boxes_source(
         detectors.first().and_then(Option::as_ref),
         cfg,
@@ -681,13 +952,12 @@ pub fn run(
         external.as_ref(),
         label2.as_ref(),
     );
-    let camera_names: Vec<String> = plan.cameras.iter().map(|c| c.name.clone()).collect();
     // One remap table per rectified camera, shared by the workers.
     let rectifiers = rectifiers(&plan)?;
 
     let recorded = recorded_config(cfg, label2.as_ref(), opts);
     let method = serde_json::to_string(&cfg.denoise).unwrap_or_default();
-    let mut writer = DatasetWriter::create(
+    let writer = DatasetWriter::create(
         out,
         opts.overwrite,
         vec![
@@ -702,20 +972,24 @@ pub fn run(
             ),
         ],
     )?;
-
-    let frame_offset = plan.window.map_or(0, |w| w.frame_offset);
-    let mut part_frames: Vec<crate::plan::part::PartFrame> = Vec::new();
-    let abort = Abort(AtomicBool::new(false));
-    let (job_tx, job_rx): (Sender<FrameJob>, Receiver<FrameJob>) = bounded(threads * 2);
-    let (res_tx, res_rx) = bounded::<Result<FrameResult, Error>>(threads * 2);
-    let mut times = StageTimes {
-        plan_s,
+    let mut output = Output {
+        writer,
+        sidecar,
+        plan: &plan,
+        class_names: &class_names,
+        camera_names: plan.cameras.iter().map(|c| c.name.clone()).collect(),
+        frame_offset: plan.window.map_or(0, |w| w.frame_offset),
+        part: opts.part.is_some(),
+        total,
+    };
+    let mut totals = Totals {
+        times: StageTimes {
+            plan_s,
+            ..Default::default()
+        },
+        cameras: camera_summaries(&plan),
         ..Default::default()
     };
-    let mut summary_cams = camera_summaries(&plan);
-    let mut agg = (0u64, 0u64, 0u64, 0u64, 0u64);
-    let mut per_class: BTreeMap<String, u64> = BTreeMap::new();
-
     let ctx = RunContext {
         plan: &plan,
         cfg,
@@ -724,195 +998,36 @@ pub fn run(
         class_names: &class_names,
         rectifiers: &rectifiers,
     };
-    let outcome: Result<(), Error> = std::thread::scope(|s| {
-        let reader = {
-            let (bag, plan, abort) = (&bag, &plan, &abort);
-            s.spawn(move || {
-                let r = read_frames(bag, plan, &job_tx, abort);
-                if r.is_err() {
-                    abort.set();
-                }
-                r
-            })
-        };
-        let mut workers = Vec::new();
-        for mut det in detectors.drain(..) {
-            let (rx, tx, abort) = (job_rx.clone(), res_tx.clone(), &abort);
-            workers.push(s.spawn(move || {
-                for job in rx.iter() {
-                    if abort.is_set() {
-                        break;
-                    }
-                    let r = process(job, &ctx, &mut det);
-                    let failed = r.is_err();
-                    if tx.send(r).is_err() || failed {
-                        abort.set();
-                        break;
-                    }
-                }
-            }));
-        }
-        drop(job_rx);
-        drop(res_tx);
+    label_frames(&bag, &ctx, detectors, &mut output, &mut totals, progress)?;
 
-        let mut first_err: Option<Error> = None;
-        let mut reorder: BTreeMap<u32, FrameResult> = BTreeMap::new();
-        let mut next = 0u32;
-        for r in res_rx.iter() {
-            match r {
-                Err(e) => {
-                    abort.set();
-                    first_err.get_or_insert(e);
-                    break;
-                }
-                Ok(res) => {
-                    reorder.insert(res.frame, res);
-                }
-            }
-            while let Some(res) = reorder.remove(&next) {
-                let t = Instant::now();
-                let (row, boxes) = match writer.write_frame(
-                    res.frame + frame_offset,
-                    &res.cloud,
-                    &res.labels,
-                    &class_names,
-                    &camera_names,
-                ) {
-                    Ok(r) => r,
-                    Err(e) => {
-                        abort.set();
-                        first_err.get_or_insert(e.into());
-                        break;
-                    }
-                };
-                times.write_s += t.elapsed().as_secs_f64();
-                times.decode_s += res.decode.as_secs_f64();
-                times.detect_s += res.detect.as_secs_f64();
-                times.project_s += res.labels.timings.project.as_secs_f64();
-                times.denoise_s += res.labels.timings.denoise.as_secs_f64();
-                times.boxes_s += res.labels.timings.boxes.as_secs_f64();
-                let fp = &plan.frames[res.frame as usize];
-                for (c, img) in fp.images.iter().enumerate() {
-                    let cs = &mut summary_cams[c];
-                    match img {
-                        Some(i) => {
-                            cs.frames_matched += 1;
-                            let skew = (plan.cameras[c].pairing_stamp(*i) - fp.stamp_ns).abs()
-                                as f64
-                                / 1e6;
-                            cs.mean_skew_ms += skew;
-                            cs.max_skew_ms = cs.max_skew_ms.max(skew);
-                        }
-                        None => cs.frames_unmatched += 1,
-                    }
-                    cs.detections += res.detections[c] as u64;
-                    if let (Some(w), Some(i)) = (sidecar.as_mut(), img) {
-                        let cam = &plan.cameras[c];
-                        w.push(&cam.topic, cam.stamps[*i], &res.boxes2d[c], &class_names);
-                    }
-                }
-                if fp.images.iter().all(Option::is_none) {
-                    agg.3 += 1;
-                }
-                // Names of the cameras paired with this sweep.
-                let cameras: Vec<String> = fp
-                    .images
-                    .iter()
-                    .zip(&camera_names)
-                    .filter(|(img, _)| img.is_some())
-                    .map(|(_, n)| n.clone())
-                    .collect();
-                if opts.part.is_some() {
-                    let t = &res.labels.timings;
-                    part_frames.push(crate::plan::part::PartFrame {
-                        frame: row.frame,
-                        stamp_ns: fp.stamp_ns,
-                        images: fp
-                            .images
-                            .iter()
-                            .zip(&plan.cameras)
-                            .map(|(i, c)| i.map(|i| (c.log_times[i], c.stamps[i])))
-                            .collect(),
-                        cameras: cameras.clone(),
-                        decode_ms: res.decode.as_secs_f64() * 1e3,
-                        detect_ms: res.detect.as_secs_f64() * 1e3,
-                        fuse_ms: (t.project + t.denoise + t.boxes).as_secs_f64() * 1e3,
-                    });
-                }
-                agg.0 += res.cloud.len() as u64;
-                agg.1 += res.labels.num_candidates as u64;
-                agg.2 += res.labels.num_labelled as u64;
-                agg.4 += res.labels.num_removed as u64;
-                for inst in &res.labels.instances {
-                    *per_class
-                        .entry(class_names[inst.class_id].clone())
-                        .or_default() += 1;
-                }
-                next += 1;
-                let t = &res.labels.timings;
-                let report = FrameReport {
-                    done: next as usize,
-                    total,
-                    row,
-                    boxes,
-                    cameras,
-                    decode: res.decode,
-                    detect: res.detect,
-                    fuse: t.project + t.denoise + t.boxes,
-                };
-                if !progress.frame_done(&report) {
-                    abort.set();
-                    first_err.get_or_insert(Error::Canceled);
-                }
-            }
-            if first_err.is_some() {
-                break;
-            }
-        }
-        drop(res_rx);
-        let read = reader
-            .join()
-            .map_err(|_| Error::Thread("reader panicked".into()))?;
-        for w in workers {
-            w.join()
-                .map_err(|_| Error::Thread("worker panicked".into()))?;
-        }
-        if let Some(e) = first_err {
-            return Err(e);
-        }
-        times.read_s = read?.as_secs_f64();
-        if (next as usize) != total {
-            return Err(Error::Thread(format!(
-                "only {next} of {total} frames were processed"
-            )));
-        }
-        Ok(())
-    });
-    outcome?;
-
-    for c in &mut summary_cams {
+    for c in &mut totals.cameras {
         if c.frames_matched > 0 {
             c.mean_skew_ms /= c.frames_matched as f64;
         }
     }
+    let Output {
+        mut writer,
+        sidecar,
+        ..
+    } = output;
     let wall_seconds = wall.elapsed().as_secs_f64();
     let mut summary = Summary {
         bag: bag_path.display().to_string(),
         output: out.display().to_string(),
         lidar_topic: plan.lidar_topic.clone(),
         lidar_frame_id: plan.lidar_frame_id.clone(),
-        cameras: summary_cams,
+        cameras: totals.cameras,
         frames: total as u32,
-        frames_without_images: agg.3 as u32,
-        points: agg.0,
-        points_in_frustums: agg.1,
-        points_labelled: agg.2,
-        points_removed: agg.4,
-        objects: per_class.values().sum(),
-        objects_per_class: per_class,
+        frames_without_images: totals.without_images as u32,
+        points: totals.points,
+        points_in_frustums: totals.in_frustums,
+        points_labelled: totals.labelled,
+        points_removed: totals.removed,
+        objects: totals.per_class.values().sum(),
+        objects_per_class: totals.per_class,
         class_names,
         detections_source,
-        stage_seconds: times,
+        stage_seconds: totals.times,
         wall_seconds,
         frames_per_second: if wall_seconds > 0.0 {
             total as f64 / wall_seconds
@@ -924,32 +1039,12 @@ pub fn run(
     };
     let json = serde_json::to_value(&summary).map_err(|e| Error::Thread(e.to_string()))?;
     // The sidecar is written beside its destination first and renamed after the dataset.
-    let pending = match sidecar.take() {
+    let pending = match sidecar {
         Some(w) => Some(w.write(&format!("lidarlabel run of {}", bag_path.display()))?),
         None => None,
     };
     if let Some(part) = &opts.part {
-        let record = crate::plan::part::PartRecord {
-            index: part.index,
-            count: part.count,
-            frame_offset: part.frame_offset,
-            tolerance_ns: (cfg.sync.tolerance_ms * 1e6) as i64,
-            cameras: plan
-                .cameras
-                .iter()
-                .map(|c| crate::plan::part::PartCamera {
-                    topic: c.topic.clone(),
-                    time_offset_ns: c.time_offset_ns,
-                    seen: c
-                        .log_times
-                        .iter()
-                        .copied()
-                        .zip(c.stamps.iter().copied())
-                        .collect(),
-                })
-                .collect(),
-            frames: std::mem::take(&mut part_frames),
-        };
+        let record = part_record(part, cfg, &plan, totals.part_frames);
         let data = serde_json::to_vec(&record).map_err(|e| Error::Thread(e.to_string()))?;
         writer.add_file(crate::plan::part::PART_RECORD, data);
     }
