@@ -5,9 +5,7 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
-use lidarlabel_worker::config::{DenoiseMethod, DetectionsConfig};
-use lidarlabel_worker::eval;
-use lidarlabel_worker::{Config, RunOptions};
+use lidarlabel_worker::{eval, Config, DenoiseMethod, DetectionsConfig, RunOptions};
 
 #[derive(clap::Args)]
 pub struct EvalArgs {
@@ -87,7 +85,7 @@ fn frame_ids(args: &EvalArgs, pred: &Path, bag: Option<&Path>) -> Result<Vec<Str
             pred.display()
         ),
     };
-    let b = lidarlabel_worker::input::bag::Bag::open(&bag)
+    let b = lidarlabel_worker::Bag::open(&bag)
         .with_context(|| format!("reading the KITTI ids of {}", bag.display()))?;
     match b.custom_data.get("kitti_frame_ids") {
         Some(ids) => Ok(ids.split_whitespace().map(String::from).collect()),
@@ -216,13 +214,7 @@ fn label(args: &EvalArgs, bag: &Path, pred: &Path) -> Result<()> {
         overwrite: args.overwrite,
         ..Default::default()
     };
-    lidarlabel_worker::run(
-        bag,
-        pred,
-        &cfg,
-        &opts,
-        &lidarlabel_worker::run::pipeline::Quiet,
-    )
-    .with_context(|| format!("labelling {}", bag.display()))?;
+    lidarlabel_worker::run(bag, pred, &cfg, &opts, &lidarlabel_worker::Quiet)
+        .with_context(|| format!("labelling {}", bag.display()))?;
     Ok(())
 }

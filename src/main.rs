@@ -9,8 +9,9 @@ use anyhow::{Context, Result};
 use clap::{Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 use lidarlabel_server::settings::ServiceArgs;
-use lidarlabel_worker::config::{DenoiseMethod, DetectorFamily, Tiling};
-use lidarlabel_worker::{Config, Progress, RunOptions, Summary};
+use lidarlabel_worker::{
+    Config, DenoiseMethod, DetectorFamily, Progress, RunOptions, Summary, Tiling,
+};
 
 #[derive(Parser)]
 #[command(
@@ -461,7 +462,7 @@ pub(crate) fn add_calibration(cfg: &mut Config, flags: &[String]) {
     c.files.extend(
         flags
             .iter()
-            .map(|f| lidarlabel_worker::config::CalibrationFileRef::parse_flag(f)),
+            .map(|f| lidarlabel_worker::CalibrationFileRef::parse_flag(f)),
     );
 }
 
@@ -521,7 +522,7 @@ fn config_from(args: &RunArgs) -> Result<Config> {
         cfg.denoise.k = k;
     }
     if let Some(d) = &args.detections {
-        let mut det = lidarlabel_worker::config::DetectionsConfig::parse_flag(d)?;
+        let mut det = lidarlabel_worker::DetectionsConfig::parse_flag(d)?;
         if let Some(f) = &args.frames {
             det.frames = f.clone();
         }
@@ -536,7 +537,7 @@ fn config_from(args: &RunArgs) -> Result<Config> {
     add_calibration(&mut cfg, &args.calibration);
     if args.rectify {
         cfg.camera_options.entry("*".into()).or_default().mode =
-            lidarlabel_worker::config::CameraMode::Rectified;
+            lidarlabel_worker::CameraMode::Rectified;
     }
     for (topic, ms) in &args.time_offset_ms {
         cfg.camera_options
@@ -661,7 +662,7 @@ fn run(args: RunArgs) -> Result<()> {
 }
 
 fn topics(bag: PathBuf) -> Result<()> {
-    let b = lidarlabel_worker::input::bag::Bag::open(&bag)?;
+    let b = lidarlabel_worker::Bag::open(&bag)?;
     for t in b.topics()? {
         println!("{:<50} {:<32} {}", t.name, t.type_name, t.count);
     }

@@ -4,7 +4,7 @@
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
-use lidarlabel_worker::input::archive::{unpack, ArchiveKind, ArchiveLimits};
+use lidarlabel_worker::{unpack_archive, ArchiveKind, ArchiveLimits};
 
 const LIMITS: ArchiveLimits = ArchiveLimits {
     max_entries: 64,
@@ -37,7 +37,7 @@ fuzz_target!(|data: &[u8]| {
     std::fs::write(&src, rest).expect("write input");
     let dest = dir.path().join("out");
     std::fs::create_dir(&dest).unwrap();
-    let _ = unpack(kind, &src, &dest, LIMITS);
+    let _ = unpack_archive(kind, &src, &dest, LIMITS);
     // Whatever the outcome, nothing beyond the limit was written, and only inside dest.
     assert!(written(&dest) <= LIMITS.max_bytes);
     let siblings: Vec<_> = std::fs::read_dir(dir.path()).unwrap().collect();

@@ -5,7 +5,7 @@
 use std::collections::HashSet;
 
 use libfuzzer_sys::fuzz_target;
-use lidarlabel_worker::input::bag::{Bag, BagError};
+use lidarlabel_worker::{Bag, BagError};
 
 fuzz_target!(|data: &[u8]| {
     let dir = tempfile::tempdir().expect("temp dir");
@@ -19,8 +19,8 @@ fuzz_target!(|data: &[u8]| {
         let _ = bag.indexed_log_times(t);
         let _ = bag.first_message_bound(t);
     }
-    let _ = lidarlabel_worker::input::bag::mcap_split_records(&path);
-    let _ = lidarlabel_worker::input::bag::mcap_window_records(&path, 0, u64::MAX);
+    let _ = lidarlabel_worker::mcap_split_records(&path);
+    let _ = lidarlabel_worker::mcap_window_records(&path, 0, u64::MAX);
     let mut bytes = 0usize;
     let _ = bag.read::<BagError>(&names, |m| {
         bytes += m.data.len() + m.topic.len() + m.type_name.len();

@@ -1,16 +1,17 @@
 //! A calibration file: UTF-8 text recognised by content (the project's YAML/JSON document, a
-//! KITTI calib.txt, a ROS camera_info YAML) → `calib_file::parse_text` → every entry's model
+//! KITTI calib.txt, a ROS camera_info YAML) → `parse_calibration_text` → every entry's model
 //! projecting a few points.
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
-use lidarlabel_worker::calib::file::parse_text;
+use lidarlabel_worker::parse_calibration_text;
 
 fuzz_target!(|data: &[u8]| {
     let Ok(text) = std::str::from_utf8(data) else {
         return;
     };
-    let Ok(entries) = parse_text(text, "fuzz input", "fuzz", Some("/fuzz/camera")) else {
+    let Ok(entries) = parse_calibration_text(text, "fuzz input", "fuzz", Some("/fuzz/camera"))
+    else {
         return;
     };
     for e in entries {

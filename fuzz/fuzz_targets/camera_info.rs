@@ -3,8 +3,11 @@
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
-use lidarlabel_worker::calib::CameraModel;
-use lidarlabel_worker::input::msgs::{self, types, CameraInfo};
+use lidarlabel_worker::{
+    msgs,
+    msgs::{types, CameraInfo},
+    CameraModel,
+};
 
 fuzz_target!(|data: &[u8]| {
     let Ok(info) = msgs::decode::<CameraInfo>(types::CAMERA_INFO, data) else {

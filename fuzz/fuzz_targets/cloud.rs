@@ -2,8 +2,10 @@
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
-use lidarlabel_worker::input::cloud::decode_cloud;
-use lidarlabel_worker::input::msgs::{self, types, PointCloud2};
+use lidarlabel_worker::{
+    decode_cloud, msgs,
+    msgs::{types, PointCloud2},
+};
 
 fuzz_target!(|data: &[u8]| {
     let Ok(msg) = msgs::decode::<PointCloud2>(types::POINT_CLOUD2, data) else {

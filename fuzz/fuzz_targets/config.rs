@@ -3,8 +3,7 @@
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
-use lidarlabel_worker::detect::models::{Model, ModelRecord};
-use lidarlabel_worker::Config;
+use lidarlabel_worker::{Config, Model, ModelRecord};
 
 fuzz_target!(|data: &[u8]| {
     let Ok(text) = std::str::from_utf8(data) else {
@@ -12,16 +11,13 @@ fuzz_target!(|data: &[u8]| {
     };
     let direct = Config::from_json(text);
     if let Ok(value) = serde_json::from_str::<serde_json::Value>(text) {
-        let Ok(job) = lidarlabel_worker::job_config::check(&value) else {
+        let Ok(job) = lidarlabel_worker::check_job_config(&value) else {
             return;
         };
         // What the API accepts names no file: a detector by name, never a path, and the run
         // config it becomes reads only the model file the worker has under that name.
         if let Some(name) = &job.detector.model {
-            assert!(
-                lidarlabel_worker::detect::models::is_model_name(name),
-                "{text}"
-            );
+            assert!(lidarlabel_worker::is_model_name(name), "{text}");
         }
         let model = Model {
             record: ModelRecord {

@@ -4,8 +4,10 @@
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
-use lidarlabel_worker::input::image::{decode_compressed, decode_raw};
-use lidarlabel_worker::input::msgs::{CompressedImage, Image};
+use lidarlabel_worker::{
+    decode_compressed, decode_raw,
+    msgs::{CompressedImage, Image},
+};
 
 const ENCODINGS: &[&str] = &[
     "rgb8",

@@ -389,11 +389,11 @@ impl Remote {
             .await?;
         let file = path.to_path_buf();
         let chunks = tokio::task::spawn_blocking(move || {
-            use lidarlabel_worker::input::bag;
+            use lidarlabel_worker::{mcap_chunk_records, mcap_split_records, mcap_window_records};
             match how {
-                Fetch::Split => bag::mcap_split_records(&file),
-                Fetch::Window(first, last) => bag::mcap_window_records(&file, first, last),
-                _ => bag::mcap_chunk_records(&file),
+                Fetch::Split => mcap_split_records(&file),
+                Fetch::Window(first, last) => mcap_window_records(&file, first, last),
+                _ => mcap_chunk_records(&file),
             }
         })
         .await

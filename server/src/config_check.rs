@@ -1,17 +1,16 @@
-//! Job configs are checked by the pipeline crate's [`lidarlabel_worker::job_config`] (JSON
+//! Job configs are checked by the pipeline crate's [`lidarlabel_worker::check_job_config`] (JSON
 //! Schema, then the typed `JobConfig`); here the refusal becomes the API's 422, and a named
 //! detector is checked against those the workers have registered.
 
-use lidarlabel_worker::detect::models::ModelRecord;
-use lidarlabel_worker::job_config::JobConfig;
+use lidarlabel_worker::{JobConfig, ModelRecord};
 
 use crate::error::ApiError;
 
-pub use lidarlabel_worker::job_config::JOB_CONFIG_SCHEMA;
+pub use lidarlabel_worker::JOB_CONFIG_SCHEMA;
 
 /// Checks a submitted config; the error names the first offending field as a JSON pointer.
 pub fn check(value: &serde_json::Value) -> Result<JobConfig, ApiError> {
-    lidarlabel_worker::job_config::check(value)
+    lidarlabel_worker::check_job_config(value)
         .map_err(|e| ApiError::invalid_config(e.field, e.message))
 }
 

@@ -312,7 +312,7 @@ pub fn sniff(path: &Path) -> Result<Format, UploadError> {
         n += k;
     }
     let head = &head[..n];
-    use lidarlabel_worker::input::bag::FileKind;
+    use lidarlabel_worker::FileKind;
     match FileKind::sniff(head) {
         Some(FileKind::Mcap) => return Ok(Format::Mcap),
         Some(FileKind::Ros1) => return Ok(Format::Ros1),
@@ -330,8 +330,8 @@ pub fn sniff(path: &Path) -> Result<Format, UploadError> {
     }
 }
 
-pub use lidarlabel_worker::input::archive::ArchiveLimits;
-use lidarlabel_worker::input::archive::{ArchiveError, ArchiveKind};
+pub use lidarlabel_worker::ArchiveLimits;
+use lidarlabel_worker::{ArchiveError, ArchiveKind};
 
 impl From<ArchiveError> for UploadError {
     fn from(e: ArchiveError) -> Self {
@@ -343,7 +343,7 @@ impl From<ArchiveError> for UploadError {
 }
 
 /// Unpacks a .tar, .tar.gz or .zip upload into `dest` (an empty directory), within `lim`
-/// ([`lidarlabel_worker::input::archive::unpack`]); a bag file is no archive.
+/// ([`lidarlabel_worker::unpack_archive`]); a bag file is no archive.
 pub fn unpack_archive(
     format: Format,
     src: &Path,
@@ -356,9 +356,7 @@ pub fn unpack_archive(
         Format::TarGz => ArchiveKind::TarGz,
         Format::Zip => ArchiveKind::Zip,
     };
-    Ok(lidarlabel_worker::input::archive::unpack(
-        kind, src, dest, lim,
-    )?)
+    Ok(lidarlabel_worker::unpack_archive(kind, src, dest, lim)?)
 }
 
 /// The bag inside an unpacked tree: the directory holding metadata.yaml, else the one bag
@@ -377,7 +375,7 @@ fn find_bag_root(dir: &Path) -> Result<PathBuf, UploadError> {
             } else if ft.is_file() {
                 if p.file_name().is_some_and(|n| n == "metadata.yaml") {
                     metas.push(d.clone());
-                } else if lidarlabel_worker::input::bag::FileKind::of(&p)?.is_some() {
+                } else if lidarlabel_worker::FileKind::of(&p)?.is_some() {
                     mcaps.push(p);
                 }
             }
@@ -434,7 +432,7 @@ pub fn prepare(
                 .unwrap_or_default()
         }
     };
-    let bag = lidarlabel_worker::input::bag::Bag::open(&staged.path().join(&root_rel))
+    let bag = lidarlabel_worker::Bag::open(&staged.path().join(&root_rel))
         .map_err(|e| UploadError::Bag(e.to_string()))?;
     let topics = bag
         .topics()

@@ -7,7 +7,7 @@ use utoipa::ToSchema;
 
 use crate::data_dir::UploadError;
 use crate::job_db::StoreError;
-use lidarlabel_worker::input::archive::ArchiveError;
+use lidarlabel_worker::ArchiveError;
 
 #[derive(Debug, Serialize, ToSchema)]
 pub struct ErrorBody {

@@ -9,7 +9,7 @@ use std::path::Path;
 use std::str::FromStr;
 use std::time::Duration;
 
-use lidarlabel_worker::run::jobs::{Control, JobResult};
+use lidarlabel_worker::{Control, JobResult};
 use serde::Serialize;
 use sqlx::any::{AnyPoolOptions, AnyRow};
 use sqlx::migrate::{Migration, MigrationSource, MigrationType, Migrator};
@@ -648,7 +648,7 @@ impl Store {
     /// hash (the operator replaced the model).
     pub async fn register_detectors(
         &self,
-        models: &[lidarlabel_worker::detect::models::ModelRecord],
+        models: &[lidarlabel_worker::ModelRecord],
     ) -> Result<(), StoreError> {
         let now = now_ms();
         for m in models {
@@ -663,16 +663,14 @@ impl Store {
     }
 
     /// The detectors the workers have registered, by name.
-    pub async fn detectors(
-        &self,
-    ) -> Result<Vec<lidarlabel_worker::detect::models::ModelRecord>, StoreError> {
+    pub async fn detectors(&self) -> Result<Vec<lidarlabel_worker::ModelRecord>, StoreError> {
         let rows: Vec<(String, String)> =
             sqlx::query_as("SELECT name, sha256 FROM detectors ORDER BY name")
                 .fetch_all(&self.pool)
                 .await?;
         Ok(rows
             .into_iter()
-            .map(|(name, sha256)| lidarlabel_worker::detect::models::ModelRecord { name, sha256 })
+            .map(|(name, sha256)| lidarlabel_worker::ModelRecord { name, sha256 })
             .collect())
     }
 

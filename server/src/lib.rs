@@ -21,7 +21,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::Context;
-use lidarlabel_worker::run::jobs::WorkerOptions;
+use lidarlabel_worker::WorkerOptions;
 
 use crate::data_dir::{ArchiveLimits, Layout};
 use crate::job_db::{Database, Store};
@@ -65,7 +65,7 @@ pub struct Settings {
     pub upload_idle_timeout: Duration,
     /// Free bytes of the data directory's disk that an upload may not take.
     pub disk_reserve_bytes: u64,
-    pub job_budget: lidarlabel_worker::run::jobs::Budget,
+    pub job_budget: lidarlabel_worker::Budget,
     /// RLIMIT_AS of a `worker` process: a hard backstop behind the memory budget.
     pub worker_address_space_bytes: Option<u64>,
 }
@@ -160,12 +160,9 @@ pub async fn spawn_workers(
         // An API node: the detectors are its workers' to offer.
         return Vec::new();
     }
-    let models = lidarlabel_worker::detect::models::Models::new(
-        &settings.model,
-        settings.models_dir.as_deref(),
-    )
-    .map(Arc::new)
-    .map_err(|e| e.to_string());
+    let models = lidarlabel_worker::Models::new(&settings.model, settings.models_dir.as_deref())
+        .map(Arc::new)
+        .map_err(|e| e.to_string());
     match &models {
         Ok(m) => {
             let records = m.records();
@@ -203,9 +200,7 @@ pub async fn spawn_workers(
             );
             std::thread::Builder::new()
                 .name(name.clone())
-                .spawn(move || {
-                    lidarlabel_worker::run::jobs::work(queue.as_ref(), &name, &shutdown, &opts)
-                })
+                .spawn(move || lidarlabel_worker::work(queue.as_ref(), &name, &shutdown, &opts))
                 .expect("spawn a worker thread")
         })
         .collect()

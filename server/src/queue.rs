@@ -6,11 +6,10 @@ use std::time::Duration;
 
 use std::sync::Arc;
 
-use lidarlabel_worker::detect::models::{Model, ModelRecord, Models};
-use lidarlabel_worker::job_config::JobConfig;
-use lidarlabel_worker::plan::part::Part;
-use lidarlabel_worker::run::jobs::{Claim, Control, JobQueue, JobResult, QueueError, Work};
-use lidarlabel_worker::Config;
+use lidarlabel_worker::{
+    Claim, Config, Control, JobConfig, JobQueue, JobResult, Model, ModelRecord, Models, Part,
+    QueueError, Work,
+};
 
 use crate::bucket::Fetch;
 use crate::data_dir::Layout;
@@ -259,11 +258,9 @@ impl SqlQueue {
             Fetched::Ok(p, n) => (p, n),
             Fetched::Done => return Ok(None),
         };
-        let cut = lidarlabel_worker::input::bag::Bag::open(&path)
+        let cut = lidarlabel_worker::Bag::open(&path)
             .map_err(|e| e.to_string())
-            .and_then(|bag| {
-                lidarlabel_worker::run::split::plan_split(&bag, config, parts as usize)
-            });
+            .and_then(|bag| lidarlabel_worker::split::plan_split(&bag, config, parts as usize));
         let _ = std::fs::remove_dir_all(self.layout.abs(&dest));
         let mut cut = match cut {
             Ok(c) => c,

@@ -157,7 +157,7 @@ impl ServiceArgs {
         let model = a
             .model
             .or(file.model)
-            .unwrap_or_else(lidarlabel_worker::config::default_model_path);
+            .unwrap_or_else(lidarlabel_worker::default_model_path);
         let secs = |v: Option<f64>, default: f64, what: &str| -> Result<std::time::Duration> {
             let v = v.unwrap_or(default);
             anyhow::ensure!(
@@ -256,7 +256,7 @@ impl ServiceArgs {
                 .disk_reserve_bytes
                 .or(file.disk_reserve_bytes)
                 .unwrap_or(1 << 30),
-            job_budget: lidarlabel_worker::run::jobs::Budget {
+            job_budget: lidarlabel_worker::Budget {
                 time: (!job_time.is_zero()).then_some(job_time),
                 memory: (job_memory_mb > 0).then(|| job_memory_mb.saturating_mul(1_000_000)),
             },

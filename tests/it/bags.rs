@@ -5,24 +5,21 @@ use crate::common;
 use std::collections::HashSet;
 
 use common::{bag, kitti_velodyne, KittiCalib};
-use lidarlabel_worker::input::bag::Bag;
-use lidarlabel_worker::input::cloud::{decode_cloud, Cloud};
-use lidarlabel_worker::input::image::{decode_compressed, decode_raw, RgbImage};
-use lidarlabel_worker::input::msgs::{decode, types, CompressedImage, Image, PointCloud2};
-use lidarlabel_worker::plan::plan;
+use lidarlabel_worker::{
+    decode_cloud, decode_compressed, decode_raw,
+    msgs::{decode, types, CompressedImage, Image, PointCloud2},
+    plan, Bag, Cloud, RgbImage,
+};
 
 fn clouds(name: &str) -> Vec<Cloud> {
     let b = Bag::open(&bag(name)).unwrap();
     let topics: HashSet<String> = ["/kitti/velo/pointcloud".to_string()].into();
     let mut out = Vec::new();
-    b.read(
-        &topics,
-        |m| -> Result<(), lidarlabel_worker::input::bag::BagError> {
-            let msg: PointCloud2 = decode(types::POINT_CLOUD2, m.data).unwrap();
-            out.push(decode_cloud(&msg).unwrap());
-            Ok(())
-        },
-    )
+    b.read(&topics, |m| -> Result<(), lidarlabel_worker::BagError> {
+        let msg: PointCloud2 = decode(types::POINT_CLOUD2, m.data).unwrap();
+        out.push(decode_cloud(&msg).unwrap());
+        Ok(())
+    })
     .unwrap();
     out
 }
@@ -37,20 +34,15 @@ fn images(name: &str) -> Vec<RgbImage> {
         .map(|t| t.name)
         .collect();
     let mut out = Vec::new();
-    b.read(
-        &topics,
-        |m| -> Result<(), lidarlabel_worker::input::bag::BagError> {
-            out.push(if m.type_name == types::IMAGE {
-                decode_raw(&decode::<Image>(types::IMAGE, m.data).unwrap()).unwrap()
-            } else {
-                decode_compressed(
-                    &decode::<CompressedImage>(types::COMPRESSED_IMAGE, m.data).unwrap(),
-                )
+    b.read(&topics, |m| -> Result<(), lidarlabel_worker::BagError> {
+        out.push(if m.type_name == types::IMAGE {
+            decode_raw(&decode::<Image>(types::IMAGE, m.data).unwrap()).unwrap()
+        } else {
+            decode_compressed(&decode::<CompressedImage>(types::COMPRESSED_IMAGE, m.data).unwrap())
                 .unwrap()
-            });
-            Ok(())
-        },
-    )
+        });
+        Ok(())
+    })
     .unwrap();
     out
 }
@@ -114,7 +106,7 @@ fn images_decode_to_their_sizes() {
         }
     }
     // The raw images are the KITTI PNGs, pixel for pixel.
-    let png = lidarlabel_worker::input::image::load_file(
+    let png = lidarlabel_worker::load_image(
         &common::shared().join("data/kitti/training/image_2/000003.png"),
     )
     .unwrap();
@@ -176,7 +168,7 @@ fn bag_calibration_projects_like_the_kitti_calib_file() {
         .iter()
         .map(|q| [q[0], q[1], q[2]])
         .collect();
-    let projected = lidarlabel_worker::fusion::project(&xyz, calib, 0.1);
+    let projected = lidarlabel_worker::project(&xyz, calib, 0.1);
     assert!(
         (n as i64 - projected.len() as i64).abs() <= 2,
         "{n} vs {}",

@@ -7,13 +7,10 @@ use crate::common;
 use std::path::{Path, PathBuf};
 
 use common::{bag, lidarlabel, read_boxes, read_frames, read_points, scratch, shared};
-use lidarlabel_worker::calib::file as calib_file;
-use lidarlabel_worker::calib::rectify::Rectifier;
-use lidarlabel_worker::calib::CameraModel;
-use lidarlabel_worker::config::{CalibrationConfig, CalibrationFileRef, CameraMode, Config};
-use lidarlabel_worker::fusion::{project, Projected};
-use lidarlabel_worker::input::bag::Bag;
-use lidarlabel_worker::plan::{plan, Plan};
+use lidarlabel_worker::{
+    load_calibration_file, plan, project, Bag, CalibrationConfig, CalibrationFileRef,
+    CameraCalibration, CameraMode, CameraModel, Config, Plan, Projected, Rectifier,
+};
 use serde_json::{json, Value};
 
 const KITTI_IMAGE: &str = "/kitti/camera_color_left/image_raw";
@@ -213,10 +210,7 @@ fn raw_and_rectified_projections_map_onto_each_other_through_the_rectification()
     let rect = plan_of("pjlab_distorted", &cfg);
     let cam = &rect.cameras[0];
     assert_eq!(cam.mode, CameraMode::Rectified);
-    assert_eq!(
-        cam.model.distortion,
-        lidarlabel_worker::calib::Distortion::None
-    );
+    assert_eq!(cam.model.distortion, lidarlabel_worker::Distortion::None);
     let table = Rectifier::new(&cam.raw_model).unwrap();
 
     let a = projected(&raw, &xyz);
@@ -326,7 +320,7 @@ fn rational_and_fisheye_cameras_follow_their_equations_and_rectify() {
         &json!({"cameras": [{"width": 752, "height": 480, "K": fe_k, "D": fe_d, "distortion_model": "equidistant"}]}).to_string(),
     );
     let load = |p: &Path| -> CameraModel {
-        let mut e = calib_file::load_file(p, None).unwrap();
+        let mut e = load_calibration_file(p, None).unwrap();
         assert_eq!(e.len(), 1);
         e.remove(0).model
     };
@@ -645,28 +639,23 @@ fn rectified_mode_end_to_end_keeps_boxes_in_the_rectified_image_off_the_border()
         s["points_labelled"].as_u64().unwrap()
     );
     // The frame viewer shows the image the boxes belong to: the rectified one.
-    let viewer =
-        lidarlabel_worker::view::FrameViewer::open(&out, Some(&bag("pjlab_distorted"))).unwrap();
+    let viewer = lidarlabel_worker::FrameViewer::open(&out, Some(&bag("pjlab_distorted"))).unwrap();
     let shown = viewer
         .image(0, 0)
         .unwrap()
         .expect("the sweep has its image");
-    let pj = lidarlabel_worker::input::bag::Bag::open(&bag("pjlab_distorted")).unwrap();
+    let pj = lidarlabel_worker::Bag::open(&bag("pjlab_distorted")).unwrap();
     let mut raw = None;
     let topics = ["/center_camera/image_raw/compressed".to_string()].into();
-    pj.read(
-        &topics,
-        |m| -> Result<(), lidarlabel_worker::input::bag::BagError> {
-            let msg: lidarlabel_worker::input::msgs::CompressedImage =
-                lidarlabel_worker::input::msgs::decode(
-                    lidarlabel_worker::input::msgs::types::COMPRESSED_IMAGE,
-                    m.data,
-                )
-                .unwrap();
-            raw = Some(lidarlabel_worker::input::image::decode_compressed(&msg).unwrap());
-            Ok(())
-        },
-    )
+    pj.read(&topics, |m| -> Result<(), lidarlabel_worker::BagError> {
+        let msg: lidarlabel_worker::msgs::CompressedImage = lidarlabel_worker::msgs::decode(
+            lidarlabel_worker::msgs::types::COMPRESSED_IMAGE,
+            m.data,
+        )
+        .unwrap();
+        raw = Some(lidarlabel_worker::decode_compressed(&msg).unwrap());
+        Ok(())
+    })
     .unwrap();
     let raw = raw.expect("the PJLab image");
     assert_eq!(shown.data, table.apply(&raw).data);
@@ -689,7 +678,7 @@ fn rectified_mode_end_to_end_keeps_boxes_in_the_rectified_image_off_the_border()
         .expect("one image")
         .unwrap()
         .path();
-    let exported = lidarlabel_worker::input::image::load_file(&png).unwrap();
+    let exported = lidarlabel_worker::load_image(&png).unwrap();
     assert_eq!(exported.data, shown.data);
 }
 
@@ -865,7 +854,7 @@ fn the_calibration_schema_is_the_one_in_the_config_schema() {
     let full = json!({"topic": "/a", "width": 1, "height": 1, "K": [1, 0, 0, 0, 1, 0, 0, 0, 1],
         "D": [], "distortion_model": "none", "R": [1, 0, 0, 0, 1, 0, 0, 0, 1],
         "P": [1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0], "lidar_to_camera": {"translation": [0, 0, 0], "quaternion": [0, 0, 0, 1]}});
-    let parsed: calib_file::CameraCalibration = serde_json::from_value(full.clone()).unwrap();
+    let parsed: CameraCalibration = serde_json::from_value(full.clone()).unwrap();
     let back = serde_json::to_value(&parsed).unwrap();
     let mut keys: Vec<&String> = back.as_object().unwrap().keys().collect();
     keys.sort();
@@ -874,6 +863,6 @@ fn the_calibration_schema_is_the_one_in_the_config_schema() {
     assert_eq!(keys, p);
     assert_eq!(
         cal["$defs"]["calibration_camera"]["properties"]["distortion_model"]["enum"],
-        json!(lidarlabel_worker::calib::DISTORTION_MODELS)
+        json!(lidarlabel_worker::DISTORTION_MODELS)
     );
 }

@@ -415,15 +415,13 @@ fn the_frame_view_is_kitti_000001_projected() {
     let url = cam["image"].as_str().unwrap();
     let r = s.get(url);
     assert_eq!(r.status, 200);
-    let png = lidarlabel_worker::input::image::decode_compressed(
-        &lidarlabel_worker::input::msgs::CompressedImage {
-            header: Default::default(),
-            format: "png".into(),
-            data: r.body,
-        },
-    )
+    let png = lidarlabel_worker::decode_compressed(&lidarlabel_worker::msgs::CompressedImage {
+        header: Default::default(),
+        format: "png".into(),
+        data: r.body,
+    })
     .unwrap();
-    let kitti = lidarlabel_worker::input::image::load_file(
+    let kitti = lidarlabel_worker::load_image(
         &common::shared().join("data/kitti/training/image_2/000001.png"),
     )
     .unwrap();

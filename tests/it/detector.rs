@@ -3,8 +3,7 @@
 use crate::common;
 
 use common::shared;
-use lidarlabel_worker::detect::{iou, letterbox, Detection, Detector, COCO_CLASSES};
-use lidarlabel_worker::input::image::load_file;
+use lidarlabel_worker::{iou, letterbox, load_image, Detection, Detector, COCO_CLASSES};
 use serde_json::Value;
 
 fn reference() -> Value {
@@ -74,7 +73,7 @@ fn reference_canvases_give_reference_detections() {
             .to_str()
             .unwrap();
         let canvas =
-            load_file(&shared().join(format!("models/reference/{stem}_yolox_nano_letterbox.png")))
+            load_image(&shared().join(format!("models/reference/{stem}_yolox_nano_letterbox.png")))
                 .unwrap();
         assert_eq!((canvas.width, canvas.height), (416, 416));
         let (w, h) = r["image"].as_str().unwrap().split_once('x').unwrap();
@@ -93,14 +92,14 @@ fn letterbox_of_the_png_matches_the_reference_canvas_and_detections() {
     let refs = reference();
     let mut det = detector_all_classes();
     for (path, r) in refs["results"]["yolox_nano.onnx"].as_object().unwrap() {
-        let img = load_file(&shared().join(path)).unwrap();
+        let img = load_image(&shared().join(path)).unwrap();
         let stem = std::path::Path::new(path)
             .file_stem()
             .unwrap()
             .to_str()
             .unwrap();
         let canvas =
-            load_file(&shared().join(format!("models/reference/{stem}_yolox_nano_letterbox.png")))
+            load_image(&shared().join(format!("models/reference/{stem}_yolox_nano_letterbox.png")))
                 .unwrap();
         let lb = letterbox(&img, [0, 0, img.width, img.height], 416);
         assert!((lb.scale - r["r"].as_f64().unwrap()).abs() < 1e-12);
@@ -138,7 +137,7 @@ fn letterbox_of_the_png_matches_the_reference_canvas_and_detections() {
 fn tiled_default_finds_the_labelled_car_of_000003() {
     let cfg = common::config().detector;
     let mut det = Detector::new(&cfg, None).unwrap();
-    let img = load_file(&shared().join("data/kitti/training/image_2/000003.png")).unwrap();
+    let img = load_image(&shared().join("data/kitti/training/image_2/000003.png")).unwrap();
     let dets = det.detect(&img).unwrap();
     for d in &dets {
         println!("{} {:.3} {:?}", COCO_CLASSES[d.class_id], d.score, d.bbox);

@@ -9,12 +9,10 @@ use std::process::Command;
 use std::sync::OnceLock;
 
 use common::{bag, lidarlabel, read_boxes, read_points, root, scratch, shared};
-use lidarlabel_worker::config::DetectorFamily;
-use lidarlabel_worker::detect::external::{sidecar_batch, SidecarEntry};
-use lidarlabel_worker::detect::{
-    letterbox_with, push_planes, Detection, Detector, Head, Preprocess, COCO_CLASSES,
+use lidarlabel_worker::{
+    letterbox_with, load_image, push_planes, sidecar_batch, Detection, Detector, DetectorFamily,
+    Head, Preprocess, SidecarEntry, COCO_CLASSES,
 };
-use lidarlabel_worker::input::image::load_file;
 use serde_json::Value;
 
 const V3: &str = "yolov3-tiny-416.onnx";
@@ -96,7 +94,7 @@ fn yolov3_tiny_reference_canvases_give_reference_detections() {
     let mut checked = 0;
     for (path, r) in refs["results"][V3].as_object().unwrap() {
         let stem = stem(path);
-        let canvas = load_file(&shared().join(format!(
+        let canvas = load_image(&shared().join(format!(
             "models/reference/{stem}_yolov3-tiny-416_letterbox.png"
         )))
         .unwrap();
@@ -126,9 +124,9 @@ fn yolov3_tiny_letterbox_of_the_image_matches_the_reference() {
     let mut det = detector(&model(V3), DetectorFamily::Yolov3);
     assert_eq!(det.preprocess(), Preprocess::DARKNET);
     for (path, r) in refs["results"][V3].as_object().unwrap() {
-        let img = load_file(&shared().join(path)).unwrap();
+        let img = load_image(&shared().join(path)).unwrap();
         let stem = stem(path);
-        let canvas = load_file(&shared().join(format!(
+        let canvas = load_image(&shared().join(format!(
             "models/reference/{stem}_yolov3-tiny-416_letterbox.png"
         )))
         .unwrap();
@@ -213,7 +211,7 @@ fn families_are_recognised_from_the_shared_models_and_batches_equal_single_runs(
     // Batching: the sweep's images and all their tiles in one call give what one by one does.
     let imgs: Vec<_> = ["000001.png", "000003.png", "000006.png"]
         .iter()
-        .map(|f| load_file(&shared().join("data/kitti/training/image_2").join(f)).unwrap())
+        .map(|f| load_image(&shared().join("data/kitti/training/image_2").join(f)).unwrap())
         .collect();
     let refs: Vec<&_> = imgs.iter().collect();
     for name in ["yolox_nano.onnx", V3] {

@@ -6,11 +6,7 @@ use crate::common;
 use std::path::Path;
 
 use common::{kitti_labels, kitti_velodyne, lidarlabel, scratch, shared, KittiCalib, KittiObject};
-use lidarlabel_worker::dataset::DatasetWriter;
-use lidarlabel_worker::detect::COCO_CLASSES;
-use lidarlabel_worker::fusion::boxfit::Box3d;
-use lidarlabel_worker::fusion::{FrameLabels, Instance};
-use lidarlabel_worker::input::cloud::Cloud;
+use lidarlabel_worker::{Box3d, Cloud, DatasetWriter, FrameLabels, Instance, COCO_CLASSES};
 
 const KITTI: [&str; 4] = ["000001", "000002", "000003", "000007"];
 

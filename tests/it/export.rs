@@ -150,11 +150,9 @@ fn kitti_export_reads_back_through_openpcdet_s_convention() {
             matched += 1;
         }
         // The image is the bag's, the calib projects like the KITTI file does.
-        let png = lidarlabel_worker::input::image::load_file(
-            &out.join(format!("training/image_2/{id}.png")),
-        )
-        .unwrap();
-        let orig = lidarlabel_worker::input::image::load_file(
+        let png =
+            lidarlabel_worker::load_image(&out.join(format!("training/image_2/{id}.png"))).unwrap();
+        let orig = lidarlabel_worker::load_image(
             &common::shared().join(format!("data/kitti/training/image_2/{:06}.png", f + 1)),
         )
         .unwrap();

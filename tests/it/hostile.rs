@@ -10,7 +10,10 @@ use std::process::Command;
 
 use common::service::{serve, Reply, Server};
 use common::{bag, lidarlabel, scratch};
-use lidarlabel_worker::input::msgs::{self, types, CompressedImage, PointCloud2};
+use lidarlabel_worker::{
+    msgs,
+    msgs::{types, CompressedImage, PointCloud2},
+};
 use serde_json::json;
 
 // ---- crafted files ----------------------------------------------------------------------
@@ -213,7 +216,7 @@ fn peak_rss(pid: u32) -> u64 {
 
 #[test]
 fn image_headers_declaring_huge_sizes_are_refused_before_decoding() {
-    use lidarlabel_worker::input::image::{decode_compressed, decode_raw, MAX_PIXELS};
+    use lidarlabel_worker::{decode_compressed, decode_raw, MAX_IMAGE_PIXELS};
     let compressed = |data: Vec<u8>| CompressedImage {
         header: Default::default(),
         format: "png".into(),
@@ -264,7 +267,7 @@ fn image_headers_declaring_huge_sizes_are_refused_before_decoding() {
         step,
         data: vec![0; n],
     };
-    let side = (MAX_PIXELS as f64).sqrt() as u32;
+    let side = (MAX_IMAGE_PIXELS as f64).sqrt() as u32;
     let e = decode_raw(&raw(side + 1, side, (side + 1) * 3, 0))
         .unwrap_err()
         .to_string();
@@ -613,7 +616,7 @@ fn regression_inputs(target: &str) -> Vec<(String, Vec<u8>)> {
 fn cloud_regressions_decode_without_panicking() {
     for (name, data) in regression_inputs("cloud") {
         let m: PointCloud2 = msgs::decode(types::POINT_CLOUD2, &data).unwrap();
-        let r = lidarlabel_worker::input::cloud::decode_cloud(&m);
+        let r = lidarlabel_worker::decode_cloud(&m);
         match name.as_str() {
             // Width 0, two rows of 1 MiB row_step, no data: indexed row 1 of an empty buffer.
             "zero-width-two-rows-huge-row-step.cdr" => assert!(r.unwrap().is_empty()),
@@ -661,7 +664,7 @@ fn archive_regressions_are_typed_errors() {
 /// does; each is a typed error naming the file, or reads.
 #[test]
 fn bag_regressions_are_typed_errors() {
-    use lidarlabel_worker::input::bag::{Bag, BagError};
+    use lidarlabel_worker::{Bag, BagError};
     for (name, data) in regression_inputs("bag") {
         let dir = scratch("regression-bag");
         let path = dir.path().join("fuzz.mcap");

@@ -17,9 +17,10 @@ use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 
 use common::{BoxRowT, PointRow};
-use lidarlabel_worker::input::msgs::{datatype, decode, encode, Image, PointCloud2, PointField};
-use lidarlabel_worker::run::pipeline::Quiet;
-use lidarlabel_worker::RunOptions;
+use lidarlabel_worker::{
+    msgs::{datatype, decode, encode, Image, PointCloud2, PointField},
+    Quiet, RunOptions,
+};
 use mcap::records::MessageHeader;
 use mcap::{Compression, MessageStream, WriteOptions};
 

@@ -9,14 +9,11 @@ use crate::common;
 
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 
-use lidarlabel_worker::config::DenoiseMethod;
-use lidarlabel_worker::detect::Detection;
-use lidarlabel_worker::fusion::{label_frame, project, CameraView, FrameLabels};
-use lidarlabel_worker::input::bag::Bag;
-use lidarlabel_worker::input::cloud::decode_cloud;
-use lidarlabel_worker::input::msgs::{self, types, PointCloud2};
-use lidarlabel_worker::plan::{plan, Plan};
-use lidarlabel_worker::Config;
+use lidarlabel_worker::{
+    decode_cloud, label_frame, msgs,
+    msgs::{types, PointCloud2},
+    plan, project, Bag, CameraView, Config, DenoiseMethod, Detection, FrameLabels, Plan,
+};
 use serde_json::Value;
 
 const CAMERAS: [&str; 6] = [
@@ -59,14 +56,11 @@ fn sweep() -> Sweep {
     let plan = plan(&bag, &Config::default()).unwrap();
     let mut cloud = None;
     let topics = [plan.lidar_topic.clone()].into_iter().collect();
-    bag.read(
-        &topics,
-        |m| -> Result<(), lidarlabel_worker::input::bag::BagError> {
-            let pc: PointCloud2 = msgs::decode(types::POINT_CLOUD2, m.data).unwrap();
-            cloud = Some(decode_cloud(&pc).unwrap());
-            Ok(())
-        },
-    )
+    bag.read(&topics, |m| -> Result<(), lidarlabel_worker::BagError> {
+        let pc: PointCloud2 = msgs::decode(types::POINT_CLOUD2, m.data).unwrap();
+        cloud = Some(decode_cloud(&pc).unwrap());
+        Ok(())
+    })
     .unwrap();
     let cloud = cloud.expect("one sweep");
     assert_eq!(cloud.xyz.len(), 34_688);

@@ -13,8 +13,11 @@ use std::time::Duration;
 
 use common::{bag, lidarlabel, read_boxes, read_frames, read_points, scratch, service};
 
-use lidarlabel_worker::input::bag::{Bag, BagError, MessageRef, Wire};
-use lidarlabel_worker::input::msgs::{self, types, CameraInfo, Image, PointCloud2, TFMessage};
+use lidarlabel_worker::{
+    msgs,
+    msgs::{types, CameraInfo, Image, PointCloud2, TFMessage},
+    Bag, BagError, MessageRef, Wire,
+};
 use serde_json::{json, Value};
 
 const COUNTS: [usize; 3] = [120268, 126891, 113110];
@@ -524,7 +527,7 @@ fn truncated_and_corrupt_ros1_bags_are_clear_errors() {
 }
 
 fn ros1_magic_len() -> usize {
-    lidarlabel_worker::input::ros1::MAGIC.len()
+    lidarlabel_worker::ROS1_MAGIC.len()
 }
 
 #[test]

@@ -3,8 +3,7 @@
 use crate::common;
 
 use arrow_schema::DataType;
-use lidarlabel_worker::config::Config;
-use lidarlabel_worker::dataset::{boxes_schema, candidates_schema, frames_schema, points_schema};
+use lidarlabel_worker::{boxes_schema, candidates_schema, frames_schema, points_schema, Config};
 use serde_json::Value;
 
 fn load(name: &str) -> Value {
@@ -61,7 +60,7 @@ fn config_schema_matches_the_config() {
 
 #[test]
 fn job_config_schema_matches_the_job_config_and_takes_no_path() {
-    use lidarlabel_worker::job_config::JobConfig;
+    use lidarlabel_worker::JobConfig;
     let schema = load("job_config.schema.json");
     let value = serde_json::to_value(JobConfig::default()).unwrap();
     walk(&schema, &value, "job_config");

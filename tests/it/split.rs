@@ -1,4 +1,4 @@
-//! A bag cut into parts (`lidarlabel_worker::run::split`), each labelled on its own window of the
+//! A bag cut into parts (`lidarlabel_worker::split`), each labelled on its own window of the
 //! bag, assembles into the dataset of one whole run; the parts read a fraction of the bag;
 //! parts that do not add up are refused.
 
@@ -7,10 +7,10 @@ use crate::common;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-use lidarlabel_worker::input::bag::{self, Bag};
-use lidarlabel_worker::plan::part::{Part, PartRecord, PART_RECORD};
-use lidarlabel_worker::run::split::{self, AssembleError};
-use lidarlabel_worker::{run, Config, RunOptions};
+use lidarlabel_worker::{
+    mcap_split_records, mcap_window_records, run, split, split::AssembleError, Bag, Config, Part,
+    PartRecord, RunOptions, PART_RECORD,
+};
 
 fn seq20() -> PathBuf {
     common::bag("kitti_raw_seq20")
@@ -31,14 +31,8 @@ fn run_parts(parts: &[Part], out: &Path) -> Vec<PathBuf> {
                 part: Some(p.clone()),
                 ..Default::default()
             };
-            let s = run(
-                &seq20(),
-                &dir,
-                &cfg(),
-                &opts,
-                &lidarlabel_worker::run::pipeline::Quiet,
-            )
-            .unwrap_or_else(|e| panic!("part {}: {e}", p.index));
+            let s = run(&seq20(), &dir, &cfg(), &opts, &lidarlabel_worker::Quiet)
+                .unwrap_or_else(|e| panic!("part {}: {e}", p.index));
             assert!(s.frames > 0, "part {} labelled nothing", p.index);
             dir
         })
@@ -54,7 +48,7 @@ fn three_parts_assemble_into_the_whole_run_and_read_a_third_of_the_bag_each() {
         &whole,
         &cfg(),
         &RunOptions::default(),
-        &lidarlabel_worker::run::pipeline::Quiet,
+        &lidarlabel_worker::Quiet,
     )
     .expect("whole run");
     assert_eq!(summary.frames, 20);
@@ -113,7 +107,7 @@ fn three_parts_assemble_into_the_whole_run_and_read_a_third_of_the_bag_each() {
     let size = std::fs::metadata(&file).unwrap().len();
     let sum = |r: Vec<(u64, u64)>| r.iter().map(|(_, l)| l).sum::<u64>();
     for p in &parts {
-        let read = sum(bag::mcap_window_records(&file, p.images.0, p.images.1)
+        let read = sum(mcap_window_records(&file, p.images.0, p.images.1)
             .unwrap()
             .unwrap());
         eprintln!("part {}: {read} of {size} bytes", p.index);
@@ -123,7 +117,7 @@ fn three_parts_assemble_into_the_whole_run_and_read_a_third_of_the_bag_each() {
             p.index
         );
     }
-    let cut = sum(bag::mcap_split_records(&file).unwrap().unwrap());
+    let cut = sum(mcap_split_records(&file).unwrap().unwrap());
     eprintln!("cut: {cut} of {size} bytes");
     assert!(cut * 100 < size * 12, "cutting reads {cut} of {size} bytes");
 }

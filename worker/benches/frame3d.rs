@@ -9,20 +9,19 @@ use std::collections::HashSet;
 use std::path::PathBuf;
 
 use criterion::{criterion_group, criterion_main, Criterion};
-use lidarlabel_worker::config::{Config, DenoiseMethod};
-use lidarlabel_worker::detect::{Detection, COCO_CLASSES};
-use lidarlabel_worker::fusion::{label_frame, project, CameraView};
-use lidarlabel_worker::input::bag::{Bag, BagError};
-use lidarlabel_worker::input::cloud::{decode_cloud, Cloud};
-use lidarlabel_worker::input::msgs::{decode, types, PointCloud2};
-use lidarlabel_worker::plan::plan;
+use lidarlabel_worker::{
+    decode_cloud, label_frame,
+    msgs::{decode, types, PointCloud2},
+    plan, project, Bag, BagError, CameraView, Cloud, Config, DenoiseMethod, Detection,
+    COCO_CLASSES,
+};
 
 fn shared() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared")
 }
 
 /// Frame `index` of the demo bag (000001, 000002, 000003) and its calibration.
-fn frame(index: usize) -> (Cloud, lidarlabel_worker::calib::CameraCalib) {
+fn frame(index: usize) -> (Cloud, lidarlabel_worker::CameraCalib) {
     let bag = Bag::open(&shared().join("bags/kitti_dev")).unwrap();
     let p = plan(&bag, &Config::default()).unwrap();
     let mut clouds = Vec::new();

@@ -7,9 +7,7 @@
 use std::path::PathBuf;
 
 use criterion::{criterion_group, criterion_main, Criterion};
-use lidarlabel_worker::run::pipeline::{run, Quiet, RunOptions};
-use lidarlabel_worker::view::{encode_png, FrameViewer};
-use lidarlabel_worker::Config;
+use lidarlabel_worker::{encode_png, run, Config, FrameViewer, Quiet, RunOptions};
 
 fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")

@@ -16,24 +16,76 @@
 //!   [`job_config`]: a job's config as the service receives it
 //! - [`export`], [`view`], [`eval`]: what reads a dataset back
 
-pub mod calib;
-pub mod config;
-pub mod dataset;
-pub mod detect;
+mod calib;
+mod config;
+mod dataset;
+mod detect;
 pub mod eval;
 pub mod export;
-pub mod fusion;
-pub mod input;
-pub mod job_config;
-pub mod plan;
-pub mod run;
-pub mod view;
+mod fusion;
+mod input;
+mod job_config;
+mod plan;
+mod run;
+mod view;
 
 #[cfg(test)]
 mod layers;
 
-pub use config::Config;
-pub use run::pipeline::{run, FrameReport, Progress, RunOptions, Summary};
+// The API: what the server, the CLI, benches, fuzz targets and tests may use. The stages are
+// private; their other items are the crate's own. `eval` and `export` are namespaces of
+// their own (a report and the export formats), as are the ROS messages and split runs.
+
+// Bags in.
+pub use input::archive::{unpack as unpack_archive, ArchiveError, ArchiveKind, ArchiveLimits};
+pub use input::bag::{
+    mcap_chunk_records, mcap_split_records, mcap_window_records, Bag, BagError, FileKind,
+    MessageRef, Wire,
+};
+pub use input::cloud::{decode_cloud, Cloud};
+pub use input::image::{
+    decode_compressed, decode_raw, load_file as load_image, RgbImage,
+    MAX_PIXELS as MAX_IMAGE_PIXELS,
+};
+pub use input::msgs;
+pub use input::ros1::MAGIC as ROS1_MAGIC;
+
+// Calibration.
+pub use calib::file::{
+    load_file as load_calibration_file, parse_text as parse_calibration_text, CameraCalibration,
+};
+pub use calib::rectify::Rectifier;
+pub use calib::{CameraCalib, CameraModel, Distortion, DISTORTION_MODELS};
+
+// The run and its config.
+pub use config::{
+    default_model_path, CalibrationConfig, CalibrationFileRef, CameraMode, Config, DenoiseMethod,
+    DetectionsConfig, DetectorFamily, Tiling,
+};
+pub use job_config::{check as check_job_config, JobConfig, JOB_CONFIG_SCHEMA};
+pub use plan::part::{Part, PartRecord, MAX_PARTS, PART_RECORD};
+pub use plan::{plan, Plan};
+pub use run::jobs::{
+    work, Budget, Claim, Control, JobQueue, JobResult, QueueError, Work, WorkerOptions,
+};
+pub use run::pipeline::{run, FrameReport, Progress, Quiet, RunOptions, Summary};
+pub use run::split;
+
+// Detection.
+pub use detect::external::{sidecar_batch, SidecarEntry};
+pub use detect::models::{is_model_name, Model, ModelRecord, Models};
+pub use detect::{
+    iou, letterbox, letterbox_with, push_planes, Detection, Detector, Head, Preprocess,
+    COCO_CLASSES,
+};
+
+// Fusion.
+pub use fusion::boxfit::Box3d;
+pub use fusion::{label_frame, project, CameraView, FrameLabels, Instance, Projected};
+
+// The dataset, and what reads it back.
+pub use dataset::{boxes_schema, candidates_schema, frames_schema, points_schema, DatasetWriter};
+pub use view::{encode_png, FrameViewer, ViewError};
 
 /// Everything that can stop a run, each with the reason a user needs.
 #[derive(Debug, thiserror::Error)]

@@ -1,6 +1,6 @@
 //! The web dashboard: its page and assets, built into the binary (`server/assets/`), and the
 //! two endpoints of its frame viewer. What a frame shows (projection, labels, images) is the
-//! worker's [`lidarlabel_worker::view`]; this module only finds the job's dataset and bag,
+//! worker's [`lidarlabel_worker::FrameViewer`]; this module only finds the job's dataset and bag,
 //! keeps a few opened viewers and sends what they return.
 
 use std::path::PathBuf;
@@ -11,7 +11,7 @@ use axum::extract::{Path, Query, State};
 use axum::http::{header, HeaderValue, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
-use lidarlabel_worker::view::{FrameViewer, ViewError};
+use lidarlabel_worker::{FrameViewer, ViewError};
 use serde::{Deserialize, Serialize};
 use tokio::sync::OnceCell;
 use utoipa::{IntoParams, ToSchema};
@@ -422,7 +422,7 @@ async fn camera_image(
     let png = tokio::task::spawn_blocking(move || {
         v.image(frame, camera)
             .map_err(view_error)?
-            .map(|img| lidarlabel_worker::view::encode_png(&img).map_err(ApiError::internal))
+            .map(|img| lidarlabel_worker::encode_png(&img).map_err(ApiError::internal))
             .transpose()
     })
     .await

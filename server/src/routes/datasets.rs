@@ -8,7 +8,10 @@ use axum::extract::{Path, Query, State};
 use axum::http::{header, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
-use lidarlabel_worker::export::{self, ClassMap, Format, JobInput, Request, Subset};
+use lidarlabel_worker::{
+    export,
+    export::{ClassMap, Format, JobInput, Request, Subset},
+};
 use serde::{Deserialize, Serialize};
 use sqlx::Row;
 use utoipa::{IntoParams, ToSchema};

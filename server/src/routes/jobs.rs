@@ -50,7 +50,7 @@ pub(crate) async fn create_job(
     let job = crate::config_check::check(&config)?;
     crate::config_check::check_detector(&job, &s.store.detectors().await?)?;
     let parts = req.parts.unwrap_or(1);
-    let max = lidarlabel_worker::plan::part::MAX_PARTS as i64;
+    let max = lidarlabel_worker::MAX_PARTS as i64;
     if !(1..=max).contains(&parts) {
         return Err(ApiError::new(
             StatusCode::UNPROCESSABLE_ENTITY,

@@ -244,16 +244,6 @@ impl CameraCalibration {
     }
 }
 
-impl CalibrationDoc {
-    /// Checks every camera; the error's field is `cameras.N.FIELD` style parts.
-    pub fn check(&self) -> Result<(), (usize, PathError)> {
-        for (i, c) in self.cameras.iter().enumerate() {
-            c.resolve().map_err(|e| (i, e))?;
-        }
-        Ok(())
-    }
-}
-
 /// A camera's calibration from a file or inline, before it is matched to a camera topic.
 #[derive(Debug, Clone)]
 pub struct Entry {

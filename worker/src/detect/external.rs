@@ -115,10 +115,11 @@ pub struct ObjectHypothesisWithPose {
 }
 #[derive(Debug, Clone, Deserialize)]
 pub struct Detection2D {
-    pub header: Header,
+    // CDR is positional: the fields nobody reads are decoded to keep the layout.
+    _header: Header,
     pub results: Vec<ObjectHypothesisWithPose>,
     pub bbox: BoundingBox2D,
-    pub id: String,
+    _id: String,
 }
 #[derive(Debug, Clone, Deserialize)]
 pub struct Detection2DArray {
@@ -301,14 +302,6 @@ impl ExternalBoxes {
             .get(&(camera, stamp_ns))
             .cloned()
             .unwrap_or_default()
-    }
-
-    pub fn len(&self) -> usize {
-        self.boxes.values().map(Vec::len).sum()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.len() == 0
     }
 
     fn from_file(path: &Path, checker: &Checker<'_>) -> Result<Self, ExternalError> {
@@ -724,14 +717,6 @@ impl SidecarWriter {
                 score: d.score,
             });
         }
-    }
-
-    pub fn len(&self) -> usize {
-        self.entries.len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.entries.is_empty()
     }
 
     /// Writes the file beside its destination; [`PendingSidecar::commit`] renames it there.

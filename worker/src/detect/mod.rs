@@ -339,12 +339,6 @@ pub fn letterbox_with(img: &RgbImage, region: [u32; 4], size: u32, pre: &Preproc
     }
 }
 
-/// Appends a canvas to an NCHW float tensor buffer in the BGR channel order YOLOX expects,
-/// values 0..255 without normalisation.
-pub fn push_bgr_planes(rgb: &[u8], size: u32, out: &mut Vec<f32>) {
-    push_planes(rgb, size, &Preprocess::YOLOX, out)
-}
-
 /// Appends a canvas to an NCHW float tensor buffer as `pre` says.
 pub fn push_planes(rgb: &[u8], size: u32, pre: &Preprocess, out: &mut Vec<f32>) {
     let n = size as usize * size as usize;

@@ -264,6 +264,7 @@ impl Ground {
     }
 
     /// A flat plane `z = height` with no grid.
+    #[cfg(test)]
     pub fn flat(height: f32) -> Ground {
         Ground {
             normal: [0.0, 0.0, 1.0],

@@ -45,7 +45,6 @@ pub struct Connection {
     pub topic: String,
     /// As recorded, e.g. `sensor_msgs/PointCloud2`.
     pub ros1_type: String,
-    pub message_definition: String,
 }
 
 #[derive(Debug, Clone)]
@@ -174,7 +173,6 @@ fn connection(r: &Record<'_>) -> Result<Connection, String> {
         id,
         topic,
         ros1_type: str_field(&inner, "type")?,
-        message_definition: str_field(&inner, "message_definition").unwrap_or_default(),
     })
 }
 
@@ -333,10 +331,6 @@ impl Ros1Bag {
         self.connections = conns;
         self.chunks = chunks;
         Ok(())
-    }
-
-    pub fn connections(&self) -> impl Iterator<Item = &Connection> {
-        self.connections.values()
     }
 
     pub fn connection_of(&self, topic: &str) -> Option<&Connection> {
