@@ -11,7 +11,7 @@ use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use lidarlabel_server::job_db::{Database, Store};
+use lidarlabel_server::job_db::{Database, NewJobRow, Store};
 
 fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -154,9 +154,14 @@ async fn claims(store: &Store, claimers: usize, per: usize) -> Vec<f64> {
         let store = store.clone();
         tasks.push(tokio::spawn(async move {
             let mut ms = Vec::new();
+            // As a worker claims: only jobs of a detector it offers.
+            let offered = ["yolox_nano".to_string()];
             for _ in 0..per {
                 let t = Instant::now();
-                let row = store.claim(&format!("bench-{c}"), 60_000).await.unwrap();
+                let row = store
+                    .claim(&format!("bench-{c}"), 60_000, Some(&offered))
+                    .await
+                    .unwrap();
                 ms.push(t.elapsed().as_secs_f64() * 1e3);
                 assert!(row.is_some(), "the queue ran dry");
             }
@@ -236,7 +241,17 @@ fn main() {
         // 1,000 queued, plus the ones each round takes, so that 1,000 stay queued.
         for i in 0..1400 {
             store
-                .create_job(&format!("job_{i:05}"), "bag_bench", &config, 1, 3, 100_000)
+                .create_job(
+                    &NewJobRow {
+                        id: &format!("job_{i:05}"),
+                        bag: "bag_bench",
+                        config: &config,
+                        model: None,
+                        parts: 1,
+                    },
+                    3,
+                    100_000,
+                )
                 .await
                 .unwrap();
         }

@@ -20,6 +20,40 @@ use utoipa::ToSchema;
 /// `sqlx::migrate!` does, without sqlx's proc-macro crate: that one builds a second sqlx, with
 /// its own SQLite, for the compiler. The names and SQL are the files', so the checksums in
 /// existing databases match.
+/// ` AND (COL IS NULL OR COL IN ($FIRST, ...))`: the rows whose detector is one of `models`
+/// or none; nothing when `models` is `None`. Bind the names with [`bind_all`].
+fn offered(col: &str, first: usize, models: Option<&[String]>) -> String {
+    match models {
+        None => String::new(),
+        Some([]) => format!(" AND {col} IS NULL"),
+        Some(ms) => {
+            let marks: Vec<String> = (first..first + ms.len()).map(|i| format!("${i}")).collect();
+            format!(" AND ({col} IS NULL OR {col} IN ({}))", marks.join(", "))
+        }
+    }
+}
+
+fn bind_all<'q>(
+    mut q: sqlx::query::Query<'q, sqlx::Any, sqlx::any::AnyArguments<'q>>,
+    models: Option<&'q [String]>,
+) -> sqlx::query::Query<'q, sqlx::Any, sqlx::any::AnyArguments<'q>> {
+    for m in models.unwrap_or_default() {
+        q = q.bind(m.as_str());
+    }
+    q
+}
+
+/// A job to queue: its id, bag, checked config, the detector it needs by name (see
+/// `JobConfig::detector_name`) and its parts.
+#[derive(Debug, Clone, Copy)]
+pub struct NewJobRow<'a> {
+    pub id: &'a str,
+    pub bag: &'a str,
+    pub config: &'a serde_json::Value,
+    pub model: Option<&'a str>,
+    pub parts: i64,
+}
+
 macro_rules! embedded {
     ($dir:literal: $($file:literal),+ $(,)?) => {
         &[$(($file, include_str!(concat!("../../migrations/", $dir, "/", $file)))),+]
@@ -32,6 +66,7 @@ const SQLITE_MIGRATIONS: &[(&str, &str)] = embedded!("sqlite":
     "20261212000003_tokens.sql",
     "20261212000004_parts.sql",
     "20261218000001_detectors.sql",
+    "20261218000002_job_model.sql",
 );
 
 const POSTGRES_MIGRATIONS: &[(&str, &str)] = embedded!("postgres":
@@ -40,6 +75,7 @@ const POSTGRES_MIGRATIONS: &[(&str, &str)] = embedded!("postgres":
     "20261212000003_tokens.sql",
     "20261212000004_parts.sql",
     "20261218000001_detectors.sql",
+    "20261218000002_job_model.sql",
 );
 
 /// Embedded migrations as sqlx reads a directory of `VERSION_DESCRIPTION.sql` files.
@@ -762,13 +798,17 @@ impl Store {
 
     pub async fn create_job(
         &self,
-        id: &str,
-        bag: &str,
-        config: &serde_json::Value,
-        parts: i64,
+        new: &NewJobRow<'_>,
         max_attempts: i64,
         max_queued: i64,
     ) -> Result<Job, StoreError> {
+        let NewJobRow {
+            id,
+            bag,
+            config,
+            model,
+            parts,
+        } = *new;
         let now = now_ms();
         let mut tx = self.write_tx().await?;
         // The bag's row stays locked until the job is in, so a concurrent delete_bag either
@@ -792,10 +832,11 @@ impl Store {
                 "{queued} jobs are queued, the limit is {max_queued}; try again later"
             )));
         }
-        sqlx::query("INSERT INTO jobs (id, bag_id, config, state, parts, max_attempts, created_at, updated_at) VALUES ($1, $2, $3, 'queued', $4, $5, $6, $7)")
+        sqlx::query("INSERT INTO jobs (id, bag_id, config, model, state, parts, max_attempts, created_at, updated_at) VALUES ($1, $2, $3, $4, 'queued', $5, $6, $7, $8)")
             .bind(id)
             .bind(bag)
             .bind(config.to_string())
+            .bind(model)
             .bind(parts)
             .bind(max_attempts)
             .bind(now)
@@ -1024,20 +1065,29 @@ impl Store {
 
     /// Takes work, atomically, with a lease of `lease_ms`: first a queued part of a split
     /// job, then a split job ready to be assembled, then the oldest queued job.
-    pub async fn claim(&self, worker: &str, lease_ms: i64) -> Result<Option<ClaimRow>, StoreError> {
+    /// Claims the oldest work: a queued part, then a split job ready to assemble, then a
+    /// queued job. `models`: the detectors this worker offers; a job or part that names
+    /// another is left to a worker that has it (`None`: take any, as a worker without its
+    /// default model does, to fail the job with the reason).
+    pub async fn claim(
+        &self,
+        worker: &str,
+        lease_ms: i64,
+        models: Option<&[String]>,
+    ) -> Result<Option<ClaimRow>, StoreError> {
         self.requeue_expired().await?;
         let now = now_ms();
         // SQLite runs one writer at a time, so the subquery's pick cannot be taken between
         // the select and the update; PostgreSQL needs the row lock, and SKIP LOCKED lets
         // concurrent claims take different jobs instead of queueing behind one.
         let skip = |clause: &'static str| self.lock_rows(clause);
-        let q = format!("UPDATE job_parts SET state = 'running', worker = $1, lease_until = $2, attempts = attempts + 1, frames_done = 0, updated_at = $3 WHERE (job_id, part) = (SELECT p.job_id, p.part FROM job_parts p JOIN jobs j ON j.id = p.job_id WHERE p.state = 'queued' AND j.state = 'running' AND j.cancel_requested = 0 ORDER BY j.created_at, p.job_id, p.part LIMIT 1{}) AND state = 'queued' RETURNING job_id, part, attempts, spec", skip(" FOR UPDATE OF p SKIP LOCKED"));
-        let part = sqlx::query(&q)
-            .bind(worker)
-            .bind(now + lease_ms)
-            .bind(now)
-            .fetch_optional(&self.pool)
-            .await?;
+        let q = format!("UPDATE job_parts SET state = 'running', worker = $1, lease_until = $2, attempts = attempts + 1, frames_done = 0, updated_at = $3 WHERE (job_id, part) = (SELECT p.job_id, p.part FROM job_parts p JOIN jobs j ON j.id = p.job_id WHERE p.state = 'queued' AND j.state = 'running' AND j.cancel_requested = 0{} ORDER BY j.created_at, p.job_id, p.part LIMIT 1{}) AND state = 'queued' RETURNING job_id, part, attempts, spec", offered("j.model", 4, models), skip(" FOR UPDATE OF p SKIP LOCKED"));
+        let part = bind_all(
+            sqlx::query(&q).bind(worker).bind(now + lease_ms).bind(now),
+            models,
+        )
+        .fetch_optional(&self.pool)
+        .await?;
         if let Some(row) = part {
             let job: String = row.get("job_id");
             sqlx::query("UPDATE jobs SET updated_at = $1 WHERE id = $2")
@@ -1085,17 +1135,21 @@ impl Store {
             }));
         }
         let pick = format!(
-            "SELECT id FROM jobs WHERE state = 'queued' ORDER BY created_at, id LIMIT 1{}",
+            "SELECT id FROM jobs WHERE state = 'queued'{} ORDER BY created_at, id LIMIT 1{}",
+            offered("model", 5, models),
             skip(" FOR UPDATE SKIP LOCKED")
         );
         let q = format!("UPDATE jobs SET state = 'running', worker = $1, lease_until = $2, attempts = attempts + 1, started_at = $3, frames_done = 0, cancel_requested = 0, updated_at = $4 WHERE id = ({pick}) AND state = 'queued' RETURNING id, attempts, bag_id, config, parts");
-        let row = sqlx::query(&q)
-            .bind(worker)
-            .bind(now + lease_ms)
-            .bind(now)
-            .bind(now)
-            .fetch_optional(&self.pool)
-            .await?;
+        let row = bind_all(
+            sqlx::query(&q)
+                .bind(worker)
+                .bind(now + lease_ms)
+                .bind(now)
+                .bind(now),
+            models,
+        )
+        .fetch_optional(&self.pool)
+        .await?;
         let Some(row) = row else { return Ok(None) };
         let bag_id: String = row.get("bag_id");
         let bag_path: Option<String> = sqlx::query_scalar("SELECT path FROM bags WHERE id = $1")

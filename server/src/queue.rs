@@ -297,11 +297,17 @@ impl SqlQueue {
 
 impl JobQueue for SqlQueue {
     fn claim(&self, worker: &str) -> Result<Option<Claim>, QueueError> {
+        // Only the jobs that name a detector this worker has (or none).
+        let offered: Option<Vec<String>> = self
+            .models
+            .as_ref()
+            .ok()
+            .map(|m| m.records().into_iter().map(|r| r.name).collect());
         // Twice at most: a job cut into parts is followed by the claim of one of its parts.
         for _ in 0..2 {
             let Some(row) = self
                 .rt
-                .block_on(self.store.claim(worker, self.lease_ms))
+                .block_on(self.store.claim(worker, self.lease_ms, offered.as_deref()))
                 .map_err(q)?
             else {
                 return Ok(None);

@@ -750,6 +750,57 @@ fn job_configs_name_detectors_never_server_files() {
     }
 }
 
+/// Workers with different models share one queue: a job naming a detector that one worker
+/// offers waits for that worker, and the others take the jobs they can run instead of
+/// failing it.
+#[test]
+fn a_worker_claims_only_jobs_of_a_detector_it_offers() {
+    let _g = serial();
+    let dir = scratch("svc-offered");
+    let data = dir.path().join("data");
+    let models = dir.path().join("models");
+    std::fs::create_dir_all(&models).unwrap();
+    let nano = common::shared().join("models/yolox_nano.onnx");
+    std::os::unix::fs::symlink(&nano, models.join("nano_copy.onnx")).unwrap();
+    // The server's worker offers only the default model.
+    let s = serve(&data, &["--workers", "1"]);
+    let b = upload(&s, &bag("kitti_dev").join("kitti_dev.mcap"), "dev");
+    let bid = b["id"].as_str().unwrap();
+    let names = |s: &Server| -> Vec<String> {
+        s.get("/api/v1/detectors").json()["detectors"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|d| d["name"].as_str().unwrap().to_string())
+            .collect()
+    };
+    assert_eq!(names(&s), ["yolox_nano"]);
+    // A worker process with the operator's models registers nano_copy, then stops.
+    let worker_args = ["--workers", "1", "--models", models.to_str().unwrap()];
+    let mut other = worker(&data, &worker_args);
+    let t0 = std::time::Instant::now();
+    while !names(&s).contains(&"nano_copy".to_string()) {
+        assert!(t0.elapsed() < MIN, "the worker never registered nano_copy");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    assert!(other.term().success());
+
+    // The older job names nano_copy; the server's worker leaves it and runs the newer one.
+    let named = s.create_job(bid, json!({"detector": {"model": "nano_copy"}}));
+    let plain = s.create_job(bid, json!({"threads": 1}));
+    let j = s.wait_final(&plain, MIN);
+    assert_eq!(j["state"], "succeeded", "{j}");
+    let j = s.job(&named);
+    assert_eq!(j["state"], "queued", "{j}");
+    assert_eq!(j["attempts"], 0, "{j}");
+    // The worker that has the model comes back and runs it.
+    let _other = worker(&data, &worker_args);
+    let j = s.wait_final(&named, MIN);
+    assert_eq!(j["state"], "succeeded", "{j}");
+    let summary = s.get(&format!("/api/v1/jobs/{named}/summary.json")).json();
+    assert_eq!(summary["model"]["name"], "nano_copy");
+}
+
 #[test]
 fn cancel_stops_a_running_job_between_frames_and_retry_reruns_it() {
     let _g = serial();

@@ -61,10 +61,13 @@ pub(crate) async fn create_job(
     let job = s
         .store
         .create_job(
-            &new_id("job"),
-            &req.bag,
-            &config,
-            parts,
+            &crate::job_db::NewJobRow {
+                id: &new_id("job"),
+                bag: &req.bag,
+                config: &config,
+                model: job.detector_name(),
+                parts,
+            },
             s.limits.max_attempts,
             s.limits.max_queued_jobs,
         )
