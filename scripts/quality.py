@@ -41,7 +41,7 @@ GRIDS = {
     "denoise.cluster_radius": [0.3, 0.2, 0.25, 0.4, 0.5],
     "denoise.box_margin": [0.2, 0.1, 0.15, 0.3],
     "denoise.merge_gap": [2.0, 1.0, 1.5, 2.5, 3.0],
-    "denoise.merge_inside": [0.5, 0.3, 0.7],
+    "denoise.merge_inside": [0.7, 0.3, 0.5, 0.6, 0.8, 0.9],
     "denoise.object_ground_threshold": [0.05, 0.0, 0.1, 0.15],
     "denoise.min_points": [3, 1, 5, 8],
     # Each set is dataset-wide class statistics, but which one is the default was chosen

@@ -314,13 +314,14 @@ fn the_default_beats_kmeans_and_the_frustum_and_meets_the_targets() {
     beats_the_paper(&gt);
     beats_the_paper(&yolox);
 
-    // The targets where the default meets them (GT box recall >= 0.85, YOLOX box
-    // recall >= 0.75); elsewhere held a little below what the default reaches (README
-    // "Label quality"), so that a change that loses an object fails.
+    // The targets where the default meets them (with GT boxes point F1 >= 0.97, box
+    // recall >= 0.85, mean BEV IoU >= 0.68; with YOLOX box recall >= 0.75); elsewhere held a
+    // little below what the default reaches (README "Label quality"), so that a change that
+    // loses an object fails.
     let d = get(&gt, DEFAULT);
-    assert!(d.f1 >= 0.96, "GT boxes: point F1 {}", d.f1);
+    assert!(d.f1 >= 0.97, "GT boxes: point F1 {}", d.f1);
     assert!(d.recall_50 >= 0.85, "GT boxes: box recall {}", d.recall_50);
-    assert!(d.mean_iou >= 0.67, "GT boxes: mean BEV IoU {}", d.mean_iou);
+    assert!(d.mean_iou >= 0.68, "GT boxes: mean BEV IoU {}", d.mean_iou);
     assert!(
         d.box_precision >= 0.95,
         "GT boxes: box precision {}",
@@ -577,6 +578,61 @@ fn objects_behind_others_are_not_taken_for_second_detections() {
         assert_eq!(o["box2d"]["fate"], "object", "{o}");
         assert!(o["bev_iou"].as_f64().unwrap() >= 0.5, "{o}");
     }
+}
+
+/// 000011: a pedestrian 1 m behind another, their ground-truth 2D boxes at IoU 0.72 on the
+/// same image row. Two boxes of one class that overlap so much are two objects (a detector's
+/// NMS keeps no such pair of one object), so the second is no second detection of the first;
+/// and boxes come front to back, so what it finds lies behind the front pedestrian: before,
+/// it was taken for a second detection of the front one (no object), and, made its own, it
+/// took a low cluster in front of the front pedestrian (BEV IoU 0).
+#[test]
+fn an_object_right_behind_another_of_its_class_is_its_own() {
+    let r = default_gt();
+    let objects = r["boxes"]["objects"].as_array().unwrap();
+    let b = |o: &Value| -> Vec<f64> {
+        o["gt_bbox2d"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect()
+    };
+    let iou = |a: &[f64], c: &[f64]| {
+        let w = (a[2].min(c[2]) - a[0].max(c[0])).max(0.0);
+        let h = (a[3].min(c[3]) - a[1].max(c[1])).max(0.0);
+        let area = |r: &[f64]| (r[2] - r[0]) * (r[3] - r[1]);
+        w * h / (area(a) + area(c) - w * h)
+    };
+    let mut pairs = Vec::new();
+    for (i, o) in objects.iter().enumerate() {
+        for p in &objects[i + 1..] {
+            if p["frame"] == o["frame"] && p["name"] == o["name"] && iou(&b(o), &b(p)) >= 0.5 {
+                pairs.push((o, p));
+            }
+        }
+    }
+    assert_eq!(pairs.len(), 1, "the dev frames hold one such pair (000011)");
+    let (o, p) = pairs[0];
+    let range = |o: &Value| {
+        let c = &o["pred_box"]["center"];
+        c[0].as_f64().unwrap().hypot(c[1].as_f64().unwrap())
+    };
+    let gt_range = |o: &Value| {
+        let c = &o["gt_box"]["center"];
+        c[0].as_f64().unwrap().hypot(c[1].as_f64().unwrap())
+    };
+    for x in [o, p] {
+        println!(
+            "{} {} {} points: BEV IoU {:.2}, its 2D box: {}",
+            x["frame_id"], x["name"], x["points_in_view"], x["bev_iou"], x["box2d"]["fate"]
+        );
+        assert_eq!(x["box2d"]["fate"], "object", "{x}");
+        assert!(x["bev_iou"].as_f64().unwrap() >= 0.25, "{x}");
+    }
+    assert_ne!(o["instance"], p["instance"]);
+    // The one behind is boxed behind.
+    assert_eq!(range(o) < range(p), gt_range(o) < gt_range(p), "{o}\n{p}");
 }
 
 /// Parked bicycles and a scooter in 000015 (KITTI labels no cyclist there) were labelled

@@ -410,7 +410,7 @@ impl Default for DenoiseConfig {
             box_margin: 0.2,
             min_points: 3,
             merge_gap: 2.0,
-            merge_inside: 0.5,
+            merge_inside: 0.7,
             object_ground_threshold: 0.05,
             riderless_cycles: false,
             size_priors: SizePriors::Kitti,

@@ -28,6 +28,9 @@ use crate::fusion::ground::{Ground, GroundParams};
 /// A 2D box this close to the image edge may be cut by it, px.
 const BORDER_PX: f32 = 2.0;
 
+/// Boxes of one class overlapping at least this much are two objects ([`same_object`]).
+const SAME_CLASS_DISTINCT_IOU: f32 = 0.5;
+
 /// Whether two boxes of one image can be one object detected twice (YOLOX calls a vehicle
 /// car and truck, each box a little different): the usual test of detection, IoU ≥ 0.5, or
 /// boxes that still overlap (IoU ≥ 0.25) and stand on the same image row (bottom edges
@@ -35,8 +38,16 @@ const BORDER_PX: f32 = 2.0;
 /// depth, so overlapping boxes at one depth are one object; the box of an object hidden
 /// behind another ends higher in the image (KITTI's dev frames: a quarter of its height or
 /// more).
-fn same_object(a: &[f32; 4], b: &[f32; 4]) -> bool {
+///
+/// Two boxes of one class that overlap that much are two objects, one behind the other: a
+/// detector's per-class NMS (`detector.nms_iou`, 0.45) never keeps two boxes of one class
+/// and object at IoU ≥ 0.5, and an annotator does not label one object twice. Only boxes of
+/// different classes (car and truck) or a partial box (a tile's) are one object's twice.
+fn same_object(a: &[f32; 4], b: &[f32; 4], same_class: bool) -> bool {
     let iou = iou_2d(a, b);
+    if same_class && iou >= SAME_CLASS_DISTINCT_IOU {
+        return false;
+    }
     let h = (a[3] - a[1]).min(b[3] - b[1]).max(1.0);
     iou >= 0.5 || (iou >= 0.25 && (a[3] - b[3]).abs() <= 0.1 * h)
 }
@@ -569,10 +580,15 @@ impl Scene<'_, '_> {
     }
 
     fn free_points(&self, c: &Context, l: &Labelling) -> Free {
+        let floor = if self.geometric {
+            self.depth_floor(c, l)
+        } else {
+            f32::NEG_INFINITY
+        };
         let free: Vec<usize> = (0..c.idx.len())
             .filter(|&k| {
                 let i = c.idx[k] as usize;
-                !self.geometric || (l.instance[i] == 0 && !l.parked[i])
+                !self.geometric || (l.instance[i] == 0 && !l.parked[i] && c.depth[k] >= floor)
             })
             .collect();
         let pts: Vec<[f32; 3]> = free.iter().map(|&k| self.xyz[c.idx[k] as usize]).collect();
@@ -587,6 +603,37 @@ impl Scene<'_, '_> {
             height,
             in_box,
         }
+    }
+
+    /// How near the object of `c` can be: boxes come front to back, so another object of
+    /// this image already labelled in the box's pixels stands in front of it, and what the
+    /// box shows lies behind that object's nearest point there (points nearer would have
+    /// hidden it). `-inf` when no other object is in the box.
+    fn depth_floor(&self, c: &Context, l: &Labelling) -> f32 {
+        let det = self.detection(c.view, c.det);
+        let mut floor = f32::NEG_INFINITY;
+        let mut in_front: Vec<(usize, bool)> = Vec::new();
+        for k in 0..c.idx.len() {
+            let id = l.instance[c.idx[k] as usize] as usize;
+            if id == 0 || !c.in_box[k] {
+                continue;
+            }
+            let front = match in_front.iter().find(|(o, _)| *o == id - 1) {
+                Some(&(_, front)) => front,
+                None => {
+                    let ob = &l.objects[id - 1];
+                    let lead = self.detection(ob.view, ob.det);
+                    let front = ob.view == c.view
+                        && !same_object(&lead.bbox, &det.bbox, lead.class_id == det.class_id);
+                    in_front.push((id - 1, front));
+                    front
+                }
+            };
+            if front && (floor == f32::NEG_INFINITY || c.depth[k] < floor) {
+                floor = c.depth[k];
+            }
+        }
+        floor
     }
 
     /// The points of `c` its object keeps (indices into `f`), and the object it is a
@@ -677,7 +724,8 @@ impl Scene<'_, '_> {
         // the cross-camera merge decides).
         taken.retain(|(o, _)| {
             let ob = &l.objects[*o];
-            ob.view != c.view || same_object(&self.detection(ob.view, ob.det).bbox, &det.bbox)
+            let lead = self.detection(ob.view, ob.det);
+            ob.view != c.view || same_object(&lead.bbox, &det.bbox, lead.class_id == det.class_id)
         });
         taken
             .into_iter()
@@ -1611,22 +1659,39 @@ mod tests {
         // YOLOX's car and truck boxes of one van.
         assert!(same_object(
             &[100., 50., 200., 120.],
-            &[95., 40., 205., 121.]
+            &[95., 40., 205., 121.],
+            false
+        ));
+        // The same boxes of one class: NMS would have merged them, so they are two objects
+        // (000011's pedestrian 1 m behind another, their boxes at IoU 0.72).
+        assert!(!same_object(
+            &[100., 50., 200., 120.],
+            &[95., 40., 205., 121.],
+            true
+        ));
+        // A partial box of one class (a tile's), on the same row: one object.
+        assert!(same_object(
+            &[100., 50., 200., 120.],
+            &[100., 50., 140., 121.],
+            true
         ));
         // Wider and taller, but on the same row: one object.
         assert!(same_object(
             &[100., 50., 200., 120.],
-            &[100., 30., 260., 122.]
+            &[100., 30., 260., 122.],
+            false
         ));
         // 000010: a car behind a car, its box ending 21 px (0.4 of its height) higher.
         assert!(!same_object(
             &[600., 170., 660., 200.],
-            &[570., 160., 670., 221.]
+            &[570., 160., 670., 221.],
+            true
         ));
         // Side by side, barely overlapping.
         assert!(!same_object(
             &[100., 50., 200., 120.],
-            &[180., 50., 280., 120.]
+            &[180., 50., 280., 120.],
+            true
         ));
     }
 
