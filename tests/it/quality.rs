@@ -635,6 +635,110 @@ fn an_object_right_behind_another_of_its_class_is_its_own() {
     assert_eq!(range(o) < range(p), gt_range(o) < gt_range(p), "{o}\n{p}");
 }
 
+/// A cyclist is a rider on a cycle: whichever of the rider's `person` box and the cycle's box
+/// is resolved first and whichever leads the object (the higher score names it), the box
+/// takes the cycle's extent, not a person's footprint (a third of a bicycle's length). Built
+/// from dev data: YOLOX boxes 000007's cyclist as a person only (BEV IoU 0.49 with a
+/// person's prior); here the bicycle box it missed is added to YOLOX's own boxes of the 13
+/// frames, through a sidecar file: the lower part of the cyclist's ground-truth 2D box, as
+/// tall as a bicycle is of a cyclist (1.1 of KITTI's 1.74 m), scored below the rider; once
+/// down to the wheels (the cycle's box first, front to back), once ending above the rider's
+/// feet (the rider's first, taking the whole cyclist).
+#[test]
+fn a_rider_and_the_cycle_under_them_are_one_cyclist_boxed_as_a_cyclist() {
+    let yolox = default_yolox();
+    let cyclist = |r: &Value| -> Value {
+        r["boxes"]["objects"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|o| o["frame_id"] == "000007" && o["group"] == "cyclist")
+            .expect("000007's cyclist")
+            .clone()
+    };
+    let alone = cyclist(yolox);
+    assert_eq!(alone["box2d"]["label"], "person", "{alone}");
+    let rider_score = alone["box2d"]["score"].as_f64().unwrap();
+    let gt: Vec<f64> = alone["gt_bbox2d"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap())
+        .collect();
+
+    let dir = scratch("quality-rider");
+    let bag = &dev_bags()[0];
+    let sidecar = dir.path().join("yolox.json");
+    let model = shared().join("models/yolox_nano.onnx");
+    let o = lidarlabel(&[
+        "run",
+        bag.to_str().unwrap(),
+        "--out",
+        dir.path().join("run").to_str().unwrap(),
+        "--model",
+        model.to_str().unwrap(),
+        "--write-detections",
+        sidecar.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let doc: Value = serde_json::from_slice(&std::fs::read(&sidecar).unwrap()).unwrap();
+    // The image of 000007: the one holding the rider's box.
+    let rider = doc["detections"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|e| {
+            e["class"] == "person" && (e["score"].as_f64().unwrap() - rider_score).abs() < 1e-4
+        })
+        .expect("the rider's box in the sidecar")
+        .clone();
+    let rider_bottom = rider["box"][3].as_f64().unwrap();
+    let top = gt[3] - (1.1 / 1.74) * (gt[3] - gt[1]);
+    for (case, bottom) in [
+        ("down to the wheels", gt[3]),
+        ("ending above the rider's feet", rider_bottom - 1.0),
+    ] {
+        let mut cycle = rider.clone();
+        cycle["class"] = "bicycle".into();
+        cycle["box"] = serde_json::json!([gt[0], top, gt[2], bottom]);
+        cycle["score"] = (rider_score * 0.9).into();
+        let mut paired = doc.clone();
+        paired["detections"].as_array_mut().unwrap().push(cycle);
+        let file = dir.path().join("paired.json");
+        std::fs::write(&file, serde_json::to_vec(&paired).unwrap()).unwrap();
+        let r = report(
+            std::slice::from_ref(bag),
+            DEFAULT,
+            &[
+                "--kitti",
+                kitti().to_str().unwrap(),
+                "--detections",
+                &format!("file:{}", file.display()),
+            ],
+        );
+        let both = cyclist(&r);
+        let inst = both["instance"].as_u64().expect("boxed");
+        let label = r["predictions"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|p| p["frame_id"] == "000007" && p["instance"].as_u64() == Some(inst))
+            .unwrap()["label"]
+            .clone();
+        let length = both["pred_box"]["lwh"][0].as_f64().unwrap();
+        println!(
+            "000007 cyclist, bicycle box {case}: {label}, BEV IoU {:.2}, length {length:.2} m (the person box alone: {:.2}, {:.2} m)",
+            both["bev_iou"], alone["bev_iou"], alone["pred_box"]["lwh"][0]
+        );
+        assert!(length >= 1.5, "{case}: a cyclist's length: {length}");
+        assert!(both["bev_iou"].as_f64().unwrap() >= 0.5, "{case}: {both}");
+        if bottom < rider_bottom {
+            // The rider leads (it scores higher); the box is still a cyclist's.
+            assert_eq!(label, "person", "{case}");
+        }
+    }
+}
+
 /// Parked bicycles and a scooter in 000015 (KITTI labels no cyclist there) were labelled
 /// cyclists by YOLOX's `bicycle` and `motorcycle` boxes: 712 cyclist points of which 20 were
 /// right. A cyclist is a rider on a cycle: a cycle box whose points stay below a rider's

@@ -422,6 +422,9 @@ struct SceneObject {
     view: usize,
     det: usize,
     box3d: Box3d,
+    /// The (view, detection) of a bicycle or motorcycle box among the object's boxes: with
+    /// its rider's box it is one cyclist, whose extent is the cycle's, not a person's.
+    cycle: Option<(usize, usize)>,
 }
 
 /// The sweep as the cameras with detections see it.
@@ -762,9 +765,9 @@ impl Scene<'_, '_> {
             )
     }
 
-    /// The box of an object of points `all`, led by (ov, od), and the points of `c` it
-    /// takes: `found`, the low points under its footprint and, for a box at the image
-    /// border, the points of it the camera does not see (added to `all`).
+    /// The box of an object of points `all`, shaped by the class of (ov, od), and the points
+    /// of `c` it takes: `found`, the low points under its footprint and, for a box at the
+    /// image border, the points of it the camera does not see (added to `all`).
     #[allow(clippy::too_many_arguments)]
     fn object_box(
         &self,
@@ -847,6 +850,9 @@ impl Scene<'_, '_> {
         let f = self.free_points(c, l);
         let (found, extends) = self.find(c, &f, l);
         if found.is_empty() {
+            if let Some(o) = extends.filter(|_| self.geometric) {
+                self.pair_cycle(c, o, l);
+            }
             return;
         }
         let det = self.detection(c.view, c.det);
@@ -889,14 +895,27 @@ impl Scene<'_, '_> {
         if let Some(o) = extends {
             all.extend_from_slice(&objects[o].points);
         }
+        // A rider and the cycle under them are one cyclist, whichever box leads: its box
+        // takes the cycle's prior (length along the bicycle; a person's footprint is a
+        // third of it).
+        let this_cycle = self
+            .class_name(c.view, c.det)
+            .is_some_and(is_cycle)
+            .then_some((c.view, c.det));
+        let cycle = extends.and_then(|o| objects[o].cycle).or(this_cycle);
+        let shaped_by = match cycle {
+            Some(cy) if self.class_name(ov, od) == Some("person") => cy,
+            _ => (ov, od),
+        };
         let n_in_box = l.tallies[c.view][c.det].in_box;
         let (box3d, added) =
-            self.object_box(c, &f, found, &mut all, (ov, od), in_image, &l.instance);
+            self.object_box(c, &f, found, &mut all, shaped_by, in_image, &l.instance);
         l.box_time += tb.elapsed();
         let o = match extends {
             Some(o) => {
                 l.objects[o].box3d = box3d;
                 (l.objects[o].view, l.objects[o].det) = (ov, od);
+                l.objects[o].cycle = cycle;
                 o
             }
             None => {
@@ -905,6 +924,7 @@ impl Scene<'_, '_> {
                     view: c.view,
                     det: c.det,
                     box3d,
+                    cycle,
                 });
                 l.objects.len() - 1
             }
@@ -925,11 +945,38 @@ impl Scene<'_, '_> {
         obj.points.sort_unstable();
     }
 
+    /// A cycle's box that is a second detection of a rider's object and adds no point to it
+    /// (the rider's box took the whole cyclist): the object is a cyclist, and its box is
+    /// refitted with the cycle's prior, down to its lowest point.
+    fn pair_cycle(&self, c: &Context, o: usize, l: &mut Labelling) {
+        let ob = &l.objects[o];
+        if ob.cycle.is_some()
+            || !self.class_name(c.view, c.det).is_some_and(is_cycle)
+            || self.class_name(ob.view, ob.det) != Some("person")
+        {
+            return;
+        }
+        let mut b = self.fit(&ob.points, c.view, c.det);
+        let bottom = b.center[2] - b.height / 2.0;
+        let low = ob
+            .points
+            .iter()
+            .map(|&i| self.xyz[i as usize][2])
+            .fold(bottom, f32::min);
+        let top = bottom + b.height;
+        b.center[2] = (low + top) / 2.0;
+        b.height = top - low;
+        let ob = &mut l.objects[o];
+        ob.box3d = b;
+        ob.cycle = Some((c.view, c.det));
+    }
+
     /// `geometric`'s objects as instances: merged across cameras, each with its box (one box
     /// over all the points of an object several cameras saw).
     fn geometric_instances(&self, l: Labelling) -> (Vec<u32>, Vec<Instance>, Vec<Candidate>) {
         let (xyz, views) = (self.xyz, self.views);
         let boxes: Vec<Box3d> = l.objects.iter().map(|o| o.box3d).collect();
+        let cycles: Vec<Option<(usize, usize)>> = l.objects.iter().map(|o| o.cycle).collect();
         let members = l.objects.into_iter().map(|o| (o.points, (o.view, o.det)));
         let (members, owners): (Vec<_>, Vec<_>) = members.unzip();
         let (instance, members, owners, groups) = merge_resolved(
@@ -952,7 +999,11 @@ impl Scene<'_, '_> {
                     // Seen by several cameras: one box over all its points, down to the
                     // lowest (each part's box was lowered to its own lowest point).
                     _ => {
-                        let mut b = self.fit(pts, vi, di);
+                        let (sv, sd) = match group.iter().find_map(|&g| cycles[g]) {
+                            Some(cy) if self.class_name(vi, di) == Some("person") => cy,
+                            _ => (vi, di),
+                        };
+                        let mut b = self.fit(pts, sv, sd);
                         let bottom = b.center[2] - b.height / 2.0;
                         let low = pts
                             .iter()
@@ -1124,6 +1175,10 @@ const RIDDEN_HEIGHT: f32 = 1.42;
 /// the cycle, its top above the cycle's, its bottom in the cycle's lower half (the feet on
 /// the pedals). A detector boxes the rider apart from the bicycle, so the cycle's own points
 /// stop at the bars.
+fn is_cycle(name: &str) -> bool {
+    matches!(name, "bicycle" | "motorcycle")
+}
+
 fn has_rider(detections: &[Detection], class_names: &[String], cycle: &[f32; 4]) -> bool {
     detections.iter().any(|d| {
         let b = &d.bbox;
@@ -1952,6 +2007,7 @@ mod tests {
             points: vec![0],
             view: 0,
             det: 0,
+            cycle: None,
             box3d: Box3d {
                 center: [12.0, 0.0, -0.9],
                 length: 4.2,
