@@ -532,6 +532,23 @@ fn every_2d_box_has_a_fate_and_no_object_vanishes_silently() {
     assert_eq!(total as usize, cands.len());
 }
 
+/// A ground-truth object's 2D box in the eval report.
+fn gt_bbox2d(o: &Value) -> Vec<f64> {
+    o["gt_bbox2d"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap())
+        .collect()
+}
+
+fn iou_2d(a: &[f64], c: &[f64]) -> f64 {
+    let w = (a[2].min(c[2]) - a[0].max(c[0])).max(0.0);
+    let h = (a[3].min(c[3]) - a[1].max(c[1])).max(0.0);
+    let area = |r: &[f64]| (r[2] - r[0]) * (r[3] - r[1]);
+    w * h / (area(a) + area(c) - w * h)
+}
+
 /// Objects partly hidden behind another: a box over a labelled object that is not a second
 /// box of the same object (its 2D box overlaps the front one's by IoU 0.3–0.35 and ends a
 /// quarter of its height higher in the image: it stands farther away) makes an object of its
@@ -541,28 +558,14 @@ fn every_2d_box_has_a_fate_and_no_object_vanishes_silently() {
 fn objects_behind_others_are_not_taken_for_second_detections() {
     let r = default_gt();
     let objects = r["boxes"]["objects"].as_array().unwrap();
-    let b = |o: &Value| -> Vec<f64> {
-        o["gt_bbox2d"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|v| v.as_f64().unwrap())
-            .collect()
-    };
-    let iou = |a: &[f64], c: &[f64]| {
-        let w = (a[2].min(c[2]) - a[0].max(c[0])).max(0.0);
-        let h = (a[3].min(c[3]) - a[1].max(c[1])).max(0.0);
-        let area = |r: &[f64]| (r[2] - r[0]) * (r[3] - r[1]);
-        w * h / (area(a) + area(c) - w * h)
-    };
     let hidden: Vec<&Value> = objects
         .iter()
         .filter(|o| {
-            let a = b(o);
+            let a = gt_bbox2d(o);
             objects.iter().any(|p| {
-                let c = b(p);
+                let c = gt_bbox2d(p);
                 p["frame"] == o["frame"]
-                    && iou(&a, &c) >= 0.25
+                    && iou_2d(&a, &c) >= 0.25
                     && c[3] - a[3] >= 0.25 * (a[3] - a[1])
             })
         })
@@ -590,24 +593,13 @@ fn objects_behind_others_are_not_taken_for_second_detections() {
 fn an_object_right_behind_another_of_its_class_is_its_own() {
     let r = default_gt();
     let objects = r["boxes"]["objects"].as_array().unwrap();
-    let b = |o: &Value| -> Vec<f64> {
-        o["gt_bbox2d"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|v| v.as_f64().unwrap())
-            .collect()
-    };
-    let iou = |a: &[f64], c: &[f64]| {
-        let w = (a[2].min(c[2]) - a[0].max(c[0])).max(0.0);
-        let h = (a[3].min(c[3]) - a[1].max(c[1])).max(0.0);
-        let area = |r: &[f64]| (r[2] - r[0]) * (r[3] - r[1]);
-        w * h / (area(a) + area(c) - w * h)
-    };
     let mut pairs = Vec::new();
     for (i, o) in objects.iter().enumerate() {
         for p in &objects[i + 1..] {
-            if p["frame"] == o["frame"] && p["name"] == o["name"] && iou(&b(o), &b(p)) >= 0.5 {
+            if p["frame"] == o["frame"]
+                && p["name"] == o["name"]
+                && iou_2d(&gt_bbox2d(o), &gt_bbox2d(p)) >= 0.5
+            {
                 pairs.push((o, p));
             }
         }
@@ -659,12 +651,7 @@ fn a_rider_and_the_cycle_under_them_are_one_cyclist_boxed_as_a_cyclist() {
     let alone = cyclist(yolox);
     assert_eq!(alone["box2d"]["label"], "person", "{alone}");
     let rider_score = alone["box2d"]["score"].as_f64().unwrap();
-    let gt: Vec<f64> = alone["gt_bbox2d"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|v| v.as_f64().unwrap())
-        .collect();
+    let gt = gt_bbox2d(&alone);
 
     let dir = scratch("quality-rider");
     let bag = &dev_bags()[0];

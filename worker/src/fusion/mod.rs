@@ -582,6 +582,21 @@ impl Scene<'_, '_> {
         fit_lshape(&obj, prior, gz)
     }
 
+    /// [`Scene::fit`] over all of an object's points, its bottom lowered to the lowest
+    /// (the fit leaves out the low points under the object, which are its own).
+    fn fit_down_to_lowest(&self, points: &[u32], vi: usize, di: usize) -> Box3d {
+        let mut b = self.fit(points, vi, di);
+        let bottom = b.center[2] - b.height / 2.0;
+        let low = points
+            .iter()
+            .map(|&i| self.xyz[i as usize][2])
+            .fold(bottom, f32::min);
+        let top = bottom + b.height;
+        b.center[2] = (low + top) / 2.0;
+        b.height = top - low;
+        b
+    }
+
     fn free_points(&self, c: &Context, l: &Labelling) -> Free {
         let floor = if self.geometric {
             self.depth_floor(c, l)
@@ -956,16 +971,7 @@ impl Scene<'_, '_> {
         {
             return;
         }
-        let mut b = self.fit(&ob.points, c.view, c.det);
-        let bottom = b.center[2] - b.height / 2.0;
-        let low = ob
-            .points
-            .iter()
-            .map(|&i| self.xyz[i as usize][2])
-            .fold(bottom, f32::min);
-        let top = bottom + b.height;
-        b.center[2] = (low + top) / 2.0;
-        b.height = top - low;
+        let b = self.fit_down_to_lowest(&ob.points, c.view, c.det);
         let ob = &mut l.objects[o];
         ob.box3d = b;
         ob.cycle = Some((c.view, c.det));
@@ -1003,16 +1009,7 @@ impl Scene<'_, '_> {
                             Some(cy) if self.class_name(vi, di) == Some("person") => cy,
                             _ => (vi, di),
                         };
-                        let mut b = self.fit(pts, sv, sd);
-                        let bottom = b.center[2] - b.height / 2.0;
-                        let low = pts
-                            .iter()
-                            .map(|&i| xyz[i as usize][2])
-                            .fold(bottom, f32::min);
-                        let top = bottom + b.height;
-                        b.center[2] = (low + top) / 2.0;
-                        b.height = top - low;
-                        b
+                        self.fit_down_to_lowest(pts, sv, sd)
                     }
                 };
                 instance_of(k, views, vi, di, box3d, pts.len())
