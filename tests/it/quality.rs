@@ -466,7 +466,8 @@ fn every_2d_box_has_a_fate_and_no_object_vanishes_silently() {
         assert_eq!(leads.len(), 1, "frame {} instance {}", b.frame, b.instance);
         let c = leads[0];
         assert_eq!((&c.label, &c.camera, c.bbox), (&b.label, &b.camera, b.bbox));
-        assert!(c.num_points <= b.num_points && c.num_points > 0);
+        // The highest-scoring box leads, even one that added no point of its own.
+        assert!(c.num_points <= b.num_points);
     }
     for c in &cands {
         match c.fate.as_str() {
@@ -634,8 +635,8 @@ fn an_object_right_behind_another_of_its_class_is_its_own() {
 /// person's prior); here the bicycle box it missed is added to YOLOX's own boxes of the 13
 /// frames, through a sidecar file: the lower part of the cyclist's ground-truth 2D box, as
 /// tall as a bicycle is of a cyclist (1.1 of KITTI's 1.74 m), scored below the rider; once
-/// down to the wheels (the cycle's box first, front to back), once ending above the rider's
-/// feet (the rider's first, taking the whole cyclist).
+/// down to the wheels (the cycle's box first, front to back, taking the whole cyclist), once
+/// ending above the rider's feet (the rider's first, taking it all).
 #[test]
 fn a_rider_and_the_cycle_under_them_are_one_cyclist_boxed_as_a_cyclist() {
     let yolox = default_yolox();
@@ -719,10 +720,10 @@ fn a_rider_and_the_cycle_under_them_are_one_cyclist_boxed_as_a_cyclist() {
         );
         assert!(length >= 1.5, "{case}: a cyclist's length: {length}");
         assert!(both["bev_iou"].as_f64().unwrap() >= 0.5, "{case}: {both}");
-        if bottom < rider_bottom {
-            // The rider leads (it scores higher); the box is still a cyclist's.
-            assert_eq!(label, "person", "{case}");
-        }
+        // The rider names the object (it scores higher), also where the cycle's box came
+        // first and took the whole cyclist, leaving it no point to add; the box is still a
+        // cyclist's.
+        assert_eq!(label, "person", "{case}");
     }
 }
 

@@ -866,7 +866,7 @@ impl Scene<'_, '_> {
         let (found, extends) = self.find(c, &f, l);
         if found.is_empty() {
             if let Some(o) = extends.filter(|_| self.geometric) {
-                self.pair_cycle(c, o, l);
+                self.join_without_points(c, o, l);
             }
             return;
         }
@@ -960,21 +960,37 @@ impl Scene<'_, '_> {
         obj.points.sort_unstable();
     }
 
-    /// A cycle's box that is a second detection of a rider's object and adds no point to it
-    /// (the rider's box took the whole cyclist): the object is a cyclist, and its box is
-    /// refitted with the cycle's prior, down to its lowest point.
-    fn pair_cycle(&self, c: &Context, o: usize, l: &mut Labelling) {
+    /// A second detection of object `o` that adds no point to it still counts: the object's
+    /// highest-scoring box names it (the contract's rule), and a cycle's box under a rider
+    /// makes it a cyclist. When either changes the class its box is shaped by, the box is
+    /// refitted, down to its lowest point.
+    fn join_without_points(&self, c: &Context, o: usize, l: &mut Labelling) {
         let ob = &l.objects[o];
-        if ob.cycle.is_some()
-            || !self.class_name(c.view, c.det).is_some_and(is_cycle)
-            || self.class_name(ob.view, ob.det) != Some("person")
-        {
-            return;
-        }
-        let b = self.fit_down_to_lowest(&ob.points, c.view, c.det);
+        let (ov, od) =
+            if self.detection(c.view, c.det).score > self.detection(ob.view, ob.det).score {
+                (c.view, c.det)
+            } else {
+                (ob.view, ob.det)
+            };
+        let this_cycle = self
+            .class_name(c.view, c.det)
+            .is_some_and(is_cycle)
+            .then_some((c.view, c.det));
+        let cycle = ob.cycle.or(this_cycle);
+        let shaped = |lead: (usize, usize), cycle: Option<(usize, usize)>| match cycle {
+            Some(cy) if self.class_name(lead.0, lead.1) == Some("person") => cy,
+            _ => lead,
+        };
+        let before = shaped((ob.view, ob.det), ob.cycle);
+        let after = shaped((ov, od), cycle);
+        let refit = (self.class_name(before.0, before.1) != self.class_name(after.0, after.1))
+            .then(|| self.fit_down_to_lowest(&ob.points, after.0, after.1));
         let ob = &mut l.objects[o];
-        ob.box3d = b;
-        ob.cycle = Some((c.view, c.det));
+        (ob.view, ob.det) = (ov, od);
+        ob.cycle = cycle;
+        if let Some(b) = refit {
+            ob.box3d = b;
+        }
     }
 
     /// `geometric`'s objects as instances: merged across cameras, each with its box (one box
