@@ -1,5 +1,6 @@
--- The detector a job needs, by name (NULL: the default, or no detector: boxes from topics).
+-- The detector a job needs, by name (NULL: the workers' default). A job with boxes from topics
+-- that names one takes its class names.
 -- A worker claims only jobs and parts whose detector it offers, so a job naming a model one
 -- worker has is never failed by another that lacks it.
 ALTER TABLE jobs ADD COLUMN model TEXT;
-UPDATE jobs SET model = json_extract(config, '$.detector.model') WHERE json_extract(config, '$.detections') IS NULL;
+UPDATE jobs SET model = json_extract(config, '$.detector.model');

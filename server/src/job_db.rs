@@ -16,10 +16,6 @@ use sqlx::migrate::{Migration, MigrationSource, MigrationType, Migrator};
 use sqlx::{AnyPool, Executor, Row};
 use utoipa::ToSchema;
 
-/// `migrations/<backend>/` as (file name, SQL), embedded in the binary. This is what
-/// `sqlx::migrate!` does, without sqlx's proc-macro crate: that one builds a second sqlx, with
-/// its own SQLite, for the compiler. The names and SQL are the files', so the checksums in
-/// existing databases match.
 /// ` AND (COL IS NULL OR COL IN ($FIRST, ...))`: the rows whose detector is one of `models`
 /// or none; nothing when `models` is `None`. Bind the names with [`bind_all`].
 fn offered(col: &str, first: usize, models: Option<&[String]>) -> String {
@@ -54,6 +50,10 @@ pub struct NewJobRow<'a> {
     pub parts: i64,
 }
 
+/// `migrations/<backend>/` as (file name, SQL), embedded in the binary. This is what
+/// `sqlx::migrate!` does, without sqlx's proc-macro crate: that one builds a second sqlx, with
+/// its own SQLite, for the compiler. The names and SQL are the files', so the checksums in
+/// existing databases match.
 macro_rules! embedded {
     ($dir:literal: $($file:literal),+ $(,)?) => {
         &[$(($file, include_str!(concat!("../../migrations/", $dir, "/", $file)))),+]
@@ -1064,9 +1064,7 @@ impl Store {
     }
 
     /// Takes work, atomically, with a lease of `lease_ms`: first a queued part of a split
-    /// job, then a split job ready to be assembled, then the oldest queued job.
-    /// Claims the oldest work: a queued part, then a split job ready to assemble, then a
-    /// queued job. `models`: the detectors this worker offers; a job or part that names
+    /// job, then a split job ready to be assembled, then the oldest queued job. `models`: the detectors this worker offers; a job or part that names
     /// another is left to a worker that has it (`None`: take any, as a worker without its
     /// default model does, to fail the job with the reason).
     pub async fn claim(

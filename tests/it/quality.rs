@@ -636,7 +636,8 @@ fn an_object_right_behind_another_of_its_class_is_its_own() {
 /// frames, through a sidecar file: the lower part of the cyclist's ground-truth 2D box, as
 /// tall as a bicycle is of a cyclist (1.1 of KITTI's 1.74 m), scored below the rider; once
 /// down to the wheels (the cycle's box first, front to back, taking the whole cyclist), once
-/// ending above the rider's feet (the rider's first, taking it all).
+/// ending above the rider's feet (the rider's first, taking it all), once down to the wheels
+/// with the rider's box ending at the pedals.
 #[test]
 fn a_rider_and_the_cycle_under_them_are_one_cyclist_boxed_as_a_cyclist() {
     let yolox = default_yolox();
@@ -682,16 +683,35 @@ fn a_rider_and_the_cycle_under_them_are_one_cyclist_boxed_as_a_cyclist() {
         .clone();
     let rider_bottom = rider["box"][3].as_f64().unwrap();
     let top = gt[3] - (1.1 / 1.74) * (gt[3] - gt[1]);
-    for (case, bottom) in [
-        ("down to the wheels", gt[3]),
-        ("ending above the rider's feet", rider_bottom - 1.0),
+    // The third case: the rider's box ends at the pedals, a quarter of the cycle's height
+    // above its wheels (not on the cycle's image row, so no second box of one object by
+    // the row test), yet over the cycle: one cyclist.
+    let pedals = gt[3] - 0.25 * (gt[3] - top);
+    for (case, bottom, feet) in [
+        ("down to the wheels", gt[3], rider_bottom),
+        (
+            "ending above the rider's feet",
+            rider_bottom - 1.0,
+            rider_bottom,
+        ),
+        (
+            "down to the wheels, the rider's feet on the pedals",
+            gt[3],
+            pedals,
+        ),
     ] {
         let mut cycle = rider.clone();
         cycle["class"] = "bicycle".into();
         cycle["box"] = serde_json::json!([gt[0], top, gt[2], bottom]);
         cycle["score"] = (rider_score * 0.9).into();
         let mut paired = doc.clone();
-        paired["detections"].as_array_mut().unwrap().push(cycle);
+        let entries = paired["detections"].as_array_mut().unwrap();
+        for e in entries.iter_mut() {
+            if *e == rider {
+                e["box"][3] = feet.into();
+            }
+        }
+        entries.push(cycle);
         let file = dir.path().join("paired.json");
         std::fs::write(&file, serde_json::to_vec(&paired).unwrap()).unwrap();
         let r = report(

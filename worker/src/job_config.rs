@@ -98,13 +98,10 @@ pub struct JobCalibration {
 }
 
 impl JobConfig {
-    /// The detector a worker must offer to run this job: the one it names, when it runs a
-    /// detector at all (boxes from topics need none). `None` = any worker's default.
+    /// The detector a worker must offer to run this job: the one it names (a job with boxes
+    /// from topics takes its class names). `None` = any worker's default.
     pub fn detector_name(&self) -> Option<&str> {
-        match self.detections {
-            Some(_) => None,
-            None => self.detector.model.as_deref(),
-        }
+        self.detector.model.as_deref()
     }
 
     /// The run config of this job with `model` (the file the worker has under the name the

@@ -584,6 +584,20 @@ impl Scene<'_, '_> {
 
     /// [`Scene::fit`] over all of an object's points, its bottom lowered to the lowest
     /// (the fit leaves out the low points under the object, which are its own).
+    /// Whether the boxes of detections (va, da) and (vb, db), one image's, are one object's:
+    /// [`same_object`], or a rider's and the cycle under them (one cyclist, whose feet may
+    /// end well above the wheels).
+    fn one_object(&self, (va, da): (usize, usize), (vb, db): (usize, usize)) -> bool {
+        let (a, b) = (self.detection(va, da), self.detection(vb, db));
+        let (na, nb) = (self.class_name(va, da), self.class_name(vb, db));
+        let rider_on = |p: &Detection, np: Option<&str>, c: &Detection, nc: Option<&str>| {
+            np == Some("person") && nc.is_some_and(is_cycle) && rides(&p.bbox, &c.bbox)
+        };
+        same_object(&a.bbox, &b.bbox, a.class_id == b.class_id)
+            || rider_on(a, na, b, nb)
+            || rider_on(b, nb, a, na)
+    }
+
     fn fit_down_to_lowest(&self, points: &[u32], vi: usize, di: usize) -> Box3d {
         let mut b = self.fit(points, vi, di);
         let bottom = b.center[2] - b.height / 2.0;
@@ -628,7 +642,6 @@ impl Scene<'_, '_> {
     /// box shows lies behind that object's nearest point there (points nearer would have
     /// hidden it). `-inf` when no other object is in the box.
     fn depth_floor(&self, c: &Context, l: &Labelling) -> f32 {
-        let det = self.detection(c.view, c.det);
         let mut floor = f32::NEG_INFINITY;
         let mut in_front: Vec<(usize, bool)> = Vec::new();
         for k in 0..c.idx.len() {
@@ -640,9 +653,8 @@ impl Scene<'_, '_> {
                 Some(&(_, front)) => front,
                 None => {
                     let ob = &l.objects[id - 1];
-                    let lead = self.detection(ob.view, ob.det);
-                    let front = ob.view == c.view
-                        && !same_object(&lead.bbox, &det.bbox, lead.class_id == det.class_id);
+                    let front =
+                        ob.view == c.view && !self.one_object((ob.view, ob.det), (c.view, c.det));
                     in_front.push((id - 1, front));
                     front
                 }
@@ -720,7 +732,6 @@ impl Scene<'_, '_> {
     /// The objects labelled so far, as they explain the box of `c`: every point of an
     /// object counts towards its total, not only those near this box.
     fn seeds(&self, c: &Context, l: &Labelling) -> Vec<Seed> {
-        let det = self.detection(c.view, c.det);
         let mut taken: Vec<(usize, Explanation)> = Vec::new();
         for k in 0..c.idx.len() {
             let id = l.instance[c.idx[k] as usize] as usize;
@@ -742,8 +753,7 @@ impl Scene<'_, '_> {
         // the cross-camera merge decides).
         taken.retain(|(o, _)| {
             let ob = &l.objects[*o];
-            let lead = self.detection(ob.view, ob.det);
-            ob.view != c.view || same_object(&lead.bbox, &det.bbox, lead.class_id == det.class_id)
+            ob.view != c.view || self.one_object((ob.view, ob.det), (c.view, c.det))
         });
         taken
             .into_iter()
@@ -1184,23 +1194,23 @@ fn inside_vehicle(
 /// bicycle's or motorcycle's own (about 1.1 m: a 0.7 m wheel, the frame, the bars).
 const RIDDEN_HEIGHT: f32 = 1.42;
 
-/// Whether a person box in the same image sits on the cycle box `cycle`: its centre over
-/// the cycle, its top above the cycle's, its bottom in the cycle's lower half (the feet on
-/// the pedals). A detector boxes the rider apart from the bicycle, so the cycle's own points
-/// stop at the bars.
 fn is_cycle(name: &str) -> bool {
     matches!(name, "bicycle" | "motorcycle")
 }
 
+/// Whether the person box `b` sits on the cycle box `cycle`: its centre over the cycle, its
+/// top above the cycle's, its bottom in the cycle's lower half (the feet on the pedals).
+fn rides(b: &[f32; 4], cycle: &[f32; 4]) -> bool {
+    let cu = (b[0] + b[2]) / 2.0;
+    cu >= cycle[0] && cu <= cycle[2] && b[1] < cycle[1] && b[3] > (cycle[1] + cycle[3]) / 2.0
+}
+
+/// Whether a person box in the same image sits on the cycle box `cycle` ([`rides`]). A
+/// detector boxes the rider apart from the bicycle, so the cycle's own points stop at the
+/// bars.
 fn has_rider(detections: &[Detection], class_names: &[String], cycle: &[f32; 4]) -> bool {
     detections.iter().any(|d| {
-        let b = &d.bbox;
-        let cu = (b[0] + b[2]) / 2.0;
-        class_names.get(d.class_id).is_some_and(|n| n == "person")
-            && cu >= cycle[0]
-            && cu <= cycle[2]
-            && b[1] < cycle[1]
-            && b[3] > (cycle[1] + cycle[3]) / 2.0
+        class_names.get(d.class_id).is_some_and(|n| n == "person") && rides(&d.bbox, cycle)
     })
 }
 
