@@ -598,6 +598,23 @@ impl Scene<'_, '_> {
             || rider_on(b, nb, a, na)
     }
 
+    /// `c`'s detection when it is a bicycle's or motorcycle's.
+    fn cycle_box(&self, c: &Context) -> Option<(usize, usize)> {
+        self.class_name(c.view, c.det)
+            .is_some_and(is_cycle)
+            .then_some((c.view, c.det))
+    }
+
+    /// The detection whose class prior shapes an object led by `lead`: a rider and the cycle
+    /// under them are one cyclist, whose box takes the cycle's prior (length along the
+    /// bicycle; a person's footprint is a third of it).
+    fn shaped_by(&self, lead: (usize, usize), cycle: Option<(usize, usize)>) -> (usize, usize) {
+        match cycle {
+            Some(cy) if self.class_name(lead.0, lead.1) == Some("person") => cy,
+            _ => lead,
+        }
+    }
+
     fn fit_down_to_lowest(&self, points: &[u32], vi: usize, di: usize) -> Box3d {
         let mut b = self.fit(points, vi, di);
         let bottom = b.center[2] - b.height / 2.0;
@@ -920,18 +937,8 @@ impl Scene<'_, '_> {
         if let Some(o) = extends {
             all.extend_from_slice(&objects[o].points);
         }
-        // A rider and the cycle under them are one cyclist, whichever box leads: its box
-        // takes the cycle's prior (length along the bicycle; a person's footprint is a
-        // third of it).
-        let this_cycle = self
-            .class_name(c.view, c.det)
-            .is_some_and(is_cycle)
-            .then_some((c.view, c.det));
-        let cycle = extends.and_then(|o| objects[o].cycle).or(this_cycle);
-        let shaped_by = match cycle {
-            Some(cy) if self.class_name(ov, od) == Some("person") => cy,
-            _ => (ov, od),
-        };
+        let cycle = extends.and_then(|o| objects[o].cycle).or(self.cycle_box(c));
+        let shaped_by = self.shaped_by((ov, od), cycle);
         let n_in_box = l.tallies[c.view][c.det].in_box;
         let (box3d, added) =
             self.object_box(c, &f, found, &mut all, shaped_by, in_image, &l.instance);
@@ -982,17 +989,9 @@ impl Scene<'_, '_> {
             } else {
                 (ob.view, ob.det)
             };
-        let this_cycle = self
-            .class_name(c.view, c.det)
-            .is_some_and(is_cycle)
-            .then_some((c.view, c.det));
-        let cycle = ob.cycle.or(this_cycle);
-        let shaped = |lead: (usize, usize), cycle: Option<(usize, usize)>| match cycle {
-            Some(cy) if self.class_name(lead.0, lead.1) == Some("person") => cy,
-            _ => lead,
-        };
-        let before = shaped((ob.view, ob.det), ob.cycle);
-        let after = shaped((ov, od), cycle);
+        let cycle = ob.cycle.or(self.cycle_box(c));
+        let before = self.shaped_by((ob.view, ob.det), ob.cycle);
+        let after = self.shaped_by((ov, od), cycle);
         let refit = (self.class_name(before.0, before.1) != self.class_name(after.0, after.1))
             .then(|| self.fit_down_to_lowest(&ob.points, after.0, after.1));
         let ob = &mut l.objects[o];
@@ -1031,10 +1030,8 @@ impl Scene<'_, '_> {
                     // Seen by several cameras: one box over all its points, down to the
                     // lowest (each part's box was lowered to its own lowest point).
                     _ => {
-                        let (sv, sd) = match group.iter().find_map(|&g| cycles[g]) {
-                            Some(cy) if self.class_name(vi, di) == Some("person") => cy,
-                            _ => (vi, di),
-                        };
+                        let (sv, sd) =
+                            self.shaped_by((vi, di), group.iter().find_map(|&g| cycles[g]));
                         self.fit_down_to_lowest(pts, sv, sd)
                     }
                 };
