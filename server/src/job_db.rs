@@ -1064,9 +1064,10 @@ impl Store {
     }
 
     /// Takes work, atomically, with a lease of `lease_ms`: first a queued part of a split
-    /// job, then a split job ready to be assembled, then the oldest queued job. `models`: the detectors this worker offers; a job or part that names
-    /// another is left to a worker that has it (`None`: take any, as a worker without its
-    /// default model does, to fail the job with the reason).
+    /// job, then a split job ready to be assembled, then the oldest queued job. `models`: the
+    /// detectors this worker offers; a job or part that names another is left to a worker
+    /// that has it (`None`: take any, as a worker without its default model does, to fail
+    /// the job with the reason).
     pub async fn claim(
         &self,
         worker: &str,
