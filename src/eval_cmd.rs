@@ -205,7 +205,7 @@ fn label(args: &EvalArgs, bag: &Path, pred: &Path) -> Result<()> {
         cfg.detections = Some(d);
     }
     if let Some(m) = &args.model {
-        cfg.detector.model = m.clone();
+        cfg.detector.model = Some(m.clone());
     }
     crate::add_calibration(&mut cfg, &args.calibration);
     cfg.validate()?;

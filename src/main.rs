@@ -1,5 +1,6 @@
 //! `lidarlabel`: the command line of the labelling pipeline.
 
+mod doctor;
 mod eval_cmd;
 
 use std::path::PathBuf;
@@ -38,6 +39,9 @@ enum Command {
     Export(Box<ExportArgs>),
     /// API tokens of a data directory: create (shown once), list, revoke.
     Token(Box<TokenArgs>),
+    /// Show what a run and the service would use here: ONNX Runtime, the default detector,
+    /// the data directory, PostgreSQL and S3 settings.
+    Doctor(Box<doctor::DoctorArgs>),
     /// List the topics of a bag with their types and message counts.
     Topics {
         /// rosbag2 directory, .mcap, ROS 1 .bag or rosbag2 .db3 (recognised by content)
@@ -482,7 +486,7 @@ fn config_from(args: &RunArgs) -> Result<Config> {
     }
     let d = &mut cfg.detector;
     if let Some(m) = &args.model {
-        d.model = m.clone();
+        d.model = Some(m.clone());
     }
     if let Some(f) = args.family {
         d.family = match f {
@@ -686,6 +690,7 @@ fn main() -> ExitCode {
         Command::Export(a) => export_cmd(*a),
         Command::Token(a) => token_cmd(*a),
         Command::Topics { bag } => topics(bag),
+        Command::Doctor(a) => doctor::run(*a),
     };
     match r {
         Ok(()) => ExitCode::SUCCESS,

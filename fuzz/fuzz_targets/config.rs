@@ -24,7 +24,7 @@ fuzz_target!(|data: &[u8]| {
                 name: "worker-model".into(),
                 sha256: String::new(),
             },
-            path: "/worker/models/worker-model.onnx".into(),
+            path: Some("/worker/models/worker-model.onnx".into()),
             class_names: None,
         };
         let cfg = job.into_config(&model);

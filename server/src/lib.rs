@@ -48,9 +48,10 @@ pub struct Settings {
     /// Longest wait of an idle worker between claims (`None`: the store's default).
     pub claim_poll: Option<Duration>,
     pub ort_lib: Option<PathBuf>,
-    /// The workers' default detector (jobs that name none), and the directory of the other
-    /// models they offer by name (`NAME.onnx`, with `NAME.names` for class names).
-    pub model: PathBuf,
+    /// The workers' default detector (jobs that name none; `None` = the embedded one), and
+    /// the directory of the other models they offer by name (`NAME.onnx`, with `NAME.names`
+    /// for class names).
+    pub model: Option<PathBuf>,
     pub models_dir: Option<PathBuf>,
     // Access (auth.rs): tokens are on off loopback unless `insecure_no_auth`, and wherever
     // `require_tokens`; `public_read` opens GET requests while they are on.
@@ -160,9 +161,10 @@ pub async fn spawn_workers(
         // An API node: the detectors are its workers' to offer.
         return Vec::new();
     }
-    let models = lidarlabel_worker::Models::new(&settings.model, settings.models_dir.as_deref())
-        .map(Arc::new)
-        .map_err(|e| e.to_string());
+    let models =
+        lidarlabel_worker::Models::new(settings.model.as_deref(), settings.models_dir.as_deref())
+            .map(Arc::new)
+            .map_err(|e| e.to_string());
     match &models {
         Ok(m) => {
             let records = m.records();

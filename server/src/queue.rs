@@ -662,14 +662,14 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         std::fs::write(dir.path().join("nano.onnx"), b"weights").unwrap();
         let models: Result<Arc<Models>, String> = Ok(Arc::new(
-            Models::new(&dir.path().join("nano.onnx"), None).unwrap(),
+            Models::new(Some(&dir.path().join("nano.onnx")), None).unwrap(),
         ));
         let missing: Result<Arc<Models>, String> = Err("cannot read model x.onnx".into());
         let topics = serde_json::json!({"detections": {"topics": {}}});
 
         // By name, or the default: the worker's file, recorded by name.
         let (c, r) = run_config(&models, job(serde_json::json!({})), true).unwrap();
-        assert_eq!(c.detector.model, dir.path().join("nano.onnx"));
+        assert_eq!(c.detector.model, Some(dir.path().join("nano.onnx")));
         assert_eq!(r.unwrap().name, "nano");
         let e = run_config(
             &models,

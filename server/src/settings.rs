@@ -59,7 +59,7 @@ pub struct ServiceArgs {
     #[arg(long, env = "LIDARLABEL_CLAIM_POLL_SECS")]
     claim_poll_secs: Option<f64>,
     /// Detector model for jobs whose config names none, offered by its file stem too
-    /// [default: ../shared/models/yolox_nano.onnx]
+    /// [default: the embedded YOLOX-Nano, offered as yolox_nano]
     #[arg(long, env = "LIDARLABEL_MODEL")]
     model: Option<PathBuf>,
     /// Directory of the other detectors the workers offer: each NAME.onnx is the detector
@@ -154,10 +154,7 @@ impl ServiceArgs {
             heartbeat > 0.0 && heartbeat < lease,
             "heartbeat-secs must be positive and shorter than the lease"
         );
-        let model = a
-            .model
-            .or(file.model)
-            .unwrap_or_else(lidarlabel_worker::default_model_path);
+        let model = a.model.or(file.model);
         let secs = |v: Option<f64>, default: f64, what: &str| -> Result<std::time::Duration> {
             let v = v.unwrap_or(default);
             anyhow::ensure!(
@@ -244,7 +241,7 @@ impl ServiceArgs {
                 .transpose()?,
             ort_lib: a.ort_lib.or(file.ort_lib),
             // Absolute, so worker processes started elsewhere find the same file.
-            model: std::fs::canonicalize(&model).unwrap_or(model),
+            model: model.map(|m| std::fs::canonicalize(&m).unwrap_or(m)),
             models_dir: a.models.or(file.models),
             require_tokens: a.require_tokens || file.require_tokens,
             public_read: a.public_read || file.public_read,

@@ -12,7 +12,13 @@ fn reference() -> Value {
 }
 
 fn detector_all_classes() -> Detector {
+    detector_of(common::config().detector.model)
+}
+
+/// The YOLOX-Nano detector of `model`, `None` = the one built into the binary.
+fn detector_of(model: Option<std::path::PathBuf>) -> Detector {
     let mut cfg = common::config().detector;
+    cfg.model = model;
     cfg.classes = COCO_CLASSES.iter().map(|s| s.to_string()).collect();
     Detector::new(&cfg, None).expect("ONNX Runtime and the model load (run scripts/setup.sh)")
 }
@@ -63,8 +69,14 @@ fn check(image: &str, ours: &[Detection], refs: &[Value], box_tol: f32, score_to
 
 #[test]
 fn reference_canvases_give_reference_detections() {
+    // The shared file, and the copy built into the binary: the default detector is this model.
+    for model in [common::config().detector.model, None] {
+        reference_canvases_of(detector_of(model));
+    }
+}
+
+fn reference_canvases_of(mut det: Detector) {
     let refs = reference();
-    let mut det = detector_all_classes();
     let mut checked = 0;
     for (path, r) in refs["results"]["yolox_nano.onnx"].as_object().unwrap() {
         let stem = std::path::Path::new(path)

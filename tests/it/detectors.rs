@@ -25,7 +25,7 @@ fn reference() -> Value {
 
 fn detector(model: &Path, family: DetectorFamily) -> Detector {
     let mut cfg = common::config().detector;
-    cfg.model = model.to_path_buf();
+    cfg.model = Some(model.to_path_buf());
     cfg.family = family;
     cfg.classes = COCO_CLASSES.iter().map(|s| s.to_string()).collect();
     Detector::new(&cfg, None).expect("ONNX Runtime and the model load (run scripts/setup.sh)")
@@ -174,7 +174,7 @@ fn dynamic_copy(name: &str) -> PathBuf {
     let out = dir.join(format!("dynamic-batch-{name}"));
     if !out.is_file() {
         let tmp = dir.join(format!(".dynamic-batch-{}-{name}", std::process::id()));
-        let o = Command::new("python3")
+        let o = Command::new(common::python())
             .arg(root().join("tests/python/dynamic_batch.py"))
             .arg(model(name))
             .arg(&tmp)
@@ -198,12 +198,12 @@ fn families_are_recognised_from_the_shared_models_and_batches_equal_single_runs(
     assert_eq!(v3.class_names().len(), 80);
     // A family that does not fit the shapes is refused with them named.
     let mut cfg = common::config().detector;
-    cfg.model = model(V3);
+    cfg.model = Some(model(V3));
     cfg.family = DetectorFamily::Yolox;
     let e = Detector::new(&cfg, None).err().unwrap().to_string();
     assert!(e.contains("[1, 255, 13, 13]") && e.contains(V3), "{e}");
     cfg.family = DetectorFamily::Yolov8;
-    cfg.model = model("yolox_nano.onnx");
+    cfg.model = Some(model("yolox_nano.onnx"));
     cfg.class_names = None;
     let e = Detector::new(&cfg, None).err().unwrap().to_string();
     assert!(e.contains("84") || e.contains("classes"), "{e}");
@@ -344,7 +344,7 @@ fn a_detection2darray_topic_run_reproduces_the_detector_run() {
     let run = detector_run("json");
     let dir = scratch("d2d-bag");
     let out = dir.path().join("bag");
-    let o = Command::new("python3")
+    let o = Command::new(common::python())
         .arg(root().join("tests/python/detections_bag.py"))
         .arg(bag("kitti_dev"))
         .arg(&run.2)

@@ -16,6 +16,7 @@ mod end_to_end;
 mod eval;
 mod export;
 mod hostile;
+mod install;
 mod layouts;
 mod limits;
 mod multicam;

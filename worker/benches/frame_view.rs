@@ -18,7 +18,7 @@ fn dataset() -> (PathBuf, PathBuf) {
     let bag = root().join("../shared/bags/kitti_dev");
     let out = root().join("target/bench-scratch/frame_view");
     let mut cfg = Config::default();
-    cfg.detector.model = root().join("../shared/models/yolox_nano.onnx");
+    cfg.detector.model = Some(root().join("../shared/models/yolox_nano.onnx"));
     let opts = RunOptions {
         overwrite: true,
         ..Default::default()

@@ -210,8 +210,8 @@ pub enum DetectorFamily {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct DetectorConfig {
-    /// ONNX model file.
-    pub model: PathBuf,
+    /// ONNX model file; `None` = the embedded YOLOX-Nano.
+    pub model: Option<PathBuf>,
     /// Output layout; `auto` recognises it from the output shapes.
     pub family: DetectorFamily,
     /// Anchors (w, h in input pixels) of each output of an anchor-based model, in the
@@ -249,7 +249,7 @@ pub struct DetectorConfig {
 impl Default for DetectorConfig {
     fn default() -> Self {
         DetectorConfig {
-            model: default_model_path(),
+            model: None,
             family: DetectorFamily::Auto,
             anchors: None,
             class_names: None,
@@ -268,11 +268,6 @@ impl Default for DetectorConfig {
             intra_threads: 0,
         }
     }
-}
-
-/// The YOLOX-Nano model from `../shared/models`, found relative to the working directory.
-pub fn default_model_path() -> PathBuf {
-    PathBuf::from("../shared/models/yolox_nano.onnx")
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -59,8 +59,8 @@ pub use calib::{CameraCalib, CameraModel, Distortion, DISTORTION_MODELS};
 
 // The run and its config.
 pub use config::{
-    default_model_path, CalibrationConfig, CalibrationFileRef, CameraMode, Config, DenoiseMethod,
-    DetectionsConfig, DetectorFamily, Tiling,
+    CalibrationConfig, CalibrationFileRef, CameraMode, Config, DenoiseMethod, DetectionsConfig,
+    DetectorFamily, Tiling,
 };
 pub use job_config::{check as check_job_config, JobConfig, JOB_CONFIG_SCHEMA};
 pub use plan::part::{Part, PartRecord, MAX_PARTS, PART_RECORD};
@@ -73,10 +73,13 @@ pub use run::split;
 
 // Detection.
 pub use detect::external::{sidecar_batch, SidecarEntry};
-pub use detect::models::{is_model_name, Model, ModelRecord, Models};
+pub use detect::models::{
+    embedded_record, is_model_name, Model, ModelRecord, Models, EMBEDDED_MODEL_NAME,
+};
+pub use detect::runtime::{locate as locate_runtime, Located as RuntimeLocation};
 pub use detect::{
-    iou, letterbox, letterbox_with, push_planes, Detection, Detector, Head, Preprocess,
-    COCO_CLASSES,
+    init_runtime, iou, letterbox, letterbox_with, loaded_runtime, push_planes, Detection, Detector,
+    Head, Preprocess, COCO_CLASSES,
 };
 
 // Fusion.

@@ -33,6 +33,17 @@ pub fn scratch(name: &str) -> tempfile::TempDir {
         .unwrap()
 }
 
+/// The python3 the tests start: the project's virtual environment's (`scripts/setup.sh
+/// --tests` installs the tools and readers there), else the one on PATH.
+pub fn python() -> PathBuf {
+    let venv = root().join(".venv").join("bin").join("python3");
+    if venv.is_file() {
+        venv
+    } else {
+        PathBuf::from("python3")
+    }
+}
+
 pub fn bin() -> &'static str {
     env!("CARGO_BIN_EXE_lidarlabel")
 }
@@ -48,7 +59,7 @@ pub fn lidarlabel(args: &[&str]) -> Output {
 /// The default config with the shared model given by absolute path.
 pub fn config() -> Config {
     let mut c = Config::default();
-    c.detector.model = shared().join("models").join("yolox_nano.onnx");
+    c.detector.model = Some(shared().join("models").join("yolox_nano.onnx"));
     c
 }
 

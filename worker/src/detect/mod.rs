@@ -7,6 +7,7 @@ pub mod external;
 pub mod filter;
 pub mod kitti;
 pub mod models;
+pub mod runtime;
 
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
@@ -28,7 +29,7 @@ pub struct Detection {
 
 #[derive(Debug, thiserror::Error)]
 pub enum DetectError {
-    #[error("ONNX Runtime library not found (looked for {looked}). Run `scripts/setup.sh`, which fetches onnxruntime==1.32.0 from PyPI into .ort/, or set ORT_DYLIB_PATH to libonnxruntime.so")]
+    #[error("ONNX Runtime library not found (looked for {looked}). Run `scripts/setup.sh`, which fetches onnxruntime==1.32.0 from PyPI into .ort/, `pip install onnxruntime` (>= 1.22) for the python3 on PATH, or set ORT_DYLIB_PATH to libonnxruntime.so")]
     RuntimeNotFound { looked: String },
     #[error("cannot load ONNX Runtime from {path}: {message}")]
     RuntimeLoad { path: PathBuf, message: String },
@@ -127,52 +128,20 @@ pub const COCO_CLASSES: [&str; 80] = [
 ];
 
 static RUNTIME: OnceLock<Result<ort::environment::Environment, String>> = OnceLock::new();
-static RUNTIME_PATH: OnceLock<PathBuf> = OnceLock::new();
+static RUNTIME_AT: OnceLock<runtime::Located> = OnceLock::new();
 
-/// Where ONNX Runtime is looked for: `explicit`, else `ORT_DYLIB_PATH`, and only when neither
-/// is given `.ort/` in the working directory and in the ancestors of the executable (where
-/// `scripts/setup.sh` puts it). A path the user named is never silently replaced by another.
-pub fn runtime_candidates(explicit: Option<&Path>) -> Vec<PathBuf> {
-    if let Some(p) = explicit {
-        return vec![p.to_path_buf()];
-    }
-    if let Some(p) = std::env::var_os("ORT_DYLIB_PATH").filter(|p| !p.is_empty()) {
-        return vec![PathBuf::from(p)];
-    }
-    let mut c = Vec::new();
-    let lib = Path::new(".ort").join("libonnxruntime.so");
-    if let Ok(cwd) = std::env::current_dir() {
-        c.push(cwd.join(&lib));
-    }
-    if let Ok(exe) = std::env::current_exe() {
-        for dir in exe.ancestors().skip(1) {
-            c.push(dir.join(&lib));
-        }
-    }
-    c
-}
-
-/// Loads ONNX Runtime once per process. Later calls return the first outcome.
+/// Loads ONNX Runtime once per process (found by [`runtime::locate`]). Later calls return the
+/// first outcome.
 pub fn init_runtime(
     explicit: Option<&Path>,
 ) -> Result<&'static ort::environment::Environment, DetectError> {
     if let Some(Ok(env)) = RUNTIME.get() {
         return Ok(env);
     }
-    let candidates = runtime_candidates(explicit);
-    let path = candidates.iter().find(|p| p.is_file()).cloned();
-    let Some(path) = path else {
-        return Err(DetectError::RuntimeNotFound {
-            looked: candidates
-                .iter()
-                .map(|p| p.display().to_string())
-                .collect::<Vec<_>>()
-                .join(", "),
-        });
-    };
+    let found = runtime::locate(explicit)?;
     let res = RUNTIME.get_or_init(|| {
-        let _ = RUNTIME_PATH.set(path.clone());
-        ort::init_from(&path)
+        let _ = RUNTIME_AT.set(found.clone());
+        ort::init_from(&found.path)
             .map_err(|e| e.to_string())?
             .with_name("lidarlabel")
             .build()
@@ -181,9 +150,20 @@ pub fn init_runtime(
     match res {
         Ok(env) => Ok(env),
         Err(message) => Err(DetectError::RuntimeLoad {
-            path: RUNTIME_PATH.get().cloned().unwrap_or(path),
+            path: RUNTIME_AT.get().map_or(found.path, |l| l.path.clone()),
             message: message.clone(),
         }),
+    }
+}
+
+/// The ONNX Runtime this process loaded: where, how it was found, and its build's version
+/// (`git-branch=rel-1.32.0, …` as the library reports it).
+pub fn loaded_runtime() -> Option<(runtime::Located, String)> {
+    match RUNTIME.get() {
+        Some(Ok(_)) => RUNTIME_AT
+            .get()
+            .map(|l| (l.clone(), ort::info().to_string())),
+        _ => None,
     }
 }
 
@@ -1009,13 +989,17 @@ pub struct Detector {
 impl Detector {
     pub fn new(cfg: &DetectorConfig, runtime: Option<&Path>) -> Result<Self, DetectError> {
         let env = init_runtime(runtime)?;
+        // What errors call the model: its file, or the embedded one by name.
+        let model_path = cfg.model.clone().unwrap_or_else(|| {
+            PathBuf::from(format!("(embedded {})", models::EMBEDDED_MODEL_NAME))
+        });
         let model_err = |e: ort::Error| DetectError::Model {
-            path: cfg.model.clone(),
+            path: model_path.clone(),
             message: e.to_string(),
         };
-        if !cfg.model.is_file() {
+        if let Some(p) = cfg.model.as_ref().filter(|p| !p.is_file()) {
             return Err(DetectError::Model {
-                path: cfg.model.clone(),
+                path: p.clone(),
                 message: "file not found (set detector.model or --model)".into(),
             });
         }
@@ -1031,9 +1015,13 @@ impl Detector {
         #[cfg(feature = "cuda")]
         let builder = with_cuda(builder);
         let mut builder = builder;
-        let session = builder.commit_from_file(&cfg.model).map_err(model_err)?;
+        let session = match &cfg.model {
+            Some(p) => builder.commit_from_file(p),
+            None => builder.commit_from_memory(models::EMBEDDED_MODEL),
+        }
+        .map_err(model_err)?;
         let layout = |message: String| DetectError::ModelLayout {
-            path: cfg.model.clone(),
+            path: model_path.clone(),
             message,
         };
         let input = session
@@ -1108,10 +1096,10 @@ impl Detector {
             ),
             (None, Some(m)) => (
                 parse_names_metadata(&m).map_err(|message| DetectError::ClassNames {
-                    path: cfg.model.clone(),
+                    path: model_path.clone(),
                     message: format!("metadata 'names': {message}"),
                 })?,
-                format!("{} (metadata)", cfg.model.display()),
+                format!("{} (metadata)", model_path.display()),
             ),
             (None, None) => (
                 COCO_CLASSES.iter().map(|s| s.to_string()).collect(),
@@ -1120,7 +1108,7 @@ impl Detector {
         };
         if class_names.len() != det.head.classes() {
             return Err(DetectError::ClassNames {
-                path: cfg.class_names.clone().unwrap_or(cfg.model.clone()),
+                path: cfg.class_names.clone().unwrap_or(model_path.clone()),
                 message: format!(
                     "{} class names ({names_source}) but the model predicts {} classes",
                     class_names.len(),
@@ -1135,7 +1123,7 @@ impl Detector {
         det.class_names = class_names;
         det.names_source = names_source;
         tracing::debug!(
-            model = %cfg.model.display(),
+            model = %model_path.display(),
             family = ?det.head.family(),
             batch_dynamic,
             "detector ready"

@@ -16,11 +16,27 @@ pub struct ModelRecord {
     pub sha256: String,
 }
 
+/// The default detector, YOLOX-Nano (Apache-2.0, `worker/models/`), built into the binary so
+/// that a run needs no model file and works from any directory.
+pub const EMBEDDED_MODEL: &[u8] = include_bytes!("../../models/yolox_nano.onnx");
+/// The embedded model's name, as jobs and summaries name it.
+pub const EMBEDDED_MODEL_NAME: &str = "yolox_nano";
+
+/// The embedded model's name and sha256 (hashed once: 3.7 MB).
+pub fn embedded_record() -> &'static ModelRecord {
+    static R: std::sync::OnceLock<ModelRecord> = std::sync::OnceLock::new();
+    R.get_or_init(|| ModelRecord {
+        name: EMBEDDED_MODEL_NAME.into(),
+        sha256: format!("{:x}", Sha256::digest(EMBEDDED_MODEL)),
+    })
+}
+
 /// One installed model.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Model {
     pub record: ModelRecord,
-    pub path: PathBuf,
+    /// Its file; `None` = the embedded model.
+    pub path: Option<PathBuf>,
     /// `NAME.names` beside the model: its class names, one per line.
     pub class_names: Option<PathBuf>,
 }
@@ -77,7 +93,16 @@ impl Model {
                 name: String::new(),
                 sha256: String::new(),
             },
-            path: PathBuf::new(),
+            path: None,
+            class_names: None,
+        }
+    }
+
+    /// The model built into the binary.
+    pub fn embedded() -> Model {
+        Model {
+            record: embedded_record().clone(),
+            path: None,
             class_names: None,
         }
     }
@@ -101,7 +126,7 @@ impl Model {
                 name,
                 sha256: sha256_file(path)?,
             },
-            path: path.into(),
+            path: Some(path.into()),
             class_names: names.is_file().then_some(names),
         })
     }
@@ -116,10 +141,13 @@ pub struct Models {
 }
 
 impl Models {
-    /// `default` is the model of jobs that name none; every `*.onnx` of `dir` joins it, by
-    /// file stem.
-    pub fn new(default: &Path, dir: Option<&Path>) -> Result<Models, ModelsError> {
-        let default = Model::open(default)?;
+    /// `default` is the model of jobs that name none (`None` = the embedded one); every
+    /// `*.onnx` of `dir` joins it, by file stem.
+    pub fn new(default: Option<&Path>, dir: Option<&Path>) -> Result<Models, ModelsError> {
+        let default = match default {
+            Some(p) => Model::open(p)?,
+            None => Model::embedded(),
+        };
         let mut named = BTreeMap::from([(default.record.name.clone(), default.clone())]);
         if let Some(dir) = dir {
             let io = |source| ModelsError::Io {
@@ -199,7 +227,7 @@ mod tests {
         std::fs::write(dir.path().join("b.onnx"), b"model b").unwrap();
         std::fs::write(dir.path().join("b.names"), "car\nperson\n").unwrap();
         std::fs::write(dir.path().join("notes.txt"), "not a model").unwrap();
-        let m = Models::new(&dir.path().join("a.onnx"), Some(dir.path())).unwrap();
+        let m = Models::new(Some(&dir.path().join("a.onnx")), Some(dir.path())).unwrap();
         let names: Vec<String> = m.records().into_iter().map(|r| r.name).collect();
         assert_eq!(names, ["a", "b"]);
         assert_eq!(m.get(None).unwrap().record.name, "a");
@@ -211,8 +239,24 @@ mod tests {
         );
         assert_ne!(b.record.sha256, m.get(Some("a")).unwrap().record.sha256);
         assert_eq!(b.class_names.as_deref(), Some(&*dir.path().join("b.names")));
+        assert_eq!(b.path.as_deref(), Some(&*dir.path().join("b.onnx")));
         assert!(m.get(Some("notes")).is_none());
         assert!(m.get(Some("/etc/hostname")).is_none());
+    }
+
+    #[test]
+    fn the_embedded_model_is_yolox_nano_as_models_md_hashes_it() {
+        let m = Models::new(None, None).unwrap();
+        let d = m.default_model();
+        assert_eq!(d.path, None);
+        assert_eq!(d.record.name, "yolox_nano");
+        // ../shared/models/MODELS.md
+        assert_eq!(
+            d.record.sha256,
+            "d39bee73564e338080378b0ad567fbb40e818b55bbfaf971de82a0267ed16b8a"
+        );
+        assert_eq!(EMBEDDED_MODEL.len(), 3_713_911);
+        assert_eq!(m.get(Some("yolox_nano")), Some(d));
     }
 
     #[test]
@@ -221,12 +265,12 @@ mod tests {
         let other = tempfile::tempdir().unwrap();
         std::fs::write(other.path().join("a.onnx"), b"one").unwrap();
         assert!(matches!(
-            Models::new(&other.path().join("a.onnx"), Some(dir.path())),
+            Models::new(Some(&other.path().join("a.onnx")), Some(dir.path())),
             Err(ModelsError::Empty(_))
         ));
         std::fs::write(dir.path().join("a.onnx"), b"another").unwrap();
         assert!(matches!(
-            Models::new(&other.path().join("a.onnx"), Some(dir.path())),
+            Models::new(Some(&other.path().join("a.onnx")), Some(dir.path())),
             Err(ModelsError::Duplicate(n)) if n == "a"
         ));
     }

@@ -30,7 +30,7 @@ use crate::Error;
 /// What a run needs besides the config.
 #[derive(Debug, Clone, Default)]
 pub struct RunOptions {
-    /// libonnxruntime.so; `None` = the default search (see [`crate::detect::runtime_candidates`]).
+    /// libonnxruntime.so; `None` = the default search (see [`crate::detect::runtime::locate`]).
     pub runtime: Option<PathBuf>,
     /// Replace an existing dataset at the output.
     pub overwrite: bool,
@@ -469,8 +469,13 @@ fn plan_and_sessions(
 /// service job's detector by name (its files are the worker's, not the job's).
 fn recorded_config(cfg: &Config, label2: Option<&Label2Boxes>, opts: &RunOptions) -> Config {
     let mut recorded = cfg.clone();
-    if let Ok(p) = std::fs::canonicalize(&cfg.detector.model) {
-        recorded.detector.model = p;
+    if let Some(p) = cfg
+        .detector
+        .model
+        .as_ref()
+        .and_then(|p| std::fs::canonicalize(p).ok())
+    {
+        recorded.detector.model = Some(p);
     }
     if let Some(p) = cfg
         .detector
@@ -499,7 +504,7 @@ fn recorded_config(cfg: &Config, label2: Option<&Label2Boxes>, opts: &RunOptions
         }
     }
     if let Some(m) = &opts.model {
-        recorded.detector.model = m.name.clone().into();
+        recorded.detector.model = Some(m.name.clone().into());
         recorded.detector.class_names = None;
     }
     recorded
@@ -572,12 +577,24 @@ fn boxes_source(
                         (None, _) => "the model's metadata",
                     }
                 ),
-                None => format!(
-                    "detector: {} ({:?}, class names: {})",
-                    cfg.detector.model.display(),
-                    d.family(),
-                    d.class_names_source()
-                ),
+                None => match &cfg.detector.model {
+                    Some(p) => format!(
+                        "detector: {} ({:?}, class names: {})",
+                        p.display(),
+                        d.family(),
+                        d.class_names_source()
+                    ),
+                    None => {
+                        let m = crate::detect::models::embedded_record();
+                        format!(
+                            "detector: {} (embedded, sha256 {}, {:?}, class names: {})",
+                            m.name,
+                            m.sha256,
+                            d.family(),
+                            d.class_names_source()
+                        )
+                    }
+                },
             },
         ),
         _ => (
@@ -944,6 +961,7 @@ pub fn run(
     let total = plan.frames.len();
     progress.started(total);
     detectors.truncate(total.max(1));
+    let embedded_detector = detectors.iter().any(Option::is_some) && cfg.detector.model.is_none();
     let (class_names, detections_source) = boxes_source(
         detectors.first().and_then(Option::as_ref),
         cfg,
@@ -1034,7 +1052,10 @@ pub fn run(
         } else {
             0.0
         },
-        model: opts.model.clone(),
+        // A run with the embedded detector records it by name and hash too.
+        model: opts.model.clone().or_else(|| {
+            embedded_detector.then(|| crate::detect::models::embedded_record().clone())
+        }),
         config: recorded,
     };
     let json = serde_json::to_value(&summary).map_err(|e| Error::Thread(e.to_string()))?;
