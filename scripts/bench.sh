@@ -5,6 +5,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ./scripts/setup.sh
+. scripts/venv.sh
 cargo build --release --locked
 runs=${RUNS:-5}
 out=$(mktemp -d)

@@ -6,6 +6,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ./scripts/setup.sh
+. scripts/venv.sh
 cargo build --release --locked
 bin=./target/release/lidarlabel
 bag=../shared/bags/kitti_dev
@@ -14,12 +15,45 @@ if [ "${DEMO_CLI:-0}" = 1 ]; then
 fi
 addr=${LIDARLABEL_LISTEN:-127.0.0.1:8080}
 base="http://$addr"
-if ! curl -fs "$base/healthz" >/dev/null 2>&1; then
-  mkdir -p out
-  nohup "$bin" serve --listen "$addr" --data lidarlabel-data >out/serve.log 2>&1 &
-  echo "started lidarlabel serve (pid $!, log out/serve.log)"
-  for _ in $(seq 100); do curl -fs "$base/healthz" >/dev/null 2>&1 && break; sleep 0.1; done
-fi
+# Who answers on the port: nothing (start the service), lidarlabel (use it) or another
+# program (say so and stop: a second server could not bind it).
+who=$(python3 - "$addr" <<'PY'
+import json, socket, sys, urllib.request
+host, port = sys.argv[1].rsplit(":", 1)
+try:
+    socket.create_connection((host, int(port)), timeout=1).close()
+except OSError:
+    print("free"); sys.exit()
+try:
+    api = json.load(urllib.request.urlopen(f"http://{sys.argv[1]}/api/v1/openapi.json", timeout=3))
+    print("lidarlabel" if api.get("info", {}).get("title") == "lidarlabel" else "other")
+except Exception:
+    print("other")
+PY
+)
+mkdir -p out
+case "$who" in
+other)
+  echo "demo: $addr is taken by another program (not lidarlabel); free it or set LIDARLABEL_LISTEN=127.0.0.1:PORT" >&2
+  exit 1 ;;
+lidarlabel)
+  echo "lidarlabel already answers on $addr: submitting to it" ;;
+free)
+  # Appended, never overwritten: an earlier run's log stays readable.
+  echo "== $(date -u +%FT%TZ) demo.sh starts lidarlabel serve on $addr" >>out/serve.log
+  nohup "$bin" serve --listen "$addr" --data lidarlabel-data >>out/serve.log 2>&1 &
+  pid=$!
+  for _ in $(seq 100); do
+    curl -fs "$base/healthz" >/dev/null 2>&1 && break
+    kill -0 "$pid" 2>/dev/null || break
+    sleep 0.1
+  done
+  if ! curl -fs "$base/healthz" >/dev/null 2>&1; then
+    echo "demo: lidarlabel serve did not start on $addr: $(grep -v '^==' out/serve.log | tail -n 1)" >&2
+    exit 1
+  fi
+  echo "started lidarlabel serve on $addr (pid $pid, log out/serve.log)" ;;
+esac
 tar -cf - -C "$(dirname "$bag")" "$(basename "$bag")" | curl -fsS -T - "$base/api/v1/bags?name=kitti_dev" >out/bag.json
 python3 - "$base" <<'PY'
 import json, os, sys, time, urllib.request

@@ -18,6 +18,7 @@ shared=${LIDARLABEL_SHARED:-../shared}
 nice_level=${FUZZ_NICE:-0}
 jobs=${FUZZ_JOBS:-1}
 
+. scripts/venv.sh
 python3 fuzz/seeds.py "$shared" fuzz/corpus >/dev/null
 # What `cargo fuzz build --dev --sanitizer none` does, without installing cargo-fuzz (minutes
 # of CI for one command): libFuzzer's coverage instrumentation on the stable compiler, debug

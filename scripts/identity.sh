@@ -10,6 +10,7 @@
 # Uses target/debug/lidarlabel (build it first) and the shared YOLOX-Nano.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+. scripts/venv.sh
 shared=${SHARED:-../shared}
 bin=${LIDARLABEL:-target/debug/lidarlabel}
 case "${1:-}" in

@@ -3,6 +3,7 @@
 # frames (README "Label quality"); about 1-2 minutes on 2 cores after the build; not part of CI.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-./scripts/setup.sh
+./scripts/setup.sh --tests
+. scripts/venv.sh
 cargo build --locked --bin lidarlabel
 python3 scripts/quality.py "$@"

@@ -1,18 +1,24 @@
 #!/usr/bin/env bash
 # Fetches ONNX Runtime 1.32.0 (the shared library inside the pinned PyPI wheel) into .ort/,
-# and the pinned Python tools of ../shared/tools (the quality tests write a KITTI bag with
-# them). Nothing downloads at build time; this is the one step that fetches anything.
+# with the pip of the project's virtual environment .venv/ (scripts/venv.sh). With --tests
+# it also installs, into that venv, the pinned Python tools of ../shared/tools (the quality
+# tests write KITTI bags with them) and the independent readers of tests/python. Nothing
+# downloads at build time; this is the one step that fetches anything.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-# Quiet, and a no-op when everything pinned is there already.
-python3 -m pip install -q --disable-pip-version-check --root-user-action=ignore -r ../shared/tools/requirements.txt
+. scripts/venv.sh
+pip() { python3 -m pip --quiet --disable-pip-version-check "$@"; }
+if [ "${1:-}" = --tests ]; then
+  # Quiet, and a no-op when everything pinned is there already.
+  pip install -r ../shared/tools/requirements.txt -r tests/python/requirements.txt
+fi
 want=1.32.0
 if [ -f .ort/libonnxruntime.so ] && [ "$(cat .ort/VERSION 2>/dev/null)" = "$want" ]; then
   exit 0
 fi
 tmp=$(mktemp -d)
 trap 'rm -rf "$tmp"' EXIT
-python3 -m pip download --quiet --no-deps --only-binary=:all: \
+pip download --no-deps --only-binary=:all: \
   --platform manylinux_2_28_x86_64 --python-version 3.11 --implementation cp \
   -d "$tmp" "onnxruntime==$want"
 python3 - "$tmp" <<'PY'

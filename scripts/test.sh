@@ -3,9 +3,9 @@
 # Tests build in the dev profile with the pipeline and its dependencies optimised.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-./scripts/setup.sh
-# The export tests read our files back with independent Python readers.
-python3 -m pip install --quiet --disable-pip-version-check -r tests/python/requirements.txt
+# ONNX Runtime, and the Python tools and independent readers the tests start (.venv/).
+./scripts/setup.sh --tests
+. scripts/venv.sh
 ./scripts/setup-browser.sh || echo "setup-browser failed: the dashboard test (tests/dashboard.rs) will fail" >&2
 # tests/scaleout.rs needs a PostgreSQL server (the machine's own, else Debian's).
 pg=$(./scripts/setup-postgres.sh)

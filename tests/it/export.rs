@@ -36,7 +36,7 @@ fn export(input: &Path, format: &str, out: &Path) {
 }
 
 fn python(kind: &str, dir: &Path) -> Value {
-    let o = Command::new("python3")
+    let o = Command::new(common::python())
         .arg(common::root().join("tests/python/check_export.py"))
         .arg(kind)
         .arg(dir)

@@ -124,7 +124,7 @@ const FILE: u32 = 0o100644;
 /// Runs a short Python program (the standard library's zipfile/gzip make real bombs) that
 /// writes its file to argv[1].
 fn python(script: &str, out: &Path) {
-    let st = Command::new("python3")
+    let st = Command::new(common::python())
         .args(["-c", script, out.to_str().unwrap()])
         .status()
         .expect("python3");

@@ -44,7 +44,7 @@ fn kitti_bag(name: &str, src: &Path, ids: &[&str]) -> PathBuf {
         .tempdir_in(&dir)
         .unwrap();
     let out = tmp.path().join("bag");
-    let o = Command::new("python3")
+    let o = Command::new(common::python())
         .arg(shared().join("tools/kitti_to_rosbag.py"))
         .arg(src)
         .arg(&out)

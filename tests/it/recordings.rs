@@ -102,7 +102,7 @@ fn same_dataset(a: &Path, b: &Path) {
 }
 
 fn python(args: &[&str]) {
-    let o = Command::new("python3")
+    let o = Command::new(common::python())
         .arg(common::root().join("tests/python/write_bags.py"))
         .args(args)
         .output()
@@ -368,7 +368,7 @@ fn an_mcap_export_of_a_ros1_input_carries_its_images_and_tf() {
         mc.to_str().unwrap(),
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let o = Command::new("python3")
+    let o = Command::new(common::python())
         .arg(common::root().join("tests/python/check_export.py"))
         .arg("mcap")
         .arg(&mc)
@@ -554,7 +554,7 @@ fn a_ros1_upload_and_a_zipped_sqlite3_directory_become_done_jobs() {
     );
     // The sqlite3 rosbag2 directory as a zip.
     let zip = dir.path().join("sqlite3.zip");
-    let o = Command::new("python3")
+    let o = Command::new(common::python())
         .args(["-c", "import shutil,sys; shutil.make_archive(sys.argv[1], 'zip', sys.argv[2], 'kitti_dev_sqlite3')"])
         .arg(zip.with_extension(""))
         .arg(common::shared().join("bags"))

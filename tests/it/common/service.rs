@@ -142,7 +142,7 @@ pub fn s3_server(log: &Path) -> S3Server {
         .unwrap()
         .port();
     let f = std::fs::File::create(log).unwrap();
-    let child = Command::new("python3")
+    let child = Command::new(super::python())
         .args([
             "-m",
             "moto.server",
