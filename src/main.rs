@@ -627,8 +627,8 @@ fn print_summary(s: &Summary) {
         }
     };
     println!(
-        "  ms/frame   read {:.1}  decode {:.1}  detect {:.1}  project {:.2}  denoise {:.2}  boxes {:.2}  write {:.1}  (plan {:.0} ms)",
-        per(t.read_s), per(t.decode_s), per(t.detect_s), per(t.project_s), per(t.denoise_s), per(t.boxes_s), per(t.write_s), t.plan_s * 1000.0
+        "  ms/frame   read {:.1}  decode {:.1}  detect: onnx {:.1} + pre/post {:.1}  project {:.2}  denoise {:.2}  boxes {:.2}  write {:.1}  (plan {:.0} ms)",
+        per(t.read_s), per(t.decode_s), per(t.infer_s), per(t.detect_s), per(t.project_s), per(t.denoise_s), per(t.boxes_s), per(t.write_s), t.plan_s * 1000.0
     );
     println!(
         "  wall       {:.2} s, {:.1} frames/s",

@@ -272,7 +272,7 @@ try {
   check("Figure 13 has one point per frame in each series", plots.with.length === frames.length && plots.without.length === frames.length, { frames: frames.length, with: plots.with.length, without: plots.without.length });
   check("Figure 14 has one point per frame", plots.removed.length === frames.length, plots.removed.length);
   check("the series are named on the plot", ["with denoising", "without denoising", "removed"].every((n) => plots.names.includes(n)), plots.names);
-  check("the summary shows objects per class and time per stage", plots.classes.length > 0 && plots.stages.includes("detect"), { classes: plots.classes, stages: plots.stages });
+  check("the summary shows objects per class and time per stage", plots.classes.length > 0 && plots.stages.includes("detector run") && plots.stages.includes("detector pre/post"), { classes: plots.classes, stages: plots.stages });
   await shot("job");
 
   // ------------------------------------------------------------ the frame viewer

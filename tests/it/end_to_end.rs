@@ -23,7 +23,30 @@ fn run_cli(out: &std::path::Path, extra: &[&str]) -> serde_json::Value {
     );
     let stdout = String::from_utf8_lossy(&o.stdout);
     assert!(stdout.contains("frames     3"), "{stdout}");
-    serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap()
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    // Per stage the median over the frames, which no frame's time can make exceed the sum
+    // over the frames in `stage_seconds`; the detector's run is never free.
+    let medians = summary["stage_ms_median"]
+        .as_object()
+        .expect("stage_ms_median");
+    let names: Vec<&str> = medians.keys().map(String::as_str).collect();
+    assert_eq!(
+        names,
+        ["boxes", "decode", "denoise", "detect", "infer", "project", "write"]
+    );
+    for (k, v) in medians {
+        let median = v.as_f64().unwrap();
+        let sum_ms = summary["stage_seconds"][format!("{k}_s")].as_f64().unwrap() * 1000.0;
+        assert!(
+            median >= 0.0 && median <= sum_ms + 1e-9,
+            "{k}: {median} {sum_ms}"
+        );
+    }
+    if summary["frames_without_images"] == 0 {
+        assert!(medians["infer"].as_f64().unwrap() > 0.0, "{summary}");
+    }
+    summary
 }
 
 /// Contract invariants, and the values against the KITTI velodyne files.

@@ -141,6 +141,12 @@ fn upload_label_download_equals_the_cli() {
         assert_eq!(j["results"]["points"], 360269);
         assert!(j["frames_per_second"].as_f64().unwrap() > 0.0);
         assert!(j["stage_seconds"]["detect_s"].as_f64().unwrap() > 0.0);
+        // ONNX Runtime's run apart from the work around it, and the larger of the two.
+        let infer = j["stage_seconds"]["infer_s"].as_f64().unwrap();
+        assert!(
+            infer > j["stage_seconds"]["detect_s"].as_f64().unwrap(),
+            "{j}"
+        );
         let got = dir.path().join(format!("got-{id}"));
         s.download_dataset(id, &got);
         let want = dir.path().join(format!("want-{id}"));

@@ -10,7 +10,8 @@ import { eta, jobActions, progressBar, stateBadge } from "./jobs.js";
 const STAGES = [
   ["read_s", "read"],
   ["decode_s", "decode"],
-  ["detect_s", "detect"],
+  ["infer_s", "detector run"],
+  ["detect_s", "detector pre/post"],
   ["project_s", "project"],
   ["denoise_s", "denoise"],
   ["boxes_s", "boxes"],

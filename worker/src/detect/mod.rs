@@ -984,6 +984,7 @@ pub struct Detector {
     /// Where the class names came from: a file, the model's metadata or the COCO default.
     names_source: String,
     keep: Vec<bool>,
+    run_time: std::time::Duration,
 }
 
 impl Detector {
@@ -1068,6 +1069,7 @@ impl Detector {
             class_names: Vec::new(),
             names_source: String::new(),
             keep: Vec::new(),
+            run_time: std::time::Duration::ZERO,
         };
         // Symbolic output dims: run one padding canvas and read the real shapes.
         if shapes
@@ -1152,6 +1154,12 @@ impl Detector {
         self.pre
     }
 
+    /// Time spent inside ONNX Runtime's `run` so far (the rest of detecting is letterbox,
+    /// tiling, decoding and NMS around it).
+    pub fn run_time(&self) -> std::time::Duration {
+        self.run_time
+    }
+
     /// Whether the model takes any number of canvases in one call.
     pub fn batch_dynamic(&self) -> bool {
         self.batch_dynamic
@@ -1171,10 +1179,12 @@ impl Detector {
         let shape = [batch.len(), 3, size as usize, size as usize];
         let tensor =
             Tensor::from_array((shape, buf)).map_err(|e| DetectError::Run(e.to_string()))?;
+        let t = std::time::Instant::now();
         let outputs = self
             .session
             .run(ort::inputs![self.input.as_str() => tensor])
             .map_err(|e| DetectError::Run(e.to_string()))?;
+        self.run_time += t.elapsed();
         let mut per_canvas: Vec<Vec<Vec<f32>>> = vec![Vec::new(); batch.len()];
         let mut shapes = Vec::new();
         for name in &self.outputs {

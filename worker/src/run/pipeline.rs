@@ -80,7 +80,11 @@ pub struct StageTimes {
     pub plan_s: f64,
     pub read_s: f64,
     pub decode_s: f64,
+    /// The work around the detector: letterbox, tiling, decoding, NMS, the large-box filter
+    /// (and reading boxes from elsewhere).
     pub detect_s: f64,
+    /// ONNX Runtime's own `run`.
+    pub infer_s: f64,
     pub project_s: f64,
     pub denoise_s: f64,
     pub boxes_s: f64,
@@ -129,6 +133,11 @@ pub struct Summary {
     /// Where the 2D boxes came from: the detector (model, family) or a file / topics.
     pub detections_source: String,
     pub stage_seconds: StageTimes,
+    /// Per frame stage, the median over the frames of one frame's time on its worker thread,
+    /// ms (`stage_seconds` holds the sums). Absent from a split job's merged summary, whose
+    /// parts' frames are not kept.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub stage_ms_median: Option<BTreeMap<String, f64>>,
     pub wall_seconds: f64,
     pub frames_per_second: f64,
     /// The named detector of a service job (its file is not recorded).
@@ -152,7 +161,10 @@ struct FrameResult {
     /// The 2D boxes per camera, for `--write-detections`.
     boxes2d: Vec<Vec<Detection>>,
     decode: Duration,
+    /// Detecting, ONNX Runtime's run included.
     detect: Duration,
+    /// ONNX Runtime's run alone.
+    infer: Duration,
 }
 
 struct Abort(AtomicBool);
@@ -379,16 +391,19 @@ fn process(
             _ => to_detect.push((c, img)),
         }
     }
+    let mut infer = Duration::ZERO;
     if !to_detect.is_empty() {
         let d = detector
             .as_mut()
             .ok_or_else(|| Error::Thread("no detector".into()))?;
+        let before = d.run_time();
         // All of the sweep's images (and their tiles) in one session call where the model
         // allows it.
         let imgs: Vec<&crate::input::image::RgbImage> = to_detect.iter().map(|(_, i)| *i).collect();
         for ((c, _), found) in to_detect.iter().zip(d.detect_many(&imgs)?) {
             dets[*c] = found;
         }
+        infer = d.run_time() - before;
     }
     // The paper's large-box filter, on every camera's boxes whatever their source.
     let mut filtered = Vec::new();
@@ -433,6 +448,7 @@ fn process(
         boxes2d: dets,
         decode,
         detect,
+        infer,
     })
 }
 
@@ -678,6 +694,36 @@ struct Totals {
     part_frames: Vec<crate::plan::part::PartFrame>,
     /// Frames written.
     done: u32,
+    /// Per frame, its times of [`FRAME_STAGES`], ms.
+    per_frame: Vec<[f64; FRAME_STAGES.len()]>,
+}
+
+/// The stages timed per frame, as `stage_ms_median` names them.
+const FRAME_STAGES: [&str; 7] = [
+    "decode", "detect", "infer", "project", "denoise", "boxes", "write",
+];
+
+fn stage_medians(per_frame: &[[f64; FRAME_STAGES.len()]]) -> Option<BTreeMap<String, f64>> {
+    if per_frame.is_empty() {
+        return None;
+    }
+    Some(
+        FRAME_STAGES
+            .iter()
+            .enumerate()
+            .map(|(k, name)| {
+                let mut v: Vec<f64> = per_frame.iter().map(|f| f[k]).collect();
+                v.sort_by(f64::total_cmp);
+                let m = v.len() / 2;
+                let median = if v.len() % 2 == 1 {
+                    v[m]
+                } else {
+                    (v[m - 1] + v[m]) / 2.0
+                };
+                (name.to_string(), median)
+            })
+            .collect(),
+    )
 }
 
 /// Where the frames of a run go, in order.
@@ -705,13 +751,34 @@ impl Output<'_> {
             class_names,
             &self.camera_names,
         )?;
+        let tm = &res.labels.timings;
+        // In FRAME_STAGES' order.
+        let frame_s = [
+            res.decode,
+            res.detect.saturating_sub(res.infer),
+            res.infer,
+            tm.project,
+            tm.denoise,
+            tm.boxes,
+            t.elapsed(),
+        ]
+        .map(|d| d.as_secs_f64());
+        totals.per_frame.push(frame_s.map(|s| s * 1000.0));
         let times = &mut totals.times;
-        times.write_s += t.elapsed().as_secs_f64();
-        times.decode_s += res.decode.as_secs_f64();
-        times.detect_s += res.detect.as_secs_f64();
-        times.project_s += res.labels.timings.project.as_secs_f64();
-        times.denoise_s += res.labels.timings.denoise.as_secs_f64();
-        times.boxes_s += res.labels.timings.boxes.as_secs_f64();
+        for (sum, s) in [
+            &mut times.decode_s,
+            &mut times.detect_s,
+            &mut times.infer_s,
+            &mut times.project_s,
+            &mut times.denoise_s,
+            &mut times.boxes_s,
+            &mut times.write_s,
+        ]
+        .into_iter()
+        .zip(frame_s)
+        {
+            *sum += s;
+        }
         let fp = &plan.frames[res.frame as usize];
         for (c, img) in fp.images.iter().enumerate() {
             let cs = &mut totals.cameras[c];
@@ -1046,6 +1113,7 @@ pub fn run(
         class_names,
         detections_source,
         stage_seconds: totals.times,
+        stage_ms_median: stage_medians(&totals.per_frame),
         wall_seconds,
         frames_per_second: if wall_seconds > 0.0 {
             total as f64 / wall_seconds

@@ -295,6 +295,10 @@ fn merge_summaries(parts: &[serde_json::Value], wall: Duration) -> serde_json::V
         }
     }
     out["objects_per_class"] = serde_json::to_value(per_class).unwrap_or_default();
+    // Medians do not add up; the parts' summaries keep theirs.
+    if let Some(o) = out.as_object_mut() {
+        o.remove("stage_ms_median");
+    }
     if let Some(stages) = out["stage_seconds"].as_object_mut() {
         for (k, v) in stages.iter_mut() {
             *v = Value::from(
