@@ -13,7 +13,7 @@ use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
 use ort::session::Session;
-use ort::value::Tensor;
+use ort::value::TensorRef;
 
 use crate::config::{DetectorConfig, DetectorFamily, Tiling};
 use crate::input::image::RgbImage;
@@ -167,9 +167,26 @@ pub fn loaded_runtime() -> Option<(runtime::Located, String)> {
     }
 }
 
+/// [`resize_bilinear_into`] into a buffer of its own.
+#[cfg(test)]
+fn resize_bilinear(img: &RgbImage, src: [u32; 4], nw: u32, nh: u32) -> Vec<u8> {
+    let mut out = vec![0u8; nw as usize * 3 * nh as usize];
+    resize_bilinear_into(img, src, nw, nh, &mut out, nw as usize * 3);
+    out
+}
+
 /// Resizes the `src` region (x, y, w, h) of `img` to `nw × nh` with bilinear interpolation on
-/// half-pixel centres and no antialiasing (OpenCV `INTER_LINEAR`), exactly as MODELS.md states.
-pub fn resize_bilinear(img: &RgbImage, src: [u32; 4], nw: u32, nh: u32) -> Vec<u8> {
+/// half-pixel centres and no antialiasing (OpenCV `INTER_LINEAR`), exactly as MODELS.md states,
+/// into the rows of `out`, `out_stride` bytes apart (a letterbox canvas's content, with no
+/// copy of its own).
+fn resize_bilinear_into(
+    img: &RgbImage,
+    src: [u32; 4],
+    nw: u32,
+    nh: u32,
+    out: &mut [u8],
+    out_stride: usize,
+) {
     let [ox, oy, w, h] = src;
     let taps = |n_out: u32, n_in: u32| -> Vec<(usize, usize, f64)> {
         (0..n_out)
@@ -186,7 +203,6 @@ pub fn resize_bilinear(img: &RgbImage, src: [u32; 4], nw: u32, nh: u32) -> Vec<u
     let yt = taps(nh, h);
     let stride = img.width as usize * 3;
     let row_len = nw as usize * 3;
-    let mut out = vec![0u8; row_len * nh as usize];
     // Horizontally interpolated source rows, cached: neighbouring output rows share them.
     let mut cache: [(usize, Vec<f64>); 2] = [
         (usize::MAX, vec![0.0; row_len]),
@@ -196,14 +212,18 @@ pub fn resize_bilinear(img: &RgbImage, src: [u32; 4], nw: u32, nh: u32) -> Vec<u
         let base = (oy as usize + y) * stride + ox as usize * 3;
         let r = &img.data[base..base + w as usize * 3];
         for (o, &(x0, x1, fx)) in buf.chunks_exact_mut(3).zip(&xt) {
-            let (a, b) = (&r[x0 * 3..x0 * 3 + 3], &r[x1 * 3..x1 * 3 + 3]);
+            // Fixed-size arrays: one bounds check per pixel, not one per channel.
+            let a: [u8; 3] = r[x0 * 3..x0 * 3 + 3].try_into().unwrap_or_default();
+            let b: [u8; 3] = r[x1 * 3..x1 * 3 + 3].try_into().unwrap_or_default();
+            let o: &mut [f64; 3] = o.try_into().expect("chunks of 3");
             for c in 0..3 {
                 let (a, b) = (a[c] as f64, b[c] as f64);
                 o[c] = a + (b - a) * fx;
             }
         }
     };
-    for (o, &(y0, y1, fy)) in out.chunks_exact_mut(row_len).zip(&yt) {
+    for (o, &(y0, y1, fy)) in out.chunks_mut(out_stride).zip(&yt) {
+        let o = &mut o[..row_len];
         if cache[0].0 != y0 {
             if cache[1].0 == y0 {
                 cache.swap(0, 1);
@@ -223,11 +243,12 @@ pub fn resize_bilinear(img: &RgbImage, src: [u32; 4], nw: u32, nh: u32) -> Vec<u
         }
         let (r0, r1) = (&cache[0].1, &cache[1].1);
         for ((o, a), b) in o.iter_mut().zip(r0).zip(r1) {
-            // v lies in [0, 255]; the saturating cast truncates, so this is floor(v + 0.5).
-            *o = (a + (b - a) * fy + 0.5) as u8;
+            // v lies in [0, 255], so v + 0.5 truncated is floor(v + 0.5). Through i32, whose
+            // conversion has a vector instruction, rather than straight to u8, whose
+            // saturating conversion keeps the loop scalar.
+            *o = (a + (b - a) * fy + 0.5) as i32 as u8;
         }
     }
-    out
 }
 
 /// How a family turns an image into its input tensor (MODELS.md's table).
@@ -302,14 +323,23 @@ pub fn letterbox(img: &RgbImage, region: [u32; 4], size: u32) -> Letterbox {
 }
 
 pub fn letterbox_with(img: &RgbImage, region: [u32; 4], size: u32, pre: &Preprocess) -> Letterbox {
+    letterbox_reusing(img, region, size, pre, Vec::new())
+}
+
+/// [`letterbox_with`] into `rgb`'s memory: a detector's canvases are the same size every sweep.
+fn letterbox_reusing(
+    img: &RgbImage,
+    region: [u32; 4],
+    size: u32,
+    pre: &Preprocess,
+    mut rgb: Vec<u8>,
+) -> Letterbox {
     let (r, nw, nh, dx, dy) = placement(region[2], region[3], size, pre);
-    let resized = resize_bilinear(img, region, nw, nh);
-    let mut rgb = vec![pre.pad; size as usize * size as usize * 3];
-    for y in 0..nh as usize {
-        let dst = ((y + dy as usize) * size as usize + dx as usize) * 3;
-        rgb[dst..dst + nw as usize * 3]
-            .copy_from_slice(&resized[y * nw as usize * 3..(y + 1) * nw as usize * 3]);
-    }
+    let stride = size as usize * 3;
+    rgb.clear();
+    rgb.resize(stride * size as usize, pre.pad);
+    let first = dy as usize * stride + dx as usize * 3;
+    resize_bilinear_into(img, region, nw, nh, &mut rgb[first..], stride);
     Letterbox {
         rgb,
         scale: r,
@@ -322,13 +352,14 @@ pub fn letterbox_with(img: &RgbImage, region: [u32; 4], size: u32, pre: &Preproc
 /// Appends a canvas to an NCHW float tensor buffer as `pre` says.
 pub fn push_planes(rgb: &[u8], size: u32, pre: &Preprocess, out: &mut Vec<f32>) {
     let n = size as usize * size as usize;
+    let pixels = rgb[..n * 3].chunks_exact(3);
     let order = if pre.bgr { [2usize, 1, 0] } else { [0, 1, 2] };
     for c in order {
         if pre.unit {
             // Division, not multiplication by 1/255: the reference inputs are `x / 255`.
-            out.extend((0..n).map(|i| rgb[i * 3 + c] as f32 / 255.0));
+            out.extend(pixels.clone().map(|p| p[c] as f32 / 255.0));
         } else {
-            out.extend((0..n).map(|i| rgb[i * 3 + c] as f32));
+            out.extend(pixels.clone().map(|p| p[c] as f32));
         }
     }
 }
@@ -985,6 +1016,11 @@ pub struct Detector {
     names_source: String,
     keep: Vec<bool>,
     run_time: std::time::Duration,
+    input_buf: Vec<f32>,
+    /// Buffers of outputs and canvases decoded and done with, for the next sweep: fresh ones
+    /// every sweep cost page faults, as the allocator hands freed megabytes back to the system.
+    out_pool: Vec<Vec<f32>>,
+    canvas_pool: Vec<Vec<u8>>,
 }
 
 impl Detector {
@@ -1070,6 +1106,9 @@ impl Detector {
             names_source: String::new(),
             keep: Vec::new(),
             run_time: std::time::Duration::ZERO,
+            input_buf: Vec::new(),
+            out_pool: Vec::new(),
+            canvas_pool: Vec::new(),
         };
         // Symbolic output dims: run one padding canvas and read the real shapes.
         if shapes
@@ -1172,13 +1211,16 @@ impl Detector {
         batch: &[&[u8]],
     ) -> Result<(Vec<Vec<Vec<f32>>>, Vec<Vec<i64>>), DetectError> {
         let size = self.cfg.input_size;
-        let mut buf = Vec::with_capacity(batch.len() * 3 * (size * size) as usize);
+        // The input buffer lives as long as the detector: a fresh 10 MB for every sweep's
+        // five canvases cost more in page faults than filling it.
+        let buf = &mut self.input_buf;
+        buf.clear();
         for c in batch {
-            push_planes(c, size, &self.pre, &mut buf);
+            push_planes(c, size, &self.pre, buf);
         }
         let shape = [batch.len(), 3, size as usize, size as usize];
-        let tensor =
-            Tensor::from_array((shape, buf)).map_err(|e| DetectError::Run(e.to_string()))?;
+        let tensor = TensorRef::from_array_view((shape, buf.as_slice()))
+            .map_err(|e| DetectError::Run(e.to_string()))?;
         let t = std::time::Instant::now();
         let outputs = self
             .session
@@ -1199,7 +1241,10 @@ impl Detector {
             }
             let per = data.len() / batch.len();
             for (dst, c) in per_canvas.iter_mut().zip(data.chunks(per.max(1))) {
-                dst.push(c.to_vec());
+                let mut v = self.out_pool.pop().unwrap_or_default();
+                v.clear();
+                v.extend_from_slice(c);
+                dst.push(v);
             }
             shapes.push(oshape.iter().copied().collect());
         }
@@ -1260,7 +1305,14 @@ impl Detector {
         let mut boxes = Vec::new();
         for (i, img) in imgs.iter().enumerate() {
             for r in passes(img.width, img.height, &self.cfg) {
-                boxes.push(letterbox_with(img, r, self.cfg.input_size, &self.pre));
+                let buf = self.canvas_pool.pop().unwrap_or_default();
+                boxes.push(letterbox_reusing(
+                    img,
+                    r,
+                    self.cfg.input_size,
+                    &self.pre,
+                    buf,
+                ));
                 regions.push(r);
                 owner.push(i);
             }
@@ -1277,6 +1329,8 @@ impl Detector {
                 (img.width, img.height),
             ));
         }
+        self.out_pool.extend(outs.into_iter().flatten());
+        self.canvas_pool.extend(boxes.into_iter().map(|b| b.rgb));
         Ok(per_image
             .into_iter()
             .zip(imgs)
@@ -1369,6 +1423,34 @@ mod tests {
             );
         }
         assert_eq!(resize_bilinear(&img, [0, 0, w, h], w, h), img.data);
+    }
+
+    #[test]
+    fn a_reused_canvas_holds_what_a_fresh_one_does() {
+        let (w, h) = (157u32, 61u32);
+        let img = |seed: u32| {
+            let mut x = seed;
+            RgbImage {
+                width: w,
+                height: h,
+                data: (0..w * h * 3)
+                    .map(|_| {
+                        x = x.wrapping_mul(1103515245).wrapping_add(12345);
+                        (x >> 16) as u8
+                    })
+                    .collect(),
+            }
+        };
+        let (a, b) = (img(7), img(8));
+        for pre in [Preprocess::YOLOX, Preprocess::DARKNET] {
+            // A full-size canvas first, then a wide strip whose padding the first had covered.
+            let used = letterbox_with(&a, [0, 0, 61, 61], 64, &pre).rgb;
+            let again = letterbox_reusing(&b, [0, 0, w, h], 64, &pre, used);
+            let fresh = letterbox_with(&b, [0, 0, w, h], 64, &pre);
+            assert_eq!(again.rgb, fresh.rgb);
+            assert_eq!((again.dx, again.dy), (fresh.dx, fresh.dy));
+            assert!(fresh.rgb.contains(&pre.pad));
+        }
     }
 
     #[test]
