@@ -3,6 +3,8 @@
 //! method also on 000003, whose car 13 m ahead (680 points) is the densest object of the
 //! shared frames.
 //!
+//! The write stage too: one such frame appended to the dataset's Parquet files.
+//!
 //! `cargo bench -p lidarlabel-worker --bench frame3d`
 
 use std::collections::HashSet;
@@ -12,8 +14,8 @@ use criterion::{criterion_group, criterion_main, Criterion};
 use lidarlabel_worker::{
     decode_cloud, label_frame,
     msgs::{decode, types, PointCloud2},
-    plan, project, Bag, BagError, CameraView, Cloud, Config, DenoiseMethod, Detection,
-    COCO_CLASSES,
+    plan, project, Bag, BagError, CameraView, Cloud, Config, DatasetWriter, DenoiseMethod,
+    Detection, COCO_CLASSES,
 };
 
 fn shared() -> PathBuf {
@@ -98,6 +100,30 @@ fn bench(c: &mut Criterion) {
     c.bench_function("frame 3D work on 000003, denoise Geometric", |b| {
         b.iter(|| label_frame(&cloud.xyz, &views, &cfg.fusion, &cfg.denoise, &names))
     });
+
+    // The write stage: one labelled 120k-point frame appended to points.parquet (and its
+    // boxes and candidates kept for the end), as the run's writer does it.
+    let (cloud, calib) = frame(0);
+    let dets = boxes("000001");
+    let views = [CameraView {
+        camera: 0,
+        calib: &calib,
+        detections: &dets,
+    }];
+    let labels = label_frame(&cloud.xyz, &views, &cfg.fusion, &cfg.denoise, &names);
+    let out = std::env::temp_dir().join(format!("lidarlabel-bench-write-{}", std::process::id()));
+    let mut w = DatasetWriter::create(&out, true, Vec::new()).unwrap();
+    let cameras = vec!["camera".to_string()];
+    let mut frame_no = 0;
+    c.bench_function("write a 120k-point frame", |b| {
+        b.iter(|| {
+            frame_no += 1;
+            w.write_frame(frame_no, &cloud, &labels, &names, &cameras)
+                .unwrap()
+        })
+    });
+    drop(w);
+    let _ = std::fs::remove_dir_all(&out);
 }
 
 criterion_group! {

@@ -16,9 +16,10 @@ use arrow_array::builder::{Float32Builder, StringBuilder, UInt32Builder};
 use arrow_array::{ArrayRef, Float32Array, Int64Array, RecordBatch, StringArray, UInt32Array};
 use arrow_schema::{DataType, Field, Schema, SchemaRef};
 use parquet::arrow::ArrowWriter;
-use parquet::basic::{Compression, ZstdLevel};
+use parquet::basic::{Compression, Encoding, ZstdLevel};
 use parquet::file::metadata::KeyValue;
-use parquet::file::properties::WriterProperties;
+use parquet::file::properties::{EnabledStatistics, WriterProperties};
+use parquet::schema::types::ColumnPath;
 
 use crate::fusion::FrameLabels;
 use crate::input::cloud::Cloud;
@@ -172,15 +173,31 @@ fn out_err(path: &Path, message: impl std::fmt::Display) -> DatasetError {
 }
 
 fn props(metadata: &[KeyValue]) -> WriterProperties {
-    // Coordinates are nearly all distinct: dictionary pages would be built and thrown away
-    // for every column chunk, which costs more than the encoding itself.
-    WriterProperties::builder()
+    let col = |n: &str| ColumnPath::from(n);
+    // Measured on kitti_raw_seq20 (README "Benchmarks"): zstd over the coordinates took a third
+    // of the writer's time and saved a quarter of their size, as nearly all of them are distinct.
+    // `frame` (one value per frame) and `point` (0, 1, 2, …) delta-encode to almost nothing, and
+    // `instance` (mostly 0) is a short dictionary, which wins back the coordinates' bytes: the
+    // file keeps its size and the writer takes a quarter less time. Dictionary pages elsewhere
+    // would be built and thrown away for every column chunk of distinct values.
+    let mut b = WriterProperties::builder()
         .set_compression(Compression::ZSTD(ZstdLevel::try_new(1).unwrap_or_default()))
         .set_dictionary_enabled(false)
-        .set_column_dictionary_enabled("label".into(), true)
-        .set_column_dictionary_enabled("camera".into(), true)
-        .set_key_value_metadata(Some(metadata.to_vec()))
-        .build()
+        .set_column_dictionary_enabled(col("label"), true)
+        .set_column_dictionary_enabled(col("camera"), true)
+        .set_column_dictionary_enabled(col("instance"), true)
+        .set_column_encoding(col("frame"), Encoding::DELTA_BINARY_PACKED)
+        .set_column_encoding(col("point"), Encoding::DELTA_BINARY_PACKED);
+    for n in ["x", "y", "z"] {
+        b = b.set_column_compression(col(n), Compression::UNCOMPRESSED);
+    }
+    // Every page of a sweep spans the whole range of a coordinate or an intensity: their
+    // min/max would let no reader skip anything, and computing them is a comparison per value.
+    // `frame`'s statistics stay, for readers that look for one frame.
+    for n in ["x", "y", "z", "intensity", "score"] {
+        b = b.set_column_statistics_enabled(col(n), EnabledStatistics::None);
+    }
+    b.set_key_value_metadata(Some(metadata.to_vec())).build()
 }
 
 impl DatasetWriter {
