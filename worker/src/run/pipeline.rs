@@ -485,20 +485,11 @@ fn plan_and_sessions(
 /// service job's detector by name (its files are the worker's, not the job's).
 fn recorded_config(cfg: &Config, label2: Option<&Label2Boxes>, opts: &RunOptions) -> Config {
     let mut recorded = cfg.clone();
-    if let Some(p) = cfg
-        .detector
-        .model
-        .as_ref()
-        .and_then(|p| std::fs::canonicalize(p).ok())
-    {
+    let absolute = |p: &Option<PathBuf>| p.as_ref().and_then(|p| std::fs::canonicalize(p).ok());
+    if let Some(p) = absolute(&cfg.detector.model) {
         recorded.detector.model = Some(p);
     }
-    if let Some(p) = cfg
-        .detector
-        .class_names
-        .as_ref()
-        .and_then(|p| std::fs::canonicalize(p).ok())
-    {
+    if let Some(p) = absolute(&cfg.detector.class_names) {
         recorded.detector.class_names = Some(p);
     }
     recorded.detections = match (label2, &cfg.detections) {
