@@ -243,9 +243,8 @@ fn resize_bilinear_into(
         }
         let (r0, r1) = (&cache[0].1, &cache[1].1);
         for ((o, a), b) in o.iter_mut().zip(r0).zip(r1) {
-            // v lies in [0, 255], so v + 0.5 truncated is floor(v + 0.5). Through i32, whose
-            // conversion has a vector instruction, rather than straight to u8, whose
-            // saturating conversion keeps the loop scalar.
+            // v lies in [0, 255], so v + 0.5 truncated is floor(v + 0.5); through i32 the
+            // cast needs no saturation (both casts are exact on this range).
             *o = (a + (b - a) * fy + 0.5) as i32 as u8;
         }
     }

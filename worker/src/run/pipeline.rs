@@ -133,9 +133,9 @@ pub struct Summary {
     /// Where the 2D boxes came from: the detector (model, family) or a file / topics.
     pub detections_source: String,
     pub stage_seconds: StageTimes,
-    /// Per frame stage, the median over the frames of one frame's time on its worker thread,
-    /// ms (`stage_seconds` holds the sums). Absent from a split job's merged summary, whose
-    /// parts' frames are not kept.
+    /// Per frame stage, the median over the frames of one frame's time, ms, on the thread that
+    /// did it (`stage_seconds` holds the sums). Absent from a split job's merged summary,
+    /// whose parts' frames are not kept.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub stage_ms_median: Option<BTreeMap<String, f64>>,
     pub wall_seconds: f64,
