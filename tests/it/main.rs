@@ -12,6 +12,7 @@ mod crash;
 mod dashboard;
 mod detector;
 mod detectors;
+mod ego;
 mod end_to_end;
 mod eval;
 mod export;

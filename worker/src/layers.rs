@@ -11,6 +11,7 @@ const LAYERS: &[&[&str]] = &[
     &["plan"],
     &["detect"],
     &["fusion"],
+    &["track"],
     &["dataset"],
     &["run", "job_config", "lib"],
     &["export", "view", "eval"],

@@ -27,6 +27,7 @@ mod input;
 mod job_config;
 mod plan;
 mod run;
+mod track;
 mod view;
 
 #[cfg(test)]
@@ -85,6 +86,9 @@ pub use detect::{
 // Fusion.
 pub use fusion::boxfit::Box3d;
 pub use fusion::{label_frame, project, CameraView, FrameLabels, Instance, Projected};
+
+// Through time.
+pub use track::ego::{register as register_sweeps, static_points, EgoMotion, EgoParams, Motion};
 
 // The dataset, and what reads it back.
 pub use dataset::{boxes_schema, candidates_schema, frames_schema, points_schema, DatasetWriter};

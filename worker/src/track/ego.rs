@@ -1,0 +1,329 @@
+//! Ego motion between consecutive sweeps, from the sweeps themselves: a point-to-point ICP on
+//! their static structure (ground removed, voxel-thinned), for bags whose TF has no
+//! `odom`/`map` frame above the LiDAR. A registration that does not converge onto shared
+//! structure is a scene cut: tracks end there (the shared KITTI object bags are unrelated
+//! frames played at 10 Hz, and must label exactly as sweeps labelled alone).
+//!
+//! The ground is left out because it is the same plane under every pose along the road: it
+//! pins height, roll and pitch but lets ICP slide forward freely, and it is most of a sweep.
+
+use std::collections::HashMap;
+
+use nalgebra::{Matrix3, Rotation3, Vector3};
+
+use crate::fusion::ground::{Ground, GroundParams};
+
+/// How sweeps are registered.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EgoParams {
+    /// Points farther than this from the sensor are left out, m: far returns are sparse, and
+    /// a small heading error moves them the most.
+    pub max_range: f32,
+    /// Points lower than this above the ground are left out, m.
+    pub min_height: f32,
+    /// Side of the voxels the static points are thinned to, m.
+    pub voxel: f32,
+    /// Correspondence distance of the first iterations, m: above the largest motion between
+    /// two sweeps at 10 Hz (30 m/s is 3 m; with a constant-velocity initial guess much less).
+    pub start_distance: f32,
+    /// Correspondence distance the search shrinks to, m.
+    pub end_distance: f32,
+    pub max_iterations: usize,
+    /// The fraction of the current sweep's voxels within `end_distance` of the previous
+    /// sweep's after convergence below which the two show different scenes.
+    pub min_overlap: f32,
+    /// Fewer static voxels than this in either sweep is no basis for a registration.
+    pub min_points: usize,
+}
+
+impl Default for EgoParams {
+    fn default() -> Self {
+        EgoParams {
+            max_range: 40.0,
+            min_height: 0.3,
+            voxel: 0.3,
+            start_distance: 2.0,
+            end_distance: 0.3,
+            max_iterations: 200,
+            min_overlap: 0.5,
+            min_points: 200,
+        }
+    }
+}
+
+/// A rigid motion: `p_prev = rotation · p_cur + translation` takes a point of the current
+/// sweep into the previous sweep's LiDAR frame (the current sensor pose in the previous one).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Motion {
+    pub rotation: Matrix3<f64>,
+    pub translation: Vector3<f64>,
+}
+
+impl Motion {
+    pub fn identity() -> Motion {
+        Motion {
+            rotation: Matrix3::identity(),
+            translation: Vector3::zeros(),
+        }
+    }
+
+    pub fn apply(&self, p: &[f32; 3]) -> Vector3<f64> {
+        self.rotation * Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64) + self.translation
+    }
+
+    /// Heading change about z, radians (counter-clockwise).
+    pub fn yaw(&self) -> f64 {
+        self.rotation[(1, 0)].atan2(self.rotation[(0, 0)])
+    }
+
+    /// Angle of the whole rotation, radians.
+    pub fn angle(&self) -> f64 {
+        Rotation3::from_matrix_unchecked(self.rotation).angle()
+    }
+}
+
+/// What registering two sweeps found.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum EgoMotion {
+    Moved {
+        motion: Motion,
+        /// Fraction of the current sweep's static voxels matched within `end_distance`.
+        overlap: f32,
+        /// RMS distance of those matches, m.
+        rmse: f32,
+        iterations: usize,
+    },
+    /// The sweeps share too little static structure to be one scene.
+    SceneCut {
+        overlap: f32,
+        /// Static points of the previous and the current sweep.
+        points: (usize, usize),
+    },
+}
+
+/// The static points of a sweep, thinned to one per voxel.
+pub fn static_points(xyz: &[[f32; 3]], prm: &EgoParams) -> Vec<[f32; 3]> {
+    let r2 = prm.max_range * prm.max_range;
+    let near: Vec<u32> = (0..xyz.len() as u32)
+        .filter(|&i| {
+            let p = &xyz[i as usize];
+            p[0] * p[0] + p[1] * p[1] < r2
+        })
+        .collect();
+    let ground = Ground::fit(xyz, &near, &GroundParams::default());
+    // Where RANSAC finds no plane (one sweep of kitti_raw_seq20), a level floor at the 2nd
+    // percentile of z: keeping the ground instead doubles the sweep's voxels, and pairs of
+    // ground voxels say nothing of the motion along the road.
+    let floor = {
+        let mut z: Vec<f32> = near.iter().map(|&i| xyz[i as usize][2]).collect();
+        let k = z.len() / 50;
+        if z.is_empty() {
+            0.0
+        } else {
+            *z.select_nth_unstable_by(k, f32::total_cmp).1
+        }
+    };
+    let height = |p: &[f32; 3]| match &ground {
+        Some(g) => g.height(p),
+        None => p[2] - floor,
+    };
+    // One real return per voxel, not the voxel's centroid: centroids of two sweeps sit on the
+    // same grid, and below a voxel's length of motion ICP then locks onto the grid (on
+    // kitti_raw_seq20 some pairs came out at 0.10 m between pairs at 0.25 m).
+    let mut voxels: HashMap<[i32; 3], u32> = HashMap::new();
+    for &i in &near {
+        let p = &xyz[i as usize];
+        if height(p) < prm.min_height {
+            continue;
+        }
+        voxels
+            .entry(p.map(|v| (v / prm.voxel).floor() as i32))
+            .or_insert(i);
+    }
+    let mut kept: Vec<u32> = voxels.into_values().collect();
+    // HashMap order is random per process; the registration must repeat exactly.
+    kept.sort_unstable();
+    kept.into_iter().map(|i| xyz[i as usize]).collect()
+}
+
+/// A grid over the previous sweep's points for nearest-neighbour queries.
+struct Grid<'a> {
+    points: &'a [[f32; 3]],
+    cell: f32,
+    cells: HashMap<[i32; 3], Vec<u32>>,
+}
+
+impl<'a> Grid<'a> {
+    fn new(points: &'a [[f32; 3]], cell: f32) -> Grid<'a> {
+        let mut cells: HashMap<[i32; 3], Vec<u32>> = HashMap::new();
+        for (i, p) in points.iter().enumerate() {
+            cells
+                .entry(p.map(|v| (v / cell).floor() as i32))
+                .or_default()
+                .push(i as u32);
+        }
+        Grid {
+            points,
+            cell,
+            cells,
+        }
+    }
+
+    /// The nearest point within `max` of `q`, and its squared distance.
+    fn nearest(&self, q: &Vector3<f64>, max: f64) -> Option<(u32, f64)> {
+        let reach = (max / self.cell as f64).ceil() as i32;
+        let k = [q.x, q.y, q.z].map(|v| (v / self.cell as f64).floor() as i32);
+        let mut best: Option<(u32, f64)> = None;
+        let max2 = max * max;
+        for dx in -reach..=reach {
+            for dy in -reach..=reach {
+                for dz in -reach..=reach {
+                    let Some(ids) = self.cells.get(&[k[0] + dx, k[1] + dy, k[2] + dz]) else {
+                        continue;
+                    };
+                    for &j in ids {
+                        let p = &self.points[j as usize];
+                        let d2 = (p[0] as f64 - q.x).powi(2)
+                            + (p[1] as f64 - q.y).powi(2)
+                            + (p[2] as f64 - q.z).powi(2);
+                        if d2 <= max2 && best.is_none_or(|(_, b)| d2 < b) {
+                            best = Some((j, d2));
+                        }
+                    }
+                }
+            }
+        }
+        best
+    }
+}
+
+/// The rotation and translation that best map `src` onto `dst` in the least-squares sense
+/// (Kabsch, through the SVD of the cross-covariance; a reflection is turned back).
+fn kabsch(src: &[Vector3<f64>], dst: &[Vector3<f64>]) -> Option<Motion> {
+    let n = src.len() as f64;
+    if src.len() < 3 {
+        return None;
+    }
+    let cs = src.iter().sum::<Vector3<f64>>() / n;
+    let cd = dst.iter().sum::<Vector3<f64>>() / n;
+    let mut h = Matrix3::zeros();
+    for (s, d) in src.iter().zip(dst) {
+        h += (s - cs) * (d - cd).transpose();
+    }
+    let svd = h.svd(true, true);
+    let (u, v_t) = (svd.u?, svd.v_t?);
+    let mut r = v_t.transpose() * u.transpose();
+    if r.determinant() < 0.0 {
+        let mut v = v_t.transpose();
+        v.column_mut(2).neg_mut();
+        r = v * u.transpose();
+    }
+    Some(Motion {
+        rotation: r,
+        translation: cd - r * cs,
+    })
+}
+
+/// Registers the current sweep's static points onto the previous sweep's (both from
+/// [`static_points`]), starting from `initial` (identity, or the last motion under constant
+/// velocity).
+pub fn register(
+    prev: &[[f32; 3]],
+    cur: &[[f32; 3]],
+    initial: Motion,
+    prm: &EgoParams,
+) -> EgoMotion {
+    if prev.len() < prm.min_points || cur.len() < prm.min_points {
+        return EgoMotion::SceneCut {
+            overlap: 0.0,
+            points: (prev.len(), cur.len()),
+        };
+    }
+    let grid = Grid::new(prev, prm.start_distance.max(prm.voxel));
+    let mut motion = initial;
+    let mut distance = prm.start_distance as f64;
+    let end = prm.end_distance as f64;
+    let mut iterations = 0;
+    let (mut src, mut dst) = (Vec::with_capacity(cur.len()), Vec::with_capacity(cur.len()));
+    while iterations < prm.max_iterations {
+        iterations += 1;
+        src.clear();
+        dst.clear();
+        for p in cur {
+            let q = motion.apply(p);
+            if let Some((j, _)) = grid.nearest(&q, distance) {
+                let t = &prev[j as usize];
+                src.push(q);
+                dst.push(Vector3::new(t[0] as f64, t[1] as f64, t[2] as f64));
+            }
+        }
+        let Some(step) = kabsch(&src, &dst) else {
+            break;
+        };
+        motion = Motion {
+            rotation: step.rotation * motion.rotation,
+            translation: step.rotation * motion.translation + step.translation,
+        };
+        let small = step.translation.norm() < 1e-4 && step.angle() < 1e-5;
+        if small {
+            if distance <= end {
+                break;
+            }
+            // Converged at this distance: tighten it, so that fewer wrong pairs pull.
+            distance = (distance * 0.5).max(end);
+        } else if iterations % 10 == 0 {
+            distance = (distance * 0.5).max(end);
+        }
+    }
+    let (mut matched, mut sum2) = (0usize, 0.0f64);
+    for p in cur {
+        if let Some((_, d2)) = grid.nearest(&motion.apply(p), end) {
+            matched += 1;
+            sum2 += d2;
+        }
+    }
+    let overlap = matched as f32 / cur.len() as f32;
+    if overlap < prm.min_overlap {
+        return EgoMotion::SceneCut {
+            overlap,
+            points: (prev.len(), cur.len()),
+        };
+    }
+    EgoMotion::Moved {
+        motion,
+        overlap,
+        rmse: (sum2 / matched.max(1) as f64).sqrt() as f32,
+        iterations,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn kabsch_recovers_a_known_motion_exactly() {
+        let rot = Rotation3::from_euler_angles(0.01, -0.02, 0.3);
+        let t = Vector3::new(1.5, -0.4, 0.1);
+        let src: Vec<Vector3<f64>> = (0..50)
+            .map(|i| {
+                let f = i as f64;
+                Vector3::new(f.sin() * 10.0, (f * 0.7).cos() * 8.0, (f * 0.3).sin() * 2.0)
+            })
+            .collect();
+        let dst: Vec<Vector3<f64>> = src.iter().map(|s| rot * s + t).collect();
+        let m = kabsch(&src, &dst).unwrap();
+        assert!((m.rotation - rot.matrix()).norm() < 1e-9);
+        assert!((m.translation - t).norm() < 1e-9);
+        assert!((m.yaw() - 0.3).abs() < 0.05);
+    }
+
+    #[test]
+    fn too_few_static_points_are_a_scene_cut() {
+        let few = vec![[1.0f32, 2.0, 3.0]; 10];
+        assert!(matches!(
+            register(&few, &few, Motion::identity(), &EgoParams::default()),
+            EgoMotion::SceneCut { .. }
+        ));
+    }
+}
