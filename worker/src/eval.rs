@@ -820,19 +820,6 @@ fn fate_key(fate: &str, reason: Option<&str>) -> String {
 /// BEV IoU at which a predicted box counts as matching (box precision, errors).
 pub const MATCH_IOU: f64 = 0.25;
 
-fn median(mut v: Vec<f64>) -> Option<f64> {
-    if v.is_empty() {
-        return None;
-    }
-    v.sort_by(f64::total_cmp);
-    let n = v.len();
-    Some(if n % 2 == 1 {
-        v[n / 2]
-    } else {
-        (v[n / 2 - 1] + v[n / 2]) / 2.0
-    })
-}
-
 /// Scores predicted frames against ground-truth frames (frame i against `gt[i]`).
 pub fn evaluate(pred: &[PredFrame], gt: &[FrameGt]) -> Result<EvalReport, EvalError> {
     if pred.len() != gt.len() {
@@ -1088,8 +1075,12 @@ pub fn evaluate(pred: &[PredFrame], gt: &[FrameGt]) -> Result<EvalReport, EvalEr
         recall_3d_50: frac(&|o| o.iou_3d >= 0.5),
         mean_bev_iou: (n > 0).then(|| objects.iter().map(|o| o.bev_iou).sum::<f64>() / n as f64),
         precision: (scored > 0).then(|| predicted_correct as f64 / scored as f64),
-        median_centre_error_m: median(matched.iter().filter_map(|o| o.centre_error_m).collect()),
-        median_yaw_error_deg: median(matched.iter().filter_map(|o| o.yaw_error_deg).collect()),
+        median_centre_error_m: crate::run::pipeline::median(
+            matched.iter().filter_map(|o| o.centre_error_m).collect(),
+        ),
+        median_yaw_error_deg: crate::run::pipeline::median(
+            matched.iter().filter_map(|o| o.yaw_error_deg).collect(),
+        ),
         objects,
     };
     let mut box_groups = BTreeMap::new();

@@ -694,27 +694,46 @@ const FRAME_STAGES: [&str; 7] = [
     "decode", "detect", "infer", "project", "denoise", "boxes", "write",
 ];
 
-fn stage_medians(per_frame: &[[f64; FRAME_STAGES.len()]]) -> Option<BTreeMap<String, f64>> {
-    if per_frame.is_empty() {
+/// The median of `v`; of an even count, the mean of the middle two.
+pub(crate) fn median(mut v: Vec<f64>) -> Option<f64> {
+    if v.is_empty() {
         return None;
     }
-    Some(
-        FRAME_STAGES
-            .iter()
-            .enumerate()
-            .map(|(k, name)| {
-                let mut v: Vec<f64> = per_frame.iter().map(|f| f[k]).collect();
-                v.sort_by(f64::total_cmp);
-                let m = v.len() / 2;
-                let median = if v.len() % 2 == 1 {
-                    v[m]
-                } else {
-                    (v[m - 1] + v[m]) / 2.0
-                };
-                (name.to_string(), median)
-            })
-            .collect(),
-    )
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    Some(if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        (v[n / 2 - 1] + v[n / 2]) / 2.0
+    })
+}
+
+/// From the frames' own times: per stage the sum over the frames, s, into `times`, and the
+/// median over the frames, ms (`None` without frames).
+fn frame_stage_times(
+    per_frame: &[[f64; FRAME_STAGES.len()]],
+    times: &mut StageTimes,
+) -> Option<BTreeMap<String, f64>> {
+    let column = |k: usize| per_frame.iter().map(move |f| f[k]);
+    for (k, sum) in [
+        &mut times.decode_s,
+        &mut times.detect_s,
+        &mut times.infer_s,
+        &mut times.project_s,
+        &mut times.denoise_s,
+        &mut times.boxes_s,
+        &mut times.write_s,
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        *sum = column(k).sum::<f64>() / 1000.0;
+    }
+    FRAME_STAGES
+        .iter()
+        .enumerate()
+        .map(|(k, name)| Some((name.to_string(), median(column(k).collect())?)))
+        .collect()
 }
 
 /// Where the frames of a run go, in order.
@@ -743,8 +762,8 @@ impl Output<'_> {
             &self.camera_names,
         )?;
         let tm = &res.labels.timings;
-        // In FRAME_STAGES' order.
-        let frame_s = [
+        // In FRAME_STAGES' order, ms.
+        let frame_ms = [
             res.decode,
             res.detect.saturating_sub(res.infer),
             res.infer,
@@ -753,23 +772,9 @@ impl Output<'_> {
             tm.boxes,
             t.elapsed(),
         ]
-        .map(|d| d.as_secs_f64());
-        totals.per_frame.push(frame_s.map(|s| s * 1000.0));
-        let times = &mut totals.times;
-        for (sum, s) in [
-            &mut times.decode_s,
-            &mut times.detect_s,
-            &mut times.infer_s,
-            &mut times.project_s,
-            &mut times.denoise_s,
-            &mut times.boxes_s,
-            &mut times.write_s,
-        ]
-        .into_iter()
-        .zip(frame_s)
-        {
-            *sum += s;
-        }
+        .map(|d| d.as_secs_f64() * 1000.0);
+        // `stage_seconds` and `stage_ms_median` are both made from these at the end.
+        totals.per_frame.push(frame_ms);
         let fp = &plan.frames[res.frame as usize];
         for (c, img) in fp.images.iter().enumerate() {
             let cs = &mut totals.cameras[c];
@@ -1103,8 +1108,8 @@ pub fn run(
         objects_per_class: totals.per_class,
         class_names,
         detections_source,
+        stage_ms_median: frame_stage_times(&totals.per_frame, &mut totals.times),
         stage_seconds: totals.times,
-        stage_ms_median: stage_medians(&totals.per_frame),
         wall_seconds,
         frames_per_second: if wall_seconds > 0.0 {
             total as f64 / wall_seconds
