@@ -54,11 +54,13 @@ fn a_known_motion_is_recovered_from_two_samplings_of_one_scan() {
             .collect();
         let (a, b) = (static_points(&prev, &prm), static_points(&cur, &prm));
         let (m, overlap) = moved(register_sweeps(&a, &b, Motion::identity(), &prm));
-        let tr = &m.translation;
+        let tr = &m.translation.vector;
         let dt = ((tr.x - t[0]).powi(2) + (tr.y - t[1]).powi(2) + (tr.z - t[2]).powi(2)).sqrt();
-        let dyaw = (m.yaw() - yaw).abs().to_degrees();
+        let dyaw = (m.rotation.euler_angles().2 - yaw).abs().to_degrees();
         // No roll or pitch crept in: the whole rotation is the turn about z.
-        let tilt = (m.angle() - m.yaw().abs()).abs().to_degrees();
+        let tilt = (m.rotation.angle() - m.rotation.euler_angles().2.abs())
+            .abs()
+            .to_degrees();
         assert!(dt < 0.05, "{id}: translation off by {dt:.3} m: {m:?}");
         assert!(dyaw < 0.2, "{id}: yaw off by {dyaw:.3}°");
         assert!(tilt < 0.2, "{id}: tilt {tilt:.3}°");
@@ -89,19 +91,25 @@ fn consecutive_sweeps_of_a_drive_register_and_unrelated_frames_cut() {
         let (m, overlap) = moved(register_sweeps(&w[0], &w[1], last, &prm));
         let (still, _) = moved(register_sweeps(&w[0], &w[1], Motion::identity(), &prm));
         assert!(
-            (m.translation - still.translation).norm() < 0.01,
+            (m.translation.vector - still.translation.vector).norm() < 0.01,
             "sweep {k}: {m:?} from the last motion, {still:?} from rest"
         );
         // A car on a road: under 3 m and 5° a sweep, and no roll or pitch to speak of.
-        assert!(m.translation.norm() < 3.0, "sweep {k}: {m:?}");
-        assert!(m.translation.z.abs() < 0.05, "sweep {k}: {m:?}");
-        assert!(m.yaw().abs().to_degrees() < 5.0, "sweep {k}: {m:?}");
+        assert!(m.translation.vector.norm() < 3.0, "sweep {k}: {m:?}");
+        assert!(m.translation.vector.z.abs() < 0.05, "sweep {k}: {m:?}");
         assert!(
-            (m.angle() - m.yaw().abs()).abs().to_degrees() < 0.2,
+            m.rotation.euler_angles().2.abs().to_degrees() < 5.0,
+            "sweep {k}: {m:?}"
+        );
+        assert!(
+            (m.rotation.angle() - m.rotation.euler_angles().2.abs())
+                .abs()
+                .to_degrees()
+                < 0.2,
             "sweep {k}: {m:?}"
         );
         assert!(overlap > 0.7, "sweep {k}: overlap {overlap}");
-        steps.push(m.translation.norm());
+        steps.push(m.translation.vector.norm());
         last = m;
     }
     // The drive moves: and at 10 Hz a car's step changes by at most 5 m/s² · (0.1 s)² =

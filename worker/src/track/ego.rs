@@ -9,7 +9,7 @@
 
 use std::collections::HashMap;
 
-use nalgebra::{Matrix3, Rotation3, Vector3};
+use nalgebra::{Isometry3, Matrix3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
 
 use crate::fusion::ground::{Ground, GroundParams};
 
@@ -51,36 +51,10 @@ impl Default for EgoParams {
     }
 }
 
-/// A rigid motion: `p_prev = rotation · p_cur + translation` takes a point of the current
-/// sweep into the previous sweep's LiDAR frame (the current sensor pose in the previous one).
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Motion {
-    pub rotation: Matrix3<f64>,
-    pub translation: Vector3<f64>,
-}
-
-impl Motion {
-    pub fn identity() -> Motion {
-        Motion {
-            rotation: Matrix3::identity(),
-            translation: Vector3::zeros(),
-        }
-    }
-
-    pub fn apply(&self, p: &[f32; 3]) -> Vector3<f64> {
-        self.rotation * Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64) + self.translation
-    }
-
-    /// Heading change about z, radians (counter-clockwise).
-    pub fn yaw(&self) -> f64 {
-        self.rotation[(1, 0)].atan2(self.rotation[(0, 0)])
-    }
-
-    /// Angle of the whole rotation, radians.
-    pub fn angle(&self) -> f64 {
-        Rotation3::from_matrix_unchecked(self.rotation).angle()
-    }
-}
+/// A rigid motion: `p_prev = motion * p_cur` takes a point of the current sweep into the
+/// previous sweep's LiDAR frame (the current sensor pose in the previous one). Its yaw is
+/// `rotation.euler_angles().2`.
+pub type Motion = Isometry3<f64>;
 
 /// What registering two sweeps found.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -144,6 +118,10 @@ pub fn static_points(xyz: &[[f32; 3]], prm: &EgoParams) -> Vec<[f32; 3]> {
     // HashMap order is random per process; the registration must repeat exactly.
     kept.sort_unstable();
     kept.into_iter().map(|i| xyz[i as usize]).collect()
+}
+
+fn apply(m: &Motion, p: &[f32; 3]) -> Vector3<f64> {
+    (m * Point3::new(p[0] as f64, p[1] as f64, p[2] as f64)).coords
 }
 
 /// A grid over the previous sweep's points for nearest-neighbour queries.
@@ -218,10 +196,10 @@ fn kabsch(src: &[Vector3<f64>], dst: &[Vector3<f64>]) -> Option<Motion> {
         v.column_mut(2).neg_mut();
         r = v * u.transpose();
     }
-    Some(Motion {
-        rotation: r,
-        translation: cd - r * cs,
-    })
+    Some(Isometry3::from_parts(
+        Translation3::from(cd - r * cs),
+        UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r)),
+    ))
 }
 
 /// Registers the current sweep's static points onto the previous sweep's (both from
@@ -250,7 +228,7 @@ pub fn register(
         src.clear();
         dst.clear();
         for p in cur {
-            let q = motion.apply(p);
+            let q = apply(&motion, p);
             if let Some((j, _)) = grid.nearest(&q, distance) {
                 let t = &prev[j as usize];
                 src.push(q);
@@ -260,11 +238,8 @@ pub fn register(
         let Some(step) = kabsch(&src, &dst) else {
             break;
         };
-        motion = Motion {
-            rotation: step.rotation * motion.rotation,
-            translation: step.rotation * motion.translation + step.translation,
-        };
-        let small = step.translation.norm() < 1e-4 && step.angle() < 1e-5;
+        motion = step * motion;
+        let small = step.translation.vector.norm() < 1e-4 && step.rotation.angle() < 1e-5;
         if small {
             if distance <= end {
                 break;
@@ -277,7 +252,7 @@ pub fn register(
     }
     let (mut matched, mut sum2) = (0usize, 0.0f64);
     for p in cur {
-        if let Some((_, d2)) = grid.nearest(&motion.apply(p), end) {
+        if let Some((_, d2)) = grid.nearest(&apply(&motion, p), end) {
             matched += 1;
             sum2 += d2;
         }
@@ -313,9 +288,9 @@ mod tests {
             .collect();
         let dst: Vec<Vector3<f64>> = src.iter().map(|s| rot * s + t).collect();
         let m = kabsch(&src, &dst).unwrap();
-        assert!((m.rotation - rot.matrix()).norm() < 1e-9);
-        assert!((m.translation - t).norm() < 1e-9);
-        assert!((m.yaw() - 0.3).abs() < 0.05);
+        assert!((m.rotation.to_rotation_matrix().matrix() - rot.matrix()).norm() < 1e-9);
+        assert!((m.translation.vector - t).norm() < 1e-9);
+        assert!((m.rotation.euler_angles().2 - 0.3).abs() < 0.05);
     }
 
     #[test]
