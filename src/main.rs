@@ -287,7 +287,7 @@ struct ExportArgs {
     /// Object storage, as for `serve` [default: the data directory]
     #[arg(long, env = "LIDARLABEL_STORAGE")]
     storage: Option<String>,
-    /// kitti, openpcdet, parquet or mcap
+    /// kitti, kitti_tracking, openpcdet, parquet or mcap
     #[arg(long)]
     format: String,
     /// Output directory (written atomically)
@@ -618,6 +618,13 @@ fn print_summary(s: &Summary) {
             classes
         }
     );
+    let tr = &s.tracking;
+    if tr.enabled {
+        println!(
+            "  tracks     {} ({} over several sweeps, longest {} sweeps; {} static and {} moving refined), {} segment(s)",
+            tr.tracks, tr.multi_sweep_tracks, tr.longest, tr.refined_static, tr.refined_moving, tr.segments
+        );
+    }
     let t = &s.stage_seconds;
     let per = |x: f64| {
         if s.frames == 0 {
@@ -627,8 +634,8 @@ fn print_summary(s: &Summary) {
         }
     };
     println!(
-        "  ms/frame   read {:.1}  decode {:.1}  detect: onnx {:.1} + pre/post {:.1}  project {:.2}  denoise {:.2}  boxes {:.2}  write {:.1}  (plan {:.0} ms)",
-        per(t.read_s), per(t.decode_s), per(t.infer_s), per(t.detect_s), per(t.project_s), per(t.denoise_s), per(t.boxes_s), per(t.write_s), t.plan_s * 1000.0
+        "  ms/frame   read {:.1}  decode {:.1}  detect: onnx {:.1} + pre/post {:.1}  project {:.2}  denoise {:.2}  boxes {:.2}  track {:.2}  write {:.1}  (plan {:.0} ms)",
+        per(t.read_s), per(t.decode_s), per(t.infer_s), per(t.detect_s), per(t.project_s), per(t.denoise_s), per(t.boxes_s), per(t.track_s), per(t.write_s), t.plan_s * 1000.0
     );
     println!(
         "  wall       {:.2} s, {:.1} frames/s",

@@ -33,7 +33,7 @@ fn run_cli(out: &std::path::Path, extra: &[&str]) -> serde_json::Value {
     let names: Vec<&str> = medians.keys().map(String::as_str).collect();
     assert_eq!(
         names,
-        ["boxes", "decode", "denoise", "detect", "infer", "project", "write"]
+        ["boxes", "decode", "denoise", "detect", "infer", "project", "track", "write"]
     );
     for (k, v) in medians {
         let median = v.as_f64().unwrap();

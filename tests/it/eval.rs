@@ -6,7 +6,9 @@ use crate::common;
 use std::path::Path;
 
 use common::{kitti_labels, kitti_velodyne, lidarlabel, scratch, shared, KittiCalib, KittiObject};
-use lidarlabel_worker::{Box3d, Cloud, DatasetWriter, FrameLabels, Instance, COCO_CLASSES};
+use lidarlabel_worker::{
+    Box3d, Cloud, DatasetWriter, FrameLabels, FrameTracks, Instance, COCO_CLASSES,
+};
 
 const KITTI: [&str; 4] = ["000001", "000002", "000003", "000007"];
 
@@ -63,8 +65,16 @@ fn write_dataset(out: &Path, frames: &[(Vec<[f32; 3]>, Vec<Object>)], labelled: 
             candidates: Vec::new(),
             timings: Default::default(),
         };
-        w.write_frame(f as u32, &cloud, &labels, &names, &["cam".to_string()])
-            .unwrap();
+        let tracks = FrameTracks::alone(f as u32, 1 + 100 * f as u32, labels.instances.len());
+        w.write_frame(
+            f as u32,
+            &cloud,
+            &labels,
+            &tracks,
+            &names,
+            &["cam".to_string()],
+        )
+        .unwrap();
     }
     w.finish(&serde_json::json!({})).unwrap();
 }

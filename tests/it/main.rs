@@ -27,3 +27,4 @@ mod scaleout;
 mod schemas;
 mod service;
 mod split;
+mod tracks;

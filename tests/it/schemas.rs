@@ -159,6 +159,7 @@ fn dataset_schema_matches_the_parquet_writer() {
                 DataType::UInt32 => "uint32",
                 DataType::Int64 => "int64",
                 DataType::Float32 => "float32",
+                DataType::Float64 => "float64",
                 DataType::Utf8 => "utf8",
                 t => panic!("{t:?}"),
             };

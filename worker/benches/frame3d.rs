@@ -15,7 +15,7 @@ use lidarlabel_worker::{
     decode_cloud, label_frame,
     msgs::{decode, types, PointCloud2},
     plan, project, Bag, BagError, CameraView, Cloud, Config, DatasetWriter, DenoiseMethod,
-    Detection, COCO_CLASSES,
+    Detection, FrameTracks, COCO_CLASSES,
 };
 
 fn shared() -> PathBuf {
@@ -114,11 +114,12 @@ fn bench(c: &mut Criterion) {
     let out = std::env::temp_dir().join(format!("lidarlabel-bench-write-{}", std::process::id()));
     let mut w = DatasetWriter::create(&out, true, Vec::new()).unwrap();
     let cameras = vec!["camera".to_string()];
+    let tracks = FrameTracks::alone(0, 1, labels.instances.len());
     let mut frame_no = 0;
     c.bench_function("write a 120k-point frame", |b| {
         b.iter(|| {
             frame_no += 1;
-            w.write_frame(frame_no, &cloud, &labels, &names, &cameras)
+            w.write_frame(frame_no, &cloud, &labels, &tracks, &names, &cameras)
                 .unwrap()
         })
     });

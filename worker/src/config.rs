@@ -19,6 +19,7 @@ pub struct Config {
     pub detector: DetectorConfig,
     pub fusion: FusionConfig,
     pub denoise: DenoiseConfig,
+    pub tracking: TrackingConfig,
     /// Worker threads for decode/detect/fuse; 0 = one per core.
     pub threads: usize,
     /// 2D boxes from files instead of the detector (`None` = run the detector).
@@ -290,6 +291,26 @@ impl Default for FusionConfig {
     }
 }
 
+/// Tracks across sweeps (`crate::track`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrackingConfig {
+    /// Register consecutive sweeps and follow objects across them; off, every sweep is its own
+    /// segment and every object its own track.
+    pub enabled: bool,
+    /// Sweeps a track is carried without a detection before it ends.
+    pub max_gap: u32,
+}
+
+impl Default for TrackingConfig {
+    fn default() -> Self {
+        TrackingConfig {
+            enabled: true,
+            max_gap: 2,
+        }
+    }
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum DenoiseMethod {
@@ -557,6 +578,13 @@ impl Config {
         let md = self.fusion.merge_distance;
         if !(0.0..=10.0).contains(&md) {
             return bad("fusion.merge_distance", format!("{md} is not in 0..=10 m"));
+        }
+        // A track that coasts longer holds its aggregated points longer (memory per track).
+        if self.tracking.max_gap > 50 {
+            return bad(
+                "tracking.max_gap",
+                format!("{} is not in 0..=50", self.tracking.max_gap),
+            );
         }
         if self.denoise.k == 0 || self.denoise.k > 64 {
             return bad("denoise.k", format!("{} is not in 1..=64", self.denoise.k));

@@ -15,7 +15,7 @@ use serde::{Deserialize, Serialize};
 use crate::calib::file::CameraCalibration;
 use crate::config::{
     CalibrationConfig, CameraOptions, Config, ConfigError, DenoiseConfig, DetectionsConfig,
-    DetectorConfig, DetectorFamily, FusionConfig, SyncConfig, Tiling,
+    DetectorConfig, DetectorFamily, FusionConfig, SyncConfig, Tiling, TrackingConfig,
 };
 use crate::detect::models::Model;
 
@@ -33,6 +33,7 @@ pub struct JobConfig {
     pub detector: JobDetector,
     pub fusion: FusionConfig,
     pub denoise: DenoiseConfig,
+    pub tracking: TrackingConfig,
     pub threads: usize,
     pub detections: Option<JobDetections>,
     pub calibration: Option<JobCalibration>,
@@ -132,6 +133,7 @@ impl JobConfig {
             },
             fusion: self.fusion,
             denoise: self.denoise,
+            tracking: self.tracking,
             threads: self.threads,
             detections: self.detections.map(|d| DetectionsConfig {
                 topics: Some(d.topics),

@@ -61,7 +61,7 @@ pub use calib::{CameraCalib, CameraModel, Distortion, DISTORTION_MODELS};
 // The run and its config.
 pub use config::{
     CalibrationConfig, CalibrationFileRef, CameraMode, Config, DenoiseMethod, DetectionsConfig,
-    DetectorFamily, Tiling,
+    DetectorFamily, Tiling, TrackingConfig,
 };
 pub use job_config::{check as check_job_config, JobConfig, JOB_CONFIG_SCHEMA};
 pub use plan::part::{Part, PartRecord, MAX_PARTS, PART_RECORD};
@@ -89,6 +89,7 @@ pub use fusion::{label_frame, project, CameraView, FrameLabels, Instance, Projec
 
 // Through time.
 pub use track::ego::{register as register_sweeps, static_points, EgoMotion, EgoParams, Motion};
+pub use track::{FrameTracks, TrackingSummary};
 
 // The dataset, and what reads it back.
 pub use dataset::{boxes_schema, candidates_schema, frames_schema, points_schema, DatasetWriter};

@@ -15,6 +15,7 @@ const STAGES = [
   ["project_s", "project"],
   ["denoise_s", "denoise"],
   ["boxes_s", "boxes"],
+  ["track_s", "track"],
   ["write_s", "write"],
 ];
 

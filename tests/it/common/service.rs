@@ -416,6 +416,25 @@ pub fn cli_dataset(bag: &Path, config: &Value, out: &Path) {
 
 /// The Parquet tables of two datasets are equal.
 pub fn same_dataset(a: &Path, b: &Path) {
+    // Tracking's columns, beyond the contract's that the readers below compare.
+    for (table, cols) in [
+        ("points.parquet", &["track"][..]),
+        ("boxes.parquet", &["track", "vx", "vy"]),
+        (
+            "frames.parquet",
+            &[
+                "segment", "pose_x", "pose_y", "pose_z", "pose_qx", "pose_qy", "pose_qz", "pose_qw",
+            ],
+        ),
+    ] {
+        for c in cols {
+            assert_eq!(
+                column_values(&a.join(table), c),
+                column_values(&b.join(table), c),
+                "{table} {c} differs"
+            );
+        }
+    }
     assert_eq!(
         super::read_points(a),
         super::read_points(b),
@@ -432,4 +451,30 @@ pub fn same_dataset(a: &Path, b: &Path) {
         super::read_candidates(b),
         "candidates differ"
     );
+}
+
+/// Every value of a numeric column, as bits (batch boundaries aside).
+fn column_values(path: &Path, name: &str) -> Vec<Option<u64>> {
+    use arrow_array::{Array, Float32Array, Float64Array, UInt32Array};
+    let mut out = Vec::new();
+    for b in super::read_table(path) {
+        let c = b
+            .column_by_name(name)
+            .unwrap_or_else(|| panic!("{}: no column {name}", path.display()));
+        let any = c.as_any();
+        for i in 0..c.len() {
+            out.push(c.is_valid(i).then(|| {
+                if let Some(a) = any.downcast_ref::<UInt32Array>() {
+                    a.value(i) as u64
+                } else if let Some(a) = any.downcast_ref::<Float32Array>() {
+                    a.value(i).to_bits() as u64
+                } else if let Some(a) = any.downcast_ref::<Float64Array>() {
+                    a.value(i).to_bits()
+                } else {
+                    panic!("{name}: {:?}", c.data_type())
+                }
+            }));
+        }
+    }
+    out
 }

@@ -8,12 +8,15 @@
 
 pub mod read;
 
+use std::collections::HashMap;
 use std::fs::File;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use arrow_array::builder::{Float32Builder, StringBuilder, UInt32Builder};
-use arrow_array::{ArrayRef, Float32Array, Int64Array, RecordBatch, StringArray, UInt32Array};
+use arrow_array::{
+    ArrayRef, Float32Array, Float64Array, Int64Array, RecordBatch, StringArray, UInt32Array,
+};
 use arrow_schema::{DataType, Field, Schema, SchemaRef};
 use parquet::arrow::ArrowWriter;
 use parquet::basic::{Compression, Encoding, ZstdLevel};
@@ -23,6 +26,7 @@ use parquet::schema::types::ColumnPath;
 
 use crate::fusion::FrameLabels;
 use crate::input::cloud::Cloud;
+use crate::track::{FrameTracks, Refined};
 
 #[derive(Debug, thiserror::Error)]
 pub enum DatasetError {
@@ -53,6 +57,8 @@ pub fn points_schema() -> SchemaRef {
         Field::new("label", DataType::Utf8, true),
         Field::new("instance", DataType::UInt32, false),
         Field::new("score", DataType::Float32, true),
+        // Beyond the contract (extra columns are allowed): the track of the point's instance.
+        Field::new("track", DataType::UInt32, false),
     ]))
 }
 
@@ -76,6 +82,9 @@ pub fn boxes_schema() -> SchemaRef {
         f("y1"),
         f("x2"),
         f("y2"),
+        Field::new("track", DataType::UInt32, false),
+        Field::new("vx", DataType::Float32, true),
+        Field::new("vy", DataType::Float32, true),
     ]))
 }
 
@@ -106,6 +115,14 @@ pub fn frames_schema() -> SchemaRef {
         Field::new("num_points", DataType::UInt32, false),
         Field::new("num_labelled", DataType::UInt32, false),
         Field::new("num_removed", DataType::UInt32, false),
+        Field::new("segment", DataType::UInt32, false),
+        Field::new("pose_x", DataType::Float64, false),
+        Field::new("pose_y", DataType::Float64, false),
+        Field::new("pose_z", DataType::Float64, false),
+        Field::new("pose_qx", DataType::Float64, false),
+        Field::new("pose_qy", DataType::Float64, false),
+        Field::new("pose_qz", DataType::Float64, false),
+        Field::new("pose_qw", DataType::Float64, false),
     ]))
 }
 
@@ -122,6 +139,10 @@ pub struct BoxRow {
     pub num_points: u32,
     pub camera: String,
     pub bbox: [f32; 4],
+    /// The object's track, unique over the bag (≥ 1).
+    pub track: u32,
+    /// Over the ground, in this sweep's LiDAR frame, m/s; `None` until the track was seen twice.
+    pub velocity: Option<[f32; 2]>,
 }
 
 /// One row of `candidates.parquet`, as stored.
@@ -150,6 +171,30 @@ pub struct FrameRow {
     pub num_points: u32,
     pub num_labelled: u32,
     pub num_removed: u32,
+    /// The stretch of continuous ego motion the sweep is in (`crate::track`).
+    pub segment: u32,
+    /// The sweep's LiDAR pose in its segment's frame (the segment's first sweep): x, y, z,
+    /// then the rotation's quaternion qx, qy, qz, qw.
+    pub pose: [f64; 7],
+}
+
+/// A pose as `FrameRow::pose` stores it.
+pub fn pose_row(m: &crate::track::ego::Motion) -> [f64; 7] {
+    let (t, q) = (&m.translation.vector, &m.rotation);
+    [t.x, t.y, t.z, q.i, q.j, q.k, q.w]
+}
+
+/// Replaces the boxes of tracks refined from all their sweeps, found by (frame, instance).
+pub fn refine_boxes(boxes: &mut [BoxRow], refined: &HashMap<(u32, u32), Refined>) {
+    for b in boxes {
+        if let Some(r) = refined.get(&(b.frame, b.instance)) {
+            let x = &r.box3d;
+            b.xyz = x.center;
+            b.lwh = [x.length, x.width, x.height];
+            b.yaw = x.yaw;
+            b.velocity = Some(r.velocity);
+        }
+    }
 }
 
 pub struct DatasetWriter {
@@ -255,12 +300,13 @@ impl DatasetWriter {
     }
 
     /// Appends one frame; frames must come in order. Returns the frame's rows of
-    /// `frames.parquet` and `boxes.parquet`.
+    /// `frames.parquet` and `boxes.parquet` (before [`DatasetWriter::refine_boxes`]).
     pub fn write_frame(
         &mut self,
         frame: u32,
         cloud: &Cloud,
         labels: &FrameLabels,
+        tracks: &FrameTracks,
         class_names: &[String],
         camera_names: &[String],
     ) -> Result<(FrameRow, Vec<BoxRow>), DatasetError> {
@@ -272,9 +318,14 @@ impl DatasetWriter {
         let mut label = StringBuilder::with_capacity(n, labels.num_labelled as usize * 4);
         let mut score = Float32Builder::with_capacity(n);
         let mut instance = UInt32Builder::with_capacity(n);
+        let mut track = UInt32Builder::with_capacity(n);
         for i in 0..n {
             let id = labels.instance.get(i).copied().unwrap_or(0);
             instance.append_value(id);
+            track.append_value(match id {
+                0 => 0,
+                id => tracks.track.get(id as usize - 1).copied().unwrap_or(0),
+            });
             if id == 0 {
                 label.append_null();
                 score.append_null();
@@ -299,6 +350,7 @@ impl DatasetWriter {
                 Arc::new(label.finish()),
                 Arc::new(instance.finish()),
                 Arc::new(score.finish()),
+                Arc::new(track.finish()),
             ],
         )
         .map_err(perr)?;
@@ -309,7 +361,7 @@ impl DatasetWriter {
             })?;
         }
         let first_box = self.boxes.len();
-        for inst in &labels.instances {
+        for (k, inst) in labels.instances.iter().enumerate() {
             let b = &inst.box3d;
             self.boxes.push(BoxRow {
                 frame,
@@ -322,6 +374,8 @@ impl DatasetWriter {
                 num_points: inst.num_points,
                 camera: camera_names[inst.camera].clone(),
                 bbox: inst.bbox2d,
+                track: tracks.track.get(k).copied().unwrap_or(0),
+                velocity: tracks.velocity.get(k).copied().flatten(),
             });
         }
         for c in &labels.candidates {
@@ -348,9 +402,16 @@ impl DatasetWriter {
             num_points: n as u32,
             num_labelled: labels.num_labelled,
             num_removed: labels.num_removed,
+            segment: tracks.segment,
+            pose: pose_row(&tracks.pose),
         };
         self.frames.push(row);
         Ok((row, self.boxes[first_box..].to_vec()))
+    }
+
+    /// Replaces the boxes of tracks refined from all their sweeps ([`crate::track`]).
+    pub fn refine_boxes(&mut self, refined: &HashMap<(u32, u32), Refined>) {
+        refine_boxes(&mut self.boxes, refined);
     }
 
     /// Appends rows of `points.parquet` as they are (assembling a split run's parts).
@@ -436,6 +497,13 @@ impl DatasetWriter {
                 f32col(&|r| r.bbox[1]),
                 f32col(&|r| r.bbox[2]),
                 f32col(&|r| r.bbox[3]),
+                Arc::new(UInt32Array::from_iter_values(b.iter().map(|r| r.track))),
+                Arc::new(Float32Array::from_iter(
+                    b.iter().map(|r| r.velocity.map(|v| v[0])),
+                )),
+                Arc::new(Float32Array::from_iter(
+                    b.iter().map(|r| r.velocity.map(|v| v[1])),
+                )),
             ],
         )
         .map_err(|source| DatasetError::Arrow {
@@ -444,6 +512,9 @@ impl DatasetWriter {
         })?;
         self.write_table("boxes.parquet", boxes)?;
         let f = &self.frames;
+        let pose = |k: usize| -> ArrayRef {
+            Arc::new(Float64Array::from_iter_values(f.iter().map(|r| r.pose[k])))
+        };
         let frames = RecordBatch::try_new(
             frames_schema(),
             vec![
@@ -458,6 +529,14 @@ impl DatasetWriter {
                 Arc::new(UInt32Array::from_iter_values(
                     f.iter().map(|r| r.num_removed),
                 )),
+                Arc::new(UInt32Array::from_iter_values(f.iter().map(|r| r.segment))),
+                pose(0),
+                pose(1),
+                pose(2),
+                pose(3),
+                pose(4),
+                pose(5),
+                pose(6),
             ],
         )
         .map_err(|source| DatasetError::Arrow {

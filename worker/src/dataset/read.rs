@@ -7,7 +7,9 @@
 use std::fs::File;
 use std::path::{Path, PathBuf};
 
-use arrow_array::{Array, Float32Array, Int64Array, RecordBatch, StringArray, UInt32Array};
+use arrow_array::{
+    Array, Float32Array, Float64Array, Int64Array, RecordBatch, StringArray, UInt32Array,
+};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 
 use super::{BoxRow, CandidateRow, FrameRow};
@@ -49,6 +51,19 @@ pub fn column<'a, T: 'static>(
         .ok_or_else(|| read_err(path, format!("no column {name} of the expected type")))
 }
 
+/// Column `name` of `b` where the dataset has it (a column later versions added), or why its
+/// type is wrong.
+fn optional<'a, T: 'static>(
+    b: &'a RecordBatch,
+    name: &str,
+    path: &Path,
+) -> Result<Option<&'a T>, ReadError> {
+    match b.column_by_name(name) {
+        None => Ok(None),
+        Some(_) => column(b, name, path).map(Some),
+    }
+}
+
 /// `frames.parquet`, in file order.
 pub fn read_frames(dir: &Path) -> Result<Vec<FrameRow>, ReadError> {
     let path = dir.join("frames.parquet");
@@ -59,6 +74,14 @@ pub fn read_frames(dir: &Path) -> Result<Vec<FrameRow>, ReadError> {
         let np = column::<UInt32Array>(&b, "num_points", &path)?;
         let nl = column::<UInt32Array>(&b, "num_labelled", &path)?;
         let nr = column::<UInt32Array>(&b, "num_removed", &path)?;
+        // Datasets from before tracks have no segments: every sweep is its own.
+        let segment = optional::<UInt32Array>(&b, "segment", &path)?;
+        let pose = [
+            "pose_x", "pose_y", "pose_z", "pose_qx", "pose_qy", "pose_qz", "pose_qw",
+        ]
+        .into_iter()
+        .map(|n| optional::<Float64Array>(&b, n, &path))
+        .collect::<Result<Option<Vec<_>>, _>>()?;
         for i in 0..b.num_rows() {
             out.push(FrameRow {
                 frame: frame.value(i),
@@ -66,6 +89,11 @@ pub fn read_frames(dir: &Path) -> Result<Vec<FrameRow>, ReadError> {
                 num_points: np.value(i),
                 num_labelled: nl.value(i),
                 num_removed: nr.value(i),
+                segment: segment.map_or(frame.value(i), |s| s.value(i)),
+                pose: match &pose {
+                    Some(p) => std::array::from_fn(|k| p[k].value(i)),
+                    None => [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0],
+                },
             });
         }
     }
@@ -88,6 +116,11 @@ pub fn read_boxes(dir: &Path) -> Result<Vec<BoxRow>, ReadError> {
         .into_iter()
         .map(f)
         .collect::<Result<_, _>>()?;
+        let track = optional::<UInt32Array>(&b, "track", &path)?;
+        let (vx, vy) = (
+            optional::<Float32Array>(&b, "vx", &path)?,
+            optional::<Float32Array>(&b, "vy", &path)?,
+        );
         for i in 0..b.num_rows() {
             let v = |k: usize| fs[k].value(i);
             out.push(BoxRow {
@@ -101,6 +134,14 @@ pub fn read_boxes(dir: &Path) -> Result<Vec<BoxRow>, ReadError> {
                 num_points: num_points.value(i),
                 camera: camera.value(i).to_string(),
                 bbox: [v(8), v(9), v(10), v(11)],
+                // Before tracks every box was its own object.
+                track: track.map_or(0, |t| t.value(i)),
+                velocity: match (vx, vy) {
+                    (Some(x), Some(y)) if x.is_valid(i) && y.is_valid(i) => {
+                        Some([x.value(i), y.value(i)])
+                    }
+                    _ => None,
+                },
             });
         }
     }

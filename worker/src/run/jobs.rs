@@ -366,10 +366,16 @@ pub fn run_claim(
         }
         (Ok(Ran::Run(summary)), _) => {
             let frames = progress.frames.into_inner().unwrap_or_default();
-            let boxes = frames
-                .iter()
-                .flat_map(|f| f.boxes.iter().cloned())
-                .collect();
+            // The dataset's boxes, not the frames' reports: a track's boxes are refined from
+            // all its sweeps when the run ends, after its frames were reported.
+            let boxes = match crate::dataset::read::read_boxes(&claim.out_dir) {
+                Ok(b) => b,
+                Err(e) => {
+                    let reason = format!("reading the run's boxes back: {e}");
+                    tracing::warn!("failed: {reason}");
+                    return queue.fail(claim, worker, &reason);
+                }
+            };
             let summary = serde_json::to_value(&summary).map_err(|e| QueueError(e.to_string()))?;
             tracing::info!(frames = frames.len(), "succeeded");
             queue.complete(

@@ -25,6 +25,8 @@ use crate::input::cloud::{decode_cloud, Cloud};
 use crate::input::image::{decode_compressed, decode_raw};
 use crate::input::msgs::{self, types, CompressedImage, Image, PointCloud2};
 use crate::plan::Plan;
+use crate::track::ego::EgoParams;
+use crate::track::{Tracker, TrackingSummary};
 use crate::Error;
 
 /// What a run needs besides the config.
@@ -88,6 +90,9 @@ pub struct StageTimes {
     pub project_s: f64,
     pub denoise_s: f64,
     pub boxes_s: f64,
+    /// Tracking: the sweep's static points (worker threads), its registration onto the
+    /// previous sweep and the association (the writing thread).
+    pub track_s: f64,
     pub write_s: f64,
 }
 
@@ -143,6 +148,8 @@ pub struct Summary {
     /// The named detector of a service job (its file is not recorded).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub model: Option<crate::detect::models::ModelRecord>,
+    /// Segments, tracks and refined tracks (`crate::track`).
+    pub tracking: TrackingSummary,
     pub config: Config,
 }
 
@@ -165,6 +172,10 @@ struct FrameResult {
     detect: Duration,
     /// ONNX Runtime's run alone.
     infer: Duration,
+    /// The sweep's static points, for its registration (`None`: tracking is off).
+    statics: Option<Vec<[f32; 3]>>,
+    /// Finding them.
+    track: Duration,
 }
 
 struct Abort(AtomicBool);
@@ -440,6 +451,12 @@ fn process(
     // Per camera, the boxes fusion saw and then those the filter removed.
     labels.candidates.extend(filtered);
     labels.candidates.sort_by_key(|c| c.camera);
+    let t2 = Instant::now();
+    // Here rather than on the writing thread, which registers the sweeps one after another.
+    // A split run's part tracks nothing: the assembly tracks the whole bag.
+    let statics = (cfg.tracking.enabled && plan.window.is_none())
+        .then(|| crate::track::ego::static_points(&cloud.xyz, &EgoParams::default()));
+    let track = t2.elapsed();
     Ok(FrameResult {
         frame: job.frame,
         cloud,
@@ -449,6 +466,8 @@ fn process(
         decode,
         detect,
         infer,
+        statics,
+        track,
     })
 }
 
@@ -690,8 +709,8 @@ struct Totals {
 }
 
 /// The stages timed per frame, as `stage_ms_median` names them.
-const FRAME_STAGES: [&str; 7] = [
-    "decode", "detect", "infer", "project", "denoise", "boxes", "write",
+const FRAME_STAGES: [&str; 8] = [
+    "decode", "detect", "infer", "project", "denoise", "boxes", "track", "write",
 ];
 
 /// The median of `v`; of an even count, the mean of the middle two.
@@ -722,6 +741,7 @@ fn frame_stage_times(
         &mut times.project_s,
         &mut times.denoise_s,
         &mut times.boxes_s,
+        &mut times.track_s,
         &mut times.write_s,
     ]
     .into_iter()
@@ -739,6 +759,7 @@ fn frame_stage_times(
 /// Where the frames of a run go, in order.
 struct Output<'a> {
     writer: DatasetWriter,
+    tracker: Tracker,
     sidecar: Option<SidecarWriter>,
     plan: &'a Plan,
     class_names: &'a [String],
@@ -753,11 +774,23 @@ impl Output<'_> {
     /// Writes the next frame and adds it to the totals: what the progress report says of it.
     fn write(&mut self, res: FrameResult, totals: &mut Totals) -> Result<FrameReport, Error> {
         let (plan, class_names) = (self.plan, self.class_names);
+        let frame = res.frame + self.frame_offset;
+        let tt = Instant::now();
+        let tracks = self.tracker.update(
+            frame,
+            res.cloud.stamp_ns,
+            &res.cloud.xyz,
+            res.statics,
+            &res.labels,
+            class_names,
+        );
+        let track = res.track + tt.elapsed();
         let t = Instant::now();
         let (row, boxes) = self.writer.write_frame(
-            res.frame + self.frame_offset,
+            frame,
             &res.cloud,
             &res.labels,
+            &tracks,
             class_names,
             &self.camera_names,
         )?;
@@ -770,6 +803,7 @@ impl Output<'_> {
             tm.project,
             tm.denoise,
             tm.boxes,
+            track,
             t.elapsed(),
         ]
         .map(|d| d.as_secs_f64() * 1000.0);
@@ -1055,6 +1089,23 @@ pub fn run(
     )?;
     let mut output = Output {
         writer,
+        // A split run's part tracks nothing (each sweep its own track): the assembly tracks
+        // the whole bag from the parts' points and boxes (`split::assemble`).
+        tracker: match &opts.part {
+            None => Tracker::new(
+                &cfg.tracking,
+                cfg.denoise.size_priors,
+                cfg.denoise.method == crate::config::DenoiseMethod::Geometric,
+            ),
+            Some(_) => Tracker::new(
+                &crate::config::TrackingConfig {
+                    enabled: false,
+                    ..cfg.tracking.clone()
+                },
+                cfg.denoise.size_priors,
+                false,
+            ),
+        },
         sidecar,
         plan: &plan,
         class_names: &class_names,
@@ -1089,8 +1140,15 @@ pub fn run(
     let Output {
         mut writer,
         sidecar,
+        tracker,
         ..
     } = output;
+    // Tracks end with the run: their boxes are refined now that all their sweeps are in.
+    let t = Instant::now();
+    let (refined, tracking) = tracker.finish();
+    writer.refine_boxes(&refined);
+    let stage_ms_median = frame_stage_times(&totals.per_frame, &mut totals.times);
+    totals.times.track_s += t.elapsed().as_secs_f64();
     let wall_seconds = wall.elapsed().as_secs_f64();
     let mut summary = Summary {
         bag: bag_path.display().to_string(),
@@ -1108,7 +1166,8 @@ pub fn run(
         objects_per_class: totals.per_class,
         class_names,
         detections_source,
-        stage_ms_median: frame_stage_times(&totals.per_frame, &mut totals.times),
+        stage_ms_median,
+        tracking,
         stage_seconds: totals.times,
         wall_seconds,
         frames_per_second: if wall_seconds > 0.0 {

@@ -12,21 +12,26 @@
 //! its part saw. [`assemble`] checks both from what each part recorded (`part.json`) and
 //! refuses ([`AssembleError::Mismatch`]) otherwise, so that the caller can run the bag whole.
 
-use std::collections::{BTreeMap, HashSet};
+use std::collections::{BTreeMap, HashMap, HashSet};
 use std::fs::File;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
+use arrow_array::{Float32Array, RecordBatch, UInt32Array};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use serde::Deserialize;
 
 use crate::config::Config;
-use crate::dataset::read::{read_boxes, read_candidates, read_frames};
-use crate::dataset::{BoxRow, DatasetWriter};
+use crate::dataset::read::{column, read_boxes, read_candidates, read_frames};
+use crate::dataset::{pose_row, refine_boxes, BoxRow, DatasetWriter, FrameRow};
+use crate::fusion::boxfit::Box3d;
+use crate::fusion::{FrameLabels, Instance};
 use crate::input::bag::Bag;
 use crate::input::msgs::types;
 use crate::plan::part::{ContextMessage, Part, PartRecord, MAX_PARTS, PART_RECORD};
 use crate::run::pipeline::FrameReport;
+use crate::track::ego::EgoParams;
+use crate::track::Tracker;
 
 /// Cuts `bag` into at most `parts` parts of about as many sweeps each. `Err` says why the
 /// bag is labelled whole instead (the caller runs it as one job).
@@ -270,6 +275,118 @@ fn check(records: &[PartRecord]) -> Result<(), AssembleError> {
     Ok(())
 }
 
+/// The tracking of an assembly, a sweep at a time.
+struct Retrack<'a> {
+    tracker: &'a mut Tracker,
+    /// Register the sweeps (tracking on).
+    statics: bool,
+    frames: &'a mut [FrameRow],
+    boxes: &'a mut [BoxRow],
+    frame_at: &'a HashMap<u32, usize>,
+    boxes_of: &'a HashMap<u32, Vec<usize>>,
+    /// The class names met so far: the tracker knows classes by index.
+    names: Vec<String>,
+}
+
+impl Retrack<'_> {
+    /// Tracks sweep `frame` (its rows of `points.parquet` in `batches`), sets its frame row's
+    /// segment and pose and its boxes' tracks, and writes its points with their tracks.
+    fn sweep(
+        &mut self,
+        frame: u32,
+        batches: Vec<RecordBatch>,
+        path: &Path,
+        writer: &mut DatasetWriter,
+    ) -> Result<(), AssembleError> {
+        let &fi = self
+            .frame_at
+            .get(&frame)
+            .ok_or_else(|| part_err(path, format!("frame {frame} is not in frames.parquet")))?;
+        let mut xyz = Vec::new();
+        let mut instance = Vec::new();
+        for b in &batches {
+            let c = |n: &str| column::<Float32Array>(b, n, path);
+            let (x, y, z) = (c("x")?, c("y")?, c("z")?);
+            let id = column::<UInt32Array>(b, "instance", path)?;
+            for i in 0..b.num_rows() {
+                xyz.push([x.value(i), y.value(i), z.value(i)]);
+                instance.push(id.value(i));
+            }
+        }
+        let mut rows: Vec<usize> = self.boxes_of.get(&frame).cloned().unwrap_or_default();
+        rows.sort_by_key(|&i| self.boxes[i].instance);
+        let mut instances = Vec::with_capacity(rows.len());
+        for (k, &i) in rows.iter().enumerate() {
+            let b = &self.boxes[i];
+            if b.instance as usize != k + 1 {
+                return Err(part_err(
+                    path,
+                    format!("frame {frame}: instances are not 1..=n"),
+                ));
+            }
+            let class_id = match self.names.iter().position(|n| *n == b.label) {
+                Some(c) => c,
+                None => {
+                    self.names.push(b.label.clone());
+                    self.names.len() - 1
+                }
+            };
+            instances.push(Instance {
+                id: b.instance,
+                class_id,
+                score: b.score,
+                camera: 0,
+                bbox2d: b.bbox,
+                box3d: Box3d {
+                    center: b.xyz,
+                    length: b.lwh[0],
+                    width: b.lwh[1],
+                    height: b.lwh[2],
+                    yaw: b.yaw,
+                },
+                num_points: b.num_points,
+            });
+        }
+        let labels = FrameLabels {
+            instance,
+            instances,
+            ..Default::default()
+        };
+        let statics = self
+            .statics
+            .then(|| crate::track::ego::static_points(&xyz, &EgoParams::default()));
+        let row = &mut self.frames[fi];
+        let t = self
+            .tracker
+            .update(frame, row.stamp_ns, &xyz, statics, &labels, &self.names);
+        row.segment = t.segment;
+        row.pose = pose_row(&t.pose);
+        for (k, &i) in rows.iter().enumerate() {
+            self.boxes[i].track = t.track[k];
+            self.boxes[i].velocity = t.velocity[k];
+        }
+        for b in batches {
+            let id = column::<UInt32Array>(&b, "instance", path)?;
+            let track: UInt32Array = id
+                .iter()
+                .map(|v| match v {
+                    Some(0) | None => Some(0),
+                    Some(v) => Some(t.track.get(v as usize - 1).copied().unwrap_or(0)),
+                })
+                .collect();
+            let k = b
+                .schema()
+                .index_of("track")
+                .map_err(|e| part_err(path, e))?;
+            let mut cols = b.columns().to_vec();
+            cols[k] = std::sync::Arc::new(track);
+            let b = RecordBatch::try_new(b.schema(), cols).map_err(|e| part_err(path, e))?;
+            writer.write_points(&b)?;
+        }
+        Ok(())
+    }
+}
+
 /// Adds up the parts' summaries: counts summed, skews weighted by matched frames.
 fn merge_summaries(parts: &[serde_json::Value], wall: Duration) -> serde_json::Value {
     use serde_json::Value;
@@ -431,46 +548,104 @@ pub fn assemble(
     })
     .unwrap_or_default();
     let mut writer = DatasetWriter::create(out, true, meta)?;
-    let mut reports = Vec::new();
+    // Tracking runs here, over the whole bag in frame order, as a whole run's writing thread
+    // runs it (the parts track nothing): the same sweeps' points and the same per-sweep boxes
+    // give the same registrations, tracks and refined boxes.
+    let cfg: Config = serde_json::from_value(summaries[0]["config"].clone())
+        .map_err(|e| part_err(&parts[0], format!("summary.json config: {e}")))?;
+    let mut tracker = Tracker::new(
+        &cfg.tracking,
+        cfg.denoise.size_priors,
+        cfg.denoise.method == crate::config::DenoiseMethod::Geometric,
+    );
+    let (mut frames, mut boxes, mut candidates) = (Vec::new(), Vec::new(), Vec::new());
     for (dir, record) in parts.iter().zip(&records) {
-        // Row group by row group: memory stays at one batch however long the bag.
+        let f = read_frames(dir)?;
+        if f.len() != record.frames.len() {
+            return Err(part_err(dir, "frames.parquet and part.json disagree"));
+        }
+        frames.extend(f);
+        boxes.extend(read_boxes(dir)?);
+        candidates.extend(read_candidates(dir)?);
+    }
+    let frame_at: HashMap<u32, usize> = frames
+        .iter()
+        .enumerate()
+        .map(|(i, f)| (f.frame, i))
+        .collect();
+    let mut boxes_of: HashMap<u32, Vec<usize>> = HashMap::new();
+    for (i, b) in boxes.iter().enumerate() {
+        boxes_of.entry(b.frame).or_default().push(i);
+    }
+    let mut retrack = Retrack {
+        tracker: &mut tracker,
+        statics: cfg.tracking.enabled,
+        frames: &mut frames,
+        boxes: &mut boxes,
+        frame_at: &frame_at,
+        boxes_of: &boxes_of,
+        names: Vec::new(),
+    };
+    for dir in parts {
+        // Row group by row group, a sweep at a time: memory stays at one sweep however long
+        // the bag.
         let path = dir.join("points.parquet");
         let file = File::open(&path).map_err(|e| part_err(&path, e))?;
         let reader = ParquetRecordBatchReaderBuilder::try_new(file)
             .and_then(|b| b.build())
             .map_err(|e| part_err(&path, e))?;
+        let mut pending: Vec<RecordBatch> = Vec::new();
+        let mut current: Option<u32> = None;
         for b in reader {
-            writer.write_points(&b.map_err(|e| part_err(&path, e))?)?;
+            let b = b.map_err(|e| part_err(&path, e))?;
+            let fc = column::<UInt32Array>(&b, "frame", &path)?.clone();
+            let mut start = 0;
+            for i in 1..=b.num_rows() {
+                if i < b.num_rows() && fc.value(i) == fc.value(start) {
+                    continue;
+                }
+                let f = fc.value(start);
+                if current != Some(f) {
+                    if let Some(c) = current {
+                        retrack.sweep(c, std::mem::take(&mut pending), &path, &mut writer)?;
+                    }
+                    current = Some(f);
+                }
+                pending.push(b.slice(start, i - start));
+                start = i;
+            }
         }
-        let frames = read_frames(dir)?;
-        let boxes = read_boxes(dir)?;
-        let candidates = read_candidates(dir)?;
-        if frames.len() != record.frames.len() {
-            return Err(part_err(dir, "frames.parquet and part.json disagree"));
+        if let Some(c) = current {
+            retrack.sweep(c, pending, &path, &mut writer)?;
         }
-        let mut by_frame: BTreeMap<u32, Vec<BoxRow>> = BTreeMap::new();
-        for b in &boxes {
-            by_frame.entry(b.frame).or_default().push(b.clone());
-        }
-        for (row, f) in frames.iter().zip(&record.frames) {
-            reports.push(FrameReport {
-                done: reports.len() + 1,
-                total: 0,
-                row: *row,
-                boxes: by_frame.remove(&row.frame).unwrap_or_default(),
-                cameras: f.cameras.clone(),
-                decode: Duration::from_secs_f64(f.decode_ms.max(0.0) / 1e3),
-                detect: Duration::from_secs_f64(f.detect_ms.max(0.0) / 1e3),
-                fuse: Duration::from_secs_f64(f.fuse_ms.max(0.0) / 1e3),
-            });
-        }
-        writer.push_rows(frames, boxes, candidates);
     }
+    let (refined, tracking) = tracker.finish();
+    refine_boxes(&mut boxes, &refined);
+    let mut by_frame: BTreeMap<u32, Vec<BoxRow>> = BTreeMap::new();
+    for b in &boxes {
+        by_frame.entry(b.frame).or_default().push(b.clone());
+    }
+    let mut reports = Vec::new();
+    let part_frames = records.iter().flat_map(|r| &r.frames);
+    for (row, f) in frames.iter().zip(part_frames) {
+        reports.push(FrameReport {
+            done: reports.len() + 1,
+            total: 0,
+            row: *row,
+            boxes: by_frame.remove(&row.frame).unwrap_or_default(),
+            cameras: f.cameras.clone(),
+            decode: Duration::from_secs_f64(f.decode_ms.max(0.0) / 1e3),
+            detect: Duration::from_secs_f64(f.detect_ms.max(0.0) / 1e3),
+            fuse: Duration::from_secs_f64(f.fuse_ms.max(0.0) / 1e3),
+        });
+    }
+    writer.push_rows(frames, boxes, candidates);
     let total = reports.len();
     for r in &mut reports {
         r.total = total;
     }
     let mut summary = merge_summaries(&summaries, wall);
+    summary["tracking"] = serde_json::to_value(&tracking).unwrap_or_default();
     summary["output"] = serde_json::Value::from(out.display().to_string());
     summary["bag"] = serde_json::Value::from(bag.display().to_string());
     writer.finish(&summary)?;

@@ -34,6 +34,10 @@ pub struct EgoParams {
     pub min_overlap: f32,
     /// Fewer static voxels than this in either sweep is no basis for a registration.
     pub min_points: usize,
+    /// The iterations pair at most this many of the current sweep's points (evenly spread
+    /// over the sweep); the overlap is measured on all of them. Six unknowns need far fewer,
+    /// and the pairing is the registration's whole cost.
+    pub max_source_points: usize,
 }
 
 impl Default for EgoParams {
@@ -47,6 +51,7 @@ impl Default for EgoParams {
             max_iterations: 200,
             min_overlap: 0.5,
             min_points: 200,
+            max_source_points: 4000,
         }
     }
 }
@@ -217,17 +222,25 @@ pub fn register(
             points: (prev.len(), cur.len()),
         };
     }
-    let grid = Grid::new(prev, prm.start_distance.max(prm.voxel));
+    // Cells as large as the search distance: a query looks at 27 cells whatever the distance,
+    // and the grid is made again, smaller, as the distance shrinks.
+    let cell = |d: f64| (d as f32).max(prm.voxel);
     let mut motion = initial;
     let mut distance = prm.start_distance as f64;
+    let mut grid = Grid::new(prev, cell(distance));
     let end = prm.end_distance as f64;
+    let stride = cur.len().div_ceil(prm.max_source_points.max(1)).max(1);
+    let sample: Vec<[f32; 3]> = cur.iter().step_by(stride).copied().collect();
     let mut iterations = 0;
-    let (mut src, mut dst) = (Vec::with_capacity(cur.len()), Vec::with_capacity(cur.len()));
+    let (mut src, mut dst) = (
+        Vec::with_capacity(sample.len()),
+        Vec::with_capacity(sample.len()),
+    );
     while iterations < prm.max_iterations {
         iterations += 1;
         src.clear();
         dst.clear();
-        for p in cur {
+        for p in &sample {
             let q = apply(&motion, p);
             if let Some((j, _)) = grid.nearest(&q, distance) {
                 let t = &prev[j as usize];
@@ -240,6 +253,7 @@ pub fn register(
         };
         motion = step * motion;
         let small = step.translation.vector.norm() < 1e-4 && step.rotation.angle() < 1e-5;
+        let before = distance;
         if small {
             if distance <= end {
                 break;
@@ -249,6 +263,12 @@ pub fn register(
         } else if iterations % 10 == 0 {
             distance = (distance * 0.5).max(end);
         }
+        if distance != before {
+            grid = Grid::new(prev, cell(distance));
+        }
+    }
+    if distance != end {
+        grid = Grid::new(prev, cell(end));
     }
     let (mut matched, mut sum2) = (0usize, 0.0f64);
     for p in cur {

@@ -1,4 +1,9 @@
-//! Objects through time. So far the sweeps' own ego motion ([`ego`]), on which tracking
-//! across sweeps (issue 19) is to build; nothing of the run calls it yet.
+//! Objects through time: the sweeps' own ego motion ([`ego`]), tracks across sweeps
+//! ([`tracker`]) and each track's boxes refined from all its sweeps ([`refine`]).
 
 pub mod ego;
+mod refine;
+mod tracker;
+
+pub use refine::Refined;
+pub use tracker::{FrameTracks, Tracker, TrackingSummary};
