@@ -67,6 +67,7 @@ const SQLITE_MIGRATIONS: &[(&str, &str)] = embedded!("sqlite":
     "20261212000004_parts.sql",
     "20261218000001_detectors.sql",
     "20261218000002_job_model.sql",
+    "20261222000001_tracks.sql",
 );
 
 const POSTGRES_MIGRATIONS: &[(&str, &str)] = embedded!("postgres":
@@ -76,6 +77,7 @@ const POSTGRES_MIGRATIONS: &[(&str, &str)] = embedded!("postgres":
     "20261212000004_parts.sql",
     "20261218000001_detectors.sql",
     "20261218000002_job_model.sql",
+    "20261222000001_tracks.sql",
 );
 
 /// Embedded migrations as sqlx reads a directory of `VERSION_DESCRIPTION.sql` files.
@@ -333,6 +335,12 @@ pub struct Box3 {
     pub y1: f64,
     pub x2: f64,
     pub y2: f64,
+    /// The object's track, unique over the bag (0: labelled before tracks).
+    pub track: i64,
+    /// Velocity over the ground in the sweep's LiDAR frame, m/s; null until the track was
+    /// seen twice.
+    pub vx: Option<f64>,
+    pub vy: Option<f64>,
 }
 
 /// Progress of a running job: frames done of total, and the rate so far.
@@ -1600,7 +1608,7 @@ impl Store {
                 .await?;
         }
         for b in &r.boxes {
-            sqlx::query("INSERT INTO boxes (job_id, frame, instance, label, score, x, y, z, length, width, height, yaw, num_points, camera, x1, y1, x2, y2) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16, $17, $18)")
+            sqlx::query("INSERT INTO boxes (job_id, frame, instance, label, score, x, y, z, length, width, height, yaw, num_points, camera, x1, y1, x2, y2, track, vx, vy) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16, $17, $18, $19, $20, $21)")
                 .bind(id)
                 .bind(b.frame as i64)
                 .bind(b.instance as i64)
@@ -1619,6 +1627,9 @@ impl Store {
                 .bind(b.bbox[1] as f64)
                 .bind(b.bbox[2] as f64)
                 .bind(b.bbox[3] as f64)
+                .bind(b.track as i64)
+                .bind(b.velocity.map(|v| v[0] as f64))
+                .bind(b.velocity.map(|v| v[1] as f64))
                 .execute(&mut *tx)
                 .await?;
         }
@@ -1698,6 +1709,17 @@ impl Store {
         )))
     }
 
+    /// The boxes of one track of a job, in frame order.
+    pub async fn track(&self, job: &str, track: i64) -> Result<Vec<Box3>, StoreError> {
+        let boxes =
+            sqlx::query("SELECT * FROM boxes WHERE job_id = $1 AND track = $2 ORDER BY frame")
+                .bind(job)
+                .bind(track)
+                .fetch_all(&self.pool)
+                .await?;
+        Ok(boxes.iter().map(box_from_row).collect())
+    }
+
     // ---- metrics ----
 
     pub async fn job_counts(&self) -> Result<Vec<(String, i64)>, StoreError> {
@@ -1770,6 +1792,9 @@ fn box_from_row(r: &AnyRow) -> Box3 {
         y1: r.get("y1"),
         x2: r.get("x2"),
         y2: r.get("y2"),
+        track: r.get("track"),
+        vx: r.get("vx"),
+        vy: r.get("vy"),
     }
 }
 

@@ -348,6 +348,34 @@ try {
   await page.waitForSelector('#viewer[data-state="ready"][data-frame="0"]');
   check("← steps back to frame 0", (await page.evaluate(() => location.hash)).endsWith(`/frames/0`));
 
+  // ------------------------------------------------------------ a track across frames
+  // A drive's job (TRACK_JOB): its longest track (TRACK_ID), first seen in TRACK_FRAME.
+  if (process.env.TRACK_JOB) {
+    const tj = encodeURIComponent(process.env.TRACK_JOB);
+    const tid = process.env.TRACK_ID;
+    const tf = process.env.TRACK_FRAME;
+    await page.goto(`${base}/#/jobs/${tj}/frames/${tf}`);
+    await page.waitForSelector(`#viewer[data-state="ready"][data-frame="${tf}"]`);
+    await page.selectOption("#colour-by", "track");
+    await page.waitForSelector(`#viewer[data-state="ready"][data-frame="${tf}"] g.box3d[data-track="${tid}"]`);
+    const colourOf = () => page.evaluate((t) => getComputedStyle(document.querySelector(`g.box3d[data-track="${t}"]`)).color, tid);
+    const firstColour = await colourOf();
+    await page.click(`button.track-link[data-track="${tid}"]`);
+    await page.waitForSelector(`#track-panel[data-state="ready"][data-track="${tid}"]`);
+    const listed = await page.evaluate(() =>
+      [...document.querySelectorAll("#track-panel tbody tr")].map((r) => ({ frame: Number(r.dataset.frame), size: [r.dataset.length, r.dataset.width, r.dataset.height].join(" ") })),
+    );
+    results.track = { id: Number(tid), frames: listed.map((r) => r.frame), sizes: [...new Set(listed.map((r) => r.size))] };
+    check("a track's boxes are listed across its frames, with one size", listed.length >= 2 && results.track.sizes.length === 1, results.track);
+    await shot("track");
+    // Its last frame, from the list: the same track, the same colour.
+    const last = listed[listed.length - 1].frame;
+    await page.click(`#track-panel tbody tr[data-frame="${last}"] a`);
+    await page.waitForSelector(`#viewer[data-state="ready"][data-frame="${last}"] g.box3d[data-track="${tid}"]`);
+    const lastColour = await colourOf();
+    check("a track keeps its colour from frame to frame", firstColour === lastColour && firstColour !== "", { firstColour, lastColour, last });
+  }
+
   // ------------------------------------------------------------ datasets
   await page.goto(`${base}/#/datasets`);
   await page.waitForSelector("#datasets p, #datasets table");

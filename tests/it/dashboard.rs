@@ -105,6 +105,14 @@ fn the_dashboard_in_a_real_browser() {
         .iter()
         .any(|t| t["name"] == MARKUP_TOPIC));
     let markup_job = s.create_job(b["id"].as_str().unwrap(), json!({ "lidar": MARKUP_LIDAR }));
+    // A drive: kitti_raw_seq20's objects are tracked over its 20 sweeps. The track seen in
+    // the most frames, for the browser to follow.
+    let r = s.upload_file(
+        &bag("kitti_raw_seq20").join("kitti_raw_seq20.mcap"),
+        "seq20",
+    );
+    assert_eq!(r.status, 201, "{}", String::from_utf8_lossy(&r.body));
+    let drive = s.create_job(r.json()["id"].as_str().unwrap(), json!({}));
     let j = s.wait_final(&nocalib, Duration::from_secs(120));
     assert_eq!(j["state"], "failed", "{j}");
     let nocalib_error = j["error"].as_str().unwrap().to_string();
@@ -112,6 +120,27 @@ fn the_dashboard_in_a_real_browser() {
     let j = s.wait_final(&markup_job, Duration::from_secs(120));
     assert_eq!(j["state"], "failed", "{j}");
     assert!(j["error"].as_str().unwrap().contains(MARKUP_LIDAR), "{j}");
+
+    let j = s.wait_final(&drive, Duration::from_secs(300));
+    assert_eq!(j["state"], "succeeded", "{j}");
+    let mut seen: std::collections::BTreeMap<i64, Vec<i64>> = Default::default();
+    for f in 0..20 {
+        let fr = s.get(&format!("/api/v1/jobs/{drive}/frames/{f}")).json();
+        for b in fr["boxes"].as_array().unwrap() {
+            seen.entry(b["track"].as_i64().unwrap())
+                .or_default()
+                .push(f);
+        }
+    }
+    let (track, track_frames) = seen
+        .iter()
+        .max_by_key(|(t, f)| (f.len(), -**t))
+        .map(|(t, f)| (*t, f.clone()))
+        .unwrap();
+    assert!(
+        track_frames.len() >= 5,
+        "no track over five sweeps: {seen:?}"
+    );
 
     // The browser.
     let artefacts = root().join("target/dashboard-screenshots");
@@ -124,6 +153,9 @@ fn the_dashboard_in_a_real_browser() {
         .current_dir(root())
         .env("CHROMIUM", &chromium)
         .env("KITTI_DEV", bag("kitti_dev"))
+        .env("TRACK_JOB", &drive)
+        .env("TRACK_ID", track.to_string())
+        .env("TRACK_FRAME", track_frames[0].to_string())
         .output()
         .expect("run node tests/browser/dashboard.mjs");
     let stdout = String::from_utf8_lossy(&out.stdout);
@@ -149,6 +181,8 @@ fn the_dashboard_in_a_real_browser() {
         "the job's progress bar moved to done by itself",
         "the page was not reloaded",
         "→ steps to frame 1",
+        "a track's boxes are listed across its frames, with one size",
+        "a track keeps its colour from frame to frame",
         "no request left this server",
     ] {
         assert!(
@@ -166,6 +200,7 @@ fn the_dashboard_in_a_real_browser() {
         "job",
         "frame-0",
         "frame-1",
+        "track",
         "datasets",
     ] {
         assert!(
@@ -173,6 +208,23 @@ fn the_dashboard_in_a_real_browser() {
             "no screenshot {png}.png"
         );
     }
+
+    // The track the browser listed is the job store's.
+    let listed: Vec<i64> = res["track"]["frames"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|f| f.as_i64().unwrap())
+        .collect();
+    assert_eq!(listed, track_frames, "track {track}");
+    let api = s
+        .get(&format!("/api/v1/jobs/{drive}/tracks/{track}"))
+        .json();
+    assert_eq!(api["boxes"].as_array().unwrap().len(), track_frames.len());
+    assert_eq!(
+        s.get(&format!("/api/v1/jobs/{drive}/tracks/999999")).status,
+        404
+    );
 
     // Both failed jobs showed their errors in full, markup as text.
     let shown: Vec<(&str, &str)> = res["failed"]

@@ -19,3 +19,8 @@ export function classColor(name) {
   for (const ch of String(name)) hash = (hash * 31 + ch.codePointAt(0)) >>> 0;
   return `hsl(${hash % 360}, 75%, 62%)`;
 }
+
+/** One colour per track: hues a golden angle apart, so that tracks with near ids differ. */
+export function trackColor(track) {
+  return `hsl(${Math.round((track * 137.508) % 360)}, 80%, 60%)`;
+}

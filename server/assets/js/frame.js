@@ -3,11 +3,19 @@
 // with the 3D boxes and their heading. ← → step through frames, Home / End jump.
 
 import { api, loadImage } from "./api.js";
-import { classColor, UNLABELLED, UNLABELLED_BEV } from "./colors.js";
+import { classColor, trackColor, UNLABELLED, UNLABELLED_BEV } from "./colors.js";
 import { clear, fmtInt, fmtNum, h, s, shortId } from "./dom.js";
 
 const BEV_SIZE = 760; // CSS pixels of the bird's-eye view
 const RANGES = [0, 20, 40, 80, 120]; // half the side in m around the sensor, 0 = fit the boxes
+
+// Boxes coloured by their class or by their track (the same object the same colour in every
+// frame); points keep their class colour.
+let colourBy = "class";
+
+function boxColor(b) {
+  return colourBy === "track" && b.track > 0 ? trackColor(b.track) : classColor(b.label);
+}
 
 function colorOf(labels, k) {
   return k === 0 ? null : classColor(labels[k - 1]);
@@ -86,7 +94,7 @@ function cameraPanel(view, cam, boxes, loads) {
   const svg = s("svg", { class: "cam-boxes", viewBox: `0 0 ${W} ${H}`, preserveAspectRatio: "none", "data-camera": cam.name });
   const mine = boxes.filter((b) => b.camera === cam.name);
   for (const b of mine) {
-    const color = classColor(b.label);
+    const color = boxColor(b);
     const g = s("g", { class: "box2d", "data-instance": b.instance, "data-label": b.label, style: { color } });
     g.append(
       rect2d(b, { class: "box2d-rect" }),
@@ -188,7 +196,7 @@ function bevPanel(view, rangeChoice) {
   // Ego: the sensor, facing forward (up).
   svg.append(s("path", { class: "ego", d: `M${ex},${ey - 9} L${ex - 6},${ey + 6} L${ex + 6},${ey + 6} Z` }));
   for (const bx of view.boxes) {
-    const color = classColor(bx.label);
+    const color = boxColor(bx);
     const pts = footprint(bx).map(([x, y]) => toPx(x, y));
     const [cx, cy] = toPx(bx.x, bx.y);
     const front = toPx(bx.x + Math.cos(bx.yaw) * bx.length * 0.5, bx.y + Math.sin(bx.yaw) * bx.length * 0.5);
@@ -196,11 +204,11 @@ function bevPanel(view, rangeChoice) {
     svg.append(
       s(
         "g",
-        { class: "box3d", "data-instance": bx.instance, "data-label": bx.label, "data-x": bx.x, "data-y": bx.y, "data-yaw": bx.yaw, style: { color } },
+        { class: "box3d", "data-instance": bx.instance, "data-track": bx.track, "data-label": bx.label, "data-x": bx.x, "data-y": bx.y, "data-yaw": bx.yaw, style: { color } },
         s("polygon", { class: "box3d-footprint", points: pts.map((p) => p.map((v) => v.toFixed(2)).join(",")).join(" "), fill: "none", stroke: "currentColor" }),
         s("line", { class: "heading", x1: cx.toFixed(2), y1: cy.toFixed(2), x2: tip[0].toFixed(2), y2: tip[1].toFixed(2), stroke: "currentColor" }),
         s("circle", { class: "front", cx: front[0].toFixed(2), cy: front[1].toFixed(2), r: 2.5, fill: "currentColor" }),
-        s("title", {}, `${bx.label} #${bx.instance}: ${fmtNum(bx.length, 1)} × ${fmtNum(bx.width, 1)} × ${fmtNum(bx.height, 1)} m at (${fmtNum(bx.x, 1)}, ${fmtNum(bx.y, 1)}), heading ${fmtNum((bx.yaw * 180) / Math.PI, 0)}°, ${fmtInt(bx.num_points)} points`),
+        s("title", {}, `${bx.label} #${bx.instance} (track ${bx.track}): ${fmtNum(bx.length, 1)} × ${fmtNum(bx.width, 1)} × ${fmtNum(bx.height, 1)} m at (${fmtNum(bx.x, 1)}, ${fmtNum(bx.y, 1)}), heading ${fmtNum((bx.yaw * 180) / Math.PI, 0)}°, ${fmtInt(bx.num_points)} points`),
       ),
     );
   }
@@ -210,22 +218,23 @@ function bevPanel(view, rangeChoice) {
   return h("div", {}, wrap, h("p", { class: "muted scale" }, `${2 * R} m across · rings every ${ring} m around the sensor · x forward (up), y left · a dot marks each box's front`));
 }
 
-/** The frame's objects as a table beside the view from above. */
-function objectTable(view) {
+/** The frame's objects as a table beside the view from above; a track's button shows it. */
+function objectTable(view, onTrack) {
   if (!view.boxes.length) return h("p", { class: "muted" }, "No objects in this frame.");
   return h(
     "table",
     { class: "objects" },
-    h("thead", {}, h("tr", {}, ["#", "class", "score", "x, y, z (m)", "l × w × h (m)", "heading", "points", "camera"].map((c) => h("th", {}, c)))),
+    h("thead", {}, h("tr", {}, ["#", "track", "class", "score", "x, y, z (m)", "l × w × h (m)", "heading", "points", "camera"].map((c) => h("th", {}, c)))),
     h(
       "tbody",
       {},
       view.boxes.map((b) =>
         h(
           "tr",
-          { "data-instance": b.instance },
+          { "data-instance": b.instance, "data-track": b.track },
           h("td", { class: "num" }, String(b.instance)),
-          h("td", {}, h("i", { class: "swatch", style: { background: classColor(b.label) } }), b.label),
+          h("td", { class: "num" }, b.track > 0 ? h("button", { class: "link track-link", "data-track": b.track, title: "this track across frames", onclick: () => onTrack(b.track) }, String(b.track)) : "–"),
+          h("td", {}, h("i", { class: "swatch", style: { background: boxColor(b) } }), b.label),
           h("td", { class: "num" }, fmtNum(b.score, 2)),
           h("td", { class: "num" }, `${fmtNum(b.x)}, ${fmtNum(b.y)}, ${fmtNum(b.z)}`),
           h("td", { class: "num" }, `${fmtNum(b.length)} × ${fmtNum(b.width)} × ${fmtNum(b.height)}`),
@@ -269,11 +278,60 @@ export function framePage(jobId, startFrame) {
     { id: "bev-range", "aria-label": "bird's-eye range" },
     RANGES.map((r) => h("option", { value: r }, r === 0 ? "fit the boxes" : `±${r} m around the sensor`)),
   );
+  const colourSel = h(
+    "select",
+    { id: "colour-by", "aria-label": "colour boxes by" },
+    h("option", { value: "class" }, "class"),
+    h("option", { value: "track" }, "track"),
+  );
+  colourSel.value = colourBy;
   const body = h("div", { class: "frame-body", id: "viewer" });
+  // One track across the frames, from the job store.
+  const trackPanel = h("section", { class: "track-panel", id: "track-panel" });
+  async function showTrack(t) {
+    trackPanel.dataset.state = "loading";
+    let tr;
+    try {
+      tr = await api(`/api/v1/jobs/${enc}/tracks/${t}`);
+    } catch (e) {
+      clear(trackPanel).append(h("p", { class: "error" }, e.message));
+      trackPanel.dataset.state = "error";
+      return;
+    }
+    const speed = (b) => (b.vx === null || b.vx === undefined ? "–" : fmtNum(Math.hypot(b.vx, b.vy), 1));
+    clear(trackPanel).append(
+      h("h3", {}, h("i", { class: "swatch", style: { background: trackColor(t) } }), `Track ${t}`, h("span", { class: "muted" }, ` · ${tr.boxes.length} frames · ${tr.boxes[0].label}`)),
+      h(
+        "table",
+        { class: "objects track-boxes" },
+        h("thead", {}, h("tr", {}, ["frame", "#", "x, y, z (m)", "l × w × h (m)", "heading", "speed (m/s)", "points"].map((c) => h("th", {}, c)))),
+        h(
+          "tbody",
+          {},
+          tr.boxes.map((b) =>
+            h(
+              "tr",
+              { "data-frame": b.frame, "data-length": b.length, "data-width": b.width, "data-height": b.height },
+              h("td", { class: "num" }, h("a", { href: `#/jobs/${enc}/frames/${b.frame}`, onclick: (e) => { e.preventDefault(); show(b.frame); } }, String(b.frame))),
+              h("td", { class: "num" }, String(b.instance)),
+              h("td", { class: "num" }, `${fmtNum(b.x)}, ${fmtNum(b.y)}, ${fmtNum(b.z)}`),
+              h("td", { class: "num" }, `${fmtNum(b.length)} × ${fmtNum(b.width)} × ${fmtNum(b.height)}`),
+              h("td", { class: "num" }, `${fmtNum((b.yaw * 180) / Math.PI, 0)}°`),
+              h("td", { class: "num" }, speed(b)),
+              h("td", { class: "num" }, fmtInt(b.num_points)),
+            ),
+          ),
+        ),
+      ),
+    );
+    trackPanel.dataset.state = "ready";
+    trackPanel.dataset.track = String(t);
+  }
   main.append(
     h("p", { class: "crumbs" }, h("a", { href: "#/jobs" }, "Jobs"), " / ", h("a", { href: `#/jobs/${enc}` }, shortId(jobId)), " / frames"),
-    h("div", { class: "frame-bar" }, prev, title, input, next, counts, h("label", { class: "muted" }, "range ", rangeSel), timing, h("span", { class: "muted hint" }, "← → step · Home End")),
+    h("div", { class: "frame-bar" }, prev, title, input, next, counts, h("label", { class: "muted" }, "range ", rangeSel), h("label", { class: "muted" }, "colour ", colourSel), timing, h("span", { class: "muted hint" }, "← → step · Home End")),
     body,
+    trackPanel,
   );
 
   function fetchView(f) {
@@ -320,7 +378,7 @@ export function framePage(jobId, startFrame) {
       "section",
       { class: "bev" },
       h("h3", {}, "From above ", h("span", { class: "muted" }, `${fmtInt(view.bev.count)} of ${fmtInt(view.bev.total)} points (unlabelled thinned to one per ${view.bev.cell_m} m)`)),
-      h("div", { class: "bev-row" }, bevPanel(view, range), h("div", { class: "bev-side" }, h("h3", {}, "Objects"), objectTable(view))),
+      h("div", { class: "bev-row" }, bevPanel(view, range), h("div", { class: "bev-side" }, h("h3", {}, "Objects"), objectTable(view, showTrack))),
     );
     clear(body).append(legend(view), cams, bev);
     await Promise.all(loads);
@@ -347,6 +405,10 @@ export function framePage(jobId, startFrame) {
   });
   rangeSel.addEventListener("change", () => {
     range = Number(rangeSel.value);
+    show(frame);
+  });
+  colourSel.addEventListener("change", () => {
+    colourBy = colourSel.value;
     show(frame);
   });
   const onKey = (e) => {

@@ -1,4 +1,5 @@
-//! A job's results: per-frame statistics, one frame with its boxes, the dataset's files.
+//! A job's results: per-frame statistics, one frame with its boxes, one track's boxes across
+//! frames, the dataset's files.
 
 use axum::body::Body;
 use axum::extract::{Path, State};
@@ -50,6 +51,29 @@ pub(crate) async fn job_frame(
         .await?
         .ok_or_else(|| ApiError::not_found(format!("job {id} has no frame {frame}")))?;
     Ok(Json(FrameDetail { frame, boxes }))
+}
+
+#[derive(Serialize, ToSchema)]
+pub(crate) struct TrackDetail {
+    track: i64,
+    /// Its boxes, one per frame it was seen in, in frame order.
+    boxes: Vec<Box3>,
+}
+
+/// One track of a succeeded job: its boxes across the frames (`track` of the boxes).
+#[utoipa::path(get, path = "/api/v1/jobs/{id}/tracks/{track}", params(("id" = String, Path), ("track" = i64, Path)), responses((status = 200, body = TrackDetail), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody)), tag = "results")]
+pub(crate) async fn job_track(
+    State(s): State<Shared>,
+    Path((id, track)): Path<(String, i64)>,
+) -> Result<Json<TrackDetail>, ApiError> {
+    succeeded(&s, &id).await?;
+    let boxes = s.store.track(&id, track).await?;
+    if boxes.is_empty() {
+        return Err(ApiError::not_found(format!(
+            "job {id} has no track {track}"
+        )));
+    }
+    Ok(Json(TrackDetail { track, boxes }))
 }
 
 pub(crate) async fn succeeded(s: &Shared, id: &str) -> Result<Job, ApiError> {
