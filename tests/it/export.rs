@@ -319,6 +319,85 @@ fn openpcdet_parquet_and_mcap_exports_read_with_numpy_pyarrow_and_rosbags() {
 }
 
 #[test]
+fn kitti_tracking_export_names_every_box_by_frame_and_track() {
+    let dir = scratch("export-tracking");
+    let ds = dir.path().join("ds");
+    let o = lidarlabel(&[
+        "run",
+        bag("kitti_raw_seq20").to_str().unwrap(),
+        "--out",
+        ds.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let out = dir.path().join("tracking");
+    export(&ds, "kitti_tracking", &out);
+    // (frame, track) -> the box, from boxes.parquet.
+    let mut by_track = std::collections::HashMap::new();
+    for b in common::read_table(&ds.join("boxes.parquet")) {
+        let u = |n: &str| {
+            b.column_by_name(n)
+                .unwrap()
+                .as_any()
+                .downcast_ref::<arrow_array::UInt32Array>()
+                .unwrap()
+                .clone()
+        };
+        let f = |n: &str| {
+            b.column_by_name(n)
+                .unwrap()
+                .as_any()
+                .downcast_ref::<arrow_array::Float32Array>()
+                .unwrap()
+                .clone()
+        };
+        let (frame, track, x, y, z) = (u("frame"), u("track"), f("x"), f("y"), f("z"));
+        for i in 0..b.num_rows() {
+            let old = by_track.insert(
+                (frame.value(i), track.value(i)),
+                [x.value(i), y.value(i), z.value(i)],
+            );
+            assert!(old.is_none(), "two boxes of one track in one frame");
+        }
+    }
+    let (r0, tr) = calib(&out.join("training/calib/0000.txt"));
+    let text = std::fs::read_to_string(out.join("training/label_02/0000.txt")).unwrap();
+    let mut tracks = std::collections::HashSet::new();
+    let mut lines = 0;
+    for line in text.lines() {
+        let v: Vec<&str> = line.split_whitespace().collect();
+        assert_eq!(v.len(), 18, "{line}");
+        let n = |i: usize| v[i].parse::<f64>().unwrap();
+        let (frame, track) = (v[0].parse::<u32>().unwrap(), v[1].parse::<u32>().unwrap());
+        let want = by_track
+            .get(&(frame, track))
+            .unwrap_or_else(|| panic!("{line}: no box of track {track} in frame {frame}"));
+        let (xyz, _, _) =
+            kitti_to_lidar([n(13), n(14), n(15)], [n(10), n(11), n(12)], n(16), r0, tr);
+        for k in 0..3 {
+            assert!((xyz[k] - want[k] as f64).abs() < 1e-3, "{line} vs {want:?}");
+        }
+        tracks.insert(track);
+        lines += 1;
+    }
+    // Cars, trucks and a bus, all mapped to KITTI classes; a drive's tracks span frames.
+    assert!(
+        lines as f64 >= 0.9 * by_track.len() as f64,
+        "{lines} of {}",
+        by_track.len()
+    );
+    assert!(tracks.len() < lines, "no track is seen in two frames");
+    for sub in ["velodyne/0000", "image_02/0000"] {
+        let n = std::fs::read_dir(out.join("training").join(sub))
+            .unwrap()
+            .count();
+        assert_eq!(n, 20, "{sub}");
+    }
+    let sets = std::fs::read_to_string(out.join("ImageSets/train.txt")).unwrap()
+        + &std::fs::read_to_string(out.join("ImageSets/val.txt")).unwrap();
+    assert_eq!(sets, "0000\n");
+}
+
+#[test]
 fn export_refuses_unknown_formats_and_missing_inputs() {
     let dir = scratch("export-bad");
     let o = lidarlabel(&[

@@ -80,7 +80,7 @@ pub struct Dataset {
     pub frames: u64,
     pub train_frames: u64,
     pub val_frames: u64,
-    /// Export formats: kitti, openpcdet, parquet, mcap.
+    /// Export formats: kitti, kitti_tracking, openpcdet, parquet, mcap.
     pub formats: Vec<String>,
     pub created_at: String,
 }
@@ -121,7 +121,7 @@ async fn dataset_from_row(store: &Store, r: &sqlx::any::AnyRow) -> Result<Datase
         frames: train + val,
         train_frames: train,
         val_frames: val,
-        formats: ["kitti", "openpcdet", "parquet", "mcap"]
+        formats: ["kitti", "kitti_tracking", "openpcdet", "parquet", "mcap"]
             .map(String::from)
             .to_vec(),
         created_at: time::OffsetDateTime::from_unix_timestamp_nanos(created as i128 * 1_000_000)
@@ -335,7 +335,7 @@ pub async fn get_dataset(
 
 #[derive(Debug, Deserialize, IntoParams)]
 pub struct ExportQuery {
-    /// kitti, openpcdet, parquet or mcap
+    /// kitti, kitti_tracking, openpcdet, parquet or mcap
     format: String,
 }
 

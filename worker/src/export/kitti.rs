@@ -1,5 +1,7 @@
 //! KITTI object layout: `training/{velodyne,label_2,calib,image_2}/NNNNNN.*` and
-//! `ImageSets/{train,val}.txt`.
+//! `ImageSets/{train,val}.txt`; and KITTI's tracking layout, one sequence per job:
+//! `training/{velodyne,image_02}/SSSS/NNNNNN.*`, `training/label_02/SSSS.txt` (each line the
+//! object line with its frame and track in front), `training/calib/SSSS.txt`.
 //!
 //! Labels are written as the exact inverse of what OpenPCDet and MMDetection3D do when they
 //! read KITTI (`boxes3d_kitti_camera_to_lidar`: location to LiDAR through the calib, z += h/2,
@@ -211,6 +213,83 @@ pub fn export(req: &Request, sink: &mut dyn Sink) -> Result<Stats, ExportError> 
     let (train, val) = image_sets(&sets);
     sink.put("ImageSets/train.txt", train.as_bytes())?;
     sink.put("ImageSets/val.txt", val.as_bytes())?;
+    stats.files += 2;
+    Ok(stats)
+}
+
+/// The KITTI tracking layout: each job a sequence (`SSSS`, in the request's job order), its
+/// frames numbered from 0, one calib per sequence (its first frame's), and
+/// `ImageSets/{train,val}.txt` listing the sequences by the subset of their first frame (KITTI
+/// splits tracking data by sequence: a split by job keeps it).
+pub fn export_tracking(req: &Request, sink: &mut dyn Sink) -> Result<Stats, ExportError> {
+    let mut stats = Stats::default();
+    let mut sets = Vec::with_capacity(req.jobs.len());
+    for (seq, job) in req.jobs.iter().enumerate() {
+        let jb = JobBag::open(job)?;
+        let cam = jb.camera(&job.job, req.reference_camera.as_deref())?;
+        let cam_name = jb.plan.cameras[cam].name.clone();
+        let imu = imu_to_velo(&jb);
+        let mut labels = String::new();
+        let mut reader = FrameReader::open(&job.job, &job.dir)?;
+        let mut first = true;
+        while let Some(fd) = reader.next_frame()? {
+            let calib = jb.calib(&job.job, fd.frame, cam)?;
+            if first {
+                sink.put(
+                    &format!("training/calib/{seq:04}.txt"),
+                    calib_text(&calib, imu).as_bytes(),
+                )?;
+                stats.files += 1;
+                first = false;
+            }
+            let mut bin = Vec::with_capacity(fd.xyzi.len() * 16);
+            for p in fd.xyzi.iter().filter(|p| p.iter().all(|v| v.is_finite())) {
+                for v in p {
+                    bin.extend_from_slice(&v.to_le_bytes());
+                }
+            }
+            sink.put(
+                &format!("training/velodyne/{seq:04}/{:06}.bin", fd.frame),
+                &bin,
+            )?;
+            for (kind, b) in mapped_boxes(&req.classes, &fd.boxes) {
+                let _ = writeln!(
+                    labels,
+                    "{} {} {}",
+                    fd.frame,
+                    b.track,
+                    label_line(&kind, b, &calib, &cam_name)
+                );
+                stats.objects += 1;
+            }
+            stats.frames += 1;
+            stats.files += 1;
+        }
+        sink.put(
+            &format!("training/label_02/{seq:04}.txt"),
+            labels.as_bytes(),
+        )?;
+        stats.files += 1;
+        let cams: HashSet<usize> = [cam].into();
+        jb.images(&job.job, &cams, |frame, _, img| {
+            let png = super::encode_png(&img)?;
+            sink.put(&format!("training/image_02/{seq:04}/{frame:06}.png"), &png)?;
+            stats.files += 1;
+            Ok(())
+        })?;
+        sets.push((
+            seq as u64,
+            job.subsets.first().copied().unwrap_or(super::Subset::Train),
+        ));
+    }
+    let (train, val) = image_sets(&sets);
+    let four = |s: String| {
+        s.lines()
+            .map(|l| format!("{:04}\n", l.parse::<u64>().unwrap_or(0)))
+            .collect::<String>()
+    };
+    sink.put("ImageSets/train.txt", four(train).as_bytes())?;
+    sink.put("ImageSets/val.txt", four(val).as_bytes())?;
     stats.files += 2;
     Ok(stats)
 }

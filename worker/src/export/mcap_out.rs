@@ -267,6 +267,28 @@ fn class_color(i: usize) -> Color {
     Color { r, g, b, a: 0.5 }
 }
 
+/// A track's colour: hues a golden angle apart, so that tracks with near ids differ.
+fn track_color(track: u32) -> Color {
+    let h = (track as f32 * 137.507_77).rem_euclid(360.0) / 60.0;
+    let x = 1.0 - (h % 2.0 - 1.0).abs();
+    let (r, g, b) = match h as u32 {
+        0 => (1.0, x, 0.0),
+        1 => (x, 1.0, 0.0),
+        2 => (0.0, 1.0, x),
+        3 => (0.0, x, 1.0),
+        4 => (x, 0.0, 1.0),
+        _ => (1.0, 0.0, x),
+    };
+    // Saturation 0.7, value 0.95: bright on Foxglove's dark background.
+    let f = |c: f32| 0.95 * (1.0 - 0.7 * (1.0 - c));
+    Color {
+        r: f(r),
+        g: f(g),
+        b: f(b),
+        a: 0.5,
+    }
+}
+
 /// The cloud with `label` and `instance` appended to every point (4-byte aligned).
 pub fn labelled_cloud(msg: &PointCloud2, label: &[u16], instance: &[u32]) -> PointCloud2 {
     let ps = msg.point_step as usize;
@@ -512,7 +534,11 @@ pub fn export(req: &Request, sink: &mut dyn Sink) -> Result<Stats, ExportError> 
                 let mut markers = vec![marker(&h, "", 0, CUBE, DELETEALL)];
                 for b in &fd.boxes {
                     let ci = class_index.get(b.label.as_str()).copied().unwrap_or(0) as usize;
-                    let mut mk = marker(&h, &b.label, b.instance as i32, CUBE, 0);
+                    // The track names the marker and colours it, so that Foxglove and RViz
+                    // keep one object's box one colour from sweep to sweep (datasets from
+                    // before tracks: the instance and the class colour).
+                    let id = if b.track > 0 { b.track } else { b.instance } as i32;
+                    let mut mk = marker(&h, &b.label, id, CUBE, 0);
                     let half = b.yaw as f64 / 2.0;
                     mk.pose = Pose {
                         position: Point {
@@ -532,15 +558,13 @@ pub fn export(req: &Request, sink: &mut dyn Sink) -> Result<Stats, ExportError> 
                         y: b.lwh[1] as f64,
                         z: b.lwh[2] as f64,
                     };
-                    mk.color = class_color(ci);
+                    mk.color = if b.track > 0 {
+                        track_color(b.track)
+                    } else {
+                        class_color(ci)
+                    };
                     markers.push(mk);
-                    let mut t = marker(
-                        &h,
-                        &format!("{}_text", b.label),
-                        b.instance as i32,
-                        TEXT_VIEW_FACING,
-                        0,
-                    );
+                    let mut t = marker(&h, &format!("{}_text", b.label), id, TEXT_VIEW_FACING, 0);
                     t.pose.position = Point {
                         x: b.xyz[0] as f64,
                         y: b.xyz[1] as f64,
@@ -551,7 +575,7 @@ pub fn export(req: &Request, sink: &mut dyn Sink) -> Result<Stats, ExportError> 
                         y: 0.0,
                         z: 0.6,
                     };
-                    t.text = format!("{} {:.2}", b.label, b.score);
+                    t.text = format!("{} #{} {:.2}", b.label, b.track, b.score);
                     markers.push(t);
                 }
                 let mbytes = msgs::encode(&MarkerArray { markers });

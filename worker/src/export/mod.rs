@@ -26,7 +26,7 @@ use crate::plan::{plan, Plan};
 
 #[derive(Debug, thiserror::Error)]
 pub enum ExportError {
-    #[error("unknown export format '{0}' (kitti, openpcdet, parquet, mcap)")]
+    #[error("unknown export format '{0}' (kitti, kitti_tracking, openpcdet, parquet, mcap)")]
     UnknownFormat(String),
     #[error("export {path}: {message}")]
     Io { path: String, message: String },
@@ -52,6 +52,8 @@ pub enum ExportError {
 #[serde(rename_all = "snake_case")]
 pub enum Format {
     Kitti,
+    /// KITTI's tracking layout (`label_02/SSSS.txt` with frame and track).
+    KittiTracking,
     Openpcdet,
     Parquet,
     Mcap,
@@ -62,6 +64,7 @@ impl std::str::FromStr for Format {
     fn from_str(s: &str) -> Result<Self, ExportError> {
         match s {
             "kitti" => Ok(Format::Kitti),
+            "kitti_tracking" => Ok(Format::KittiTracking),
             "openpcdet" => Ok(Format::Openpcdet),
             "parquet" => Ok(Format::Parquet),
             "mcap" => Ok(Format::Mcap),
@@ -539,6 +542,7 @@ pub fn mcap_class_list(req: &Request) -> Result<Vec<String>, ExportError> {
 pub fn export(req: &Request, sink: &mut dyn Sink) -> Result<Stats, ExportError> {
     match req.format {
         Format::Kitti => kitti::export(req, sink),
+        Format::KittiTracking => kitti::export_tracking(req, sink),
         Format::Openpcdet => openpcdet::export(req, sink),
         Format::Parquet => export_parquet(req, sink),
         Format::Mcap => mcap_out::export(req, sink),
@@ -655,6 +659,8 @@ mod tests {
             num_points: 5,
             camera: "c".into(),
             bbox: [0.0, 0.0, 1.0, 1.0],
+            track: instance,
+            velocity: None,
         }
     }
 
