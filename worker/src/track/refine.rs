@@ -2,11 +2,15 @@
 //! length sits on the class prior, and the same parked car gets another size every sweep.
 //!
 //! - A **static** object's points from every sweep, in the segment's frame (ego motion by
-//!   ICP), are fitted once, in the sweep where it had the most points (its sensor position is
-//!   the one the L-shape fit grows away from): that fit gives the track's size and heading.
+//!   ICP), give its heading (the L-shape of all of them, in the sweep that saw most) and its
+//!   extents (1st to 99th percentile along and across); its size is the larger of those and
+//!   the median of the sweeps' own sizes, which hold the prior their fusion chose where a
+//!   sweep saw little. An aggregate over 1.5 × every sweep's own size is leakage stacked up:
+//!   the sweeps' sizes are pooled instead, as a moving object's are.
 //! - A **moving** object's points cannot be stacked without its own motion, so its size is
 //!   pooled from the sweeps' fits (the upper quartile of length and width: a partial view only
-//!   ever shortens a face; the median height), and its heading is its direction of motion.
+//!   ever shortens a face; the median height), and its heading is its direction of motion
+//!   above 2 m/s, unless most of a box-shaped object's sweeps fitted it across that direction.
 //! - Either way each sweep's box keeps the faces that sweep saw (it grows or shrinks away
 //!   from the sensor to the track's size).
 
@@ -103,20 +107,50 @@ pub(crate) fn refine_track(
     priors: SizePriors,
 ) -> (Vec<Refined>, bool) {
     let v = fitted_velocity(obs);
-    let prior = size_prior(majority(obs), priors);
+    // A box-shaped class (a vehicle) is longer than wide: its longer extent in any sweep is
+    // its length, whatever heading that sweep's fit took (far away, a sweep's fit flips).
+    let boxy = size_prior(majority(obs), priors).is_some_and(|p| !p.compact);
     if v.norm() < STATIC_SPEED {
-        if let Some(r) = refine_static(obs, points, prior) {
+        if let Some(r) = refine_static(obs, points, boxy) {
             return (r, false);
         }
     }
-    (refine_moving(obs, &v), true)
+    // A direction of motion across the heading most of a box-shaped object's sweeps fitted is
+    // the centres' wander (a far object, a view that changed, a centre grown to the prior),
+    // not its motion.
+    let across = obs
+        .iter()
+        .filter(|o| {
+            let h = o.pose.rotation.inverse() * v;
+            let (l, _) = extents_along(&o.box3d, h.y.atan2(h.x));
+            l != o.box3d.length
+        })
+        .count();
+    let use_motion = !(boxy && 2 * across > obs.len());
+    (refine_moving(obs, &v, use_motion, boxy), true)
 }
 
-fn refine_static(
-    obs: &[Obs],
-    points: &[[f32; 3]],
-    prior: Option<crate::fusion::boxfit::SizePrior>,
-) -> Option<Vec<Refined>> {
+/// Extents as (length, width): for a box-shaped class the longer one is the length.
+fn oriented((l, w): (f32, f32), boxy: bool) -> (f32, f32) {
+    if boxy {
+        (l.max(w), l.min(w))
+    } else {
+        (l, w)
+    }
+}
+
+/// The extent of `v` between its 1st and 99th percentile: a few stray returns of one sweep
+/// (the edge of a neighbour, a mirror) do not widen what all the sweeps saw.
+fn trimmed(mut v: Vec<f32>) -> (f32, f32) {
+    v.sort_by(f32::total_cmp);
+    let k = v.len() / 100;
+    (v[k], v[v.len() - 1 - k])
+}
+
+fn refine_static(obs: &[Obs], points: &[[f32; 3]], boxy: bool) -> Option<Vec<Refined>> {
+    if points.len() < 10 {
+        return None;
+    }
     let r = obs.iter().max_by_key(|o| o.num_points)?;
     let inv = r.pose.inverse();
     let local: Vec<[f32; 3]> = points
@@ -126,43 +160,76 @@ fn refine_static(
             [q.x as f32, q.y as f32, q.z as f32]
         })
         .collect();
-    let ground = r.box3d.center[2] - r.box3d.height / 2.0;
-    let b = fit_lshape(&local, prior, Some(ground));
-    // An aggregate far over the class's size is the sweeps' leakage (or an ego drift) stacked
-    // up, not the object: keep the sweeps' own boxes, pooled as a moving object's are.
-    if let Some(p) = prior {
-        if b.length > 1.5 * p.length.max(r.box3d.length)
-            || b.width > 1.5 * p.width.max(r.box3d.width)
-        {
-            return None;
-        }
+    // The heading from the L-shape of everything the sweeps saw, in the sweep that saw most;
+    // no prior: the extents are what was seen, and the sweeps' boxes already hold the prior
+    // their fusion chose (by the vehicle's height, which the class name alone does not give).
+    let b = fit_lshape(&local, None, None);
+    let yaw_r = b.yaw as f64;
+    let (s, c) = (yaw_r.sin() as f32, yaw_r.cos() as f32);
+    let (along, across) = oriented(trimmed_extents(&local, c, s), boxy);
+    // The length axis: the aggregate's longer extent, for a box-shaped class.
+    let yaw_r = if boxy && along != trimmed_extents(&local, c, s).0 {
+        yaw_r + std::f64::consts::FRAC_PI_2
+    } else {
+        yaw_r
+    };
+    // The sweeps' own sizes along the same axes, pooled: a sweep grown to the class prior
+    // where it saw little.
+    let own: Vec<(f32, f32)> = obs
+        .iter()
+        .map(|o| {
+            let yaw = yaw_r + yaw_of(&r.pose) - yaw_of(&o.pose);
+            oriented(extents_along(&o.box3d, yaw), boxy)
+        })
+        .collect();
+    let med_l = quantile(own.iter().map(|e| e.0).collect(), 0.5);
+    let med_w = quantile(own.iter().map(|e| e.1).collect(), 0.5);
+    let max_l = own.iter().map(|e| e.0).fold(0.0, f32::max);
+    let max_w = own.iter().map(|e| e.1).fold(0.0, f32::max);
+    // Far over every sweep's own size is the sweeps' leakage (or an ego drift) stacked up,
+    // not the object: keep the sweeps' boxes, pooled as a moving object's are.
+    if along > 1.5 * max_l || across > 1.5 * max_w {
+        return None;
     }
-    let yaw = b.yaw as f64 + yaw_of(&r.pose);
+    let (length, width) = (along.max(med_l), across.max(med_w));
+    let height = quantile(obs.iter().map(|o| o.box3d.height).collect(), 0.5);
+    let yaw = yaw_r + yaw_of(&r.pose);
     // Each sweep's box keeps the faces that sweep saw, rather than the one box carried through
     // the chained ego poses: their error adds up over the sweeps (a few cm a sweep), the faces
     // a sweep saw are where its own points put them.
     Some(
         obs.iter()
             .map(|o| Refined {
-                box3d: anchor(&o.box3d, yaw - yaw_of(&o.pose), b.length, b.width, b.height),
+                box3d: anchor(&o.box3d, yaw - yaw_of(&o.pose), length, width, height),
                 velocity: [0.0, 0.0],
             })
             .collect(),
     )
 }
 
+/// The trimmed extents of `pts` along the axis (c, s) and across it.
+fn trimmed_extents(pts: &[[f32; 3]], c: f32, s: f32) -> (f32, f32) {
+    let (u0, u1) = trimmed(pts.iter().map(|p| p[0] * c + p[1] * s).collect());
+    let (v0, v1) = trimmed(pts.iter().map(|p| -p[0] * s + p[1] * c).collect());
+    (u1 - u0, v1 - v0)
+}
+
+/// A box's extents along heading `yaw` and across it (its length and width, swapped when its
+/// own heading is across `yaw`).
+fn extents_along(b: &Box3d, yaw: f64) -> (f32, f32) {
+    let d = (yaw - b.yaw as f64).rem_euclid(std::f64::consts::PI);
+    if d > std::f64::consts::FRAC_PI_4 && d < 3.0 * std::f64::consts::FRAC_PI_4 {
+        (b.width, b.length)
+    } else {
+        (b.length, b.width)
+    }
+}
+
 /// `own` (a sweep's box, sensor at the origin) with the track's heading `yaw` and size: its
 /// extents along and across `yaw` grow (or shrink) to the track's away from the sensor, so
 /// that the faces in view stay where they are; its bottom stays.
 fn anchor(own: &Box3d, yaw: f64, length: f32, width: f32, height: f32) -> Box3d {
-    // The sweep's length axis is across the track's heading: its extents swap.
-    let d = (yaw - own.yaw as f64).rem_euclid(std::f64::consts::PI);
-    let across = d > std::f64::consts::FRAC_PI_4 && d < 3.0 * std::f64::consts::FRAC_PI_4;
-    let (l, w) = if across {
-        (own.width, own.length)
-    } else {
-        (own.length, own.width)
-    };
+    let (l, w) = extents_along(own, yaw);
     let (s, c) = (yaw.sin() as f32, yaw.cos() as f32);
     let (u, n) = ([c, s], [-s, c]);
     let along = own.center[0] * u[0] + own.center[1] * u[1];
@@ -183,8 +250,8 @@ fn anchor(own: &Box3d, yaw: f64, length: f32, width: f32, height: f32) -> Box3d 
     }
 }
 
-fn refine_moving(obs: &[Obs], v: &Vector3<f64>) -> Vec<Refined> {
-    let moving = v.norm() >= HEADING_SPEED;
+fn refine_moving(obs: &[Obs], v: &Vector3<f64>, use_motion: bool, boxy: bool) -> Vec<Refined> {
+    let moving = use_motion && v.norm() >= HEADING_SPEED;
     // Each sweep's heading (its motion, or its own fit), and its extents along and across it.
     let per: Vec<(f64, Vector3<f64>)> = obs
         .iter()
@@ -201,14 +268,7 @@ fn refine_moving(obs: &[Obs], v: &Vector3<f64>) -> Vec<Refined> {
     let extents: Vec<(f32, f32)> = obs
         .iter()
         .zip(&per)
-        .map(|(o, &(yaw, _))| {
-            let d = (yaw - o.box3d.yaw as f64).rem_euclid(std::f64::consts::PI);
-            if d > std::f64::consts::FRAC_PI_4 && d < 3.0 * std::f64::consts::FRAC_PI_4 {
-                (o.box3d.width, o.box3d.length)
-            } else {
-                (o.box3d.length, o.box3d.width)
-            }
-        })
+        .map(|(o, &(yaw, _))| oriented(extents_along(&o.box3d, yaw), boxy))
         .collect();
     let length = quantile(extents.iter().map(|e| e.0).collect(), 0.75);
     let width = quantile(extents.iter().map(|e| e.1).collect(), 0.75);
