@@ -7,7 +7,7 @@
 //! The ground is left out because it is the same plane under every pose along the road: it
 //! pins height, roll and pitch but lets ICP slide forward freely, and it is most of a sweep.
 
-use std::collections::HashMap;
+use rustc_hash::FxHashMap;
 
 use nalgebra::{Isometry3, Matrix3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
 
@@ -48,10 +48,10 @@ impl Default for EgoParams {
             voxel: 0.3,
             start_distance: 2.0,
             end_distance: 0.3,
-            max_iterations: 200,
+            max_iterations: 150,
             min_overlap: 0.5,
             min_points: 200,
-            max_source_points: 4000,
+            max_source_points: 800,
         }
     }
 }
@@ -109,7 +109,7 @@ pub fn static_points(xyz: &[[f32; 3]], prm: &EgoParams) -> Vec<[f32; 3]> {
     // One real return per voxel, not the voxel's centroid: centroids of two sweeps sit on the
     // same grid, and below a voxel's length of motion ICP then locks onto the grid (on
     // kitti_raw_seq20 some pairs came out at 0.10 m between pairs at 0.25 m).
-    let mut voxels: HashMap<[i32; 3], u32> = HashMap::new();
+    let mut voxels: FxHashMap<[i32; 3], u32> = FxHashMap::default();
     for &i in &near {
         let p = &xyz[i as usize];
         if height(p) < prm.min_height {
@@ -129,51 +129,84 @@ fn apply(m: &Motion, p: &[f32; 3]) -> Vector3<f64> {
     (m * Point3::new(p[0] as f64, p[1] as f64, p[2] as f64)).coords
 }
 
-/// A grid over the previous sweep's points for nearest-neighbour queries.
+/// The side of the neighbour grid's cells, m: a query looks at its own cell and the 26 around
+/// it first, which holds its nearest neighbour whenever that is nearer than a cell.
+const CELL: f32 = 0.5;
+
+fn cell_key(k: [i32; 3]) -> u64 {
+    let m = |v: i32| (v as u64) & 0x1F_FFFF;
+    (m(k[0]) << 42) | (m(k[1]) << 21) | m(k[2])
+}
+
+/// A grid over the previous sweep's points for nearest-neighbour queries: each cell's points
+/// a range of one index array (no allocation per cell), cells found through an Fx hash (the
+/// standard hasher's SipHash was most of a query's time).
 struct Grid<'a> {
     points: &'a [[f32; 3]],
-    cell: f32,
-    cells: HashMap<[i32; 3], Vec<u32>>,
+    cells: FxHashMap<u64, (u32, u32)>,
+    order: Vec<u32>,
 }
 
 impl<'a> Grid<'a> {
-    fn new(points: &'a [[f32; 3]], cell: f32) -> Grid<'a> {
-        let mut cells: HashMap<[i32; 3], Vec<u32>> = HashMap::new();
-        for (i, p) in points.iter().enumerate() {
-            cells
-                .entry(p.map(|v| (v / cell).floor() as i32))
-                .or_default()
-                .push(i as u32);
+    fn new(points: &'a [[f32; 3]]) -> Grid<'a> {
+        let mut keyed: Vec<(u64, u32)> = points
+            .iter()
+            .enumerate()
+            .map(|(i, p)| (cell_key(p.map(|v| (v / CELL).floor() as i32)), i as u32))
+            .collect();
+        keyed.sort_unstable();
+        let mut cells = FxHashMap::default();
+        let mut start = 0;
+        while start < keyed.len() {
+            let mut end = start + 1;
+            while end < keyed.len() && keyed[end].0 == keyed[start].0 {
+                end += 1;
+            }
+            cells.insert(keyed[start].0, (start as u32, end as u32));
+            start = end;
         }
         Grid {
             points,
-            cell,
             cells,
+            order: keyed.into_iter().map(|k| k.1).collect(),
         }
     }
 
-    /// The nearest point within `max` of `q`, and its squared distance.
+    /// The nearest point within `max` of `q`, and its squared distance: the cells ring by
+    /// ring outwards, until a ring cannot hold anything nearer than what was found.
     fn nearest(&self, q: &Vector3<f64>, max: f64) -> Option<(u32, f64)> {
-        let reach = (max / self.cell as f64).ceil() as i32;
-        let k = [q.x, q.y, q.z].map(|v| (v / self.cell as f64).floor() as i32);
+        let c = CELL as f64;
+        let reach = (max / c).ceil() as i32;
+        let k = [q.x, q.y, q.z].map(|v| (v / c).floor() as i32);
         let mut best: Option<(u32, f64)> = None;
         let max2 = max * max;
-        for dx in -reach..=reach {
-            for dy in -reach..=reach {
-                for dz in -reach..=reach {
-                    let Some(ids) = self.cells.get(&[k[0] + dx, k[1] + dy, k[2] + dz]) else {
-                        continue;
-                    };
-                    for &j in ids {
-                        let p = &self.points[j as usize];
-                        let d2 = (p[0] as f64 - q.x).powi(2)
-                            + (p[1] as f64 - q.y).powi(2)
-                            + (p[2] as f64 - q.z).powi(2);
-                        if d2 <= max2 && best.is_none_or(|(_, b)| d2 < b) {
-                            best = Some((j, d2));
+        for r in 0..=reach {
+            for dx in -r..=r {
+                for dy in -r..=r {
+                    // Only the shell of ring r: its faces in z, every z on its sides.
+                    let side = dx.abs() == r || dy.abs() == r;
+                    let mut dz = -r;
+                    while dz <= r {
+                        if let Some(&(a, b)) =
+                            self.cells.get(&cell_key([k[0] + dx, k[1] + dy, k[2] + dz]))
+                        {
+                            for &j in &self.order[a as usize..b as usize] {
+                                let p = &self.points[j as usize];
+                                let d2 = (p[0] as f64 - q.x).powi(2)
+                                    + (p[1] as f64 - q.y).powi(2)
+                                    + (p[2] as f64 - q.z).powi(2);
+                                if d2 <= max2 && best.is_none_or(|(_, b)| d2 < b) {
+                                    best = Some((j, d2));
+                                }
+                            }
                         }
+                        dz += if side || dz == r { 1 } else { 2 * r };
                     }
                 }
+            }
+            // Every point of the rings beyond is at least r cells away.
+            if best.is_some_and(|(_, d2)| d2 <= (r as f64 * c).powi(2)) {
+                break;
             }
         }
         best
@@ -222,25 +255,33 @@ pub fn register(
             points: (prev.len(), cur.len()),
         };
     }
-    // Cells as large as the search distance: a query looks at 27 cells whatever the distance,
-    // and the grid is made again, smaller, as the distance shrinks.
-    let cell = |d: f64| (d as f32).max(prm.voxel);
+    let grid = Grid::new(prev);
     let mut motion = initial;
     let mut distance = prm.start_distance as f64;
-    let mut grid = Grid::new(prev, cell(distance));
     let end = prm.end_distance as f64;
-    let stride = cur.len().div_ceil(prm.max_source_points.max(1)).max(1);
-    let sample: Vec<[f32; 3]> = cur.iter().step_by(stride).copied().collect();
+    // Fewer points while the search is wide: the first iterations only bring the sweeps
+    // roughly together, and a point with no partner near looks through the most cells.
+    let sample = |n: usize| -> Vec<[f32; 3]> {
+        let stride = cur.len().div_ceil(n.max(1)).max(1);
+        cur.iter().step_by(stride).copied().collect()
+    };
+    let (coarse, fine) = (
+        sample(prm.max_source_points / 4),
+        sample(prm.max_source_points),
+    );
     let mut iterations = 0;
+    let mut at_level = 0;
     let (mut src, mut dst) = (
-        Vec::with_capacity(sample.len()),
-        Vec::with_capacity(sample.len()),
+        Vec::with_capacity(fine.len()),
+        Vec::with_capacity(fine.len()),
     );
     while iterations < prm.max_iterations {
         iterations += 1;
+        at_level += 1;
         src.clear();
         dst.clear();
-        for p in &sample {
+        let pts = if distance > 2.0 * end { &coarse } else { &fine };
+        for p in pts {
             let q = apply(&motion, p);
             if let Some((j, _)) = grid.nearest(&q, distance) {
                 let t = &prev[j as usize];
@@ -252,23 +293,19 @@ pub fn register(
             break;
         };
         motion = step * motion;
-        let small = step.translation.vector.norm() < 1e-4 && step.rotation.angle() < 1e-5;
-        let before = distance;
-        if small {
-            if distance <= end {
+        let (t, a) = (step.translation.vector.norm(), step.rotation.angle());
+        if distance <= end {
+            // The last distance runs to convergence: along a road point-to-point ICP slides
+            // in small steps, and stopping early leaves the motion short.
+            if t < 1e-4 && a < 1e-5 {
                 break;
             }
-            // Converged at this distance: tighten it, so that fewer wrong pairs pull.
+        } else if (t < 1e-3 && a < 2e-4) || at_level >= 10 {
+            // Converged at this distance (or near enough for a wider one): tighten it, so
+            // that fewer wrong pairs pull.
             distance = (distance * 0.5).max(end);
-        } else if iterations % 10 == 0 {
-            distance = (distance * 0.5).max(end);
+            at_level = 0;
         }
-        if distance != before {
-            grid = Grid::new(prev, cell(distance));
-        }
-    }
-    if distance != end {
-        grid = Grid::new(prev, cell(end));
     }
     let (mut matched, mut sum2) = (0usize, 0.0f64);
     for p in cur {
