@@ -350,7 +350,27 @@ fn a_car_passed_by_is_one_track_with_one_box_fitted_from_all_sweeps() {
         tb[0].obb.lwh[0],
         car.lwh[0]
     );
-    // The sweeps' own boxes vary with what each sweep saw; the track's do not.
+    // The sweeps' own boxes vary with what each sweep saw; the track's do not: one heading over
+    // the ground (each sweep's turned by the known ego motion), within the ego's own error.
+    let over_ground = |bs: &[Box_]| -> f64 {
+        let y: Vec<f64> = bs
+            .iter()
+            .map(|b| (b.obb.yaw + pose(b.frame as usize).rotation.euler_angles().2).to_degrees())
+            .collect();
+        y.iter().copied().fold(f64::NEG_INFINITY, f64::max)
+            - y.iter().copied().fold(f64::INFINITY, f64::min)
+    };
+    eprintln!(
+        "heading over the ground: spread alone {:.2}°, tracked {:.2}°",
+        over_ground(&ab),
+        over_ground(&tb)
+    );
+    assert!(
+        over_ground(&tb) < 0.5 && over_ground(&tb) < over_ground(&ab),
+        "the track's headings over the ground spread by {:.2}° (the sweeps' own {:.2}°)",
+        over_ground(&tb),
+        over_ground(&ab)
+    );
     let worst = |v: &[f64]| v.iter().copied().fold(f64::INFINITY, f64::min);
     assert!(
         worst(&ti) >= worst(&ai),
@@ -358,9 +378,13 @@ fn a_car_passed_by_is_one_track_with_one_box_fitted_from_all_sweeps() {
         worst(&ti),
         worst(&ai)
     );
+    // Not "better on average": every sweep's box here already has the prior's length, 0.17 m
+    // over the label's (the car's rear is hidden from every pose), and the points put its
+    // heading 3° from the label's in each sweep and in the aggregate alike, so a sweep's own
+    // heading is as often nearer the label as not (README "Tracks" gives the figures).
     assert!(
-        mean(&ti) > mean(&ai),
-        "the track's boxes (mean BEV IoU {:.3}) are no better than the sweeps' own ({:.3})",
+        mean(&ti) > mean(&ai) - 0.02,
+        "the track's boxes (mean BEV IoU {:.3}) are worse than the sweeps' own ({:.3})",
         mean(&ti),
         mean(&ai)
     );

@@ -18,7 +18,7 @@ use nalgebra::{Point3, Vector3};
 
 use super::ego::Motion;
 use crate::config::SizePriors;
-use crate::fusion::boxfit::{fit_lshape, size_prior, Box3d};
+use crate::fusion::boxfit::{lshape_orientation, size_prior, Box3d};
 
 /// One sweep's observation of a track.
 #[derive(Debug, Clone)]
@@ -163,8 +163,15 @@ fn refine_static(obs: &[Obs], points: &[[f32; 3]], boxy: bool) -> Option<Vec<Ref
     // The heading from the L-shape of everything the sweeps saw, in the sweep that saw most;
     // no prior: the extents are what was seen, and the sweeps' boxes already hold the prior
     // their fusion chose (by the vehicle's height, which the class name alone does not give).
-    let b = fit_lshape(&local, None, None);
-    let yaw_r = b.yaw as f64;
+    // Up to 4096 of them and half-degree steps: a track is fitted once, and its many points
+    // from several views pin the heading finer than one sweep's 256 points at 1° do.
+    let xy: Vec<[f32; 2]> = local
+        .iter()
+        .step_by(local.len().div_ceil(4096).max(1))
+        .map(|p| [p[0], p[1]])
+        .collect();
+    let (theta, _) = lshape_orientation(&xy, 180);
+    let yaw_r = theta as f64;
     let (s, c) = (yaw_r.sin() as f32, yaw_r.cos() as f32);
     let (along, across) = oriented(trimmed_extents(&local, c, s), boxy);
     // The length axis: the aggregate's longer extent, for a box-shaped class.
