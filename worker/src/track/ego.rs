@@ -35,7 +35,7 @@ pub struct EgoParams {
     /// Fewer static voxels than this in either sweep is no basis for a registration.
     pub min_points: usize,
     /// The iterations pair at most this many of the current sweep's points (evenly spread
-    /// over the sweep); the overlap is measured on all of them. Six unknowns need far fewer,
+    /// over the sweep); the overlap on a larger sample. Six unknowns need far fewer,
     /// and the pairing is the registration's whole cost.
     pub max_source_points: usize,
 }
@@ -132,6 +132,9 @@ fn apply(m: &Motion, p: &[f32; 3]) -> Vector3<f64> {
 /// The side of the neighbour grid's cells, m: a query looks at its own cell and the 26 around
 /// it first, which holds its nearest neighbour whenever that is nearer than a cell.
 const CELL: f32 = 0.5;
+
+/// How many of the current sweep's points the overlap is measured on.
+const OVERLAP_SAMPLE: usize = 2000;
 
 fn cell_key(k: [i32; 3]) -> u64 {
     let m = |v: i32| (v as u64) & 0x1F_FFFF;
@@ -307,14 +310,17 @@ pub fn register(
             at_level = 0;
         }
     }
+    // The overlap on an even sample of the sweep: a fraction, known to a percent from a few
+    // thousand points, where all of them took a fifth of the registration.
+    let check = sample(OVERLAP_SAMPLE);
     let (mut matched, mut sum2) = (0usize, 0.0f64);
-    for p in cur {
+    for p in &check {
         if let Some((_, d2)) = grid.nearest(&apply(&motion, p), end) {
             matched += 1;
             sum2 += d2;
         }
     }
-    let overlap = matched as f32 / cur.len() as f32;
+    let overlap = matched as f32 / check.len() as f32;
     if overlap < prm.min_overlap {
         return EgoMotion::SceneCut {
             overlap,
