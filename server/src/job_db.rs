@@ -1608,7 +1608,16 @@ impl Store {
                 .await?;
         }
         for b in &r.boxes {
-            sqlx::query("INSERT INTO boxes (job_id, frame, instance, label, score, x, y, z, length, width, height, yaw, num_points, camera, x1, y1, x2, y2, track, vx, vy) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16, $17, $18, $19, $20, $21)")
+            // No NULL is bound, as in `control`: the statement is prepared with its first
+            // binds' types, a NULL f64 goes as float4, and every later box's velocity was
+            // refused ("incorrect binary data format in bind parameter 20"). A box without a
+            // velocity leaves vx, vy NULL.
+            let q = if b.velocity.is_some() {
+                "INSERT INTO boxes (job_id, frame, instance, label, score, x, y, z, length, width, height, yaw, num_points, camera, x1, y1, x2, y2, track, vx, vy) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16, $17, $18, $19, $20, $21)"
+            } else {
+                "INSERT INTO boxes (job_id, frame, instance, label, score, x, y, z, length, width, height, yaw, num_points, camera, x1, y1, x2, y2, track) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16, $17, $18, $19)"
+            };
+            let mut q = sqlx::query(q)
                 .bind(id)
                 .bind(b.frame as i64)
                 .bind(b.instance as i64)
@@ -1627,11 +1636,11 @@ impl Store {
                 .bind(b.bbox[1] as f64)
                 .bind(b.bbox[2] as f64)
                 .bind(b.bbox[3] as f64)
-                .bind(b.track as i64)
-                .bind(b.velocity.map(|v| v[0] as f64))
-                .bind(b.velocity.map(|v| v[1] as f64))
-                .execute(&mut *tx)
-                .await?;
+                .bind(b.track as i64);
+            if let Some(v) = b.velocity {
+                q = q.bind(v[0] as f64).bind(v[1] as f64);
+            }
+            q.execute(&mut *tx).await?;
         }
         tx.commit().await?;
         Ok(true)
