@@ -34,22 +34,28 @@ print(f"  end to end: median {statistics.median(fps):.1f} frames/s, best {fps[-1
 # then the median over the runs; the mean (the sum over frames / frames) beside it.
 # (A build older than the per-frame medians shows only the means.)
 med = lambda k: (f'{statistics.median(r["stage_ms_median"][k] for r in rs):.2f}'
-                 if "stage_ms_median" in rs[0] else "")
+                 if k in rs[0].get("stage_ms_median", {}) else "")
 mean = lambda k: (f'{statistics.median(r["stage_seconds"][k + "_s"] for r in rs) * 1000 / frames:.2f}'
                   if k + "_s" in rs[0]["stage_seconds"] else "")
 print("  | stage | ms/frame, median over frames | mean |")
 print("  |---|---|---|")
 print(f"  | read (bag → queue, one thread) | | {mean('read')} |")
 names = {"decode": "decode (cloud + JPEG)", "infer": "detector: ONNX Runtime run",
-         "detect": "detector: pre/post (letterbox, tiles, decode, NMS)", "write": "write (Parquet)"}
+         "detect": "detector: pre/post (letterbox, tiles, decode, NMS)", "write": "write (Parquet)",
+         "track": "track (static points, registration, association; refinement at the end)"}
 if "infer_s" not in rs[0]["stage_seconds"]:
     # A build older than the split: its `detect` is ONNX Runtime's run and the work around it.
     names["detect"] = "detector: run + pre/post (an older build, not split)"
-for k in ["decode", "infer", "detect", "project", "denoise", "boxes", "write"]:
-    if k == "infer" and "infer_s" not in rs[0]["stage_seconds"]:
+for k in ["decode", "infer", "detect", "project", "denoise", "boxes", "track", "write"]:
+    if k + "_s" not in rs[0]["stage_seconds"]:
+        # A build older than this stage.
         continue
     print(f"  | {names.get(k, k)} | {med(k)} | {mean(k)} |")
 print(f"  | plan + sessions (once per run) | {statistics.median(r['stage_seconds']['plan_s'] for r in rs)*1000:.0f} ms | |")
+if "tracking" in rs[0]:
+    t = rs[0]["tracking"]
+    print(f"  tracks: {t['tracks']} ({t['multi_sweep_tracks']} over several sweeps, longest {t['longest']}), "
+          f"{t['segments']} segment(s), refined {t['refined_static']} static + {t['refined_moving']} moving")
 PY
 [ -z "${BIN:-}" ] || exit 0
 cargo bench -p lidarlabel-worker --bench frame3d -- --noplot 2>/dev/null | grep -E '^[a-z].*|time:'
