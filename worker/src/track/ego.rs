@@ -109,7 +109,8 @@ pub fn static_points(xyz: &[[f32; 3]], prm: &EgoParams) -> Vec<[f32; 3]> {
     // One real return per voxel, not the voxel's centroid: centroids of two sweeps sit on the
     // same grid, and below a voxel's length of motion ICP then locks onto the grid (on
     // kitti_raw_seq20 some pairs came out at 0.10 m between pairs at 0.25 m).
-    let mut voxels: FxHashMap<[i32; 3], u32> = FxHashMap::default();
+    let mut voxels: FxHashMap<[i32; 3], u32> =
+        FxHashMap::with_capacity_and_hasher(near.len() / 8, Default::default());
     for &i in &near {
         let p = &xyz[i as usize];
         if height(p) < prm.min_height {
@@ -283,7 +284,7 @@ pub fn register(
         at_level += 1;
         src.clear();
         dst.clear();
-        let pts = if distance > 2.0 * end { &coarse } else { &fine };
+        let pts = if distance > end { &coarse } else { &fine };
         for p in pts {
             let q = apply(&motion, p);
             if let Some((j, _)) = grid.nearest(&q, distance) {
