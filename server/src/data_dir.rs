@@ -432,11 +432,16 @@ pub fn prepare(
                 .unwrap_or_default()
         }
     };
-    let bag = lidarlabel_worker::Bag::open(&staged.path().join(&root_rel))
-        .map_err(|e| UploadError::Bag(e.to_string()))?;
+    // The message names the bag's files as the upload holds them, never where the server
+    // staged them.
+    let staged_prefix = format!("{}/", staged.path().display());
+    let bad = |e: lidarlabel_worker::BagError| {
+        UploadError::Bag(e.to_string().replace(&staged_prefix, ""))
+    };
+    let bag = lidarlabel_worker::Bag::open(&staged.path().join(&root_rel)).map_err(bad)?;
     let topics = bag
         .topics()
-        .map_err(|e| UploadError::Bag(e.to_string()))?
+        .map_err(bad)?
         .into_iter()
         .map(|t| Topic {
             name: t.name,

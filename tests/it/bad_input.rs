@@ -69,7 +69,12 @@ fn truncated_mcap() {
         let p = dir.path().join(format!("cut{cut}.mcap"));
         std::fs::write(&p, &data[..cut]).unwrap();
         let e = fails(&p, dir.path());
-        assert!(e.contains("MCAP") || e.contains("mcap"), "{e}");
+        // Says so, says where the file ends, and says it once.
+        assert!(
+            e.contains("is truncated") && e.contains(&format!("the file ends at byte {cut}")),
+            "{e}"
+        );
+        assert_eq!(e.matches("the file ends").count(), 1, "{e}");
     }
 }
 
@@ -165,7 +170,7 @@ fn several_clouds_need_a_choice() {
     }
     let e = fails(&p, dir.path());
     assert!(
-        e.contains("--lidar")
+        e.contains("`lidar`")
             && e.contains("/second/points")
             && e.contains("/kitti/velo/pointcloud"),
         "{e}"

@@ -30,7 +30,7 @@ pub struct NewJob {
 
 /// Queue a labelling job of a bag.
 #[utoipa::path(post, path = "/api/v1/jobs", request_body = NewJob,
-    responses((status = 201, body = Job), (status = 400, body = ErrorBody), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody, description = "too many queued jobs"), (status = 422, body = ErrorBody, description = "invalid config: `field` names the field")), tag = "jobs")]
+    responses((status = 201, body = Job), (status = 400, body = ErrorBody), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody, description = "too many queued jobs"), (status = 422, body = ErrorBody, description = "invalid config: `field` names the field; a topic the bag lacks is refused here, listing the bag's topics of its kind")), tag = "jobs")]
 pub(crate) async fn create_job(
     State(s): State<Shared>,
     body: axum::body::Bytes,
@@ -49,6 +49,10 @@ pub(crate) async fn create_job(
     };
     let job = crate::config_check::check(&config)?;
     crate::config_check::check_detector(&job, &s.store.detectors().await?)?;
+    // A bag that is not there is the store's 404 below.
+    if let Some(bag) = s.store.bag(&req.bag).await? {
+        crate::config_check::check_topics(&job, &bag.topics)?;
+    }
     let parts = req.parts.unwrap_or(1);
     let max = lidarlabel_worker::MAX_PARTS as i64;
     if !(1..=max).contains(&parts) {

@@ -200,13 +200,15 @@ fn lidar_topic(cfg: &Config, topics: &[TopicInfo], clouds: &[&TopicInfo]) -> Res
             }
             [one] => one.name.clone(),
             many => {
+                // Config keys, never CLI flags: a job's user reads the same message, and the
+                // CLI's flags carry the keys' names.
                 return Err(Error::Topics(format!(
-                    "the bag has several PointCloud2 topics, choose one with --lidar: {}",
+                    "the bag has several PointCloud2 topics, choose one as `lidar` in the config: {}",
                     many.iter()
                         .map(|t| t.name.as_str())
                         .collect::<Vec<_>>()
                         .join(", ")
-                )))
+                )));
             }
         },
     })
@@ -320,7 +322,7 @@ pub fn plan_part(
             infos[0].name.clone()
         } else {
             return Err(Error::Topics(format!(
-                "no CameraInfo for camera {}: topic {want} is not in the bag (CameraInfo topics: {}); name one with --camera-info {}=TOPIC",
+                "no CameraInfo for camera {}: topic {want} is not in the bag (CameraInfo topics: {}); name one in the config's `camera_info` ({} = TOPIC), or give the camera's calibration",
                 cam.name,
                 list(&infos.iter().map(|t| (*t).clone()).collect::<Vec<_>>()),
                 cam.name

@@ -116,6 +116,34 @@ pub(super) fn linear_messages<E: From<BagError>>(
     Ok(())
 }
 
+/// Where an MCAP file that lacks its closing magic was cut off, `None` for one that has it:
+/// the records from the start, walked by their lengths, to the last one that is whole.
+pub(super) fn cut_off(map: &[u8]) -> Option<String> {
+    let magic = mcap::MAGIC;
+    let n = map.len();
+    if n >= 2 * magic.len() && map.ends_with(magic) {
+        return None;
+    }
+    let mut pos = magic.len().min(n);
+    loop {
+        if n - pos < 9 {
+            break;
+        }
+        let len = u64::from_le_bytes(map[pos + 1..pos + 9].try_into().expect("8 bytes"));
+        if len > (n - pos - 9) as u64 {
+            return Some(format!(
+                "the file ends at byte {n}, inside a record (opcode 0x{:02x}) that starts at byte {pos} and needs {} bytes more; it has no footer or closing magic (an interrupted upload or copy, or a recording that was never closed)",
+                map[pos],
+                len - (n - pos - 9) as u64
+            ));
+        }
+        pos += 9 + len as usize;
+    }
+    Some(format!(
+        "the file ends at byte {n}, after its last whole record (which ends at byte {pos}), with no footer or closing magic (an interrupted upload or copy, or a recording that was never closed)"
+    ))
+}
+
 /// Checks that an MCAP's summary section holds only summary records, each within the section,
 /// before `mcap::Summary::read` parses it: mcap 0.26 reads a chunk record found there as a
 /// chunk and underflows its arithmetic on one whose record runs past the chunk (a panic, found

@@ -59,6 +59,10 @@ pub enum BagError {
     },
     #[error("{path} is not a valid MCAP file: {message}")]
     McapSummary { path: PathBuf, message: String },
+    /// An MCAP file without its closing magic: cut off (an upload or a copy interrupted, a
+    /// recorder that never closed the file).
+    #[error("{path} is truncated: {message}")]
+    McapTruncated { path: PathBuf, message: String },
     #[error("{path} is not a valid MCAP file: {source}")]
     Mcap {
         path: PathBuf,
@@ -254,6 +258,9 @@ impl Bag {
                     // bytes, which the MCAP reader treats as corrupt input (CRCs, bounds),
                     // not UB in our code.
                     let map = unsafe { Mmap::map(&file) }.map_err(io_err(&f))?;
+                    if let Some(message) = mcap_file::cut_off(&map) {
+                        return Err(BagError::McapTruncated { path: f, message });
+                    }
                     plain_summary(&map).map_err(|message| BagError::McapSummary {
                         path: f.clone(),
                         message,
