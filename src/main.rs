@@ -383,6 +383,7 @@ fn export_cmd(a: ExportArgs) -> Result<()> {
                     train_frames: 0,
                     val_frames: 0,
                     formats: vec![],
+                    degraded: None,
                     created_at: String::new(),
                 },
                 (None, Some(d)) => lidarlabel_server::routes::datasets::find(&store, d)
@@ -702,8 +703,26 @@ fn main() -> ExitCode {
     match r {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", said_once(&e));
             ExitCode::FAILURE
         }
     }
+}
+
+/// The error and its causes, each said once: the pipeline's errors already carry their
+/// source's message ("x is not a valid MCAP file: Bad magic number"), so the plain chain
+/// would say it twice.
+fn said_once(e: &anyhow::Error) -> String {
+    let mut out = String::new();
+    for cause in e.chain() {
+        let s = cause.to_string();
+        if out.contains(&s) {
+            continue;
+        }
+        if !out.is_empty() {
+            out.push_str(": ");
+        }
+        out.push_str(&s);
+    }
+    out
 }

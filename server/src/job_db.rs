@@ -68,6 +68,7 @@ const SQLITE_MIGRATIONS: &[(&str, &str)] = embedded!("sqlite":
     "20261218000001_detectors.sql",
     "20261218000002_job_model.sql",
     "20261222000001_tracks.sql",
+    "20261223000001_bag_deleted.sql",
 );
 
 const POSTGRES_MIGRATIONS: &[(&str, &str)] = embedded!("postgres":
@@ -78,6 +79,7 @@ const POSTGRES_MIGRATIONS: &[(&str, &str)] = embedded!("postgres":
     "20261218000001_detectors.sql",
     "20261218000002_job_model.sql",
     "20261222000001_tracks.sql",
+    "20261223000001_bag_deleted.sql",
 );
 
 /// Embedded migrations as sqlx reads a directory of `VERSION_DESCRIPTION.sql` files.
@@ -287,6 +289,9 @@ pub struct Job {
     pub stage_seconds: Option<serde_json::Value>,
     /// Why the job failed.
     pub error: Option<String>,
+    /// What the job lost, when it did: its bag was deleted (`DELETE /api/v1/bags/{id}?force=true`),
+    /// so its exports that need the bag and the frame view's images are unavailable.
+    pub degraded: Option<String>,
     /// Counts of the succeeded run.
     #[schema(value_type = Option<Object>)]
     pub results: Option<serde_json::Value>,
@@ -483,7 +488,17 @@ const HAS_PARTS: &str = "EXISTS (SELECT 1 FROM job_parts p WHERE p.job_id = jobs
 /// A running split job that no worker holds: no part running and no assembler.
 const IDLE_SPLIT: &str = "state = 'running' AND worker IS NULL AND EXISTS (SELECT 1 FROM job_parts p WHERE p.job_id = jobs.id) AND NOT EXISTS (SELECT 1 FROM job_parts p WHERE p.job_id = jobs.id AND p.state = 'running')";
 
-const JOB_COLUMNS: &str = "id, bag_id, config, state, parts, attempts, max_attempts, cancel_requested, frames_done, frames_total, frames_per_second, error, summary, result_dir, created_at, started_at, finished_at, updated_at";
+const JOB_COLUMNS: &str = "id, bag_id, config, state, parts, attempts, max_attempts, cancel_requested, bag_deleted, frames_done, frames_total, frames_per_second, error, summary, result_dir, created_at, started_at, finished_at, updated_at";
+
+/// The export formats that read a job's bag, as a list for messages.
+pub fn needs_bag_formats() -> String {
+    lidarlabel_worker::export::Format::ALL
+        .iter()
+        .filter(|f| f.needs_bag())
+        .map(|f| f.as_str())
+        .collect::<Vec<_>>()
+        .join(", ")
+}
 
 fn job_from_row(r: &AnyRow) -> Job {
     let state: String = r.get("state");
@@ -525,6 +540,13 @@ fn job_from_row(r: &AnyRow) -> Job {
         frames_per_second: r.get("frames_per_second"),
         stage_seconds: summary.as_ref().map(|s| s["stage_seconds"].clone()),
         error: r.get("error"),
+        degraded: (r.get::<i64, _>("bag_deleted") != 0).then(|| {
+            format!(
+                "its bag {} was deleted: the exports that need it ({}) and the frame view's images are unavailable",
+                r.get::<String, _>("bag_id"),
+                needs_bag_formats()
+            )
+        }),
         results,
         created_at: rfc3339(r.get("created_at")),
         started_at: r.get::<Option<i64>, _>("started_at").map(rfc3339),
@@ -770,7 +792,10 @@ impl Store {
     }
 
     /// Deletes a bag's record unless a queued or running job uses it. Returns its path.
-    pub async fn delete_bag(&self, id: &str) -> Result<String, StoreError> {
+    /// Deletes a bag's row. Refused while a queued or running job uses it, and, unless
+    /// `force`, while a succeeded job or a dataset does: their exports that need the bag
+    /// would break. A forced delete marks every job of the bag as having lost it.
+    pub async fn delete_bag(&self, id: &str, force: bool) -> Result<String, StoreError> {
         let mut tx = self.write_tx().await?;
         let q = format!(
             "SELECT path FROM bags WHERE id = $1{}",
@@ -794,6 +819,41 @@ impl Store {
                 "bag {id} is used by {active} queued or running job(s); cancel them first"
             )));
         }
+        let succeeded: Vec<String> = sqlx::query_scalar(
+            "SELECT id FROM jobs WHERE bag_id = $1 AND state = 'succeeded' ORDER BY created_at, id",
+        )
+        .bind(id)
+        .fetch_all(&mut *tx)
+        .await?;
+        if !force && !succeeded.is_empty() {
+            let rows = sqlx::query("SELECT name, jobs FROM datasets ORDER BY created_at, id")
+                .fetch_all(&mut *tx)
+                .await?;
+            let datasets: Vec<String> = rows
+                .iter()
+                .filter(|r| {
+                    let jobs: Vec<String> =
+                        serde_json::from_str(r.get::<&str, _>("jobs")).unwrap_or_default();
+                    jobs.iter().any(|j| succeeded.contains(j))
+                })
+                .map(|r| format!("'{}'", r.get::<String, _>("name")))
+                .collect();
+            let used = if datasets.is_empty() {
+                String::new()
+            } else {
+                format!(" and dataset(s) {}", datasets.join(", "))
+            };
+            return Err(StoreError::Conflict(format!(
+                "bag {id} is used by succeeded job(s) {}{used}: their exports that need the bag ({}) and the frame view's images would be lost; delete with ?force=true to do it anyway (their Parquet and OpenPCDet exports stay)",
+                succeeded.join(", "),
+                needs_bag_formats()
+            )));
+        }
+        sqlx::query("UPDATE jobs SET bag_deleted = 1, updated_at = $1 WHERE bag_id = $2")
+            .bind(now_ms())
+            .bind(id)
+            .execute(&mut *tx)
+            .await?;
         sqlx::query("DELETE FROM bags WHERE id = $1")
             .bind(id)
             .execute(&mut *tx)

@@ -397,6 +397,25 @@ try {
     const body = await dl.body();
     check("its export downloads as a tar", dl.status() === 200 && body.length > 1024 && body.subarray(257, 262).toString() === "ustar", { status: dl.status(), bytes: body.length });
     results.dataset = ds;
+
+    // Its job's bag: refused while the dataset uses it, deleted by force; the job and the
+    // dataset then say what they lost, and only the formats that need no bag are offered.
+    const bagOf = (await (await fetch(`${base}/api/v1/jobs/${jobId}`)).json()).bag;
+    const refused = await fetch(`${base}/api/v1/bags/${bagOf}`, { method: "DELETE" });
+    const forced = await fetch(`${base}/api/v1/bags/${bagOf}?force=true`, { method: "DELETE" });
+    check("a dataset's bag is deleted only with force=true", refused.status === 409 && forced.status === 204, { refused: refused.status, forced: forced.status });
+    await page.goto(`${base}/#/jobs/${encodeURIComponent(jobId)}`);
+    await page.waitForSelector('[data-role="degraded"]');
+    const jobSays = await page.textContent('[data-role="degraded"]');
+    check("the job page says its bag was deleted", jobSays.includes("was deleted"), jobSays);
+    await page.goto(`${base}/#/datasets`);
+    await page.waitForSelector(`table.datasets tr[data-dataset-id="${ds.id}"] .degraded`);
+    const after = await page.evaluate((id) => {
+      const r = document.querySelector(`table.datasets tr[data-dataset-id="${id}"]`);
+      return { says: r.querySelector(".degraded").textContent, formats: [...r.querySelectorAll("a[data-format]")].map((a) => a.dataset.format) };
+    }, ds.id);
+    check("the dataset says so and offers only what exports without the bag", after.says.includes("was deleted") && after.formats.join() === "openpcdet,parquet", after);
+    await shot("datasets-degraded");
   } else {
     check("without a datasets API the page says so", (await page.textContent("#datasets")).includes("no datasets API"));
   }

@@ -104,7 +104,13 @@ fn the_dashboard_in_a_real_browser() {
         .unwrap()
         .iter()
         .any(|t| t["name"] == MARKUP_TOPIC));
-    let markup_job = s.create_job(b["id"].as_str().unwrap(), json!({ "lidar": MARKUP_LIDAR }));
+    // A calibration for a camera the run does not have, named with markup: a topic the bag
+    // lacks in `lidar` would be refused at submission, this fails the run and its error shows.
+    let markup_job = s.create_job(
+        b["id"].as_str().unwrap(),
+        json!({"calibration": {"cameras": [{"topic": MARKUP_LIDAR, "width": 1242, "height": 375,
+            "K": [721.5, 0.0, 609.6, 0.0, 721.5, 172.9, 0.0, 0.0, 1.0]}]}}),
+    );
     // A drive: kitti_raw_seq20's objects are tracked over its 20 sweeps. The track seen in
     // the most frames, for the browser to follow.
     let r = s.upload_file(
@@ -184,6 +190,7 @@ fn the_dashboard_in_a_real_browser() {
         "a track's boxes are listed across its frames, with one size",
         "a track keeps its colour from frame to frame",
         "no request left this server",
+        "the dataset says so and offers only what exports without the bag",
     ] {
         assert!(
             res["checks"]
@@ -499,7 +506,12 @@ fn the_frame_view_is_kitti_000001_projected() {
     assert!(r.json()["error"]["message"].as_str().is_some());
 
     // With the bag deleted the labels still show; the images are gone (410).
-    assert_eq!(s.delete(&format!("/api/v1/bags/{bag_id}")).status, 204);
+    assert_eq!(s.delete(&format!("/api/v1/bags/{bag_id}")).status, 409);
+    assert_eq!(
+        s.delete(&format!("/api/v1/bags/{bag_id}?force=true"))
+            .status,
+        204
+    );
     let restarted = s;
     let v = restarted
         .get(&format!("/api/v1/jobs/{job}/frames/1/view"))

@@ -22,7 +22,8 @@ fn labelled(dir: &Path) {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
 }
 
-fn export(input: &Path, format: &str, out: &Path) {
+/// Runs the export; what it printed.
+fn export(input: &Path, format: &str, out: &Path) -> String {
     let o = lidarlabel(&[
         "export",
         "--input",
@@ -33,6 +34,11 @@ fn export(input: &Path, format: &str, out: &Path) {
         out.to_str().unwrap(),
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    format!(
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    )
 }
 
 fn python(kind: &str, dir: &Path) -> Value {
@@ -204,7 +210,9 @@ fn openpcdet_parquet_and_mcap_exports_read_with_numpy_pyarrow_and_rosbags() {
         .contains("CLASS_NAMES"));
 
     let pq = dir.path().join("pq");
-    export(&ds, "parquet", &pq);
+    let said = export(&ds, "parquet", &pq);
+    // It counts the objects it copied.
+    assert!(said.contains(&format!("{} objects", boxes.len())), "{said}");
     let py = python("parquet", &pq);
     assert_eq!(
         py["points"]["rows"].as_u64().unwrap() as usize,

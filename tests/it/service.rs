@@ -196,7 +196,18 @@ fn upload_label_download_equals_the_cli() {
     );
     assert!(m.contains("lidarlabel_upload_bytes_total "));
 
-    // A bag in use by a finished job can be deleted; a job too.
+    // A bag a finished job uses is refused (the job named); a job can be deleted, and then
+    // its bag.
+    let r = s.delete(&format!("/api/v1/bags/{}", bz["id"].as_str().unwrap()));
+    assert_eq!(r.status, 409);
+    assert!(
+        r.json()["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains(jobs[2].0.as_str()),
+        "{}",
+        String::from_utf8_lossy(&r.body)
+    );
     assert_eq!(s.delete(&format!("/api/v1/jobs/{}", jobs[2].0)).status, 204);
     assert_eq!(s.get(&format!("/api/v1/jobs/{}", jobs[2].0)).status, 404);
     assert_eq!(
@@ -479,10 +490,17 @@ fn bad_uploads_and_configs_are_4xx_and_leave_nothing() {
         .collect();
     check(s.put_bytes("/api/v1/bags", &random), 415, "unknown_format");
     let dev = std::fs::read(bag("kitti_dev").join("kitti_dev.mcap")).unwrap();
-    check(
-        s.put_bytes("/api/v1/bags", &dev[..dev.len() / 2]),
-        422,
-        "invalid_bag",
+    let cut = s.put_bytes("/api/v1/bags", &dev[..dev.len() / 2]);
+    let said = cut.json()["error"]["message"].as_str().unwrap().to_string();
+    check(cut, 422, "invalid_bag");
+    // Truncated, where it ends, and no path of the server's.
+    assert!(
+        said.contains("truncated") && said.contains(&format!("ends at byte {}", dev.len() / 2)),
+        "{said}"
+    );
+    assert!(
+        !said.contains(data.to_str().unwrap()) && !said.contains("/tmp"),
+        "{said}"
     );
     let seq = std::fs::read(bag("kitti_raw_seq20").join("kitti_raw_seq20.mcap")).unwrap();
     check(s.put_bytes("/api/v1/bags", &seq), 413, "too_large");
@@ -693,6 +711,17 @@ fn job_configs_name_detectors_never_server_files() {
             json!({"detections": {"file": "/etc/passwd"}}),
             "/detections/file",
             "names no server file",
+        ),
+        // Topics the bag does not have, or of another type, at the door: the bag's listed.
+        (
+            json!({"lidar": "/velodyne_points"}),
+            "/lidar",
+            "the bag has no topic '/velodyne_points' (its PointCloud2 topics: /kitti/velo/pointcloud)",
+        ),
+        (
+            json!({"cameras": ["/kitti/velo/pointcloud"]}),
+            "/cameras/0",
+            "PointCloud2, not image (its image topics: /kitti/camera_color_left/image_raw)",
         ),
     ] {
         let r = s.post_json("/api/v1/jobs", &json!({"bag": bid, "config": config}));
@@ -1142,6 +1171,48 @@ fn datasets_of_finished_jobs_export_as_streamed_tars() {
         .get(&format!("/api/v1/datasets/{id}/export?format=openpcdet"))
         .body;
     assert_eq!(a, b2);
+
+    // The bag of a dataset's jobs: refused with them and the dataset named, unless forced;
+    // forced, the jobs and the dataset say what they lost, and the formats that need no bag
+    // still export (the same bytes as before).
+    let r = s.delete(&format!("/api/v1/bags/{bid}"));
+    assert_eq!(r.status, 409, "{}", String::from_utf8_lossy(&r.body));
+    let said = r.json()["error"]["message"].as_str().unwrap().to_string();
+    assert!(
+        jobs.iter().all(|j| said.contains(j.as_str()))
+            && said.contains("'dev'")
+            && said.contains("force=true"),
+        "{said}"
+    );
+    assert!(s.get(&format!("/api/v1/datasets/{id}")).json()["degraded"].is_null());
+    assert_eq!(
+        s.delete(&format!("/api/v1/bags/{bid}?force=true")).status,
+        204
+    );
+    let job = s.job(&jobs[0]);
+    assert!(
+        job["degraded"].as_str().unwrap().contains("was deleted"),
+        "{job}"
+    );
+    let ds = s.get(&format!("/api/v1/datasets/{id}")).json();
+    assert_eq!(ds["formats"], json!(["openpcdet", "parquet"]), "{ds}");
+    assert!(
+        ds["degraded"].as_str().unwrap().contains(jobs[1].as_str()),
+        "{ds}"
+    );
+    let r = s.get(&format!("/api/v1/datasets/{id}/export?format=kitti"));
+    assert_eq!(r.status, 409);
+    let e = &r.json()["error"];
+    assert_eq!(e["code"], "bag_deleted", "{e}");
+    assert!(e["message"].as_str().unwrap().contains("parquet"), "{e}");
+    let r = s.get(&format!("/api/v1/datasets/{id}/export?format=openpcdet"));
+    assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
+    assert_eq!(r.body, a, "the same OpenPCDet export without the bag");
+    assert_eq!(
+        s.get(&format!("/api/v1/datasets/{id}/export?format=parquet"))
+            .status,
+        200
+    );
 }
 
 #[test]

@@ -45,7 +45,7 @@ export function datasetsPage() {
                 h(
                   "tr",
                   { "data-dataset-id": d.id },
-                  h("td", { class: "name", title: d.id }, d.name),
+                  h("td", { class: "name", title: d.id }, d.name, d.degraded ? h("div", { class: "degraded", "data-role": "degraded" }, `Degraded: ${d.degraded}`) : null),
                   h("td", {}, d.jobs.map((j) => [h("a", { href: `#/jobs/${encodeURIComponent(j)}`, title: j }, shortId(j)), " "])),
                   h("td", { class: "num" }, fmtInt(d.frames)),
                   h("td", { class: "num" }, `${fmtInt(d.train_frames)} / ${fmtInt(d.val_frames)}`),

@@ -215,7 +215,7 @@ function bevPanel(view, rangeChoice) {
   const wrap = h("div", { class: "bev-view" }, canvas, svg);
   wrap.style.width = `${S}px`;
   wrap.style.height = `${S}px`;
-  return h("div", {}, wrap, h("p", { class: "muted scale" }, `${2 * R} m across · rings every ${ring} m around the sensor · x forward (up), y left · a dot marks each box's front`));
+  return h("div", {}, wrap, h("p", { class: "muted scale" }, `${2 * R} m across · rings every ${ring} m around the sensor · the LiDAR's own axes: x up, y left (forward only where the LiDAR's x is) · a dot marks each box's front`));
 }
 
 /** The frame's objects as a table beside the view from above; a track's button shows it. */
@@ -364,7 +364,7 @@ export function framePage(jobId, startFrame) {
     frames = view.frames;
     input.value = String(f);
     input.max = String(frames - 1);
-    title.textContent = `Frame ${f} of ${frames - 1}`;
+    title.textContent = `Frame ${f} of ${frames} (0–${frames - 1})`;
     counts.textContent = ` · ${fmtInt(view.num_points)} points · ${fmtInt(view.num_labelled)} labelled · ${view.boxes.length} objects · t = ${(view.stamp_ns / 1e9).toFixed(3)} s`;
     prev.disabled = f <= 0;
     next.disabled = f >= frames - 1;

@@ -108,6 +108,7 @@ export function jobPage(id) {
       );
     }
     if (job.error) live.append(h("h2", {}, "Error"), h("pre", { class: "error", "data-role": "error" }, job.error));
+    if (job.degraded) live.append(h("p", { class: "degraded", "data-role": "degraded" }, `Degraded: ${job.degraded}`));
   }
 
   let bag = null;

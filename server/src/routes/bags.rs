@@ -271,13 +271,23 @@ pub(crate) async fn get_bag(
         .ok_or_else(|| ApiError::not_found(format!("no bag {id}")))
 }
 
-/// Delete a bag and its files; refused while a queued or running job uses it.
-#[utoipa::path(delete, path = "/api/v1/bags/{id}", params(("id" = String, Path)), responses((status = 204), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody)), tag = "bags")]
+#[derive(Debug, Deserialize, IntoParams)]
+pub struct DeleteBag {
+    /// Delete a bag that succeeded jobs (and datasets) use: they are marked `degraded`, and
+    /// their exports that need the bag (kitti, kitti_tracking, mcap) become unavailable.
+    #[serde(default)]
+    force: bool,
+}
+
+/// Delete a bag and its files; refused while a queued or running job uses it, and while a
+/// succeeded job or a dataset does unless `force=true` (the 409 names them).
+#[utoipa::path(delete, path = "/api/v1/bags/{id}", params(("id" = String, Path), DeleteBag), responses((status = 204), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody, description = "in use: by a queued or running job, or (without force=true) by succeeded jobs or datasets, named")), tag = "bags")]
 pub(crate) async fn delete_bag(
     State(s): State<Shared>,
     Path(id): Path<String>,
+    Query(q): Query<DeleteBag>,
 ) -> Result<StatusCode, ApiError> {
-    s.store.delete_bag(&id).await?;
+    s.store.delete_bag(&id, q.force).await?;
     let _ = tokio::fs::remove_dir_all(s.layout.abs(&format!("bags/{id}"))).await;
     if let Err(e) = s.layout.blobs.delete_dir(&format!("bags/{id}")).await {
         tracing::warn!("bag {id}: its objects stay in the store: {e}");

@@ -80,8 +80,12 @@ pub struct Dataset {
     pub frames: u64,
     pub train_frames: u64,
     pub val_frames: u64,
-    /// Export formats: kitti, kitti_tracking, openpcdet, parquet, mcap.
+    /// Export formats it can be exported in now: kitti, kitti_tracking, openpcdet, parquet,
+    /// mcap, less those that need a bag one of its jobs lost.
     pub formats: Vec<String>,
+    /// What it lost, when it did: the jobs whose bag was deleted and the formats that went
+    /// with it.
+    pub degraded: Option<String>,
     pub created_at: String,
 }
 
@@ -99,12 +103,13 @@ async fn dataset_from_row(store: &Store, r: &sqlx::any::AnyRow) -> Result<Datase
     let jobs: Vec<String> = serde_json::from_str(r.get::<&str, _>("jobs")).unwrap_or_default();
     let split: Split = serde_json::from_str(r.get::<&str, _>("split")).unwrap_or_default();
     let (mut train, mut val) = (0u64, 0u64);
+    let mut lost = Vec::new();
     for j in &jobs {
-        let frames = store
-            .job(j)
-            .await?
-            .and_then(|j| j.progress.frames_total)
-            .unwrap_or(0) as u32;
+        let job = store.job(j).await?;
+        if job.as_ref().is_some_and(|j| j.degraded.is_some()) {
+            lost.push(j.clone());
+        }
+        let frames = job.and_then(|j| j.progress.frames_total).unwrap_or(0) as u32;
         for s in split.subsets(j, frames) {
             match s {
                 Subset::Train => train += 1,
@@ -121,9 +126,23 @@ async fn dataset_from_row(store: &Store, r: &sqlx::any::AnyRow) -> Result<Datase
         frames: train + val,
         train_frames: train,
         val_frames: val,
-        formats: ["kitti", "kitti_tracking", "openpcdet", "parquet", "mcap"]
-            .map(String::from)
-            .to_vec(),
+        formats: Format::ALL
+            .iter()
+            .filter(|f| lost.is_empty() || !f.needs_bag())
+            .map(|f| f.as_str().to_string())
+            .collect(),
+        degraded: (!lost.is_empty()).then(|| {
+            format!(
+                "the bag of job(s) {} was deleted: it exports as {} only",
+                lost.join(", "),
+                Format::ALL
+                    .iter()
+                    .filter(|f| !f.needs_bag())
+                    .map(|f| f.as_str())
+                    .collect::<Vec<_>>()
+                    .join(" and ")
+            )
+        }),
         created_at: time::OffsetDateTime::from_unix_timestamp_nanos(created as i128 * 1_000_000)
             .ok()
             .and_then(|t| {
@@ -236,13 +255,20 @@ pub async fn request(
                 format!("job {id} is {}", job.state.as_str()),
             ));
         }
-        let bag = store.bag(&job.bag).await?.ok_or_else(|| {
-            ApiError::new(
-                StatusCode::CONFLICT,
-                "bag_deleted",
-                format!("the bag of job {id} was deleted"),
-            )
-        })?;
+        let bag = match store.bag(&job.bag).await? {
+            Some(b) => Some(b),
+            None if !format.needs_bag() => None,
+            None => {
+                return Err(ApiError::new(
+                    StatusCode::CONFLICT,
+                    "bag_deleted",
+                    format!(
+                        "the bag of job {id} was deleted, and the {} export needs it (its images, calibration or messages); the parquet and openpcdet exports do not",
+                        format.as_str()
+                    ),
+                ))
+            }
+        };
         let dir = job
             .result_dir
             .clone()
@@ -252,7 +278,10 @@ pub async fn request(
             serde_json::from_value(job.config.clone()).map_err(ApiError::internal)?;
         manifest_jobs.push(serde_json::json!({
             "id": id, "frames": frames, "config": job.config,
-            "bag": {"id": bag.id, "name": bag.name, "sha256": bag.sha256},
+            "bag": match &bag {
+                Some(bag) => serde_json::json!({"id": bag.id, "name": bag.name, "sha256": bag.sha256}),
+                None => serde_json::json!({"id": job.bag, "deleted": true}),
+            },
         }));
         jobs.push(JobInput {
             job: id.clone(),
@@ -260,10 +289,14 @@ pub async fn request(
                 .local_dataset(&dir)
                 .await
                 .map_err(ApiError::internal)?,
-            bag: layout
-                .local_bag(&bag.path)
-                .await
-                .map_err(ApiError::internal)?,
+            // A format that needs no bag never opens it.
+            bag: match &bag {
+                Some(bag) => layout
+                    .local_bag(&bag.path)
+                    .await
+                    .map_err(ApiError::internal)?,
+                None => std::path::PathBuf::new(),
+            },
             config,
             subsets: ds.split.subsets(id, frames),
             frames,

@@ -73,6 +73,30 @@ impl std::str::FromStr for Format {
     }
 }
 
+impl Format {
+    pub const ALL: [Format; 5] = [
+        Format::Kitti,
+        Format::KittiTracking,
+        Format::Openpcdet,
+        Format::Parquet,
+        Format::Mcap,
+    ];
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Format::Kitti => "kitti",
+            Format::KittiTracking => "kitti_tracking",
+            Format::Openpcdet => "openpcdet",
+            Format::Parquet => "parquet",
+            Format::Mcap => "mcap",
+        }
+    }
+    /// Whether the export reads the job's bag (images, calibration, the recorded messages), or
+    /// only the job's dataset: a job whose bag was deleted still exports in the others.
+    pub fn needs_bag(self) -> bool {
+        matches!(self, Format::Kitti | Format::KittiTracking | Format::Mcap)
+    }
+}
+
 /// Where export files go.
 pub trait Sink {
     /// Adds a file of `len` bytes whose content `write` produces.
@@ -562,6 +586,20 @@ fn export_parquet(req: &Request, sink: &mut dyn Sink) -> Result<Stats, ExportErr
             stats.files += 1;
         }
         stats.frames += j.frames as u64;
+        // The objects copied: boxes.parquet's rows, from its footer.
+        let boxes = j.dir.join("boxes.parquet");
+        let rows = std::fs::File::open(&boxes)
+            .map_err(|e| e.to_string())
+            .and_then(|f| {
+                parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(f)
+                    .map(|b| b.metadata().file_metadata().num_rows())
+                    .map_err(|e| e.to_string())
+            })
+            .map_err(|message| ExportError::Io {
+                path: boxes.display().to_string(),
+                message,
+            })?;
+        stats.objects += rows.max(0) as u64;
     }
     let manifest = serde_json::to_vec_pretty(&req.manifest).map_err(|e| ExportError::Io {
         path: "dataset.json".into(),
