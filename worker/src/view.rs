@@ -593,6 +593,10 @@ mod tests {
                 Arc::new(Float32Array::from(
                     label.iter().map(|l| l.map(|_| 0.5f32)).collect::<Vec<_>>(),
                 )),
+                // The track: the instance's, here one track per labelled point's instance.
+                Arc::new(UInt32Array::from(
+                    label.iter().map(|l| l.is_some() as u32).collect::<Vec<_>>(),
+                )),
             ],
         )
         .unwrap();
