@@ -4,7 +4,7 @@
 // sessionStorage (this tab only, gone when it closes) and sends it as `Authorization: Bearer`
 // on every request. There are no cookies, so no other page can make a request that carries it.
 
-import { h } from "./dom.js";
+import { flash, h } from "./dom.js";
 
 const TOKEN_KEY = "lidarlabel.token";
 
@@ -304,6 +304,9 @@ document.addEventListener("click", async (e) => {
   const resp = await fetch(url, { headers: authHeaders() });
   if (!resp.ok) {
     if (resp.status === 401) askToken();
+    // The server's reason, shown; never saved as the file.
+    const body = await resp.json().catch(() => null);
+    flash(`Download failed: ${(body && body.error && body.error.message) || resp.statusText || resp.status}`, "error");
     return;
   }
   const cd = resp.headers.get("content-disposition") || "";
