@@ -791,10 +791,9 @@ impl Store {
             .await?)
     }
 
-    /// Deletes a bag's record unless a queued or running job uses it. Returns its path.
-    /// Deletes a bag's row. Refused while a queued or running job uses it, and, unless
-    /// `force`, while a succeeded job or a dataset does: their exports that need the bag
-    /// would break. A forced delete marks every job of the bag as having lost it.
+    /// Deletes a bag's row and returns its path. Refused while a queued or running job uses
+    /// it, and, unless `force`, while a succeeded job or a dataset does: their exports that
+    /// need the bag would break. A forced delete marks every job of the bag as having lost it.
     pub async fn delete_bag(&self, id: &str, force: bool) -> Result<String, StoreError> {
         let mut tx = self.write_tx().await?;
         let q = format!(
