@@ -555,7 +555,7 @@ mod tests {
     /// frame by frame, and without a bag only the labels are shown.
     #[test]
     fn frames_are_read_across_row_groups() {
-        use arrow_array::{Int64Array, RecordBatch};
+        use arrow_array::{Float64Array, Int64Array, RecordBatch};
         use parquet::arrow::ArrowWriter;
         use parquet::file::properties::WriterProperties;
         use std::sync::Arc;
@@ -615,6 +615,15 @@ mod tests {
                 Arc::new(UInt32Array::from(counts.to_vec())),
                 Arc::new(UInt32Array::from(vec![2u32, 4, 3])),
                 Arc::new(UInt32Array::from(vec![0u32, 0, 0])),
+                // One segment, the ego at rest: the pose is the identity.
+                Arc::new(UInt32Array::from(vec![0u32, 0, 0])),
+                Arc::new(Float64Array::from(vec![0.0; 3])),
+                Arc::new(Float64Array::from(vec![0.0; 3])),
+                Arc::new(Float64Array::from(vec![0.0; 3])),
+                Arc::new(Float64Array::from(vec![0.0; 3])),
+                Arc::new(Float64Array::from(vec![0.0; 3])),
+                Arc::new(Float64Array::from(vec![0.0; 3])),
+                Arc::new(Float64Array::from(vec![1.0; 3])),
             ],
         )
         .unwrap();
