@@ -333,6 +333,12 @@ try {
   check("frame 0: points are drawn on the camera image", f0.cameras.every((c) => c.painted > 1000), f0.cameras.map((c) => c.painted));
   check("frame 0: the bird's-eye view draws boxes with a heading", f0.bev.boxes.length > 0 && f0.bev.boxes.every((b) => b.heading), f0.bev.boxes.length);
   check("frame 0 drew in under a second", f0.renderMs < 1000, f0.renderMs);
+  // The Objects table shows all its columns (it was cut off beside the bird's-eye view).
+  const objects = await page.evaluate(() => {
+    const side = document.querySelector(".bev-side");
+    return { scroll: side.scrollWidth, client: side.clientWidth, viewport: window.innerWidth };
+  });
+  check("the Objects table is not cut off", objects.scroll <= objects.client + 1, objects);
   await shot("frame-0");
 
   const t0 = Date.now();
