@@ -62,14 +62,10 @@ pub enum Format {
 impl std::str::FromStr for Format {
     type Err = ExportError;
     fn from_str(s: &str) -> Result<Self, ExportError> {
-        match s {
-            "kitti" => Ok(Format::Kitti),
-            "kitti_tracking" => Ok(Format::KittiTracking),
-            "openpcdet" => Ok(Format::Openpcdet),
-            "parquet" => Ok(Format::Parquet),
-            "mcap" => Ok(Format::Mcap),
-            _ => Err(ExportError::UnknownFormat(s.into())),
-        }
+        Format::ALL
+            .into_iter()
+            .find(|f| f.as_str() == s)
+            .ok_or_else(|| ExportError::UnknownFormat(s.into()))
     }
 }
 
