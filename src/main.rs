@@ -308,6 +308,10 @@ struct ExportArgs {
     /// JSON file: {"map": {"car": "Car", ...}, "keep_unmapped": false, "rider_radius": 1.0}
     #[arg(long)]
     class_map: Option<PathBuf>,
+    /// Leave out the boxes of lower quality (0-1; boxes.parquet `quality`), their points
+    /// unlabelled
+    #[arg(long, default_value_t = 0.0)]
+    min_quality: f32,
     /// Replace an existing directory at --out
     #[arg(long)]
     overwrite: bool,
@@ -354,6 +358,7 @@ fn export_cmd(a: ExportArgs) -> Result<()> {
             jobs: vec![job],
             reference_camera: None,
             classes: export::ClassMap::default(),
+            min_quality: 0.0,
             manifest: serde_json::Value::Null,
         };
         req.manifest = serde_json::json!({"name": name, "jobs": [{"id": name, "frames": frames, "config": s["config"], "bag": {"path": s["bag"]}}], "classes": export::mcap_class_list(&req)?, "split": split});
@@ -397,6 +402,15 @@ fn export_cmd(a: ExportArgs) -> Result<()> {
         })?
     };
     req.reference_camera = a.reference_camera.clone();
+    anyhow::ensure!(
+        (0.0..=1.0).contains(&a.min_quality),
+        "--min-quality must be in [0, 1], not {}",
+        a.min_quality
+    );
+    req.min_quality = a.min_quality;
+    if a.min_quality > 0.0 {
+        req.manifest["min_quality"] = serde_json::Value::from(a.min_quality);
+    }
     if let Some(p) = &a.class_map {
         let text =
             std::fs::read_to_string(p).with_context(|| format!("class map {}", p.display()))?;

@@ -52,6 +52,7 @@ fn write_dataset(out: &Path, frames: &[(Vec<[f32; 3]>, Vec<Object>)], labelled: 
                     bbox2d: [0.0, 0.0, 1.0, 1.0],
                     box3d: o.box3d,
                     num_points: n,
+                    evidence: Default::default(),
                 });
             }
         }

@@ -6,6 +6,7 @@ use crate::common;
 use std::path::Path;
 use std::process::Command;
 
+use arrow_array::Array;
 use common::{bag, lidarlabel, read_boxes, read_points, scratch, BoxRowT};
 use serde_json::Value;
 
@@ -431,4 +432,136 @@ fn export_refuses_unknown_formats_and_missing_inputs() {
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("unknown export format 'coco'"));
     assert!(!dir.path().join("o").exists());
+}
+
+#[test]
+fn min_quality_leaves_out_low_quality_boxes_and_unlabels_their_points() {
+    let dir = scratch("export-quality");
+    let ds = dir.path().join("ds");
+    labelled(&ds);
+    let points = read_points(&ds);
+    let boxes = read_boxes(&ds);
+    let quality: Vec<f32> = common::read_table(&ds.join("boxes.parquet"))
+        .iter()
+        .flat_map(|b| {
+            let a = b
+                .column_by_name("quality")
+                .unwrap()
+                .as_any()
+                .downcast_ref::<arrow_array::Float32Array>()
+                .unwrap();
+            (0..a.len()).map(|i| a.value(i)).collect::<Vec<_>>()
+        })
+        .collect();
+    assert_eq!(quality.len(), boxes.len());
+    let boxes: Vec<(&BoxRowT, f32)> = boxes.iter().zip(quality).collect();
+    // A threshold between two of the run's own qualities, so that some boxes go and some stay.
+    let mut q: Vec<f32> = boxes.iter().map(|b| b.1).collect();
+    q.sort_by(f32::total_cmp);
+    q.dedup();
+    assert!(q.len() >= 2, "qualities {q:?}");
+    let cut = (q[q.len() / 2 - 1] + q[q.len() / 2]) / 2.0;
+    let kept: Vec<&BoxRowT> = boxes.iter().filter(|b| b.1 >= cut).map(|b| b.0).collect();
+    assert!(!kept.is_empty() && kept.len() < boxes.len());
+    let cut_s = cut.to_string();
+
+    let pq = dir.path().join("pq");
+    let o = lidarlabel(&[
+        "export",
+        "--input",
+        ds.to_str().unwrap(),
+        "--format",
+        "parquet",
+        "--min-quality",
+        &cut_s,
+        "--out",
+        pq.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let py = python("parquet", &pq);
+    assert_eq!(py["boxes"]["rows"].as_u64().unwrap() as usize, kept.len());
+    assert_eq!(
+        py["points"]["rows"].as_u64().unwrap() as usize,
+        points.len()
+    );
+    assert!((py["manifest"]["min_quality"].as_f64().unwrap() - cut as f64).abs() < 1e-6);
+    // The points of the boxes left out are nobody's; every other point is as labelled.
+    let part = std::fs::read_dir(pq.join("points"))
+        .unwrap()
+        .next()
+        .unwrap()
+        .unwrap()
+        .path();
+    let label: Vec<Option<String>> = common::read_table(&part.join("part-0.parquet"))
+        .iter()
+        .flat_map(|b| {
+            let a = b
+                .column_by_name("label")
+                .unwrap()
+                .as_any()
+                .downcast_ref::<arrow_array::StringArray>()
+                .unwrap()
+                .clone();
+            (0..a.len())
+                .map(|i| a.is_valid(i).then(|| a.value(i).to_string()))
+                .collect::<Vec<_>>()
+        })
+        .collect();
+    assert_eq!(label.len(), points.len());
+    let mut unlabelled = 0;
+    for (p, l) in points.iter().zip(&label) {
+        let stays = p.instance > 0
+            && kept
+                .iter()
+                .any(|b| b.frame == p.frame && b.instance == p.instance);
+        if stays {
+            assert_eq!(l, &p.label);
+        } else {
+            assert_eq!(l, &None);
+            unlabelled += p.label.is_some() as usize;
+        }
+    }
+    let dropped: u32 = boxes
+        .iter()
+        .filter(|b| b.1 < cut)
+        .map(|b| b.0.num_points)
+        .sum();
+    assert_eq!(unlabelled, dropped as usize);
+
+    // The label files have the kept boxes only.
+    let opc = dir.path().join("opc");
+    let o = lidarlabel(&[
+        "export",
+        "--input",
+        ds.to_str().unwrap(),
+        "--format",
+        "openpcdet",
+        "--min-quality",
+        &cut_s,
+        "--out",
+        opc.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    for f in 0..3u32 {
+        let lab = std::fs::read_to_string(opc.join(format!("labels/{f:06}.txt"))).unwrap();
+        assert_eq!(
+            lab.lines().count(),
+            kept.iter().filter(|b| b.frame == f).count()
+        );
+    }
+
+    let o = lidarlabel(&[
+        "export",
+        "--input",
+        ds.to_str().unwrap(),
+        "--format",
+        "kitti",
+        "--min-quality",
+        "2",
+        "--out",
+        dir.path().join("bad").to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--min-quality must be in [0, 1]"));
+    assert!(!dir.path().join("bad").exists());
 }

@@ -16,6 +16,8 @@ use std::process::Command;
 use std::sync::OnceLock;
 
 use common::{lidarlabel, root, scratch, shared};
+use lidarlabel_worker::eval::{quality_scores, QualityScores};
+use lidarlabel_worker::quality::{fit, predict, FEATURES, LAMBDA, NUM_FEATURES, WEIGHTS};
 use serde_json::Value;
 
 const METHODS: [&str; 5] = ["none", "kmeans", "ground", "cluster", "geometric"];
@@ -791,4 +793,161 @@ fn background_larger_than_the_class_is_not_the_object() {
     assert!(lwh[0].as_f64().unwrap() < 6.0, "{pred}");
     assert!(car["bev_iou"].as_f64().unwrap() >= 0.25, "{car}");
     assert!(car["centre_error_m"].as_f64().unwrap() < 1.5, "{car}");
+}
+
+/// A box of a report, as the quality model sees it.
+struct Judged {
+    frame: String,
+    features: [f64; NUM_FEATURES],
+    quality: f64,
+    score: f64,
+    physics: bool,
+    matched: bool,
+}
+
+/// The judged boxes of a report that count (not ignored).
+fn judged(r: &Value) -> Vec<Judged> {
+    r["predictions"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|p| p["verdict"] != "ignored")
+        .map(|p| {
+            let j = &p["judged"];
+            assert!(j.is_object(), "a box without quality: {p}");
+            let flags = j["flags"].as_str().unwrap();
+            let features: Vec<f64> = j["features"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|v| v.as_f64().unwrap())
+                .collect();
+            Judged {
+                frame: p["frame_id"].as_str().unwrap().to_string(),
+                features: features.try_into().unwrap(),
+                quality: j["quality"].as_f64().unwrap(),
+                score: j["score"].as_f64().unwrap(),
+                physics: ["implausible_size", "floating", "sunk"]
+                    .iter()
+                    .any(|f| flags.split(',').any(|x| x == *f)),
+                matched: p["bev_iou"].as_f64().unwrap() >= 0.5,
+            }
+        })
+        .collect()
+}
+
+fn print_bins(title: &str, q: &QualityScores) {
+    println!(
+        "\n{title}: {} boxes, {} match at BEV IoU >= 0.5; ROC AUC quality {:.3}, detector score {}",
+        q.boxes,
+        q.matched_bev_50,
+        q.auc_quality.unwrap_or(0.0),
+        q.auc_score.map_or("-".into(), |a| format!("{a:.3}"))
+    );
+    println!("| quality bin | boxes | match at BEV IoU ≥ 0.5 | share | mean quality |");
+    println!("|---|---|---|---|---|");
+    for b in &q.bins {
+        println!(
+            "| {:.2}–{:.2} | {} | {} | {:.2} | {:.2} |",
+            b.min_quality, b.max_quality, b.boxes, b.matched_bev_50, b.share, b.mean_quality
+        );
+    }
+}
+
+fn scores(boxes: &[&Judged], quality: impl Fn(&Judged) -> f64) -> QualityScores {
+    let q: Vec<(f64, f64, bool)> = boxes
+        .iter()
+        .map(|b| (quality(b), b.score, b.matched))
+        .collect();
+    quality_scores(&q, 5)
+}
+
+#[test]
+fn box_quality_is_calibrated_and_beats_the_detector_score() {
+    let (gt, yolox) = (judged(default_gt()), judged(default_yolox()));
+    let all: Vec<&Judged> = gt.iter().chain(&yolox).collect();
+    // The model as shipped, pooled over both detectors, by five bins of equal count.
+    let pooled = scores(&all, |b| b.quality);
+    print_bins(
+        "quality, GT 2D boxes and YOLOX-Nano pooled (in-sample)",
+        &pooled,
+    );
+    let y = scores(&yolox.iter().collect::<Vec<_>>(), |b| b.quality);
+    print_bins("quality, YOLOX-Nano (in-sample)", &y);
+    let g = scores(&gt.iter().collect::<Vec<_>>(), |b| b.quality);
+    print_bins("quality, GT 2D boxes (in-sample)", &g);
+
+    // Leave one frame out: each frame's boxes judged by weights fitted without that frame
+    // (physics limits are not fitted: those boxes stay at 0).
+    let frames: std::collections::BTreeSet<&str> = all.iter().map(|b| b.frame.as_str()).collect();
+    let mut lofo: std::collections::HashMap<*const Judged, f64> = Default::default();
+    for f in &frames {
+        let train: Vec<&&Judged> = all.iter().filter(|b| b.frame != *f && !b.physics).collect();
+        let x: Vec<[f64; NUM_FEATURES]> = train.iter().map(|b| b.features).collect();
+        let yv: Vec<bool> = train.iter().map(|b| b.matched).collect();
+        let w = fit(&x, &yv, LAMBDA);
+        for b in all.iter().filter(|b| b.frame == *f) {
+            let q = if b.physics {
+                0.0
+            } else {
+                predict(&w, &b.features)
+            };
+            lofo.insert(*b as *const Judged, q);
+        }
+    }
+    let lq = |b: &Judged| lofo[&(b as *const Judged)];
+    let lofo_pooled = scores(&all, lq);
+    print_bins("quality, leave-one-frame-out, pooled", &lofo_pooled);
+    let lofo_y = scores(&yolox.iter().collect::<Vec<_>>(), lq);
+    print_bins("quality, leave-one-frame-out, YOLOX-Nano", &lofo_y);
+    let lofo_g = scores(&gt.iter().collect::<Vec<_>>(), lq);
+    print_bins("quality, leave-one-frame-out, GT 2D boxes", &lofo_g);
+
+    // The weights of all frames, for `quality::WEIGHTS`.
+    let train: Vec<&&Judged> = all.iter().filter(|b| !b.physics).collect();
+    let w = fit(
+        &train.iter().map(|b| b.features).collect::<Vec<_>>(),
+        &train.iter().map(|b| b.matched).collect::<Vec<_>>(),
+        LAMBDA,
+    );
+    println!(
+        "\nfitted on all 14 frames (intercept, then {FEATURES:?}):\n{w:?}\nshipped: {WEIGHTS:?}"
+    );
+
+    // The score is calibrated on the final boxes: a change to the pipeline that moves them
+    // must refit it.
+    let drift = w
+        .iter()
+        .zip(&WEIGHTS)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f64::max);
+    assert!(
+        drift < 0.01,
+        "the boxes changed since quality::WEIGHTS was fitted: paste the weights printed above"
+    );
+    for b in &pooled.bins {
+        assert!(b.boxes >= 10, "{:?}", pooled.bins);
+    }
+    for pair in pooled.bins.windows(2) {
+        assert!(
+            pair[1].share > pair[0].share || pair[1].share == 1.0,
+            "the match share must rise from bin to bin (or stay at 1): {:?}",
+            pooled.bins
+        );
+    }
+    let (aq, asc) = (y.auc_quality.unwrap(), y.auc_score.unwrap());
+    assert!(
+        aq > asc,
+        "YOLOX: quality's AUC {aq:.3} must beat the score's {asc:.3}"
+    );
+    let lq_auc = lofo_y.auc_quality.unwrap();
+    assert!(
+        lq_auc > asc,
+        "YOLOX, leave-one-frame-out: quality's AUC {lq_auc:.3} must beat the score's {asc:.3}"
+    );
+    assert!(g.auc_quality.unwrap() > 0.5 && lofo_g.auc_quality.unwrap() > 0.5);
+    assert!(
+        lofo_pooled.auc_quality.unwrap() > pooled.auc_quality.unwrap() - 0.1,
+        "the model overfits: {lofo_pooled:?}"
+    );
 }

@@ -161,6 +161,7 @@ fn dataset_schema_matches_the_parquet_writer() {
                 DataType::Float32 => "float32",
                 DataType::Float64 => "float64",
                 DataType::Utf8 => "utf8",
+                DataType::Boolean => "bool",
                 t => panic!("{t:?}"),
             };
             assert_eq!(c["name"], f.name().as_str(), "{table}");

@@ -458,6 +458,17 @@ pub struct PredBox {
     pub instance: u32,
     pub label: String,
     pub obb: Obb,
+    /// The box's quality judgement, when the dataset is lidarlabel's and has one.
+    pub judged: Option<Judged>,
+}
+
+/// A box's detector score and quality (`crate::quality`), with the model's inputs.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Judged {
+    pub score: f32,
+    pub quality: f32,
+    pub flags: String,
+    pub features: [f64; crate::fusion::quality::NUM_FEATURES],
 }
 
 /// One frame of a labelled dataset: every point with its label, and the boxes.
@@ -595,6 +606,33 @@ pub fn read_dataset(dir: &Path) -> Result<Vec<PredFrame>, EvalError> {
                     lwh: [l.value(i) as f64, w.value(i) as f64, h.value(i) as f64],
                     yaw: yaw.value(i) as f64,
                 },
+                judged: None,
+            });
+        }
+    }
+    // lidarlabel's own datasets carry a quality per box (`crate::quality`).
+    let has_quality = batches(&bpath, &["quality"]).is_ok();
+    if has_quality {
+        let rows =
+            crate::dataset::read::read_boxes(dir).map_err(|e| format_err(dir, e.to_string()))?;
+        for r in rows {
+            let Some(b) = frames
+                .get_mut(r.frame as usize)
+                .and_then(|f| f.boxes.iter_mut().find(|b| b.instance == r.instance))
+            else {
+                continue;
+            };
+            b.judged = Some(Judged {
+                score: r.score,
+                quality: r.quality,
+                flags: r.flags.clone(),
+                features: crate::fusion::quality::features(&crate::fusion::quality::BoxFacts {
+                    label: &r.label,
+                    score: r.score,
+                    box3d: r.box3d(),
+                    num_points: r.num_points,
+                    evidence: r.evidence,
+                }),
             });
         }
     }
@@ -778,6 +816,68 @@ pub struct PredMatch {
     /// Best BEV IoU with a ground-truth object its label fits (0 without any).
     pub bev_iou: f64,
     pub verdict: Verdict,
+    /// Its score and quality, when the dataset has them.
+    pub judged: Option<Judged>,
+}
+
+impl PredMatch {
+    /// What the quality score predicts: a box on a ground-truth object at BEV IoU ≥ 0.5.
+    pub fn matches_50(&self) -> bool {
+        self.bev_iou >= 0.5
+    }
+}
+
+/// How well the boxes' `quality` predicts a match (BEV IoU ≥ 0.5), over the boxes that are
+/// not ignored.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct QualityScores {
+    pub boxes: usize,
+    pub matched_bev_50: usize,
+    /// ROC AUC of `quality`, and of the detector's `score`, for a match.
+    pub auc_quality: Option<f64>,
+    pub auc_score: Option<f64>,
+    /// Five bins of (about) equal count by ascending quality.
+    pub bins: Vec<QualityBin>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct QualityBin {
+    pub min_quality: f64,
+    pub max_quality: f64,
+    pub boxes: usize,
+    pub matched_bev_50: usize,
+    pub share: f64,
+    pub mean_quality: f64,
+}
+
+/// The reliability of `(quality, matched)` pairs: AUC and `nbins` bins of equal count.
+pub fn quality_scores(q: &[(f64, f64, bool)], nbins: usize) -> QualityScores {
+    let quality: Vec<f64> = q.iter().map(|x| x.0).collect();
+    let score: Vec<f64> = q.iter().map(|x| x.1).collect();
+    let y: Vec<bool> = q.iter().map(|x| x.2).collect();
+    let mut order: Vec<usize> = (0..q.len()).collect();
+    order.sort_by(|&a, &b| quality[a].total_cmp(&quality[b]));
+    let mut bins = Vec::new();
+    let n = q.len();
+    for k in 0..nbins.min(n) {
+        let idx = &order[k * n / nbins.min(n)..(k + 1) * n / nbins.min(n)];
+        let m = idx.iter().filter(|&&i| y[i]).count();
+        bins.push(QualityBin {
+            min_quality: quality[idx[0]],
+            max_quality: quality[idx[idx.len() - 1]],
+            boxes: idx.len(),
+            matched_bev_50: m,
+            share: m as f64 / idx.len() as f64,
+            mean_quality: idx.iter().map(|&i| quality[i]).sum::<f64>() / idx.len() as f64,
+        });
+    }
+    QualityScores {
+        boxes: n,
+        matched_bev_50: y.iter().filter(|v| **v).count(),
+        auc_quality: crate::fusion::quality::auc(&quality, &y),
+        auc_score: crate::fusion::quality::auc(&score, &y),
+        bins,
+    }
 }
 
 /// The counts of one frame, so that frames can be pooled in other ways (leave one out).
@@ -799,6 +899,8 @@ pub struct EvalReport {
     pub box_groups: BTreeMap<String, GroupBoxScores>,
     /// Every predicted box and its verdict.
     pub predictions: Vec<PredMatch>,
+    /// How well `quality` predicts a match, when every box has one.
+    pub quality: Option<QualityScores>,
     /// Point counts per frame.
     pub per_frame: Vec<FrameScore>,
     /// The run's 2D boxes by fate: `object`, `second_detection`, `rejected: REASON`
@@ -1028,6 +1130,7 @@ pub fn evaluate(pred: &[PredFrame], gt: &[FrameGt]) -> Result<EvalReport, EvalEr
                 group: pred_group(&b.label),
                 bev_iou: best.map_or(0.0, |x| x.0),
                 verdict: Verdict::Wrong,
+                judged: b.judged.clone(),
             };
             if let Some((iou, gr)) = best.filter(|x| x.0 >= MATCH_IOU) {
                 predicted_correct += 1;
@@ -1124,11 +1227,24 @@ pub fn evaluate(pred: &[PredFrame], gt: &[FrameGt]) -> Result<EvalReport, EvalEr
             *missed.entry(key).or_insert(0) += 1;
         }
     }
+    let judged: Option<Vec<(f64, f64, bool)>> = predictions
+        .iter()
+        .filter(|p| p.verdict != Verdict::Ignored)
+        .map(|p| {
+            p.judged
+                .as_ref()
+                .map(|j| (j.quality as f64, j.score as f64, p.matches_50()))
+        })
+        .collect();
+    let quality = judged
+        .filter(|j| !j.is_empty())
+        .map(|j| quality_scores(&j, 5));
     Ok(EvalReport {
         frames: pred.len(),
         points,
         boxes,
         box_groups,
+        quality,
         predictions,
         per_frame,
         candidates,
@@ -1196,6 +1312,21 @@ impl EvalReport {
                 "  {n} GT objects below BEV IoU 0.5, by their 2D box: {}\n",
                 counts(&self.missed)
             );
+        }
+        if let Some(q) = &self.quality {
+            s += &format!(
+                "quality     {} boxes, {} at BEV IoU >= 0.5; ROC AUC of quality {}, of the detector score {}\n",
+                q.boxes,
+                q.matched_bev_50,
+                fmt(q.auc_quality, 3),
+                fmt(q.auc_score, 3)
+            );
+            for bin in &q.bins {
+                s += &format!(
+                    "  quality {:.2}-{:.2}: {:>3} boxes, {:>3} matched ({:.2})\n",
+                    bin.min_quality, bin.max_quality, bin.boxes, bin.matched_bev_50, bin.share
+                );
+            }
         }
         for o in &b.objects {
             let fate = o.box2d.as_ref().map_or(String::new(), |f| {

@@ -85,6 +85,8 @@ pub use detect::{
 
 // Fusion.
 pub use fusion::boxfit::Box3d;
+/// How far to trust a box (`quality` and `flags` of boxes.parquet), and the model's fit.
+pub use fusion::quality;
 pub use fusion::{label_frame, project, CameraView, FrameLabels, Instance, Projected};
 
 // Through time.

@@ -15,7 +15,8 @@ use std::sync::Arc;
 
 use arrow_array::builder::{Float32Builder, StringBuilder, UInt32Builder};
 use arrow_array::{
-    ArrayRef, Float32Array, Float64Array, Int64Array, RecordBatch, StringArray, UInt32Array,
+    ArrayRef, BooleanArray, Float32Array, Float64Array, Int64Array, RecordBatch, StringArray,
+    UInt32Array,
 };
 use arrow_schema::{DataType, Field, Schema, SchemaRef};
 use parquet::arrow::ArrowWriter;
@@ -85,6 +86,16 @@ pub fn boxes_schema() -> SchemaRef {
         Field::new("track", DataType::UInt32, false),
         Field::new("vx", DataType::Float32, true),
         Field::new("vy", DataType::Float32, true),
+        // How far to trust the box (`crate::quality`): the score, what it found wrong, and the
+        // evidence it was judged on.
+        f("quality"),
+        Field::new("flags", DataType::Utf8, false),
+        Field::new("iou_2d", DataType::Float32, true),
+        Field::new("ground_z", DataType::Float32, true),
+        f("cover_length"),
+        f("cover_width"),
+        Field::new("truncated", DataType::Boolean, false),
+        Field::new("occluded", DataType::Boolean, false),
     ]))
 }
 
@@ -143,6 +154,36 @@ pub struct BoxRow {
     pub track: u32,
     /// Over the ground, in this sweep's LiDAR frame, m/s; `None` until the track was seen twice.
     pub velocity: Option<[f32; 2]>,
+    /// 0–1: how far to trust the box ([`crate::fusion::quality::assess`]).
+    pub quality: f32,
+    /// What the assessment found wrong, comma-separated ("" for nothing).
+    pub flags: String,
+    pub evidence: crate::fusion::quality::Evidence,
+}
+
+impl BoxRow {
+    pub fn box3d(&self) -> crate::fusion::boxfit::Box3d {
+        crate::fusion::boxfit::Box3d {
+            center: self.xyz,
+            length: self.lwh[0],
+            width: self.lwh[1],
+            height: self.lwh[2],
+            yaw: self.yaw,
+        }
+    }
+
+    /// Sets `quality` and `flags` from the box as it now is and its evidence.
+    pub fn assess(&mut self) {
+        let (q, flags) = crate::fusion::quality::assess(&crate::fusion::quality::BoxFacts {
+            label: &self.label,
+            score: self.score,
+            box3d: self.box3d(),
+            num_points: self.num_points,
+            evidence: self.evidence,
+        });
+        self.quality = q;
+        self.flags = crate::fusion::quality::flag_string(&flags);
+    }
 }
 
 /// One row of `candidates.parquet`, as stored.
@@ -193,8 +234,72 @@ pub fn refine_boxes(boxes: &mut [BoxRow], refined: &HashMap<(u32, u32), Refined>
             b.lwh = [x.length, x.width, x.height];
             b.yaw = x.yaw;
             b.velocity = Some(r.velocity);
+            // Judged again on the refined box (the evidence is the sweep's own).
+            b.assess();
         }
     }
+}
+
+/// `boxes.parquet`'s rows as one batch.
+pub fn boxes_batch(b: &[BoxRow]) -> Result<RecordBatch, DatasetError> {
+    let f32col = |f: &dyn Fn(&BoxRow) -> f32| -> ArrayRef {
+        Arc::new(Float32Array::from_iter_values(b.iter().map(f)))
+    };
+    RecordBatch::try_new(
+        boxes_schema(),
+        vec![
+            Arc::new(UInt32Array::from_iter_values(b.iter().map(|r| r.frame))),
+            Arc::new(UInt32Array::from_iter_values(b.iter().map(|r| r.instance))),
+            Arc::new(StringArray::from_iter_values(
+                b.iter().map(|r| r.label.as_str()),
+            )),
+            f32col(&|r| r.score),
+            f32col(&|r| r.xyz[0]),
+            f32col(&|r| r.xyz[1]),
+            f32col(&|r| r.xyz[2]),
+            f32col(&|r| r.lwh[0]),
+            f32col(&|r| r.lwh[1]),
+            f32col(&|r| r.lwh[2]),
+            f32col(&|r| r.yaw),
+            Arc::new(UInt32Array::from_iter_values(
+                b.iter().map(|r| r.num_points),
+            )),
+            Arc::new(StringArray::from_iter_values(
+                b.iter().map(|r| r.camera.as_str()),
+            )),
+            f32col(&|r| r.bbox[0]),
+            f32col(&|r| r.bbox[1]),
+            f32col(&|r| r.bbox[2]),
+            f32col(&|r| r.bbox[3]),
+            Arc::new(UInt32Array::from_iter_values(b.iter().map(|r| r.track))),
+            Arc::new(Float32Array::from_iter(
+                b.iter().map(|r| r.velocity.map(|v| v[0])),
+            )),
+            Arc::new(Float32Array::from_iter(
+                b.iter().map(|r| r.velocity.map(|v| v[1])),
+            )),
+            f32col(&|r| r.quality),
+            Arc::new(StringArray::from_iter_values(
+                b.iter().map(|r| r.flags.as_str()),
+            )),
+            Arc::new(Float32Array::from_iter(b.iter().map(|r| r.evidence.iou_2d))),
+            Arc::new(Float32Array::from_iter(
+                b.iter().map(|r| r.evidence.ground_z),
+            )),
+            f32col(&|r| r.evidence.cover[0]),
+            f32col(&|r| r.evidence.cover[1]),
+            Arc::new(BooleanArray::from_iter(
+                b.iter().map(|r| Some(r.evidence.truncated)),
+            )),
+            Arc::new(BooleanArray::from_iter(
+                b.iter().map(|r| Some(r.evidence.occluded)),
+            )),
+        ],
+    )
+    .map_err(|source| DatasetError::Arrow {
+        file: "boxes.parquet",
+        source,
+    })
 }
 
 pub struct DatasetWriter {
@@ -376,7 +481,13 @@ impl DatasetWriter {
                 bbox: inst.bbox2d,
                 track: tracks.track.get(k).copied().unwrap_or(0),
                 velocity: tracks.velocity.get(k).copied().flatten(),
+                quality: 0.0,
+                flags: String::new(),
+                evidence: inst.evidence,
             });
+            if let Some(b) = self.boxes.last_mut() {
+                b.assess();
+            }
         }
         for c in &labels.candidates {
             let d = &c.detection;
@@ -467,49 +578,7 @@ impl DatasetWriter {
                 source,
             })?;
         }
-        let b = &self.boxes;
-        let f32col = |f: &dyn Fn(&BoxRow) -> f32| -> ArrayRef {
-            Arc::new(Float32Array::from_iter_values(b.iter().map(f)))
-        };
-        let boxes = RecordBatch::try_new(
-            boxes_schema(),
-            vec![
-                Arc::new(UInt32Array::from_iter_values(b.iter().map(|r| r.frame))),
-                Arc::new(UInt32Array::from_iter_values(b.iter().map(|r| r.instance))),
-                Arc::new(StringArray::from_iter_values(
-                    b.iter().map(|r| r.label.as_str()),
-                )),
-                f32col(&|r| r.score),
-                f32col(&|r| r.xyz[0]),
-                f32col(&|r| r.xyz[1]),
-                f32col(&|r| r.xyz[2]),
-                f32col(&|r| r.lwh[0]),
-                f32col(&|r| r.lwh[1]),
-                f32col(&|r| r.lwh[2]),
-                f32col(&|r| r.yaw),
-                Arc::new(UInt32Array::from_iter_values(
-                    b.iter().map(|r| r.num_points),
-                )),
-                Arc::new(StringArray::from_iter_values(
-                    b.iter().map(|r| r.camera.as_str()),
-                )),
-                f32col(&|r| r.bbox[0]),
-                f32col(&|r| r.bbox[1]),
-                f32col(&|r| r.bbox[2]),
-                f32col(&|r| r.bbox[3]),
-                Arc::new(UInt32Array::from_iter_values(b.iter().map(|r| r.track))),
-                Arc::new(Float32Array::from_iter(
-                    b.iter().map(|r| r.velocity.map(|v| v[0])),
-                )),
-                Arc::new(Float32Array::from_iter(
-                    b.iter().map(|r| r.velocity.map(|v| v[1])),
-                )),
-            ],
-        )
-        .map_err(|source| DatasetError::Arrow {
-            file: "boxes.parquet",
-            source,
-        })?;
+        let boxes = boxes_batch(&self.boxes)?;
         self.write_table("boxes.parquet", boxes)?;
         let f = &self.frames;
         let pose = |k: usize| -> ArrayRef {

@@ -8,7 +8,8 @@ use std::fs::File;
 use std::path::{Path, PathBuf};
 
 use arrow_array::{
-    Array, Float32Array, Float64Array, Int64Array, RecordBatch, StringArray, UInt32Array,
+    Array, BooleanArray, Float32Array, Float64Array, Int64Array, RecordBatch, StringArray,
+    UInt32Array,
 };
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 
@@ -121,6 +122,20 @@ pub fn read_boxes(dir: &Path) -> Result<Vec<BoxRow>, ReadError> {
             optional::<Float32Array>(&b, "vx", &path)?,
             optional::<Float32Array>(&b, "vy", &path)?,
         );
+        let quality = optional::<Float32Array>(&b, "quality", &path)?;
+        let flags = optional::<StringArray>(&b, "flags", &path)?;
+        let (iou_2d, ground_z, cover_l, cover_w) = (
+            optional::<Float32Array>(&b, "iou_2d", &path)?,
+            optional::<Float32Array>(&b, "ground_z", &path)?,
+            optional::<Float32Array>(&b, "cover_length", &path)?,
+            optional::<Float32Array>(&b, "cover_width", &path)?,
+        );
+        let (truncated, occluded) = (
+            optional::<BooleanArray>(&b, "truncated", &path)?,
+            optional::<BooleanArray>(&b, "occluded", &path)?,
+        );
+        let opt =
+            |c: Option<&Float32Array>, i: usize| c.filter(|c| c.is_valid(i)).map(|c| c.value(i));
         for i in 0..b.num_rows() {
             let v = |k: usize| fs[k].value(i);
             out.push(BoxRow {
@@ -142,7 +157,28 @@ pub fn read_boxes(dir: &Path) -> Result<Vec<BoxRow>, ReadError> {
                     }
                     _ => None,
                 },
+                quality: 0.0,
+                flags: String::new(),
+                evidence: crate::fusion::quality::Evidence {
+                    iou_2d: opt(iou_2d, i),
+                    ground_z: opt(ground_z, i),
+                    cover: [
+                        opt(cover_l, i).unwrap_or(0.0),
+                        opt(cover_w, i).unwrap_or(0.0),
+                    ],
+                    truncated: truncated.is_some_and(|c| c.value(i)),
+                    occluded: occluded.is_some_and(|c| c.value(i)),
+                },
             });
+            let row = out.last_mut().expect("just pushed");
+            match (quality, flags) {
+                (Some(q), Some(f)) => {
+                    row.quality = q.value(i);
+                    row.flags = f.value(i).to_string();
+                }
+                // A dataset from before quality scores: judged on what it has.
+                _ => row.assess(),
+            }
         }
     }
     Ok(out)

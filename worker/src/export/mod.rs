@@ -246,6 +246,8 @@ pub struct Request {
     /// The camera whose rectified frame KITTI labels use; `None` = each job's first camera.
     pub reference_camera: Option<String>,
     pub classes: ClassMap,
+    /// Boxes of lower `quality` are left out, and their points unlabelled (0: every box).
+    pub min_quality: f32,
     /// `dataset.json` of the Parquet export (name, jobs, bags, configs, split).
     pub manifest: serde_json::Value,
 }
@@ -277,15 +279,24 @@ fn ds_err(job: &str, e: impl std::fmt::Display) -> ExportError {
     }
 }
 
-/// `boxes.parquet` of a job's dataset, its errors named by the job.
-pub fn read_boxes(job: &str, dir: &Path) -> Result<Vec<crate::dataset::BoxRow>, ExportError> {
-    crate::dataset::read::read_boxes(dir).map_err(|e| ds_err(job, e))
+/// `boxes.parquet` of a job's dataset, less the boxes under `min_quality`, its errors named
+/// by the job.
+pub fn read_boxes(
+    job: &str,
+    dir: &Path,
+    min_quality: f32,
+) -> Result<Vec<crate::dataset::BoxRow>, ExportError> {
+    let mut boxes = crate::dataset::read::read_boxes(dir).map_err(|e| ds_err(job, e))?;
+    boxes.retain(|b| b.quality >= min_quality);
+    Ok(boxes)
 }
 
 impl FrameReader {
-    pub fn open(job: &str, dir: &Path) -> Result<Self, ExportError> {
+    /// A job's frames with the boxes of at least `min_quality`; the points of the boxes left
+    /// out are unlabelled.
+    pub fn open(job: &str, dir: &Path, min_quality: f32) -> Result<Self, ExportError> {
         let mut boxes: BTreeMap<u32, Vec<crate::dataset::BoxRow>> = BTreeMap::new();
-        for b in read_boxes(job, dir)? {
+        for b in read_boxes(job, dir, min_quality)? {
             boxes.entry(b.frame).or_default().push(b);
         }
         let f = std::fs::File::open(dir.join("points.parquet")).map_err(|e| ds_err(job, e))?;
@@ -367,7 +378,10 @@ impl FrameReader {
                 let p = self.pending.as_mut().expect("set above");
                 p.xyzi
                     .push([x.value(i), y.value(i), z.value(i), it.value(i)]);
-                p.instance.push(inst.value(i));
+                // A point of a box left out (`min_quality`) is nobody's.
+                let id = inst.value(i);
+                let kept = id == 0 || p.label_of_instance.contains_key(&id);
+                p.instance.push(if kept { id } else { 0 });
             }
             if let Some(done) = finished {
                 return Ok(Some(done));
@@ -574,28 +588,35 @@ pub fn export(req: &Request, sink: &mut dyn Sink) -> Result<Stats, ExportError> 
 fn export_parquet(req: &Request, sink: &mut dyn Sink) -> Result<Stats, ExportError> {
     let mut stats = Stats::default();
     for j in &req.jobs {
-        for t in ["points", "boxes", "frames"] {
-            sink.put_file(
-                &format!("{t}/job={}/part-0.parquet", j.job),
-                &j.dir.join(format!("{t}.parquet")),
-            )?;
-            stats.files += 1;
+        let put = |sink: &mut dyn Sink, t: &str, path: &Path| {
+            sink.put_file(&format!("{t}/job={}/part-0.parquet", j.job), path)
+        };
+        if req.min_quality > 0.0 {
+            let f = filtered_tables(j, req.min_quality)?;
+            put(sink, "points", f.points.path())?;
+            put(sink, "boxes", f.boxes.path())?;
+            stats.objects += f.objects;
+        } else {
+            put(sink, "points", &j.dir.join("points.parquet"))?;
+            put(sink, "boxes", &j.dir.join("boxes.parquet"))?;
+            // The objects copied: boxes.parquet's rows, from its footer.
+            let boxes = j.dir.join("boxes.parquet");
+            let rows = std::fs::File::open(&boxes)
+                .map_err(|e| e.to_string())
+                .and_then(|f| {
+                    parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(f)
+                        .map(|b| b.metadata().file_metadata().num_rows())
+                        .map_err(|e| e.to_string())
+                })
+                .map_err(|message| ExportError::Io {
+                    path: boxes.display().to_string(),
+                    message,
+                })?;
+            stats.objects += rows.max(0) as u64;
         }
+        put(sink, "frames", &j.dir.join("frames.parquet"))?;
+        stats.files += 3;
         stats.frames += j.frames as u64;
-        // The objects copied: boxes.parquet's rows, from its footer.
-        let boxes = j.dir.join("boxes.parquet");
-        let rows = std::fs::File::open(&boxes)
-            .map_err(|e| e.to_string())
-            .and_then(|f| {
-                parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(f)
-                    .map(|b| b.metadata().file_metadata().num_rows())
-                    .map_err(|e| e.to_string())
-            })
-            .map_err(|message| ExportError::Io {
-                path: boxes.display().to_string(),
-                message,
-            })?;
-        stats.objects += rows.max(0) as u64;
     }
     let manifest = serde_json::to_vec_pretty(&req.manifest).map_err(|e| ExportError::Io {
         path: "dataset.json".into(),
@@ -604,6 +625,139 @@ fn export_parquet(req: &Request, sink: &mut dyn Sink) -> Result<Stats, ExportErr
     sink.put("dataset.json", &manifest)?;
     stats.files += 1;
     Ok(stats)
+}
+
+/// A job's `points` and `boxes` tables less the boxes under a quality, in temporary files
+/// beside its dataset (removed when dropped).
+struct Filtered {
+    points: tempfile::NamedTempFile,
+    boxes: tempfile::NamedTempFile,
+    objects: u64,
+}
+
+fn filtered_tables(j: &JobInput, min_quality: f32) -> Result<Filtered, ExportError> {
+    use arrow_array::builder::{Float32Builder, StringBuilder, UInt32Builder};
+    use arrow_array::{ArrayRef, RecordBatch, StringArray};
+    use std::sync::Arc;
+    let job = j.job.as_str();
+    let all = crate::dataset::read::read_boxes(&j.dir).map_err(|e| ds_err(job, e))?;
+    let dropped: HashSet<(u32, u32)> = all
+        .iter()
+        .filter(|b| b.quality < min_quality)
+        .map(|b| (b.frame, b.instance))
+        .collect();
+    let kept: Vec<crate::dataset::BoxRow> = all
+        .into_iter()
+        .filter(|b| b.quality >= min_quality)
+        .collect();
+    let temp = || tempfile::NamedTempFile::new_in(&j.dir).map_err(|e| ds_err(job, e));
+    let write = |file: &std::fs::File,
+                 batches: &mut dyn Iterator<Item = Result<RecordBatch, ExportError>>|
+     -> Result<(), ExportError> {
+        let mut w: Option<parquet::arrow::ArrowWriter<std::fs::File>> = None;
+        for b in batches {
+            let b = b?;
+            if w.is_none() {
+                let f = file.try_clone().map_err(|e| ds_err(job, e))?;
+                w = Some(
+                    parquet::arrow::ArrowWriter::try_new(f, b.schema(), None)
+                        .map_err(|e| ds_err(job, e))?,
+                );
+            }
+            if let Some(w) = w.as_mut() {
+                w.write(&b).map_err(|e| ds_err(job, e))?;
+            }
+        }
+        if let Some(w) = w {
+            w.close().map_err(|e| ds_err(job, e))?;
+        }
+        Ok(())
+    };
+    let boxes = temp()?;
+    let batch = crate::dataset::boxes_batch(&kept).map_err(|e| ds_err(job, e))?;
+    write(boxes.as_file(), &mut std::iter::once(Ok(batch)))?;
+    let points = temp()?;
+    let f = std::fs::File::open(j.dir.join("points.parquet")).map_err(|e| ds_err(job, e))?;
+    let reader = ParquetRecordBatchReaderBuilder::try_new(f)
+        .map_err(|e| ds_err(job, e))?
+        .with_batch_size(65536)
+        .build()
+        .map_err(|e| ds_err(job, e))?;
+    let mut relabelled = reader.map(|b| -> Result<RecordBatch, ExportError> {
+        let b = b.map_err(|e| ds_err(job, e))?;
+        let col = |n: &str| {
+            b.schema()
+                .index_of(n)
+                .map_err(|_| ds_err(job, format!("points.parquet has no column {n}")))
+        };
+        let typed = |n: &str| -> Result<ArrayRef, ExportError> { Ok(b.column(col(n)?).clone()) };
+        let frame = typed("frame")?;
+        let frame = frame
+            .as_any()
+            .downcast_ref::<UInt32Array>()
+            .ok_or_else(|| ds_err(job, "frame is not uint32"))?;
+        let inst = typed("instance")?;
+        let inst = inst
+            .as_any()
+            .downcast_ref::<UInt32Array>()
+            .ok_or_else(|| ds_err(job, "instance is not uint32"))?;
+        let gone =
+            |i: usize| inst.value(i) > 0 && dropped.contains(&(frame.value(i), inst.value(i)));
+        if !(0..b.num_rows()).any(gone) {
+            return Ok(b);
+        }
+        let label = typed("label")?;
+        let label = label
+            .as_any()
+            .downcast_ref::<StringArray>()
+            .ok_or_else(|| ds_err(job, "label is not utf8"))?;
+        let score = typed("score")?;
+        let score = score
+            .as_any()
+            .downcast_ref::<Float32Array>()
+            .ok_or_else(|| ds_err(job, "score is not float32"))?;
+        let (mut l, mut s, mut n) = (
+            StringBuilder::new(),
+            Float32Builder::new(),
+            UInt32Builder::new(),
+        );
+        for i in 0..b.num_rows() {
+            if gone(i) || label.is_null(i) {
+                l.append_null();
+                s.append_null();
+                n.append_value(if gone(i) { 0 } else { inst.value(i) });
+            } else {
+                l.append_value(label.value(i));
+                s.append_option(score.is_valid(i).then(|| score.value(i)));
+                n.append_value(inst.value(i));
+            }
+        }
+        let mut cols: Vec<ArrayRef> = b.columns().to_vec();
+        cols[col("label")?] = Arc::new(l.finish());
+        cols[col("score")?] = Arc::new(s.finish());
+        cols[col("instance")?] = Arc::new(n.finish());
+        if let Ok(t) = col("track") {
+            let track = b
+                .column(t)
+                .as_any()
+                .downcast_ref::<UInt32Array>()
+                .ok_or_else(|| ds_err(job, "track is not uint32"))?;
+            cols[t] = Arc::new(UInt32Array::from_iter_values((0..b.num_rows()).map(|i| {
+                if gone(i) {
+                    0
+                } else {
+                    track.value(i)
+                }
+            })));
+        }
+        RecordBatch::try_new(b.schema(), cols).map_err(|e| ds_err(job, e))
+    });
+    write(points.as_file(), &mut relabelled)?;
+    Ok(Filtered {
+        points,
+        boxes,
+        objects: kept.len() as u64,
+    })
 }
 
 /// Boxes of a frame after the class map: (KITTI/OpenPCDet class, box), riders merged into
@@ -695,6 +849,9 @@ mod tests {
             bbox: [0.0, 0.0, 1.0, 1.0],
             track: instance,
             velocity: None,
+            quality: 0.5,
+            flags: String::new(),
+            evidence: Default::default(),
         }
     }
 

@@ -9,6 +9,7 @@ pub mod boxfit;
 pub mod cluster;
 pub mod denoise;
 pub mod ground;
+pub mod quality;
 
 use std::collections::{HashMap, HashSet};
 use std::time::{Duration, Instant};
@@ -168,6 +169,8 @@ pub struct Instance {
     pub bbox2d: [f32; 4],
     pub box3d: Box3d,
     pub num_points: u32,
+    /// What the box's quality is judged on ([`quality`]).
+    pub evidence: crate::fusion::quality::Evidence,
 }
 
 /// Labels of one sweep.
@@ -336,7 +339,14 @@ fn label_per_frustum(
         })
         .collect();
     timings.boxes = t2.elapsed();
-    finish(instance, instances, &candidate, candidates, timings)
+    let evidence = EvidenceFrom {
+        xyz,
+        views,
+        ground: None,
+    };
+    finish(
+        instance, instances, &candidate, candidates, timings, evidence,
+    )
 }
 
 fn new_tallies(views: &[CameraView<'_>]) -> Tallies {
@@ -380,16 +390,30 @@ fn instance_of(
         bbox2d: det.bbox,
         box3d,
         num_points: num_points as u32,
+        evidence: Default::default(),
     }
+}
+
+/// What the boxes' quality evidence is gathered from.
+struct EvidenceFrom<'a, 'v> {
+    xyz: &'a [[f32; 3]],
+    views: &'a [CameraView<'v>],
+    ground: Option<&'a Ground>,
 }
 
 fn finish(
     instance: Vec<u32>,
-    instances: Vec<Instance>,
+    mut instances: Vec<Instance>,
     candidate: &[bool],
     candidates: Vec<Candidate>,
     timings: FusionTimings,
+    ev: EvidenceFrom<'_, '_>,
 ) -> FrameLabels {
+    let evidence =
+        crate::fusion::quality::evidence(ev.xyz, &instance, &instances, ev.views, ev.ground);
+    for (i, e) in instances.iter_mut().zip(evidence) {
+        i.evidence = e;
+    }
     FrameLabels {
         num_labelled: instances.iter().map(|i| i.num_points).sum(),
         num_candidates: candidate.iter().filter(|c| **c).count() as u32,
@@ -1156,7 +1180,14 @@ fn label_scene(
         scene.ranged_instances(l)
     };
     timings.boxes = t2.elapsed() + box_time;
-    finish(instance, instances, &candidate, candidates, timings)
+    let evidence = EvidenceFrom {
+        xyz,
+        views,
+        ground: scene.ground.as_ref(),
+    };
+    finish(
+        instance, instances, &candidate, candidates, timings, evidence,
+    )
 }
 
 /// The vehicle already boxed whose footprint holds most of `found` (indices into `pts`).

@@ -345,6 +345,7 @@ impl Retrack<'_> {
                     yaw: b.yaw,
                 },
                 num_points: b.num_points,
+                evidence: b.evidence,
             });
         }
         let labels = FrameLabels {
