@@ -69,6 +69,7 @@ const SQLITE_MIGRATIONS: &[(&str, &str)] = embedded!("sqlite":
     "20261218000002_job_model.sql",
     "20261222000001_tracks.sql",
     "20261223000001_bag_deleted.sql",
+    "20261223000002_quality.sql",
 );
 
 const POSTGRES_MIGRATIONS: &[(&str, &str)] = embedded!("postgres":
@@ -80,6 +81,7 @@ const POSTGRES_MIGRATIONS: &[(&str, &str)] = embedded!("postgres":
     "20261218000002_job_model.sql",
     "20261222000001_tracks.sql",
     "20261223000001_bag_deleted.sql",
+    "20261223000002_quality.sql",
 );
 
 /// Embedded migrations as sqlx reads a directory of `VERSION_DESCRIPTION.sql` files.
@@ -346,6 +348,10 @@ pub struct Box3 {
     /// seen twice.
     pub vx: Option<f64>,
     pub vy: Option<f64>,
+    /// How far to trust the box, 0-1 (null: labelled before quality scores).
+    pub quality: Option<f64>,
+    /// What the quality assessment found wrong, comma-separated.
+    pub flags: String,
 }
 
 /// Progress of a running job: frames done of total, and the rate so far.
@@ -1672,9 +1678,9 @@ impl Store {
             // refused ("incorrect binary data format in bind parameter 20"). A box without a
             // velocity leaves vx, vy NULL.
             let q = if b.velocity.is_some() {
-                "INSERT INTO boxes (job_id, frame, instance, label, score, x, y, z, length, width, height, yaw, num_points, camera, x1, y1, x2, y2, track, vx, vy) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16, $17, $18, $19, $20, $21)"
+                "INSERT INTO boxes (job_id, frame, instance, label, score, x, y, z, length, width, height, yaw, num_points, camera, x1, y1, x2, y2, track, quality, flags, vx, vy) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16, $17, $18, $19, $20, $21, $22, $23)"
             } else {
-                "INSERT INTO boxes (job_id, frame, instance, label, score, x, y, z, length, width, height, yaw, num_points, camera, x1, y1, x2, y2, track) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16, $17, $18, $19)"
+                "INSERT INTO boxes (job_id, frame, instance, label, score, x, y, z, length, width, height, yaw, num_points, camera, x1, y1, x2, y2, track, quality, flags) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16, $17, $18, $19, $20, $21)"
             };
             let mut q = sqlx::query(q)
                 .bind(id)
@@ -1695,7 +1701,9 @@ impl Store {
                 .bind(b.bbox[1] as f64)
                 .bind(b.bbox[2] as f64)
                 .bind(b.bbox[3] as f64)
-                .bind(b.track as i64);
+                .bind(b.track as i64)
+                .bind(b.quality as f64)
+                .bind(&b.flags);
             if let Some(v) = b.velocity {
                 q = q.bind(v[0] as f64).bind(v[1] as f64);
             }
@@ -1863,6 +1871,8 @@ fn box_from_row(r: &AnyRow) -> Box3 {
         track: r.get("track"),
         vx: r.get("vx"),
         vy: r.get("vy"),
+        quality: r.get("quality"),
+        flags: r.get("flags"),
     }
 }
 

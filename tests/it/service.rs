@@ -1108,6 +1108,18 @@ fn datasets_of_finished_jobs_export_as_streamed_tars() {
         s.get("/api/v1/datasets/ds_nope/export?format=kitti").status,
         404
     );
+    let r = s.get(&format!(
+        "/api/v1/datasets/{id}/export?format=kitti&min_quality=2"
+    ));
+    assert_eq!(r.status, 400);
+    assert!(
+        r.json()["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("min_quality"),
+        "{:?}",
+        r.json()
+    );
 
     for format in ["kitti", "parquet"] {
         let r = s.get(&format!("/api/v1/datasets/{id}/export?format={format}"));

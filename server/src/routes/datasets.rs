@@ -308,6 +308,7 @@ pub async fn request(
         jobs,
         reference_camera: None,
         classes: ClassMap::default(),
+        min_quality: 0.0,
         manifest: serde_json::Value::Null,
     };
     let classes = tokio::task::block_in_place(|| export::mcap_class_list(&req))
@@ -370,6 +371,8 @@ pub async fn get_dataset(
 pub struct ExportQuery {
     /// kitti, kitti_tracking, openpcdet, parquet or mcap
     format: String,
+    /// Leave out the boxes of lower `quality` (0-1), their points unlabelled; default 0 (all)
+    min_quality: Option<f32>,
 }
 
 /// A `std::io::Write` that hands full chunks to the HTTP body; it blocks when the client reads
@@ -413,7 +416,17 @@ pub async fn export_dataset(
     let ds = find(&s.store, &id)
         .await?
         .ok_or_else(|| ApiError::not_found(format!("no dataset {id}")))?;
-    let req = request(&s.store, &s.layout, &ds, format).await?;
+    let min_quality = q.min_quality.unwrap_or(0.0);
+    if !(0.0..=1.0).contains(&min_quality) {
+        return Err(ApiError::bad_request(format!(
+            "min_quality must be in [0, 1], not {min_quality}"
+        )));
+    }
+    let mut req = request(&s.store, &s.layout, &ds, format).await?;
+    req.min_quality = min_quality;
+    if min_quality > 0.0 {
+        req.manifest["min_quality"] = serde_json::Value::from(min_quality);
+    }
     let (tx, rx) = tokio::sync::mpsc::channel(8);
     let prefix = format!("{}-{}", ds.name.replace(['/', '\\', ' '], "_"), q.format);
     let name = prefix.clone();
