@@ -224,7 +224,7 @@ function objectTable(view, onTrack) {
   return h(
     "table",
     { class: "objects" },
-    h("thead", {}, h("tr", {}, ["#", "track", "class", "score", "x, y, z (m)", "l × w × h (m)", "heading", "points", "camera"].map((c) => h("th", {}, c)))),
+    h("thead", {}, h("tr", {}, ["#", "track", "class", "score", "quality", "x, y, z (m)", "l × w × h (m)", "heading", "points", "camera"].map((c) => h("th", {}, c)))),
     h(
       "tbody",
       {},
@@ -236,6 +236,7 @@ function objectTable(view, onTrack) {
           h("td", { class: "num" }, b.track > 0 ? h("button", { class: "link track-link", "data-track": b.track, title: "this track across frames", onclick: () => onTrack(b.track) }, String(b.track)) : "–"),
           h("td", {}, h("i", { class: "swatch", style: { background: boxColor(b) } }), b.label),
           h("td", { class: "num" }, fmtNum(b.score, 2)),
+          h("td", { class: b.quality != null && b.quality < 0.5 ? "num quality low" : "num quality", title: b.flags ? b.flags.split(",").join(", ") : "nothing found wrong" }, b.quality == null ? "–" : fmtNum(b.quality, 2)),
           h("td", { class: "num" }, `${fmtNum(b.x)}, ${fmtNum(b.y)}, ${fmtNum(b.z)}`),
           h("td", { class: "num" }, `${fmtNum(b.length)} × ${fmtNum(b.width)} × ${fmtNum(b.height)}`),
           h("td", { class: "num" }, `${fmtNum((b.yaw * 180) / Math.PI, 0)}°`),
