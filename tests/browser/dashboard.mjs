@@ -336,9 +336,15 @@ try {
   // The Objects table shows all its columns (it was cut off beside the bird's-eye view).
   const objects = await page.evaluate(() => {
     const side = document.querySelector(".bev-side");
-    return { scroll: side.scrollWidth, client: side.clientWidth, viewport: window.innerWidth };
+    const col = [...document.querySelectorAll("table.objects thead th")].findIndex((th) => th.textContent === "quality");
+    const rows = [...document.querySelectorAll("table.objects tbody tr")].map((tr) => {
+      const td = tr.children[col];
+      return { instance: Number(tr.dataset.instance), quality: td ? td.textContent : null, low: td ? td.classList.contains("low") : null, flags: td ? td.title : null };
+    });
+    return { scroll: side.scrollWidth, client: side.clientWidth, viewport: window.innerWidth, rows };
   });
   check("the Objects table is not cut off", objects.scroll <= objects.client + 1, objects);
+  results.frame0.objects = objects.rows;
   await shot("frame-0");
 
   const t0 = Date.now();

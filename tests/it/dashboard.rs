@@ -370,6 +370,31 @@ fn the_dashboard_in_a_real_browser() {
     let f1 = boxes.iter().filter(|b| b.frame == 1).count();
     assert_eq!(res["frame1"]["bev"]["boxes"].as_array().unwrap().len(), f1);
     // A 120k-point frame shows in well under a second.
+    // The Objects table: each box's quality as boxes.parquet has it, red under 0.5, its
+    // flags on hover.
+    let rows = res["frame0"]["objects"].as_array().unwrap();
+    assert_eq!(rows.len(), f0.len(), "one table row per box");
+    let quality = read_quality(&ds);
+    for b in &f0 {
+        let r = rows
+            .iter()
+            .find(|r| r["instance"] == b.instance)
+            .unwrap_or_else(|| panic!("box {} not in the Objects table", b.instance));
+        let (q, flags) = &quality[&(b.frame, b.instance)];
+        assert_eq!(
+            r["quality"],
+            format!("{q:.2}").as_str(),
+            "box {}",
+            b.instance
+        );
+        assert_eq!(r["low"], *q < 0.5, "box {}", b.instance);
+        let want = if flags.is_empty() {
+            "nothing found wrong".to_string()
+        } else {
+            flags.replace(',', ", ")
+        };
+        assert_eq!(r["flags"], want.as_str(), "box {}", b.instance);
+    }
     for f in ["frame0", "frame1"] {
         let ms = res[f]["renderMs"].as_f64().unwrap();
         assert!(ms < 1000.0, "{f} took {ms} ms to draw");
@@ -536,4 +561,25 @@ fn the_frame_view_is_kitti_000001_projected() {
         "object"
     );
     assert_eq!(restarted.get("/assets/nope.js").status, 404);
+}
+
+/// `quality` and `flags` of every box of a dataset, by (frame, instance).
+fn read_quality(ds: &Path) -> std::collections::HashMap<(u32, u32), (f32, String)> {
+    use arrow_array::{Array, Float32Array, StringArray, UInt32Array};
+    let mut out = std::collections::HashMap::new();
+    for b in common::read_table(&ds.join("boxes.parquet")) {
+        let c = |n: &str| b.column_by_name(n).unwrap().clone();
+        let (frame, inst, q, flags) = (c("frame"), c("instance"), c("quality"), c("flags"));
+        let frame = frame.as_any().downcast_ref::<UInt32Array>().unwrap();
+        let inst = inst.as_any().downcast_ref::<UInt32Array>().unwrap();
+        let q = q.as_any().downcast_ref::<Float32Array>().unwrap();
+        let flags = flags.as_any().downcast_ref::<StringArray>().unwrap();
+        for i in 0..b.num_rows() {
+            out.insert(
+                (frame.value(i), inst.value(i)),
+                (q.value(i), flags.value(i).to_string()),
+            );
+        }
+    }
+    out
 }
