@@ -302,7 +302,8 @@ struct ExportArgs {
     /// Seed of the split
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Camera whose rectified frame the KITTI labels use (default: the first)
+    /// Camera whose frame the KITTI labels use (default: the one looking most nearly forward),
+    /// or `all`: one KITTI tree per camera, each under a directory named by the camera
     #[arg(long)]
     reference_camera: Option<String>,
     /// JSON file: {"map": {"car": "Car", ...}, "keep_unmapped": false, "rider_radius": 1.0}

@@ -565,3 +565,160 @@ fn min_quality_leaves_out_low_quality_boxes_and_unlabels_their_points() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("--min-quality must be in [0, 1]"));
     assert!(!dir.path().join("bad").exists());
 }
+
+/// A label line's 2D box and location (camera frame).
+fn kitti_line(l: &str) -> ([f64; 4], [f64; 3]) {
+    let v: Vec<f64> = l
+        .split_whitespace()
+        .skip(4)
+        .take(10)
+        .map(|x| x.parse().unwrap())
+        .collect();
+    ([v[0], v[1], v[2], v[3]], [v[7], v[8], v[9]])
+}
+
+#[test]
+fn multi_camera_kitti_export_writes_what_each_camera_sees_and_mcap_carries_camera_info() {
+    let dir = scratch("export-6cam");
+    let ds = dir.path().join("ds");
+    let o = lidarlabel(&[
+        "run",
+        bag("nuscenes_6cam").to_str().unwrap(),
+        "--out",
+        ds.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let boxes = read_boxes(&ds);
+    let cameras = [
+        "CAM_BACK",
+        "CAM_BACK_LEFT",
+        "CAM_BACK_RIGHT",
+        "CAM_FRONT",
+        "CAM_FRONT_LEFT",
+        "CAM_FRONT_RIGHT",
+    ];
+
+    // One KITTI tree per camera: each holds every box of its camera, and only boxes in front
+    // of it and on its image (no `0 0 0 0` 2D box, no negative depth).
+    let all = dir.path().join("all");
+    let said = lidarlabel(&[
+        "export",
+        "--input",
+        ds.to_str().unwrap(),
+        "--format",
+        "kitti",
+        "--reference-camera",
+        "all",
+        "--out",
+        all.to_str().unwrap(),
+    ]);
+    assert!(
+        said.status.success(),
+        "{}",
+        String::from_utf8_lossy(&said.stderr)
+    );
+    let mut written = 0;
+    for cam in cameras {
+        let text = std::fs::read_to_string(all.join(cam).join("training/label_2/000000.txt"))
+            .unwrap_or_else(|e| panic!("{cam}: {e}"));
+        let own = boxes.iter().filter(|b| b.camera == cam).count();
+        assert!(text.lines().count() >= own, "{cam}: {text}");
+        for l in text.lines() {
+            let (bb, loc) = kitti_line(l);
+            assert!(bb[2] > bb[0] && bb[3] > bb[1], "{cam}: {l}");
+            assert!(loc[2] > 0.0, "{cam}: behind the camera: {l}");
+        }
+        written += text.lines().count();
+    }
+    assert!(written >= boxes.len());
+    assert!(
+        String::from_utf8_lossy(&said.stdout).contains(&format!("{written} objects")),
+        "{}",
+        String::from_utf8_lossy(&said.stdout)
+    );
+
+    // By default the camera looking forward (base_link's +x), whatever it is called: its
+    // tree, exactly.
+    let def = dir.path().join("default");
+    export(&ds, "kitti", &def);
+    for f in ["training/calib/000000.txt", "training/label_2/000000.txt"] {
+        assert_eq!(
+            std::fs::read_to_string(def.join(f)).unwrap(),
+            std::fs::read_to_string(all.join("CAM_FRONT").join(f)).unwrap(),
+            "{f}"
+        );
+    }
+    let o = lidarlabel(&[
+        "export",
+        "--input",
+        ds.to_str().unwrap(),
+        "--format",
+        "kitti",
+        "--reference-camera",
+        "CAM_NOPE",
+        "--out",
+        dir.path().join("bad").to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("no camera named 'CAM_NOPE'") && err.contains("CAM_FRONT_LEFT"),
+        "{err}"
+    );
+    assert!(!dir.path().join("bad").exists());
+
+    // The MCAP carries each camera's CameraInfo as recorded.
+    let mc = dir.path().join("mcap");
+    export(&ds, "mcap", &mc);
+    let py = python("mcap", &mc);
+    let file = py.as_object().unwrap().values().next().unwrap();
+    for cam in cameras {
+        let info = &file["camera_info"][format!("/{cam}/camera_info")];
+        assert_eq!(info.as_array().map(|a| a.len()), Some(1), "{cam}: {info}");
+        assert_eq!(info[0]["frame_id"], cam);
+        assert_eq!(
+            (info[0]["width"].as_u64(), info[0]["height"].as_u64()),
+            (Some(1600), Some(900))
+        );
+    }
+}
+
+#[test]
+fn mcap_export_of_a_bag_calibrated_from_a_file_carries_that_camera_info() {
+    let dir = scratch("export-calib-file");
+    let ds = dir.path().join("ds");
+    let calib = common::shared().join("data/kitti/training/calib/000001.txt");
+    let o = lidarlabel(&[
+        "run",
+        bag("kitti_dev_nocalib").to_str().unwrap(),
+        "--calibration",
+        calib.to_str().unwrap(),
+        "--out",
+        ds.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let mc = dir.path().join("mcap");
+    export(&ds, "mcap", &mc);
+    let py = python("mcap", &mc);
+    let file = py.as_object().unwrap().values().next().unwrap();
+    let info = file["camera_info"]["/kitti/camera_color_left/camera_info"]
+        .as_array()
+        .unwrap_or_else(|| panic!("{}", file["camera_info"]));
+    assert_eq!(info.len(), 3, "one per frame");
+    // KITTI's P2 of 000001: fx = fy = 721.5377, cx = 609.5593, cy = 172.854.
+    let k: Vec<f64> = info[0]["k"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap())
+        .collect();
+    for (got, want) in k.iter().zip([
+        721.5377, 0.0, 609.5593, 0.0, 721.5377, 172.854, 0.0, 0.0, 1.0,
+    ]) {
+        assert!((got - want).abs() < 1e-6, "{k:?}");
+    }
+    assert_eq!(
+        (info[0]["width"].as_u64(), info[0]["height"].as_u64()),
+        (Some(1242), Some(375))
+    );
+}

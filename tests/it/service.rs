@@ -1120,6 +1120,19 @@ fn datasets_of_finished_jobs_export_as_streamed_tars() {
         "{:?}",
         r.json()
     );
+    // A reference camera no job has is refused before anything is sent.
+    let r = s.get(&format!(
+        "/api/v1/datasets/{id}/export?format=kitti&reference_camera=CAM_NOPE"
+    ));
+    assert_eq!(r.status, 400);
+    assert!(
+        r.json()["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("no camera named 'CAM_NOPE'"),
+        "{:?}",
+        r.json()
+    );
 
     for format in ["kitti", "parquet"] {
         let r = s.get(&format!("/api/v1/datasets/{id}/export?format={format}"));

@@ -49,6 +49,7 @@ def mcap(d):
         frames = []
         markers = []
         dets = []
+        infos = {}
         with AnyReader([Path(f)]) as r:
             for conn, ts, raw in r.messages():
                 msg = r.deserialize(raw, conn.msgtype)
@@ -62,10 +63,12 @@ def mcap(d):
                     frames.append({"fields": names, "points": int(n), "label": label.tolist(), "instance": inst.tolist()})
                 elif conn.msgtype == "vision_msgs/msg/Detection2DArray":
                     dets.append([[d.results[0].hypothesis.class_id, d.bbox.center.position.x, d.bbox.center.position.y, d.bbox.size_x, d.bbox.size_y] for d in msg.detections])
+                elif conn.msgtype == "sensor_msgs/msg/CameraInfo":
+                    infos.setdefault(conn.topic, []).append({"frame_id": msg.header.frame_id, "width": int(msg.width), "height": int(msg.height), "k": [float(v) for v in msg.k], "distortion_model": msg.distortion_model})
                 elif conn.msgtype == "visualization_msgs/msg/MarkerArray":
                     markers.append(sum(1 for m in msg.markers if m.type == 1 and m.action == 0))
             topics = sorted(c.topic for c in r.connections)
-        out[os.path.basename(f)] = {"frames": frames, "cubes": markers, "topics": topics, "detections": dets}
+        out[os.path.basename(f)] = {"frames": frames, "cubes": markers, "topics": topics, "detections": dets, "camera_info": infos}
     return out
 
 

@@ -373,6 +373,9 @@ pub struct ExportQuery {
     format: String,
     /// Leave out the boxes of lower `quality` (0-1), their points unlabelled; default 0 (all)
     min_quality: Option<f32>,
+    /// KITTI formats: the camera whose frame the labels use (default: the one looking most
+    /// nearly forward), or `all` for one KITTI tree per camera
+    reference_camera: Option<String>,
 }
 
 /// A `std::io::Write` that hands full chunks to the HTTP body; it blocks when the client reads
@@ -424,8 +427,19 @@ pub async fn export_dataset(
     }
     let mut req = request(&s.store, &s.layout, &ds, format).await?;
     req.min_quality = min_quality;
+    req.reference_camera = q.reference_camera.clone();
     if min_quality > 0.0 {
         req.manifest["min_quality"] = serde_json::Value::from(min_quality);
+    }
+    if req.reference_camera.is_some() {
+        // Refused before the status line: a camera no job has is the caller's mistake.
+        let r = req.clone();
+        // Anything else it meets, the export itself reports, as it always has.
+        if let Ok(Err(e @ export::ExportError::NoCamera { .. })) =
+            tokio::task::spawn_blocking(move || export::check_reference_camera(&r)).await
+        {
+            return Err(ApiError::bad_request(e.to_string()));
+        }
     }
     let (tx, rx) = tokio::sync::mpsc::channel(8);
     let prefix = format!("{}-{}", ds.name.replace(['/', '\\', ' '], "_"), q.format);

@@ -154,7 +154,101 @@ fn imu_to_velo(jb: &JobBag) -> [[f64; 4]; 3] {
     }
 }
 
+/// `--reference-camera all`: the cameras of the request's first job, each exported as a KITTI
+/// tree of its own under the directory named by [`camera_dir`].
+const ALL: &str = "all";
+
+/// The directory of a camera's KITTI tree with `--reference-camera all`: its name, with the
+/// characters a path cannot hold replaced.
+pub fn camera_dir(name: &str) -> String {
+    let s: String = name
+        .trim_matches('/')
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || "-_.".contains(c) {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect();
+    if s.is_empty() || s.starts_with('.') {
+        format!("camera_{s}")
+    } else {
+        s
+    }
+}
+
+/// A sink writing under a directory of another.
+struct Under<'a> {
+    sink: &'a mut dyn Sink,
+    dir: String,
+}
+
+impl Sink for Under<'_> {
+    fn put(&mut self, path: &str, data: &[u8]) -> Result<(), ExportError> {
+        self.sink.put(&format!("{}/{path}", self.dir), data)
+    }
+    fn put_file(&mut self, path: &str, src: &std::path::Path) -> Result<(), ExportError> {
+        self.sink.put_file(&format!("{}/{path}", self.dir), src)
+    }
+}
+
+/// With `all`, runs `one` once per camera of the first job, each under its camera's directory.
+fn per_camera(
+    req: &Request,
+    sink: &mut dyn Sink,
+    one: fn(&Request, &mut dyn Sink) -> Result<Stats, ExportError>,
+) -> Result<Stats, ExportError> {
+    if req.reference_camera.as_deref() != Some(ALL) {
+        return one(req, sink);
+    }
+    let Some(first) = req.jobs.first() else {
+        return one(req, sink);
+    };
+    let names: Vec<String> = JobBag::open(first)?
+        .plan
+        .cameras
+        .iter()
+        .map(|c| c.name.clone())
+        .collect();
+    let mut total = Stats::default();
+    for name in names {
+        let mut r = req.clone();
+        r.reference_camera = Some(name.clone());
+        let mut under = Under {
+            sink: &mut *sink,
+            dir: camera_dir(&name),
+        };
+        let s = one(&r, &mut under)?;
+        total.files += s.files;
+        total.frames = total.frames.max(s.frames);
+        total.objects += s.objects;
+    }
+    Ok(total)
+}
+
+/// Whether the reference camera sees a box: its centre in front of the camera and its
+/// projection on the image. KITTI labels only what its camera sees; a box of another camera
+/// would get no 2D box and, behind this one, a negative depth.
+fn seen_by(b: &crate::dataset::BoxRow, c: &CameraCalib, ref_camera: &str) -> bool {
+    if b.camera == ref_camera {
+        return true;
+    }
+    let centre = c.cam_from_lidar * Point3::new(b.xyz[0] as f64, b.xyz[1] as f64, b.xyz[2] as f64);
+    let r = projected_bbox(b, c);
+    centre.z > 0.1 && r[2] > r[0] && r[3] > r[1]
+}
+
 pub fn export(req: &Request, sink: &mut dyn Sink) -> Result<Stats, ExportError> {
+    per_camera(req, sink, export_one)
+}
+
+pub fn export_tracking(req: &Request, sink: &mut dyn Sink) -> Result<Stats, ExportError> {
+    per_camera(req, sink, export_tracking_one)
+}
+
+fn export_one(req: &Request, sink: &mut dyn Sink) -> Result<Stats, ExportError> {
     let mut stats = Stats::default();
     let ids = numbering(req);
     let mut next_id = 0u64;
@@ -178,6 +272,9 @@ pub fn export(req: &Request, sink: &mut dyn Sink) -> Result<Stats, ExportError> 
             sink.put(&format!("training/velodyne/{id:06}.bin"), &bin)?;
             let mut labels = String::new();
             for (kind, b) in mapped_boxes(&req.classes, &fd.boxes) {
+                if !seen_by(b, &calib, &cam_name) {
+                    continue;
+                }
                 labels.push_str(&label_line(&kind, b, &calib, &cam_name));
                 labels.push('\n');
                 stats.objects += 1;
@@ -221,7 +318,7 @@ pub fn export(req: &Request, sink: &mut dyn Sink) -> Result<Stats, ExportError> 
 /// frames numbered from 0, one calib per sequence (its first frame's), and
 /// `ImageSets/{train,val}.txt` listing the sequences by the subset of their first frame (KITTI
 /// splits tracking data by sequence: a split by job keeps it).
-pub fn export_tracking(req: &Request, sink: &mut dyn Sink) -> Result<Stats, ExportError> {
+fn export_tracking_one(req: &Request, sink: &mut dyn Sink) -> Result<Stats, ExportError> {
     let mut stats = Stats::default();
     let mut sets = Vec::with_capacity(req.jobs.len());
     for (seq, job) in req.jobs.iter().enumerate() {
@@ -253,6 +350,9 @@ pub fn export_tracking(req: &Request, sink: &mut dyn Sink) -> Result<Stats, Expo
                 &bin,
             )?;
             for (kind, b) in mapped_boxes(&req.classes, &fd.boxes) {
+                if !seen_by(b, &calib, &cam_name) {
+                    continue;
+                }
                 let _ = writeln!(
                     labels,
                     "{} {} {}",

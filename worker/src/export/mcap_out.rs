@@ -2,8 +2,10 @@
 //! 0 = unlabelled, else 1 + the index in the dataset's class list, recorded in the file's
 //! metadata) and `instance` (UINT32) fields added, the 3D boxes as
 //! `visualization_msgs/msg/MarkerArray`, each camera's 2D boxes as
-//! `vision_msgs/msg/Detection2DArray` stamped like its image, the camera images and
-//! `/tf_static` as recorded.
+//! `vision_msgs/msg/Detection2DArray` stamped like its image, the camera images, their
+//! `CameraInfo` and `/tf_static` as recorded; a camera calibrated from a file instead gets a
+//! `CameraInfo` of that model beside its images (`NS/camera_info`), so that Foxglove and RViz
+//! can draw the labels over the images either way.
 //!
 //! MCAP needs a seekable writer and tar needs each entry's size first, so each job's file is
 //! written to a temporary file and then streamed into the sink.
@@ -16,6 +18,7 @@ use super::{ExportError, FrameReader, JobBag, Request, Sink, Stats};
 use crate::input::msgs::{self, datatype, types, Header, PointCloud2, PointField, Time};
 
 const MARKER_ARRAY_DEF: &str = include_str!("msgdefs/MarkerArray.msg");
+const CAMERA_INFO_DEF: &str = include_str!("msgdefs/CameraInfo.msg");
 const DETECTION2D_ARRAY_DEF: &str = include_str!("msgdefs/Detection2DArray.msg");
 
 #[derive(Serialize)]
@@ -212,6 +215,34 @@ const CUBE: i32 = 1;
 const TEXT_VIEW_FACING: i32 = 9;
 const DELETEALL: i32 = 3;
 
+/// The CameraInfo of a lens model (the images as recorded: K, D, R, P).
+fn camera_info(header: Header, m: &crate::calib::CameraModel) -> msgs::CameraInfo {
+    msgs::CameraInfo {
+        header,
+        height: m.height,
+        width: m.width,
+        // A pinhole model from a calibration file names no distortion: ROS's is plumb_bob.
+        distortion_model: if m.distortion_model.is_empty() {
+            "plumb_bob".into()
+        } else {
+            m.distortion_model.clone()
+        },
+        d: m.d.clone(),
+        k: m.k,
+        r: m.r,
+        p: m.p,
+        binning_x: 0,
+        binning_y: 0,
+        roi: msgs::RegionOfInterest {
+            x_offset: 0,
+            y_offset: 0,
+            height: 0,
+            width: 0,
+            do_rectify: false,
+        },
+    }
+}
+
 fn marker(header: &Header, ns: &str, id: i32, kind: i32, action: i32) -> Marker {
     Marker {
         header: header.clone(),
@@ -404,6 +435,18 @@ pub fn export(req: &Request, sink: &mut dyn Sink) -> Result<Stats, ExportError> 
             let lidar = jb.plan.lidar_topic.clone();
             let mut topics: Vec<String> = vec![lidar.clone()];
             topics.extend(jb.plan.cameras.iter().map(|c| c.topic.clone()));
+            // A camera's CameraInfo as recorded, where the bag has it.
+            let recorded_info: Vec<bool> = jb
+                .plan
+                .cameras
+                .iter()
+                .map(|c| !c.info_topic.is_empty() && jb.bag.schema_of(&c.info_topic).is_some())
+                .collect();
+            for (c, rec) in jb.plan.cameras.iter().zip(&recorded_info) {
+                if *rec && !topics.contains(&c.info_topic) {
+                    topics.push(c.info_topic.clone());
+                }
+            }
             if jb.bag.schema_of("/tf_static").is_some() {
                 topics.push("/tf_static".into());
             }
@@ -444,6 +487,27 @@ pub fn export(req: &Request, sink: &mut dyn Sink) -> Result<Stats, ExportError> 
                     w.add_channel(dsid, &topic, "cdr", &BTreeMap::new())
                         .map_err(mcap_err)?,
                 );
+            }
+
+            // The others: the calibration's model, on the topic beside the images.
+            let mut info_channels: Vec<Option<u16>> = vec![None; jb.plan.cameras.len()];
+            if recorded_info.iter().any(|r| !r) {
+                let isid = w
+                    .add_schema(types::CAMERA_INFO, "ros2msg", CAMERA_INFO_DEF.as_bytes())
+                    .map_err(mcap_err)?;
+                for (ci, c) in jb.plan.cameras.iter().enumerate() {
+                    if recorded_info[ci] {
+                        continue;
+                    }
+                    let topic = crate::plan::camera_info_topic_for(&c.topic);
+                    if channels.contains_key(&topic) {
+                        continue;
+                    }
+                    info_channels[ci] = Some(
+                        w.add_channel(isid, &topic, "cdr", &BTreeMap::new())
+                            .map_err(mcap_err)?,
+                    );
+                }
             }
 
             let mut reader = FrameReader::open(&job.job, &job.dir, req.min_quality)?;
@@ -602,6 +666,21 @@ pub fn export(req: &Request, sink: &mut dyn Sink) -> Result<Stats, ExportError> 
                         publish_time: stamp.max(0) as u64,
                     };
                     write = write.and_then(|_| w.write_to_known_channel(&dh, &msgs::encode(&arr)));
+                    if let Some(ic) = info_channels[ci] {
+                        let info = camera_info(
+                            Header {
+                                stamp: Time::from_ns(stamp),
+                                frame_id: cam.frame_id.clone(),
+                            },
+                            &cam.raw_model,
+                        );
+                        let ih = mcap::records::MessageHeader {
+                            channel_id: ic,
+                            ..dh
+                        };
+                        write =
+                            write.and_then(|_| w.write_to_known_channel(&ih, &msgs::encode(&info)));
+                    }
                 }
                 if let Err(e) = write {
                     failure = Some(mcap_err(e));

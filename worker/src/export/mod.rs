@@ -243,7 +243,8 @@ pub struct Request {
     pub name: String,
     pub format: Format,
     pub jobs: Vec<JobInput>,
-    /// The camera whose rectified frame KITTI labels use; `None` = each job's first camera.
+    /// The camera whose frame KITTI labels use; `None` = each job's camera looking most nearly
+    /// forward ([`JobBag::camera`]); `all` = one KITTI tree per camera.
     pub reference_camera: Option<String>,
     pub classes: ClassMap,
     /// Boxes of lower `quality` are left out, and their points unlabelled (0: every box).
@@ -390,6 +391,35 @@ impl FrameReader {
     }
 }
 
+/// Checks, before anything is written, that every job has the request's reference camera
+/// (`all` and the default always exist).
+pub fn check_reference_camera(req: &Request) -> Result<(), ExportError> {
+    let Some(name) = req.reference_camera.as_deref() else {
+        return Ok(());
+    };
+    if name == "all" || !matches!(req.format, Format::Kitti | Format::KittiTracking) {
+        return Ok(());
+    }
+    for job in &req.jobs {
+        JobBag::open(job)?.camera(&job.job, Some(name))?;
+    }
+    Ok(())
+}
+
+/// The camera whose optical axis (its +z) points most nearly along `forward` (LiDAR frame);
+/// the first of equals.
+pub fn forward_camera(calibs: &[CameraCalib], forward: nalgebra::Vector3<f64>) -> usize {
+    let mut best = (0, f64::NEG_INFINITY);
+    for (k, c) in calibs.iter().enumerate() {
+        let axis = c.cam_from_lidar.rotation.inverse() * nalgebra::Vector3::z();
+        let cos = axis.dot(&forward);
+        if cos > best.1 + 1e-9 {
+            best = (k, cos);
+        }
+    }
+    best.0
+}
+
 /// The job's bag, re-planned with its config: calibration and the image of each frame.
 pub struct JobBag {
     pub bag: Bag,
@@ -406,9 +436,26 @@ impl JobBag {
         let plan = plan(&bag, &job.config).map_err(|e| perr(e.into()))?;
         Ok(JobBag { bag, plan })
     }
+    /// The camera named `name`, or by default the one looking most nearly forward: on a 360°
+    /// rig the front camera, whatever the rig calls it. Forward is `base_link`'s +x where TF
+    /// has it (REP 103 and 105: x forward in the body frame; nuScenes' LiDAR frame has +y
+    /// forward), else the LiDAR frame's own +x.
     pub fn camera(&self, job: &str, name: Option<&str>) -> Result<usize, ExportError> {
         match name {
-            None => Ok(0),
+            None => {
+                let calibs = (0..self.plan.cameras.len())
+                    .map(|k| self.calib(job, 0, k))
+                    .collect::<Result<Vec<_>, _>>()?;
+                let stamp = self.plan.frames.first().map_or(0, |f| f.stamp_ns);
+                let forward = self
+                    .plan
+                    .tf
+                    .lookup(&self.plan.lidar_frame_id, "base_link", stamp)
+                    .map_or(nalgebra::Vector3::x(), |t| {
+                        t.rotation * nalgebra::Vector3::x()
+                    });
+                Ok(forward_camera(&calibs, forward))
+            }
             Some(n) => self
                 .plan
                 .cameras
