@@ -117,14 +117,20 @@ async fn bound_requests(
     let limit = s.limits.request_timeout;
     match tokio::time::timeout(limit, next.run(req)).await {
         Ok(r) => r,
-        Err(_) => ApiError::new(
-            StatusCode::REQUEST_TIMEOUT,
-            "timeout",
-            format!(
-                "the request took longer than {} s (--request-timeout-secs)",
-                limit.as_secs_f64()
-            ),
-        )
-        .into_response(),
+        Err(_) => {
+            tracing::info!(
+                limit_s = limit.as_secs_f64(),
+                "request timed out (--request-timeout-secs)"
+            );
+            ApiError::new(
+                StatusCode::REQUEST_TIMEOUT,
+                "timeout",
+                format!(
+                    "the request took longer than {} s, the server's limit",
+                    limit.as_secs_f64()
+                ),
+            )
+            .into_response()
+        }
     }
 }

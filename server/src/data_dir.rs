@@ -35,15 +35,15 @@ pub enum UploadError {
     Bag(String),
     #[error("upload interrupted: {0}")]
     Body(String),
-    #[error("not enough free disk space for the upload: it needs {needed} bytes, {free} bytes are free and {reserve} bytes are kept in reserve (--disk-reserve-bytes); nothing was stored")]
+    #[error("not enough free disk space for the upload: it needs {needed} bytes, {free} bytes are free and {reserve} bytes are kept in reserve by the server; nothing was stored")]
     InsufficientStorage {
         needed: u64,
         free: u64,
         reserve: u64,
     },
-    #[error("free disk space fell to {free} bytes during the upload, below the reserve of {reserve} bytes (--disk-reserve-bytes); nothing was stored")]
+    #[error("free disk space fell to {free} bytes during the upload, below the reserve of {reserve} bytes the server keeps; nothing was stored")]
     DiskFull { free: u64, reserve: u64 },
-    #[error("the upload sent nothing for {0} s (--upload-idle-timeout-secs); nothing was stored")]
+    #[error("the upload sent nothing for {0} s, the server's limit; nothing was stored")]
     IdleTimeout(u64),
     #[error("storage: {0}")]
     Io(#[from] std::io::Error),

@@ -207,7 +207,12 @@ fn uploads_beyond_the_concurrent_limit_are_503_with_retry_after() {
     assert!(e["error"]["message"]
         .as_str()
         .unwrap()
-        .contains("1 uploads are in progress"));
+        .contains("1 uploads are in progress, the server's limit"));
+    // The client is not told the operator's flags.
+    assert!(
+        !e["error"]["message"].as_str().unwrap().contains("--"),
+        "{e}"
+    );
     assert_eq!(s.get("/api/v1/bags").json()["bags"], json!([]));
     // The held client goes away: its permit and its partial file with it.
     drop(held);
@@ -255,7 +260,9 @@ fn an_upload_that_does_not_fit_above_the_disk_reserve_is_507() {
         "{msg}"
     );
     assert!(
-        msg.contains(&format!("{reserve} bytes are kept in reserve")),
+        msg.contains(&format!(
+            "{reserve} bytes are kept in reserve by the server"
+        )) && !msg.contains("--"),
         "{msg}"
     );
     // The free space it names is the disk's (here far below the reserve, above zero).
@@ -298,7 +305,7 @@ fn a_stalled_body_times_out_and_stores_nothing() {
     assert_eq!(error_code(&r.body), "timeout");
     assert_eq!(
         r.body["error"]["message"],
-        "the upload sent nothing for 1 s (--upload-idle-timeout-secs); nothing was stored"
+        "the upload sent nothing for 1 s, the server's limit; nothing was stored"
     );
     assert!(t0.elapsed() >= Duration::from_secs(1));
     nothing_stored(&s);
@@ -322,7 +329,7 @@ fn a_stalled_body_times_out_and_stores_nothing() {
     assert_eq!(r.status, 408, "{}", r.body);
     assert_eq!(
         r.body["error"]["message"],
-        "the request took longer than 1 s (--request-timeout-secs)"
+        "the request took longer than 1 s, the server's limit"
     );
     // ... and a bounded body.
     let r = s.post_json(

@@ -60,11 +60,16 @@ pub(crate) async fn upload(s: Shared, q: UploadQuery, req: Request) -> Result<Re
     let permit = match s.limits.uploads.clone().try_acquire_owned() {
         Ok(p) => p,
         Err(_) => {
+            // The operator's setting is named here, not to the client, who cannot change it.
+            tracing::info!(
+                limit = s.limits.max_concurrent_uploads,
+                "upload refused: too many in progress (--max-concurrent-uploads)"
+            );
             let e = ApiError::new(
                 StatusCode::SERVICE_UNAVAILABLE,
                 "too_many_uploads",
                 format!(
-                    "{} uploads are in progress, the limit (--max-concurrent-uploads); try again shortly",
+                    "{} uploads are in progress, the server's limit; try again shortly",
                     s.limits.max_concurrent_uploads
                 ),
             );
