@@ -119,6 +119,27 @@ pub fn check_topics(job: &JobConfig, topics: &[Topic]) -> Result<(), ApiError> {
         check(field.clone(), image, Carries::Image)?;
         check(field, info, Carries::CameraInfo)?;
     }
+    if let Some(c) = &job.calibration {
+        for (i, cam) in c.cameras.iter().enumerate() {
+            if let Some(topic) = &cam.topic {
+                check(
+                    format!("/calibration/cameras/{i}/topic"),
+                    topic,
+                    Carries::Image,
+                )?;
+            }
+        }
+    }
+    for image in job.camera_options.keys() {
+        // "*" is every camera; a key that looks like a topic must be one of the bag's.
+        if image.starts_with('/') {
+            check(
+                format!("/camera_options/{}", token(image)),
+                image,
+                Carries::Image,
+            )?;
+        }
+    }
     if let Some(d) = &job.detections {
         for (camera, topic) in &d.topics {
             // The key is an image topic or a camera's name (its image frame_id): only a
@@ -218,6 +239,25 @@ mod tests {
         .unwrap_err();
         assert_eq!(e.field.as_deref(), Some("/camera_info/~1cam~1image_raw"));
         assert!(e.message.contains("/cam/camera_info"), "{}", e.message);
+        let e = check_topics(
+            &job(serde_json::json!({"calibration": {"cameras": [{"topic": "/cam/image", "width": 10, "height": 10,
+                "K": [1.0, 0.0, 5.0, 0.0, 1.0, 5.0, 0.0, 0.0, 1.0]}]}})),
+            &bag,
+        )
+        .unwrap_err();
+        assert_eq!(e.field.as_deref(), Some("/calibration/cameras/0/topic"));
+        assert!(e.message.contains("no topic '/cam/image'"), "{}", e.message);
+        let e = check_topics(
+            &job(serde_json::json!({"camera_options": {"/cam/nope": {"mode": "raw"}}})),
+            &bag,
+        )
+        .unwrap_err();
+        assert_eq!(e.field.as_deref(), Some("/camera_options/~1cam~1nope"));
+        check_topics(
+            &job(serde_json::json!({"camera_options": {"*": {"mode": "raw"}, "/cam/image_raw": {"mode": "raw"}}})),
+            &bag,
+        )
+        .unwrap();
         let e = check_topics(
             &job(serde_json::json!({"detections": {"topics": {"left": "/cam/image_raw"}}})),
             &bag,

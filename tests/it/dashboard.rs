@@ -20,11 +20,10 @@ use common::{
 };
 use serde_json::{json, Value};
 
-/// A topic name no ROS tool would allow, and a config value no user should type; the
-/// dashboard must show both as text.
+/// A topic name no ROS tool would allow; the dashboard must show it as text, in the bag's
+/// topics and in the error of a job that quotes it.
 const MARKUP_TOPIC: &str =
     "/kitti/<script>window.__xss=1</script><img src=x onerror=\"window.__xss=2\">/image_raw";
-const MARKUP_LIDAR: &str = "<img src=x onerror=\"window.__xss=3\"><script>window.__xss=4</script>";
 
 fn chromium() -> PathBuf {
     PathBuf::from(std::env::var("CHROMIUM").unwrap_or_else(|_| "/usr/bin/chromium".into()))
@@ -104,11 +103,11 @@ fn the_dashboard_in_a_real_browser() {
         .unwrap()
         .iter()
         .any(|t| t["name"] == MARKUP_TOPIC));
-    // A calibration for a camera the run does not have, named with markup: a topic the bag
-    // lacks in `lidar` would be refused at submission, this fails the run and its error shows.
+    // A calibration of the markup-named camera at the wrong size: the topic is the bag's, so
+    // the job is accepted, and the run fails with an error that quotes the topic.
     let markup_job = s.create_job(
         b["id"].as_str().unwrap(),
-        json!({"calibration": {"cameras": [{"topic": MARKUP_LIDAR, "width": 1242, "height": 375,
+        json!({"calibration": {"cameras": [{"topic": MARKUP_TOPIC, "width": 1000, "height": 375,
             "K": [721.5, 0.0, 609.6, 0.0, 721.5, 172.9, 0.0, 0.0, 1.0]}]}}),
     );
     // A drive: kitti_raw_seq20's objects are tracked over its 20 sweeps. The track seen in
@@ -125,7 +124,7 @@ fn the_dashboard_in_a_real_browser() {
     assert!(nocalib_error.contains("CameraInfo"), "{nocalib_error}");
     let j = s.wait_final(&markup_job, Duration::from_secs(120));
     assert_eq!(j["state"], "failed", "{j}");
-    assert!(j["error"].as_str().unwrap().contains(MARKUP_LIDAR), "{j}");
+    assert!(j["error"].as_str().unwrap().contains(MARKUP_TOPIC), "{j}");
 
     let j = s.wait_final(&drive, Duration::from_secs(300));
     assert_eq!(j["state"], "succeeded", "{j}");
@@ -246,7 +245,7 @@ fn the_dashboard_in_a_real_browser() {
     );
     assert!(shown
         .iter()
-        .any(|(id, text)| *id == markup_job && text.contains(MARKUP_LIDAR)));
+        .any(|(id, text)| *id == markup_job && text.contains(MARKUP_TOPIC)));
 
     // What the browser drew, against the job's Parquet files.
     let job = res["job"].as_str().unwrap();

@@ -723,6 +723,17 @@ fn job_configs_name_detectors_never_server_files() {
             "/cameras/0",
             "PointCloud2, not image (its image topics: /kitti/camera_color_left/image_raw)",
         ),
+        (
+            json!({"calibration": {"cameras": [{"topic": "/cam_left/image_raw", "width": 1242,
+                "height": 375, "K": [721.5, 0.0, 609.6, 0.0, 721.5, 172.9, 0.0, 0.0, 1.0]}]}}),
+            "/calibration/cameras/0/topic",
+            "the bag has no topic '/cam_left/image_raw' (its image topics: /kitti/camera_color_left/image_raw)",
+        ),
+        (
+            json!({"camera_options": {"/cam_left/image_raw": {"mode": "rectified"}}}),
+            "/camera_options/~1cam_left~1image_raw",
+            "the bag has no topic '/cam_left/image_raw'",
+        ),
     ] {
         let r = s.post_json("/api/v1/jobs", &json!({"bag": bid, "config": config}));
         assert_eq!(
