@@ -427,6 +427,26 @@ try {
       return { says: r.querySelector(".degraded").textContent, formats: [...r.querySelectorAll("a[data-format]")].map((a) => a.dataset.format) };
     }, ds.id);
     check("the dataset says so and offers only what exports without the bag", after.says.includes("was deleted") && after.formats.join() === "openpcdet,parquet", after);
+    // A link drawn before the bag went (a stale page): the click shows the server's refusal
+    // and saves nothing; a link that works still downloads, natively.
+    const downloads = [];
+    const onDownload = (d) => downloads.push(d.suggestedFilename());
+    page.on("download", onDownload);
+    await page.evaluate((href) => {
+      const a = document.createElement("a");
+      a.href = href;
+      a.setAttribute("download", "");
+      a.id = "stale-export";
+      a.textContent = "stale";
+      document.querySelector("#datasets").append(a);
+    }, kitti);
+    await page.click("#stale-export");
+    await page.waitForSelector(".flash.error", { timeout: 10000 });
+    const flashText = await page.textContent(".flash.error");
+    await page.click(`table.datasets tr[data-dataset-id="${ds.id}"] a[data-format="parquet"]`);
+    for (let i = 0; i < 100 && downloads.length === 0; i++) await page.waitForTimeout(100);
+    page.off("download", onDownload);
+    check("a refused download is shown, not saved; a good one still downloads", flashText.includes("Download failed") && flashText.includes("deleted") && downloads.length === 1 && downloads[0].endsWith(".tar"), { flashText, downloads });
     await shot("datasets-degraded");
   } else {
     check("without a datasets API the page says so", (await page.textContent("#datasets")).includes("no datasets API"));

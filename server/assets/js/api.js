@@ -294,13 +294,37 @@ export function loadImage(img, url) {
 }
 
 // Download links of the API (<a href="/api/..." download>) cannot send headers either: with a
-// token, a click fetches the file with it and saves it from memory.
+// token, a click fetches the file with it and saves it from memory. Without one, a refused
+// download (a dataset whose bag went since the page was drawn: 409) would be saved as the
+// file, so the click asks first: once the status line is in, a refusal is shown, and a 200
+// is dropped and downloaded natively (streamed to disk, however large).
 document.addEventListener("click", async (e) => {
   const a = e.target instanceof Element ? e.target.closest("a[download]") : null;
-  if (!a || !token() || e.defaultPrevented) return;
+  if (!a || e.defaultPrevented || a.dataset.checked === "1") return;
   const url = new URL(a.href, location.href);
   if (url.origin !== location.origin || !url.pathname.startsWith("/api/")) return;
   e.preventDefault();
+  if (!token()) {
+    const ctl = new AbortController();
+    let resp;
+    try {
+      resp = await fetch(url, { signal: ctl.signal });
+    } catch (err) {
+      flash(`Download failed: ${err.message}`, "error");
+      return;
+    }
+    if (!resp.ok) {
+      const body = await resp.json().catch(() => null);
+      flash(`Download failed: ${(body && body.error && body.error.message) || resp.statusText || resp.status}`, "error");
+      return;
+    }
+    ctl.abort();
+    const again = h("a", { href: url.href, download: a.getAttribute("download") || "", "data-checked": "1" });
+    document.body.append(again);
+    again.click();
+    again.remove();
+    return;
+  }
   const resp = await fetch(url, { headers: authHeaders() });
   if (!resp.ok) {
     if (resp.status === 401) askToken();
