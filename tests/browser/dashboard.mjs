@@ -275,6 +275,24 @@ try {
   check("the summary shows objects per class and time per stage", plots.classes.length > 0 && plots.stages.includes("detector run") && plots.stages.includes("detector pre/post"), { classes: plots.classes, stages: plots.stages });
   await shot("job");
 
+  // The 2D boxes' labels on the camera images: visible ones never overprint each other.
+  async function labelLayout() {
+    return page.evaluate(() => {
+      const texts = [...document.querySelectorAll(".cam-boxes text")];
+      const shown = texts.filter((t) => t.getAttribute("visibility") !== "hidden").map((t) => t.getBoundingClientRect());
+      let overlaps = 0;
+      for (let i = 0; i < shown.length; i++)
+        for (let j = i + 1; j < shown.length; j++) {
+          const a = shown[i];
+          const b = shown[j];
+          const w = Math.min(a.right, b.right) - Math.max(a.left, b.left);
+          const h = Math.min(a.bottom, b.bottom) - Math.max(a.top, b.top);
+          if (w > 1 && h > 1) overlaps++;
+        }
+      return { labels: texts.length, shown: shown.length, hidden: texts.length - shown.length, overlaps };
+    });
+  }
+
   // ------------------------------------------------------------ the frame viewer
   await page.click("#open-viewer");
   await page.waitForSelector('#viewer[data-state="ready"][data-frame="0"]');
@@ -333,6 +351,8 @@ try {
   check("frame 0: points are drawn on the camera image", f0.cameras.every((c) => c.painted > 1000), f0.cameras.map((c) => c.painted));
   check("frame 0: the bird's-eye view draws boxes with a heading", f0.bev.boxes.length > 0 && f0.bev.boxes.every((b) => b.heading), f0.bev.boxes.length);
   check("frame 0 drew in under a second", f0.renderMs < 1000, f0.renderMs);
+  const labels0 = await labelLayout();
+  check("frame 0: the box labels do not overprint", labels0.shown > 0 && labels0.overlaps === 0, labels0);
   // The Objects table shows all its columns (it was cut off beside the bird's-eye view).
   const objects = await page.evaluate(() => {
     const side = document.querySelector(".bev-side");
@@ -368,6 +388,9 @@ try {
     const tf = process.env.TRACK_FRAME;
     await page.goto(`${base}/#/jobs/${tj}/frames/${tf}`);
     await page.waitForSelector(`#viewer[data-state="ready"][data-frame="${tf}"]`);
+    const labelsT = await labelLayout();
+    results.track_labels = labelsT;
+    check("a drive's frame: the box labels do not overprint", labelsT.shown > 0 && labelsT.overlaps === 0, labelsT);
     await page.selectOption("#colour-by", "track");
     await page.waitForSelector(`#viewer[data-state="ready"][data-frame="${tf}"] g.box3d[data-track="${tid}"]`);
     const colourOf = () => page.evaluate((t) => getComputedStyle(document.querySelector(`g.box3d[data-track="${t}"]`)).color, tid);

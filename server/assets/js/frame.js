@@ -21,6 +21,53 @@ function colorOf(labels, k) {
   return k === 0 ? null : classColor(labels[k - 1]);
 }
 
+/**
+ * Places the 2D boxes' labels so that none overprints another: objects' labels first, larger
+ * boxes before smaller, each at the first free spot of above the box, inside its top, below
+ * it; a label with no free spot is hidden (its box keeps the tooltip). Text extents are
+ * estimated from the font size, as the SVG is not laid out yet.
+ */
+function declutter(svg, W, H) {
+  const items = [];
+  for (const g of svg.querySelectorAll("g")) {
+    const rect = g.querySelector("rect");
+    const text = g.querySelector("text");
+    if (!rect || !text) continue;
+    const x1 = Number(rect.getAttribute("x"));
+    const y1 = Number(rect.getAttribute("y"));
+    const x2 = x1 + Number(rect.getAttribute("width"));
+    const y2 = y1 + Number(rect.getAttribute("height"));
+    const object = g.classList.contains("box2d");
+    const size = object ? 13 : 12;
+    items.push({ text, x1, y1, x2, y2, object, size, w: 0.62 * size * text.textContent.length, area: (x2 - x1) * (y2 - y1) });
+  }
+  items.sort((a, b) => b.object - a.object || b.area - a.area);
+  const placed = [];
+  const free = (r) => placed.every((q) => r[2] <= q[0] || q[2] <= r[0] || r[3] <= q[1] || q[3] <= r[1]);
+  for (const it of items) {
+    // Baselines: above the box, inside its top, below it (the others' own spot first).
+    const ys = it.object ? [it.y1 - 4, it.y1 + it.size + 2, it.y2 + it.size + 2] : [it.y2 + it.size + 2, it.y1 - 4, it.y1 + it.size + 2];
+    const x = Math.max(0, Math.min(W - it.w, it.x1 + 2));
+    let spot = null;
+    for (const y of ys) {
+      const yb = Math.max(it.size, Math.min(H - 2, y));
+      const r = [x, yb - it.size, x + it.w, yb + 3];
+      if (free(r)) {
+        spot = { x, y: yb, r };
+        break;
+      }
+    }
+    if (spot) {
+      it.text.setAttribute("x", spot.x);
+      it.text.setAttribute("y", spot.y);
+      placed.push(spot.r);
+    } else {
+      it.text.setAttribute("visibility", "hidden");
+      it.text.dataset.hidden = "1";
+    }
+  }
+}
+
 /** Points on a canvas: unlabelled first and faint, labelled on top. */
 function drawPoints(ctx, n, xy, label, labels, size, faint) {
   ctx.fillStyle = faint;
@@ -117,6 +164,7 @@ function cameraPanel(view, cam, boxes, loads) {
     );
     svg.append(g);
   }
+  declutter(svg, W, H);
   const nRejected = others.filter((c) => c.fate === "rejected").length;
   wrap.append(canvas, svg);
   const skew = cam.image_stamp_ns === null ? null : (cam.image_stamp_ns - view.stamp_ns) / 1e6;
