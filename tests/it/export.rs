@@ -23,9 +23,9 @@ fn labelled(dir: &Path) {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
 }
 
-/// Runs the export; what it printed.
-fn export(input: &Path, format: &str, out: &Path) -> String {
-    let o = lidarlabel(&[
+/// Runs `lidarlabel export` with more arguments; its output, whatever it did.
+fn export_with(input: &Path, format: &str, out: &Path, extra: &[&str]) -> std::process::Output {
+    let mut args = vec![
         "export",
         "--input",
         input.to_str().unwrap(),
@@ -33,7 +33,14 @@ fn export(input: &Path, format: &str, out: &Path) -> String {
         format,
         "--out",
         out.to_str().unwrap(),
-    ]);
+    ];
+    args.extend_from_slice(extra);
+    lidarlabel(&args)
+}
+
+/// Runs the export; what it printed.
+fn export(input: &Path, format: &str, out: &Path) -> String {
+    let o = export_with(input, format, out, &[]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     format!(
         "{}{}",
@@ -466,17 +473,7 @@ fn min_quality_leaves_out_low_quality_boxes_and_unlabels_their_points() {
     let cut_s = cut.to_string();
 
     let pq = dir.path().join("pq");
-    let o = lidarlabel(&[
-        "export",
-        "--input",
-        ds.to_str().unwrap(),
-        "--format",
-        "parquet",
-        "--min-quality",
-        &cut_s,
-        "--out",
-        pq.to_str().unwrap(),
-    ]);
+    let o = export_with(&ds, "parquet", &pq, &["--min-quality", &cut_s]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let py = python("parquet", &pq);
     assert_eq!(py["boxes"]["rows"].as_u64().unwrap() as usize, kept.len());
@@ -530,17 +527,7 @@ fn min_quality_leaves_out_low_quality_boxes_and_unlabels_their_points() {
 
     // The label files have the kept boxes only.
     let opc = dir.path().join("opc");
-    let o = lidarlabel(&[
-        "export",
-        "--input",
-        ds.to_str().unwrap(),
-        "--format",
-        "openpcdet",
-        "--min-quality",
-        &cut_s,
-        "--out",
-        opc.to_str().unwrap(),
-    ]);
+    let o = export_with(&ds, "openpcdet", &opc, &["--min-quality", &cut_s]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     for f in 0..3u32 {
         let lab = std::fs::read_to_string(opc.join(format!("labels/{f:06}.txt"))).unwrap();
@@ -550,17 +537,12 @@ fn min_quality_leaves_out_low_quality_boxes_and_unlabels_their_points() {
         );
     }
 
-    let o = lidarlabel(&[
-        "export",
-        "--input",
-        ds.to_str().unwrap(),
-        "--format",
+    let o = export_with(
+        &ds,
         "kitti",
-        "--min-quality",
-        "2",
-        "--out",
-        dir.path().join("bad").to_str().unwrap(),
-    ]);
+        &dir.path().join("bad"),
+        &["--min-quality", "2"],
+    );
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("--min-quality must be in [0, 1]"));
     assert!(!dir.path().join("bad").exists());
@@ -601,17 +583,7 @@ fn multi_camera_kitti_export_writes_what_each_camera_sees_and_mcap_carries_camer
     // One KITTI tree per camera: each holds every box of its camera, and only boxes in front
     // of it and on its image (no `0 0 0 0` 2D box, no negative depth).
     let all = dir.path().join("all");
-    let said = lidarlabel(&[
-        "export",
-        "--input",
-        ds.to_str().unwrap(),
-        "--format",
-        "kitti",
-        "--reference-camera",
-        "all",
-        "--out",
-        all.to_str().unwrap(),
-    ]);
+    let said = export_with(&ds, "kitti", &all, &["--reference-camera", "all"]);
     assert!(
         said.status.success(),
         "{}",
@@ -648,17 +620,12 @@ fn multi_camera_kitti_export_writes_what_each_camera_sees_and_mcap_carries_camer
             "{f}"
         );
     }
-    let o = lidarlabel(&[
-        "export",
-        "--input",
-        ds.to_str().unwrap(),
-        "--format",
+    let o = export_with(
+        &ds,
         "kitti",
-        "--reference-camera",
-        "CAM_NOPE",
-        "--out",
-        dir.path().join("bad").to_str().unwrap(),
-    ]);
+        &dir.path().join("bad"),
+        &["--reference-camera", "CAM_NOPE"],
+    );
     assert!(!o.status.success());
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(
