@@ -43,6 +43,7 @@ pub fn router(state: Shared) -> axum::Router {
         .routes(routes!(results::job_frames))
         .routes(routes!(results::job_frame))
         .routes(routes!(results::job_track))
+        .routes(routes!(results::job_boxes))
         .routes(routes!(results::job_file))
         .routes(routes!(datasets::create_dataset, datasets::list_datasets))
         .routes(routes!(datasets::get_dataset))

@@ -1785,6 +1785,34 @@ impl Store {
         )))
     }
 
+    /// The boxes of a job to doubt first: by ascending `quality` (boxes labelled before
+    /// quality scores last), at most `limit`, those of at most `max_quality`; and how many
+    /// boxes that is in all.
+    pub async fn doubtful_boxes(
+        &self,
+        job: &str,
+        max_quality: f64,
+        limit: i64,
+    ) -> Result<(Vec<Box3>, i64), StoreError> {
+        let boxes = sqlx::query(
+            "SELECT * FROM boxes WHERE job_id = $1 AND (quality IS NULL OR quality <= $2) \
+             ORDER BY quality IS NULL, quality, frame, instance LIMIT $3",
+        )
+        .bind(job)
+        .bind(max_quality)
+        .bind(limit)
+        .fetch_all(&self.pool)
+        .await?;
+        let total: i64 = sqlx::query_scalar(
+            "SELECT COUNT(*) FROM boxes WHERE job_id = $1 AND (quality IS NULL OR quality <= $2)",
+        )
+        .bind(job)
+        .bind(max_quality)
+        .fetch_one(&self.pool)
+        .await?;
+        Ok((boxes.iter().map(box_from_row).collect(), total))
+    }
+
     /// The boxes of one track of a job, in frame order.
     pub async fn track(&self, job: &str, track: i64) -> Result<Vec<Box3>, StoreError> {
         let boxes =

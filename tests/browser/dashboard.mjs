@@ -273,6 +273,16 @@ try {
   check("Figure 14 has one point per frame", plots.removed.length === frames.length, plots.removed.length);
   check("the series are named on the plot", ["with denoising", "without denoising", "removed"].every((n) => plots.names.includes(n)), plots.names);
   check("the summary shows objects per class and time per stage", plots.classes.length > 0 && plots.stages.includes("detector run") && plots.stages.includes("detector pre/post"), { classes: plots.classes, stages: plots.stages });
+  // The review queue: the job's boxes of quality 0.5 or less, lowest first, as the API has them.
+  await page.waitForSelector("#doubtful[data-state]");
+  const doubtful = await page.evaluate(() => [...document.querySelectorAll("#doubtful tbody tr")].map((r) => ({ frame: Number(r.dataset.frame), instance: Number(r.dataset.instance), quality: Number(r.dataset.quality), link: r.querySelector("a").getAttribute("href") })));
+  const queue = await (await fetch(`${base}/api/v1/jobs/${encodeURIComponent(jobId)}/boxes?max_quality=0.5&limit=20`)).json();
+  results.doubtful = doubtful;
+  check(
+    "the job page lists the boxes to doubt first, lowest quality first",
+    doubtful.length === queue.boxes.length && doubtful.every((d, i) => d.frame === queue.boxes[i].frame && d.instance === queue.boxes[i].instance && d.quality <= 0.5 && (i === 0 || doubtful[i - 1].quality <= d.quality) && d.link.endsWith(`/frames/${d.frame}`)),
+    { doubtful, api: queue.boxes.map((b) => [b.frame, b.instance, b.quality]) },
+  );
   await shot("job");
 
   // The 2D boxes' labels on the camera images: visible ones never overprint each other.

@@ -373,7 +373,7 @@ fn the_dashboard_in_a_real_browser() {
     // flags on hover.
     let rows = res["frame0"]["objects"].as_array().unwrap();
     assert_eq!(rows.len(), f0.len(), "one table row per box");
-    let quality = read_quality(&ds);
+    let quality = common::read_quality(&ds);
     for b in &f0 {
         let r = rows
             .iter()
@@ -560,25 +560,4 @@ fn the_frame_view_is_kitti_000001_projected() {
         "object"
     );
     assert_eq!(restarted.get("/assets/nope.js").status, 404);
-}
-
-/// `quality` and `flags` of every box of a dataset, by (frame, instance).
-fn read_quality(ds: &Path) -> std::collections::HashMap<(u32, u32), (f32, String)> {
-    use arrow_array::{Array, Float32Array, StringArray, UInt32Array};
-    let mut out = std::collections::HashMap::new();
-    for b in common::read_table(&ds.join("boxes.parquet")) {
-        let c = |n: &str| b.column_by_name(n).unwrap().clone();
-        let (frame, inst, q, flags) = (c("frame"), c("instance"), c("quality"), c("flags"));
-        let frame = frame.as_any().downcast_ref::<UInt32Array>().unwrap();
-        let inst = inst.as_any().downcast_ref::<UInt32Array>().unwrap();
-        let q = q.as_any().downcast_ref::<Float32Array>().unwrap();
-        let flags = flags.as_any().downcast_ref::<StringArray>().unwrap();
-        for i in 0..b.num_rows() {
-            out.insert(
-                (frame.value(i), inst.value(i)),
-                (q.value(i), flags.value(i).to_string()),
-            );
-        }
-    }
-    out
 }

@@ -176,6 +176,45 @@ fn upload_label_download_equals_the_cli() {
             }
         }
         assert_eq!(s.get(&format!("/api/v1/jobs/{id}/frames/9")).status, 404);
+        // The review queue: every box of the job, lowest quality first, as boxes.parquet
+        // has them; a quality cap and a limit cut it.
+        let quality = common::read_quality(&got);
+        let q = s.get(&format!("/api/v1/jobs/{id}/boxes?limit=1000")).json();
+        let listed = q["boxes"].as_array().unwrap();
+        assert_eq!(q["total"].as_u64().unwrap() as usize, quality.len());
+        assert_eq!(listed.len(), quality.len());
+        let mut want: Vec<f32> = quality.values().map(|v| v.0).collect();
+        want.sort_by(f32::total_cmp);
+        for (b, w) in listed.iter().zip(&want) {
+            let key = (
+                b["frame"].as_u64().unwrap() as u32,
+                b["instance"].as_u64().unwrap() as u32,
+            );
+            assert_eq!(b["quality"].as_f64().unwrap() as f32, quality[&key].0);
+            assert_eq!(b["flags"], quality[&key].1.as_str());
+            assert_eq!(
+                b["quality"].as_f64().unwrap() as f32,
+                *w,
+                "in ascending order"
+            );
+        }
+        let cut = (want[0] + want[want.len() - 1]) / 2.0;
+        let under = want.iter().filter(|v| **v as f64 <= cut as f64).count();
+        let q = s
+            .get(&format!(
+                "/api/v1/jobs/{id}/boxes?max_quality={cut}&limit=1"
+            ))
+            .json();
+        assert_eq!(q["total"].as_u64().unwrap() as usize, under);
+        assert_eq!(q["boxes"].as_array().unwrap().len(), 1.min(under));
+        for bad in ["max_quality=2", "limit=0", "limit=1001"] {
+            let r = s.get(&format!("/api/v1/jobs/{id}/boxes?{bad}"));
+            assert_eq!(r.status, 400, "{bad}");
+            assert!(r.json()["error"]["message"]
+                .as_str()
+                .unwrap()
+                .contains(bad.split('=').next().unwrap()));
+        }
         let summary = s.get(&format!("/api/v1/jobs/{id}/summary.json")).json();
         assert_eq!(summary["config"]["denoise"]["k"], 3);
     }

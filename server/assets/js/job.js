@@ -272,6 +272,47 @@ export function jobPage(id) {
         ["points.parquet", "boxes.parquet", "frames.parquet", "candidates.parquet", "summary.json"].map((f) => [h("a", { href: `/api/v1/jobs/${enc}/${f}`, download: "" }, f), " "]),
       ),
     ]);
+    const doubtful = h("section", { id: "doubtful" }, h("h2", {}, "Boxes to doubt first"), h("p", { class: "muted" }, "Loading…"));
+    results.append(doubtful);
+    api(`/api/v1/jobs/${enc}/boxes?max_quality=0.5&limit=20`).then(
+      (d) => {
+        clear(doubtful).append(h("h2", {}, "Boxes to doubt first"));
+        doubtful.dataset.state = "ready";
+        if (!d.boxes.length) {
+          doubtful.append(h("p", { class: "muted" }, "No box has a quality of 0.5 or less."));
+          return;
+        }
+        doubtful.append(
+          h("p", { class: "muted" }, `${d.total} box${d.total === 1 ? "" : "es"} of quality 0.5 or less (the chance a box matches a real object), lowest first${d.total > d.boxes.length ? `; the first ${d.boxes.length}` : ""}. Hover a flag list for what was found; a frame opens it.`),
+          h(
+            "table",
+            { class: "doubtful" },
+            h("thead", {}, h("tr", {}, ["frame", "#", "class", "quality", "score", "points", "flags"].map((c) => h("th", {}, c)))),
+            h(
+              "tbody",
+              {},
+              d.boxes.map((b) =>
+                h(
+                  "tr",
+                  { "data-frame": b.frame, "data-instance": b.instance, "data-quality": b.quality ?? "" },
+                  h("td", {}, h("a", { href: `#/jobs/${enc}/frames/${b.frame}` }, String(b.frame))),
+                  h("td", { class: "num" }, String(b.instance)),
+                  h("td", {}, h("i", { class: "swatch", style: { background: classColor(b.label) } }), b.label),
+                  h("td", { class: "num quality low" }, b.quality == null ? "–" : fmtNum(b.quality, 2)),
+                  h("td", { class: "num" }, fmtNum(b.score, 2)),
+                  h("td", { class: "num" }, fmtInt(b.num_points)),
+                  h("td", {}, b.flags ? b.flags.split(",").join(", ") : "–"),
+                ),
+              ),
+            ),
+          ),
+        );
+      },
+      (e) => {
+        doubtful.dataset.state = "error";
+        clear(doubtful).append(h("h2", {}, "Boxes to doubt first"), h("p", { class: "error" }, e.message));
+      },
+    );
     results.dataset.loaded = "true";
   }
 

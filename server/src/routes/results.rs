@@ -76,6 +76,46 @@ pub(crate) async fn job_track(
     Ok(Json(TrackDetail { track, boxes }))
 }
 
+#[derive(Serialize, ToSchema)]
+pub(crate) struct BoxList {
+    /// By ascending `quality`, then frame and instance.
+    boxes: Vec<Box3>,
+    /// Boxes of the job at or under `max_quality`, listed or not.
+    total: i64,
+}
+
+#[derive(Debug, serde::Deserialize, utoipa::IntoParams)]
+pub(crate) struct BoxQuery {
+    /// Only boxes of at most this quality (0-1); default 1 (all)
+    max_quality: Option<f64>,
+    /// How many to list (1-1000); default 50
+    limit: Option<i64>,
+}
+
+/// The boxes of a succeeded job to doubt first: by ascending `quality` (the review queue).
+#[utoipa::path(get, path = "/api/v1/jobs/{id}/boxes", params(("id" = String, Path), BoxQuery), responses((status = 200, body = BoxList), (status = 400, body = ErrorBody), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody)), tag = "results")]
+pub(crate) async fn job_boxes(
+    State(s): State<Shared>,
+    Path(id): Path<String>,
+    axum::extract::Query(q): axum::extract::Query<BoxQuery>,
+) -> Result<Json<BoxList>, ApiError> {
+    let max_quality = q.max_quality.unwrap_or(1.0);
+    if !(0.0..=1.0).contains(&max_quality) {
+        return Err(ApiError::bad_request(format!(
+            "max_quality must be in [0, 1], not {max_quality}"
+        )));
+    }
+    let limit = q.limit.unwrap_or(50);
+    if !(1..=1000).contains(&limit) {
+        return Err(ApiError::bad_request(format!(
+            "limit must be in [1, 1000], not {limit}"
+        )));
+    }
+    succeeded(&s, &id).await?;
+    let (boxes, total) = s.store.doubtful_boxes(&id, max_quality, limit).await?;
+    Ok(Json(BoxList { boxes, total }))
+}
+
 pub(crate) async fn succeeded(s: &Shared, id: &str) -> Result<Job, ApiError> {
     let job = job_or_404(s, id).await?;
     if job.state != JobState::Succeeded {

@@ -421,3 +421,23 @@ pub fn unique() -> u64 {
     static N: AtomicU64 = AtomicU64::new(0);
     N.fetch_add(1, Ordering::SeqCst) * 1000 + std::process::id() as u64 % 1000
 }
+
+/// `quality` and `flags` of every box of a dataset, by (frame, instance).
+pub fn read_quality(ds: &Path) -> HashMap<(u32, u32), (f32, String)> {
+    let mut out = std::collections::HashMap::new();
+    for b in read_table(&ds.join("boxes.parquet")) {
+        let c = |n: &str| b.column_by_name(n).unwrap().clone();
+        let (frame, inst, q, flags) = (c("frame"), c("instance"), c("quality"), c("flags"));
+        let frame = frame.as_any().downcast_ref::<UInt32Array>().unwrap();
+        let inst = inst.as_any().downcast_ref::<UInt32Array>().unwrap();
+        let q = q.as_any().downcast_ref::<Float32Array>().unwrap();
+        let flags = flags.as_any().downcast_ref::<StringArray>().unwrap();
+        for i in 0..b.num_rows() {
+            out.insert(
+                (frame.value(i), inst.value(i)),
+                (q.value(i), flags.value(i).to_string()),
+            );
+        }
+    }
+    out
+}
