@@ -482,6 +482,33 @@ fn min_quality_leaves_out_low_quality_boxes_and_unlabels_their_points() {
         points.len()
     );
     assert!((py["manifest"]["min_quality"].as_f64().unwrap() - cut as f64).abs() < 1e-6);
+    // The rewritten tables keep the dataset's key-value metadata (the LiDAR frame, the source).
+    let kv = |p: &Path| -> Vec<(String, Option<String>)> {
+        let f = std::fs::File::open(p).unwrap();
+        let b = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(f).unwrap();
+        let mut kv: Vec<_> = b
+            .metadata()
+            .file_metadata()
+            .key_value_metadata()
+            .unwrap()
+            .iter()
+            .filter(|k| k.key != "ARROW:schema")
+            .map(|k| (k.key.clone(), k.value.clone()))
+            .collect();
+        kv.sort();
+        kv
+    };
+    for t in ["points", "boxes"] {
+        let part = std::fs::read_dir(pq.join(t))
+            .unwrap()
+            .next()
+            .unwrap()
+            .unwrap()
+            .path();
+        let want = kv(&ds.join(format!("{t}.parquet")));
+        assert!(want.iter().any(|(k, _)| k == "lidar_frame_id"), "{want:?}");
+        assert_eq!(kv(&part.join("part-0.parquet")), want, "{t}");
+    }
     // The points of the boxes left out are nobody's; every other point is as labelled.
     let part = std::fs::read_dir(pq.join("points"))
         .unwrap()

@@ -322,7 +322,9 @@ fn out_err(path: &Path, message: impl std::fmt::Display) -> DatasetError {
     }
 }
 
-fn props(metadata: &[KeyValue]) -> WriterProperties {
+/// The writer settings of every table of a dataset, with its key-value metadata; exports that
+/// rewrite a table (`min_quality`) use them too, so that the copy reads like the original.
+pub fn props(metadata: &[KeyValue]) -> WriterProperties {
     let col = |n: &str| ColumnPath::from(n);
     // Measured on kitti_raw_seq20 (README "Benchmarks"): zstd over the coordinates took a third
     // of the writer's time and saved a quarter of their size, as nearly all of them are distinct.

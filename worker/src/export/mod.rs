@@ -698,16 +698,34 @@ fn filtered_tables(j: &JobInput, min_quality: f32) -> Result<Filtered, ExportErr
         .filter(|b| b.quality >= min_quality)
         .collect();
     let temp = || tempfile::NamedTempFile::new_in(&j.dir).map_err(|e| ds_err(job, e));
+    // The source table's key-value metadata (`lidar_frame_id`, `source`, ...), for the copy;
+    // the writer adds its own Arrow schema.
+    let metadata = |table: &str| -> Result<Vec<parquet::file::metadata::KeyValue>, ExportError> {
+        let f = std::fs::File::open(j.dir.join(table)).map_err(|e| ds_err(job, e))?;
+        let b = ParquetRecordBatchReaderBuilder::try_new(f).map_err(|e| ds_err(job, e))?;
+        Ok(b.metadata()
+            .file_metadata()
+            .key_value_metadata()
+            .map(|kv| {
+                kv.iter()
+                    .filter(|k| k.key != "ARROW:schema")
+                    .cloned()
+                    .collect()
+            })
+            .unwrap_or_default())
+    };
     let write = |file: &std::fs::File,
+                 table: &str,
                  batches: &mut dyn Iterator<Item = Result<RecordBatch, ExportError>>|
      -> Result<(), ExportError> {
+        let props = crate::dataset::props(&metadata(table)?);
         let mut w: Option<parquet::arrow::ArrowWriter<std::fs::File>> = None;
         for b in batches {
             let b = b?;
             if w.is_none() {
                 let f = file.try_clone().map_err(|e| ds_err(job, e))?;
                 w = Some(
-                    parquet::arrow::ArrowWriter::try_new(f, b.schema(), None)
+                    parquet::arrow::ArrowWriter::try_new(f, b.schema(), Some(props.clone()))
                         .map_err(|e| ds_err(job, e))?,
                 );
             }
@@ -722,7 +740,11 @@ fn filtered_tables(j: &JobInput, min_quality: f32) -> Result<Filtered, ExportErr
     };
     let boxes = temp()?;
     let batch = crate::dataset::boxes_batch(&kept).map_err(|e| ds_err(job, e))?;
-    write(boxes.as_file(), &mut std::iter::once(Ok(batch)))?;
+    write(
+        boxes.as_file(),
+        "boxes.parquet",
+        &mut std::iter::once(Ok(batch)),
+    )?;
     let points = temp()?;
     let f = std::fs::File::open(j.dir.join("points.parquet")).map_err(|e| ds_err(job, e))?;
     let reader = ParquetRecordBatchReaderBuilder::try_new(f)
@@ -799,7 +821,7 @@ fn filtered_tables(j: &JobInput, min_quality: f32) -> Result<Filtered, ExportErr
         }
         RecordBatch::try_new(b.schema(), cols).map_err(|e| ds_err(job, e))
     });
-    write(points.as_file(), &mut relabelled)?;
+    write(points.as_file(), "points.parquet", &mut relabelled)?;
     Ok(Filtered {
         points,
         boxes,
