@@ -90,29 +90,13 @@ pub fn label_line(
 
 /// The image rectangle of a box's corners that lie in front of the camera, clipped.
 fn projected_bbox(b: &crate::dataset::BoxRow, c: &CameraCalib) -> [f64; 4] {
-    let (s, co) = (b.yaw as f64).sin_cos();
-    let [l, w, h] = b.lwh.map(|v| v as f64 / 2.0);
     let mut r = [
         f64::INFINITY,
         f64::INFINITY,
         f64::NEG_INFINITY,
         f64::NEG_INFINITY,
     ];
-    for (du, dv, dz) in [
-        (1., 1., 1.),
-        (1., -1., 1.),
-        (-1., 1., 1.),
-        (-1., -1., 1.),
-        (1., 1., -1.),
-        (1., -1., -1.),
-        (-1., 1., -1.),
-        (-1., -1., -1.),
-    ] {
-        let p = [
-            b.xyz[0] as f64 + du * l * co - dv * w * s,
-            b.xyz[1] as f64 + du * l * s + dv * w * co,
-            b.xyz[2] as f64 + dz * h,
-        ];
+    for p in crate::fusion::quality::corners(&b.box3d()) {
         if let Some((uv, _)) = c.project_lidar_point(p, 0.1) {
             r = [
                 r[0].min(uv[0]),
