@@ -269,8 +269,8 @@ fn limits(label: &str) -> Option<[f32; 3]> {
 /// one out (README "Box quality"): the detector's confidence, the 2D agreement, the amount of
 /// points, how much of the width they span (a vehicle seen end-on or side-on), the 2D box cut
 /// by the image border (the beyond-the-frustum growth boxes those whole), the size against the
-/// class's typical one, and the class being a large vehicle (truck, bus, tram: their evidence
-/// reads differently, fewer points for their size and a 2D box that is rarely whole). The
+/// class's typical one, and the class being a large vehicle (truck, bus, tram: at the same
+/// evidence the dev frames' large-vehicle boxes matched more often, the fit's weight +0.46). The
 /// range, the ground gap, the length cover and occlusion added nothing there; they stay
 /// flags, and the ground and size limits physics.
 pub const FEATURES: [&str; 7] = [
@@ -363,7 +363,7 @@ pub fn assess(f: &BoxFacts<'_>) -> (f32, Vec<Flag>) {
             impossible = true;
         }
     }
-    if ev.iou_2d.is_some_and(|v| v < 0.5) || ev.iou_2d.is_none() {
+    if !ev.iou_2d.is_some_and(|v| v >= 0.5) {
         flags.push(Flag::Poor2dAgreement);
     }
     if ev.cover[0] < 0.5 && ev.cover[1] < 0.5 {
