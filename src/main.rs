@@ -352,6 +352,8 @@ fn export_cmd(a: ExportArgs) -> Result<()> {
             config,
             subsets: split.subsets(&name, frames),
             frames,
+            // A directory on its own has no review; the service's datasets do.
+            corrections: Default::default(),
         };
         let mut req = export::Request {
             name: name.clone(),
@@ -390,6 +392,8 @@ fn export_cmd(a: ExportArgs) -> Result<()> {
                     val_frames: 0,
                     formats: vec![],
                     degraded: None,
+                    require_review: false,
+                    review: Default::default(),
                     created_at: String::new(),
                 },
                 (None, Some(d)) => lidarlabel_server::routes::datasets::find(&store, d)

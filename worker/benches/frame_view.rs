@@ -30,7 +30,7 @@ fn dataset() -> (PathBuf, PathBuf) {
 fn bench(c: &mut Criterion) {
     let (out, bag) = dataset();
     let viewer = FrameViewer::open(&out, Some(&bag)).unwrap();
-    let view = viewer.frame(0, 0.1).unwrap();
+    let view = viewer.frame(0, 0.1, &Default::default()).unwrap();
     assert_eq!(view.num_points, 120_268);
     println!(
         "frame 0: {} points, {} in camera 0, {} from above, JSON {} bytes",
@@ -46,10 +46,10 @@ fn bench(c: &mut Criterion) {
         b.iter(|| FrameViewer::open(&out, Some(&bag)).unwrap())
     });
     g.bench_function("frame: labels + projection + bird's-eye", |b| {
-        b.iter(|| viewer.frame(0, 0.1).unwrap())
+        b.iter(|| viewer.frame(0, 0.1, &Default::default()).unwrap())
     });
     g.bench_function("frame as JSON", |b| {
-        b.iter(|| serde_json::to_vec(&viewer.frame(0, 0.1).unwrap()).unwrap())
+        b.iter(|| serde_json::to_vec(&viewer.frame(0, 0.1, &Default::default()).unwrap()).unwrap())
     });
     g.bench_function("camera image as PNG", |b| {
         b.iter(|| encode_png(&viewer.image(0, 0).unwrap().unwrap()).unwrap())

@@ -94,7 +94,10 @@ pub use track::ego::{register as register_sweeps, static_points, EgoMotion, EgoP
 pub use track::{FrameTracks, TrackingSummary};
 
 // The dataset, and what reads it back.
-pub use dataset::{boxes_schema, candidates_schema, frames_schema, points_schema, DatasetWriter};
+pub use dataset::{
+    boxes_schema, candidates_schema, frames_schema, points_schema, BoxRow, DatasetWriter, Review,
+    Source as BoxSource,
+};
 pub use view::{encode_png, FrameViewer, ViewError};
 
 /// Everything that can stop a run, each with the reason a user needs.

@@ -22,7 +22,8 @@ use crate::calib::rectify::Rectifier;
 use crate::config::CameraMode;
 use crate::config::Config;
 use crate::dataset::read::read_candidates;
-use crate::dataset::CandidateRow;
+use crate::dataset::{BoxRow, CandidateRow};
+use crate::export::review::Corrections;
 use crate::fusion::project;
 use crate::input::bag::{Bag, BagError};
 use crate::input::image::{decode_compressed, decode_raw, RgbImage};
@@ -106,11 +107,17 @@ pub struct FrameView {
     /// Every 2D box of the frame and its fate (`candidates.parquet`; empty for a dataset
     /// written before that table).
     pub candidates: Vec<CandidateRow>,
+    /// The frame's boxes with the review's corrections, counted on the points they now hold.
+    pub boxes: Vec<BoxRow>,
+    /// The machine's boxes a person deleted, as the machine left them.
+    pub deleted: Vec<BoxRow>,
 }
 
 /// One frame's rows of `points.parquet`.
 struct FramePoints {
     xyz: Vec<[f32; 3]>,
+    /// 0 = nobody's, else the instance.
+    instance: Vec<u32>,
     /// 0 = unlabelled, else 1 + an index into `labels`.
     label: Vec<u16>,
     labels: Vec<String>,
@@ -134,6 +141,8 @@ pub struct FrameViewer {
     bag: Result<BagView, String>,
     /// `candidates.parquet` by frame.
     candidates: HashMap<u32, Vec<CandidateRow>>,
+    /// `boxes.parquet` by frame.
+    boxes: HashMap<u32, Vec<BoxRow>>,
 }
 
 /// The parts of the recorded config that decide topics, pairing and projection. Read
@@ -248,12 +257,20 @@ impl FrameViewer {
                 candidates.entry(c.frame).or_default().push(c);
             }
         }
+        let mut boxes: HashMap<u32, Vec<BoxRow>> = HashMap::new();
+        // Only the labels of the points: a dataset of points alone still shows.
+        if dataset.join("boxes.parquet").exists() {
+            for b in crate::dataset::read::read_boxes(dataset).map_err(|e| ds_err(dataset, e))? {
+                boxes.entry(b.frame).or_default().push(b);
+            }
+        }
         Ok(FrameViewer {
             dataset: dataset.to_path_buf(),
             frames,
             min_depth: cfg.fusion.min_depth,
             bag,
             candidates,
+            boxes,
         })
     }
 
@@ -309,8 +326,10 @@ impl FrameViewer {
             }
             start = end;
         }
-        let mask =
-            ProjectionMask::columns(builder.parquet_schema(), ["frame", "x", "y", "z", "label"]);
+        let mask = ProjectionMask::columns(
+            builder.parquet_schema(),
+            ["frame", "x", "y", "z", "label", "instance"],
+        );
         let reader = builder
             .with_projection(mask)
             .with_row_groups(groups)
@@ -319,6 +338,7 @@ impl FrameViewer {
             .build()
             .map_err(|e| ds_err(&path, e))?;
         let mut xyz = Vec::with_capacity(n as usize);
+        let mut instance = Vec::with_capacity(n as usize);
         let mut label = Vec::with_capacity(n as usize);
         let mut labels: Vec<String> = Vec::new();
         let mut label_of: HashMap<String, u16> = HashMap::new();
@@ -331,6 +351,7 @@ impl FrameViewer {
                 column::<Float32Array>(&batch, "z", &path)?,
             );
             let lab = column::<StringArray>(&batch, "label", &path)?;
+            let inst = column::<UInt32Array>(&batch, "instance", &path)?;
             for i in 0..batch.num_rows() {
                 if fr.value(i) != frame {
                     return Err(ds_err(
@@ -339,6 +360,7 @@ impl FrameViewer {
                     ));
                 }
                 xyz.push([x.value(i), y.value(i), z.value(i)]);
+                instance.push(inst.value(i));
                 label.push(if lab.is_null(i) {
                     0
                 } else {
@@ -375,15 +397,87 @@ impl FrameViewer {
             *l = remap[*l as usize];
         }
         labels.sort();
-        Ok(FramePoints { xyz, label, labels })
+        Ok(FramePoints {
+            xyz,
+            instance,
+            label,
+            labels,
+        })
+    }
+
+    /// The frame's points and boxes with a review's corrections: its points follow the
+    /// boxes a person placed, and take their boxes' labels.
+    fn corrected(
+        &self,
+        frame: u32,
+        mut pts: FramePoints,
+        corrections: &Corrections,
+    ) -> (FramePoints, Vec<BoxRow>, Vec<BoxRow>) {
+        let machine = self.boxes.get(&frame).cloned().unwrap_or_default();
+        let touched = corrections
+            .boxes
+            .range((frame, 0)..=(frame, u32::MAX))
+            .next()
+            .is_some();
+        if !touched {
+            return (pts, machine, Vec::new());
+        }
+        let deleted: Vec<BoxRow> = machine
+            .iter()
+            .filter(|b| {
+                corrections
+                    .boxes
+                    .get(&(frame, b.instance))
+                    .is_some_and(|s| s.review.is_none())
+            })
+            .cloned()
+            .collect();
+        let (mut boxes, fix) = corrections.apply(frame, machine);
+        let label_of: HashMap<u32, String> = boxes
+            .iter()
+            .map(|b| (b.instance, b.label.clone()))
+            .collect();
+        for (p, inst) in pts.xyz.iter().zip(pts.instance.iter_mut()) {
+            let id = fix.owner(*p, *inst);
+            *inst = if label_of.contains_key(&id) { id } else { 0 };
+        }
+        crate::export::review::recount(&mut boxes, &pts.instance);
+        let mut labels: Vec<String> = pts
+            .instance
+            .iter()
+            .filter_map(|i| label_of.get(i).cloned())
+            .collect::<std::collections::BTreeSet<_>>()
+            .into_iter()
+            .collect();
+        labels.sort();
+        let index: HashMap<&str, u16> = labels
+            .iter()
+            .enumerate()
+            .map(|(k, l)| (l.as_str(), k as u16 + 1))
+            .collect();
+        pts.label = pts
+            .instance
+            .iter()
+            .map(|i| label_of.get(i).map_or(0, |l| index[l.as_str()]))
+            .collect();
+        pts.labels = labels;
+        (pts, boxes, deleted)
     }
 
     /// The frame: points in every camera and from above. `bev_cell_m` thins unlabelled
     /// points from above to one per square of that side (0 = every point).
-    pub fn frame(&self, frame: u32, bev_cell_m: f32) -> Result<FrameView, ViewError> {
+    /// `corrections` are the job's review (empty: the machine's labels).
+    pub fn frame(
+        &self,
+        frame: u32,
+        bev_cell_m: f32,
+        corrections: &Corrections,
+    ) -> Result<FrameView, ViewError> {
         let (_, n, stamp_ns) = self.frame_entry(frame)?;
-        let pts = self.points(frame)?;
+        let (pts, boxes, deleted) = self.corrected(frame, self.points(frame)?, corrections);
         let mut view = FrameView {
+            boxes,
+            deleted,
             frame,
             stamp_ns,
             num_points: n,
@@ -540,6 +634,7 @@ mod tests {
                 [5.0, -2.0, 0.0],
                 [f32::NAN, 0.0, 0.0],
             ],
+            instance: vec![0, 0, 1, 1, 0],
             label: vec![0, 0, 1, 1, 0],
             labels: vec!["car".into()],
         };
@@ -643,7 +738,7 @@ mod tests {
         let v = FrameViewer::open(dir.path(), None).unwrap();
         assert_eq!(v.num_frames(), 3);
         for (f, &n) in counts.iter().enumerate() {
-            let view = v.frame(f as u32, 0.0).unwrap();
+            let view = v.frame(f as u32, 0.0, &Default::default()).unwrap();
             assert_eq!(view.num_points, n);
             assert_eq!(view.stamp_ns, 100 * (f as i64 + 1));
             assert_eq!(view.labels, vec!["car".to_string(), "truck".to_string()]);
@@ -656,7 +751,7 @@ mod tests {
             assert!(view.cameras_unavailable.is_some());
         }
         assert!(matches!(
-            v.frame(3, 0.0),
+            v.frame(3, 0.0, &Default::default()),
             Err(ViewError::NoFrame { frame: 3, .. })
         ));
         assert!(matches!(v.image(0, 0), Err(ViewError::NoBag(_))));

@@ -78,11 +78,12 @@ pub fn boxes_schema() -> SchemaRef {
         f("height"),
         f("yaw"),
         Field::new("num_points", DataType::UInt32, false),
-        Field::new("camera", DataType::Utf8, false),
-        f("x1"),
-        f("y1"),
-        f("x2"),
-        f("y2"),
+        // Null only for a box a person drew (`source` "review"): it came from no image.
+        Field::new("camera", DataType::Utf8, true),
+        Field::new("x1", DataType::Float32, true),
+        Field::new("y1", DataType::Float32, true),
+        Field::new("x2", DataType::Float32, true),
+        Field::new("y2", DataType::Float32, true),
         Field::new("track", DataType::UInt32, false),
         Field::new("vx", DataType::Float32, true),
         Field::new("vy", DataType::Float32, true),
@@ -96,6 +97,9 @@ pub fn boxes_schema() -> SchemaRef {
         f("cover_width"),
         Field::new("truncated", DataType::Boolean, false),
         Field::new("occluded", DataType::Boolean, false),
+        // Who made the box, and what a person's review did to it (null: nobody looked).
+        Field::new("source", DataType::Utf8, false),
+        Field::new("review", DataType::Utf8, true),
     ]))
 }
 
@@ -159,6 +163,47 @@ pub struct BoxRow {
     /// What the assessment found wrong, comma-separated ("" for nothing).
     pub flags: String,
     pub evidence: crate::fusion::quality::Evidence,
+    pub source: Source,
+    /// What a person's review did to the box; `None` in the pipeline's own output.
+    pub review: Option<Review>,
+}
+
+/// Who made a box.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Source {
+    /// The pipeline, from a 2D box (`camera`, `x1..y2`).
+    Detector,
+    /// A person, in review: drawn from above, so it has no camera and no 2D box.
+    Review,
+}
+
+/// What a person's review did to a box.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Review {
+    Accepted,
+    Changed,
+    Added,
+}
+
+impl Source {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Source::Detector => "detector",
+            Source::Review => "review",
+        }
+    }
+}
+
+impl Review {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Review::Accepted => "accepted",
+            Review::Changed => "changed",
+            Review::Added => "added",
+        }
+    }
 }
 
 impl BoxRow {
@@ -245,6 +290,12 @@ pub fn boxes_batch(b: &[BoxRow]) -> Result<RecordBatch, DatasetError> {
     let f32col = |f: &dyn Fn(&BoxRow) -> f32| -> ArrayRef {
         Arc::new(Float32Array::from_iter_values(b.iter().map(f)))
     };
+    let from_image = |r: &BoxRow| r.source == Source::Detector;
+    let bbox = |k: usize| -> ArrayRef {
+        Arc::new(Float32Array::from_iter(
+            b.iter().map(|r| from_image(r).then_some(r.bbox[k])),
+        ))
+    };
     RecordBatch::try_new(
         boxes_schema(),
         vec![
@@ -264,13 +315,13 @@ pub fn boxes_batch(b: &[BoxRow]) -> Result<RecordBatch, DatasetError> {
             Arc::new(UInt32Array::from_iter_values(
                 b.iter().map(|r| r.num_points),
             )),
-            Arc::new(StringArray::from_iter_values(
-                b.iter().map(|r| r.camera.as_str()),
+            Arc::new(StringArray::from_iter(
+                b.iter().map(|r| from_image(r).then_some(r.camera.as_str())),
             )),
-            f32col(&|r| r.bbox[0]),
-            f32col(&|r| r.bbox[1]),
-            f32col(&|r| r.bbox[2]),
-            f32col(&|r| r.bbox[3]),
+            bbox(0),
+            bbox(1),
+            bbox(2),
+            bbox(3),
             Arc::new(UInt32Array::from_iter_values(b.iter().map(|r| r.track))),
             Arc::new(Float32Array::from_iter(
                 b.iter().map(|r| r.velocity.map(|v| v[0])),
@@ -293,6 +344,12 @@ pub fn boxes_batch(b: &[BoxRow]) -> Result<RecordBatch, DatasetError> {
             )),
             Arc::new(BooleanArray::from_iter(
                 b.iter().map(|r| Some(r.evidence.occluded)),
+            )),
+            Arc::new(StringArray::from_iter_values(
+                b.iter().map(|r| r.source.as_str()),
+            )),
+            Arc::new(StringArray::from_iter(
+                b.iter().map(|r| r.review.map(Review::as_str)),
             )),
         ],
     )
@@ -486,6 +543,8 @@ impl DatasetWriter {
                 quality: 0.0,
                 flags: String::new(),
                 evidence: inst.evidence,
+                source: Source::Detector,
+                review: None,
             });
             if let Some(b) = self.boxes.last_mut() {
                 b.assess();

@@ -13,7 +13,7 @@ use arrow_array::{
 };
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 
-use super::{BoxRow, CandidateRow, FrameRow};
+use super::{BoxRow, CandidateRow, FrameRow, Review, Source};
 
 /// A table of a dataset that cannot be read as the writer wrote it.
 #[derive(Debug, thiserror::Error)]
@@ -111,6 +111,8 @@ pub fn read_boxes(dir: &Path) -> Result<Vec<BoxRow>, ReadError> {
         let s = |n| column::<StringArray>(&b, n, &path);
         let (frame, instance, num_points) = (u("frame")?, u("instance")?, u("num_points")?);
         let (label, camera) = (s("label")?, s("camera")?);
+        let source = optional::<StringArray>(&b, "source", &path)?;
+        let review = optional::<StringArray>(&b, "review", &path)?;
         let fs: Vec<&Float32Array> = [
             "score", "x", "y", "z", "length", "width", "height", "yaw", "x1", "y1", "x2", "y2",
         ]
@@ -138,6 +140,8 @@ pub fn read_boxes(dir: &Path) -> Result<Vec<BoxRow>, ReadError> {
             |c: Option<&Float32Array>, i: usize| c.filter(|c| c.is_valid(i)).map(|c| c.value(i));
         for i in 0..b.num_rows() {
             let v = |k: usize| fs[k].value(i);
+            // A person's box has no 2D box: NaN, never a plausible pixel.
+            let px = |k: usize| if fs[k].is_valid(i) { v(k) } else { f32::NAN };
             out.push(BoxRow {
                 frame: frame.value(i),
                 instance: instance.value(i),
@@ -147,8 +151,12 @@ pub fn read_boxes(dir: &Path) -> Result<Vec<BoxRow>, ReadError> {
                 lwh: [v(4), v(5), v(6)],
                 yaw: v(7),
                 num_points: num_points.value(i),
-                camera: camera.value(i).to_string(),
-                bbox: [v(8), v(9), v(10), v(11)],
+                camera: if camera.is_valid(i) {
+                    camera.value(i).to_string()
+                } else {
+                    String::new()
+                },
+                bbox: [px(8), px(9), px(10), px(11)],
                 // Before tracks every box was its own object.
                 track: track.map_or(0, |t| t.value(i)),
                 velocity: match (vx, vy) {
@@ -168,6 +176,17 @@ pub fn read_boxes(dir: &Path) -> Result<Vec<BoxRow>, ReadError> {
                     ],
                     truncated: truncated.is_some_and(|c| c.value(i)),
                     occluded: occluded.is_some_and(|c| c.value(i)),
+                },
+                // Datasets from before review hold only the pipeline's boxes.
+                source: match source.filter(|c| c.is_valid(i)).map(|c| c.value(i)) {
+                    Some("review") => Source::Review,
+                    _ => Source::Detector,
+                },
+                review: match review.filter(|c| c.is_valid(i)).map(|c| c.value(i)) {
+                    Some("accepted") => Some(Review::Accepted),
+                    Some("changed") => Some(Review::Changed),
+                    Some("added") => Some(Review::Added),
+                    _ => None,
                 },
             });
             let row = out.last_mut().expect("just pushed");

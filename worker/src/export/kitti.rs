@@ -243,7 +243,7 @@ fn export_one(req: &Request, sink: &mut dyn Sink) -> Result<Stats, ExportError> 
         let cam_name = jb.plan.cameras[cam].name.clone();
         let imu = imu_to_velo(&jb);
         let first_id = next_id;
-        let mut reader = FrameReader::open(&job.job, &job.dir, req.min_quality)?;
+        let mut reader = FrameReader::open(job, req.min_quality)?;
         while let Some(fd) = reader.next_frame()? {
             let id = first_id + fd.frame as u64;
             let calib = jb.calib(&job.job, fd.frame, cam)?;
@@ -311,7 +311,7 @@ fn export_tracking_one(req: &Request, sink: &mut dyn Sink) -> Result<Stats, Expo
         let cam_name = jb.plan.cameras[cam].name.clone();
         let imu = imu_to_velo(&jb);
         let mut labels = String::new();
-        let mut reader = FrameReader::open(&job.job, &job.dir, req.min_quality)?;
+        let mut reader = FrameReader::open(job, req.min_quality)?;
         let mut first = true;
         while let Some(fd) = reader.next_frame()? {
             let calib = jb.calib(&job.job, fd.frame, cam)?;

@@ -380,7 +380,7 @@ pub fn labelled_cloud(msg: &PointCloud2, label: &[u16], instance: &[u32]) -> Poi
 pub fn class_list(req: &Request) -> Result<Vec<String>, ExportError> {
     let mut set = BTreeSet::new();
     for j in &req.jobs {
-        for b in super::read_boxes(&j.job, &j.dir, req.min_quality)? {
+        for b in super::read_boxes(j, req.min_quality)?.0 {
             set.insert(b.label);
         }
     }
@@ -510,7 +510,7 @@ pub fn export(req: &Request, sink: &mut dyn Sink) -> Result<Stats, ExportError> 
                 }
             }
 
-            let mut reader = FrameReader::open(&job.job, &job.dir, req.min_quality)?;
+            let mut reader = FrameReader::open(job, req.min_quality)?;
             let mut buffered: BTreeMap<u32, super::FrameData> = BTreeMap::new();
             let mut cloud_no = 0usize;
             let mut seq = 0u32;

@@ -8,6 +8,7 @@
 mod kitti;
 mod mcap_out;
 pub(crate) mod openpcdet;
+pub mod review;
 
 use std::collections::{BTreeMap, HashSet};
 use std::io::Write;
@@ -202,6 +203,8 @@ pub struct JobInput {
     pub subsets: Vec<Subset>,
     /// Frame count of the job.
     pub frames: u32,
+    /// A person's corrections of its boxes ([`review`]): every export uses them.
+    pub corrections: review::Corrections,
 }
 
 /// COCO → KITTI class names; unmapped classes are dropped unless `keep_unmapped`.
@@ -270,6 +273,7 @@ pub struct FrameReader {
     batches: parquet::arrow::arrow_reader::ParquetRecordBatchReader,
     pending: Option<FrameData>,
     boxes: BTreeMap<u32, Vec<crate::dataset::BoxRow>>,
+    fixes: BTreeMap<u32, review::FrameFix>,
     done: bool,
 }
 
@@ -280,27 +284,57 @@ fn ds_err(job: &str, e: impl std::fmt::Display) -> ExportError {
     }
 }
 
-/// `boxes.parquet` of a job's dataset, less the boxes under `min_quality`, its errors named
-/// by the job.
+/// `boxes.parquet` of a job's dataset with its corrections, less the boxes under
+/// `min_quality`, its errors named by the job; and how each frame's points follow the
+/// corrected boxes.
 pub fn read_boxes(
-    job: &str,
-    dir: &Path,
+    j: &JobInput,
     min_quality: f32,
-) -> Result<Vec<crate::dataset::BoxRow>, ExportError> {
-    let mut boxes = crate::dataset::read::read_boxes(dir).map_err(|e| ds_err(job, e))?;
-    boxes.retain(|b| b.quality >= min_quality);
-    Ok(boxes)
+) -> Result<(Vec<crate::dataset::BoxRow>, BTreeMap<u32, review::FrameFix>), ExportError> {
+    let all = crate::dataset::read::read_boxes(&j.dir).map_err(|e| ds_err(&j.job, e))?;
+    let mut fixes = BTreeMap::new();
+    let boxes = if j.corrections.is_empty() {
+        all
+    } else {
+        let mut by_frame: BTreeMap<u32, Vec<crate::dataset::BoxRow>> = BTreeMap::new();
+        for b in all {
+            by_frame.entry(b.frame).or_default().push(b);
+        }
+        // Frames whose only boxes a person added.
+        for &(f, _) in j.corrections.boxes.keys() {
+            by_frame.entry(f).or_default();
+        }
+        let mut out = Vec::new();
+        for (f, boxes) in by_frame {
+            let (b, fix) = j.corrections.apply(f, boxes);
+            if !fix.is_empty() {
+                fixes.insert(f, fix);
+            }
+            out.extend(b);
+        }
+        out
+    };
+    Ok((
+        boxes
+            .into_iter()
+            .filter(|b| b.quality >= min_quality)
+            .collect(),
+        fixes,
+    ))
 }
 
 impl FrameReader {
-    /// A job's frames with the boxes of at least `min_quality`; the points of the boxes left
-    /// out are unlabelled.
-    pub fn open(job: &str, dir: &Path, min_quality: f32) -> Result<Self, ExportError> {
+    /// A job's frames with its corrections and the boxes of at least `min_quality`; the
+    /// points of the boxes left out are unlabelled, and points follow the boxes a person
+    /// placed.
+    pub fn open(j: &JobInput, min_quality: f32) -> Result<Self, ExportError> {
         let mut boxes: BTreeMap<u32, Vec<crate::dataset::BoxRow>> = BTreeMap::new();
-        for b in read_boxes(job, dir, min_quality)? {
+        let (rows, fixes) = read_boxes(j, min_quality)?;
+        for b in rows {
             boxes.entry(b.frame).or_default().push(b);
         }
-        let f = std::fs::File::open(dir.join("points.parquet")).map_err(|e| ds_err(job, e))?;
+        let job = j.job.as_str();
+        let f = std::fs::File::open(j.dir.join("points.parquet")).map_err(|e| ds_err(job, e))?;
         let batches = ParquetRecordBatchReaderBuilder::try_new(f)
             .map_err(|e| ds_err(job, e))?
             .with_batch_size(65536)
@@ -311,6 +345,7 @@ impl FrameReader {
             batches,
             pending: None,
             boxes,
+            fixes,
             done: false,
         })
     }
@@ -330,11 +365,28 @@ impl FrameReader {
         }
     }
 
+    /// A whole frame's points follow its corrected boxes, and the boxes count them again.
+    fn finish(&mut self, mut fd: FrameData) -> FrameData {
+        if let Some(fix) = self.fixes.remove(&fd.frame) {
+            for (p, inst) in fd.xyzi.iter().zip(fd.instance.iter_mut()) {
+                let id = fix.owner([p[0], p[1], p[2]], *inst);
+                *inst = if fd.label_of_instance.contains_key(&id) {
+                    id
+                } else {
+                    0
+                };
+            }
+            review::recount(&mut fd.boxes, &fd.instance);
+        }
+        fd
+    }
+
     /// The next frame, in file order (frames are sorted).
     pub fn next_frame(&mut self) -> Result<Option<FrameData>, ExportError> {
         loop {
             if self.done {
-                return Ok(self.pending.take());
+                let last = self.pending.take();
+                return Ok(last.map(|f| self.finish(f)));
             }
             let Some(b) = self.batches.next() else {
                 self.done = true;
@@ -385,7 +437,7 @@ impl FrameReader {
                 p.instance.push(if kept { id } else { 0 });
             }
             if let Some(done) = finished {
-                return Ok(Some(done));
+                return Ok(Some(self.finish(done)));
             }
         }
     }
@@ -621,13 +673,31 @@ pub fn mcap_class_list(req: &Request) -> Result<Vec<String>, ExportError> {
 
 /// Writes the export into `sink`.
 pub fn export(req: &Request, sink: &mut dyn Sink) -> Result<Stats, ExportError> {
-    match req.format {
+    let mut stats = match req.format {
         Format::Kitti => kitti::export(req, sink),
         Format::KittiTracking => kitti::export_tracking(req, sink),
         Format::Openpcdet => openpcdet::export(req, sink),
         Format::Parquet => export_parquet(req, sink),
         Format::Mcap => mcap_out::export(req, sink),
+    }?;
+    // What a person changed, beside the labels it changed (Parquet's dataset.json has it).
+    if req.format != Format::Parquet && req.jobs.iter().any(|j| !j.corrections.is_empty()) {
+        let jobs: Vec<serde_json::Value> = req
+            .jobs
+            .iter()
+            .map(|j| serde_json::json!({"id": j.job, "frames": j.frames, "review": j.corrections.counts()}))
+            .collect();
+        let body =
+            serde_json::to_vec_pretty(&serde_json::json!({ "jobs": jobs })).map_err(|e| {
+                ExportError::Io {
+                    path: "review.json".into(),
+                    message: e.to_string(),
+                }
+            })?;
+        sink.put("review.json", &body)?;
+        stats.files += 1;
     }
+    Ok(stats)
 }
 
 /// The contract's tables of every job, partitioned by job (`points/job=ID/part-0.parquet`, ...),
@@ -638,8 +708,8 @@ fn export_parquet(req: &Request, sink: &mut dyn Sink) -> Result<Stats, ExportErr
         let put = |sink: &mut dyn Sink, t: &str, path: &Path| {
             sink.put_file(&format!("{t}/job={}/part-0.parquet", j.job), path)
         };
-        if req.min_quality > 0.0 {
-            let f = filtered_tables(j, req.min_quality)?;
+        if req.min_quality > 0.0 || !j.corrections.is_empty() {
+            let f = corrected_tables(j, req.min_quality)?;
             put(sink, "points", f.points.path())?;
             put(sink, "boxes", f.boxes.path())?;
             stats.objects += f.objects;
@@ -674,28 +744,26 @@ fn export_parquet(req: &Request, sink: &mut dyn Sink) -> Result<Stats, ExportErr
     Ok(stats)
 }
 
-/// A job's `points` and `boxes` tables less the boxes under a quality, in temporary files
-/// beside its dataset (removed when dropped).
-struct Filtered {
-    points: tempfile::NamedTempFile,
-    boxes: tempfile::NamedTempFile,
-    objects: u64,
+/// A job's `points` and `boxes` tables with its corrections and less the boxes under a
+/// quality, in temporary files beside its dataset (removed when dropped).
+pub struct Corrected {
+    pub points: tempfile::NamedTempFile,
+    pub boxes: tempfile::NamedTempFile,
+    pub objects: u64,
 }
 
-fn filtered_tables(j: &JobInput, min_quality: f32) -> Result<Filtered, ExportError> {
-    use arrow_array::builder::{Float32Builder, StringBuilder, UInt32Builder};
-    use arrow_array::{ArrayRef, RecordBatch, StringArray};
+/// Writes [`Corrected`] tables: the points relabelled as [`FrameReader`] relabels them, then
+/// the boxes, counted again where a person moved one.
+pub fn corrected_tables(j: &JobInput, min_quality: f32) -> Result<Corrected, ExportError> {
+    use arrow_array::builder::{Float32Builder, StringBuilder};
+    use arrow_array::{ArrayRef, RecordBatch};
     use std::sync::Arc;
     let job = j.job.as_str();
-    let all = crate::dataset::read::read_boxes(&j.dir).map_err(|e| ds_err(job, e))?;
-    let dropped: HashSet<(u32, u32)> = all
+    let (mut kept, fixes) = read_boxes(j, min_quality)?;
+    let owner: std::collections::HashMap<(u32, u32), usize> = kept
         .iter()
-        .filter(|b| b.quality < min_quality)
-        .map(|b| (b.frame, b.instance))
-        .collect();
-    let kept: Vec<crate::dataset::BoxRow> = all
-        .into_iter()
-        .filter(|b| b.quality >= min_quality)
+        .enumerate()
+        .map(|(k, b)| ((b.frame, b.instance), k))
         .collect();
     let temp = || tempfile::NamedTempFile::new_in(&j.dir).map_err(|e| ds_err(job, e));
     // The source table's key-value metadata (`lidar_frame_id`, `source`, ...), for the copy;
@@ -738,13 +806,6 @@ fn filtered_tables(j: &JobInput, min_quality: f32) -> Result<Filtered, ExportErr
         }
         Ok(())
     };
-    let boxes = temp()?;
-    let batch = crate::dataset::boxes_batch(&kept).map_err(|e| ds_err(job, e))?;
-    write(
-        boxes.as_file(),
-        "boxes.parquet",
-        &mut std::iter::once(Ok(batch)),
-    )?;
     let points = temp()?;
     let f = std::fs::File::open(j.dir.join("points.parquet")).map_err(|e| ds_err(job, e))?;
     let reader = ParquetRecordBatchReaderBuilder::try_new(f)
@@ -752,6 +813,7 @@ fn filtered_tables(j: &JobInput, min_quality: f32) -> Result<Filtered, ExportErr
         .with_batch_size(65536)
         .build()
         .map_err(|e| ds_err(job, e))?;
+    let mut counts: std::collections::HashMap<(u32, u32), u32> = Default::default();
     let mut relabelled = reader.map(|b| -> Result<RecordBatch, ExportError> {
         let b = b.map_err(|e| ds_err(job, e))?;
         let col = |n: &str| {
@@ -759,70 +821,81 @@ fn filtered_tables(j: &JobInput, min_quality: f32) -> Result<Filtered, ExportErr
                 .index_of(n)
                 .map_err(|_| ds_err(job, format!("points.parquet has no column {n}")))
         };
-        let typed = |n: &str| -> Result<ArrayRef, ExportError> { Ok(b.column(col(n)?).clone()) };
-        let frame = typed("frame")?;
-        let frame = frame
-            .as_any()
-            .downcast_ref::<UInt32Array>()
-            .ok_or_else(|| ds_err(job, "frame is not uint32"))?;
-        let inst = typed("instance")?;
-        let inst = inst
-            .as_any()
-            .downcast_ref::<UInt32Array>()
-            .ok_or_else(|| ds_err(job, "instance is not uint32"))?;
-        let gone =
-            |i: usize| inst.value(i) > 0 && dropped.contains(&(frame.value(i), inst.value(i)));
-        if !(0..b.num_rows()).any(gone) {
+        let u32s = |n: &str| -> Result<UInt32Array, ExportError> {
+            b.column(col(n)?)
+                .as_any()
+                .downcast_ref::<UInt32Array>()
+                .cloned()
+                .ok_or_else(|| ds_err(job, format!("{n} is not uint32")))
+        };
+        let f32s = |n: &str| -> Result<Float32Array, ExportError> {
+            b.column(col(n)?)
+                .as_any()
+                .downcast_ref::<Float32Array>()
+                .cloned()
+                .ok_or_else(|| ds_err(job, format!("{n} is not float32")))
+        };
+        let (frame, inst) = (u32s("frame")?, u32s("instance")?);
+        let (x, y, z) = (f32s("x")?, f32s("y")?, f32s("z")?);
+        let new: Vec<u32> = (0..b.num_rows())
+            .map(|i| {
+                let (fr, id) = (frame.value(i), inst.value(i));
+                let id = match fixes.get(&fr) {
+                    Some(fix) => fix.owner([x.value(i), y.value(i), z.value(i)], id),
+                    None => id,
+                };
+                if id != 0 && owner.contains_key(&(fr, id)) {
+                    id
+                } else {
+                    0
+                }
+            })
+            .collect();
+        for (i, &id) in new.iter().enumerate() {
+            if id != 0 && fixes.contains_key(&frame.value(i)) {
+                *counts.entry((frame.value(i), id)).or_default() += 1;
+            }
+        }
+        if j.corrections.is_empty() && new.iter().zip(inst.values().iter()).all(|(a, b)| a == b) {
             return Ok(b);
         }
-        let label = typed("label")?;
-        let label = label
-            .as_any()
-            .downcast_ref::<StringArray>()
-            .ok_or_else(|| ds_err(job, "label is not utf8"))?;
-        let score = typed("score")?;
-        let score = score
-            .as_any()
-            .downcast_ref::<Float32Array>()
-            .ok_or_else(|| ds_err(job, "score is not float32"))?;
-        let (mut l, mut s, mut n) = (
-            StringBuilder::new(),
-            Float32Builder::new(),
-            UInt32Builder::new(),
-        );
-        for i in 0..b.num_rows() {
-            if gone(i) || label.is_null(i) {
-                l.append_null();
-                s.append_null();
-                n.append_value(if gone(i) { 0 } else { inst.value(i) });
-            } else {
-                l.append_value(label.value(i));
-                s.append_option(score.is_valid(i).then(|| score.value(i)));
-                n.append_value(inst.value(i));
+        let (mut l, mut s) = (StringBuilder::new(), Float32Builder::new());
+        let mut tracks = Vec::with_capacity(new.len());
+        for (i, &id) in new.iter().enumerate() {
+            match owner.get(&(frame.value(i), id)).filter(|_| id != 0) {
+                Some(&k) => {
+                    l.append_value(&kept[k].label);
+                    s.append_value(kept[k].score);
+                    tracks.push(kept[k].track);
+                }
+                None => {
+                    l.append_null();
+                    s.append_null();
+                    tracks.push(0);
+                }
             }
         }
         let mut cols: Vec<ArrayRef> = b.columns().to_vec();
         cols[col("label")?] = Arc::new(l.finish());
         cols[col("score")?] = Arc::new(s.finish());
-        cols[col("instance")?] = Arc::new(n.finish());
+        cols[col("instance")?] = Arc::new(UInt32Array::from(new));
         if let Ok(t) = col("track") {
-            let track = b
-                .column(t)
-                .as_any()
-                .downcast_ref::<UInt32Array>()
-                .ok_or_else(|| ds_err(job, "track is not uint32"))?;
-            cols[t] = Arc::new(UInt32Array::from_iter_values((0..b.num_rows()).map(|i| {
-                if gone(i) {
-                    0
-                } else {
-                    track.value(i)
-                }
-            })));
+            cols[t] = Arc::new(UInt32Array::from(tracks));
         }
         RecordBatch::try_new(b.schema(), cols).map_err(|e| ds_err(job, e))
     });
     write(points.as_file(), "points.parquet", &mut relabelled)?;
-    Ok(Filtered {
+    for b in kept.iter_mut().filter(|b| fixes.contains_key(&b.frame)) {
+        b.num_points = counts.get(&(b.frame, b.instance)).copied().unwrap_or(0);
+    }
+    let boxes = temp()?;
+    let batch = crate::dataset::boxes_batch(&kept).map_err(|e| ds_err(job, e))?;
+    write(
+        boxes.as_file(),
+        "boxes.parquet",
+        &mut std::iter::once(Ok(batch)),
+    )?;
+    Ok(Corrected {
         points,
         boxes,
         objects: kept.len() as u64,
@@ -921,6 +994,8 @@ mod tests {
             quality: 0.5,
             flags: String::new(),
             evidence: Default::default(),
+            source: crate::dataset::Source::Detector,
+            review: None,
         }
     }
 

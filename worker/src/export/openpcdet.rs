@@ -37,7 +37,7 @@ pub fn export(req: &Request, sink: &mut dyn Sink) -> Result<Stats, ExportError> 
     let (mut lo, mut hi) = ([f32::INFINITY; 3], [f32::NEG_INFINITY; 3]);
     let mut next_id = 0u64;
     for job in &req.jobs {
-        let mut reader = FrameReader::open(&job.job, &job.dir, req.min_quality)?;
+        let mut reader = FrameReader::open(job, req.min_quality)?;
         while let Some(fd) = reader.next_frame()? {
             let id = next_id + fd.frame as u64;
             let pts: Vec<[f32; 4]> = fd
