@@ -15,7 +15,7 @@ use utoipa_axum::routes;
 
 use crate::error::{ApiError, ErrorBody};
 use crate::routes::bags::refuse;
-use crate::routes::{bags, dashboard, datasets, detectors, events, jobs, results};
+use crate::routes::{bags, dashboard, datasets, detectors, events, jobs, results, review};
 use crate::state::{Shared, MAX_REQUEST_BODY};
 
 #[derive(OpenApi)]
@@ -45,6 +45,7 @@ pub fn router(state: Shared) -> axum::Router {
         .routes(routes!(results::job_track))
         .routes(routes!(results::job_boxes))
         .routes(routes!(results::job_file))
+        .routes(routes!(review::get_review, review::post_review))
         .routes(routes!(datasets::create_dataset, datasets::list_datasets))
         .routes(routes!(datasets::get_dataset))
         .routes(routes!(datasets::export_dataset))

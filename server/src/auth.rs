@@ -294,6 +294,16 @@ pub async fn lookup(pool: &AnyPool, token: &str) -> Result<Option<Scope>, StoreE
     Ok(scope.and_then(|s| s.parse().ok()))
 }
 
+/// The name of a valid token, for the record of who did what.
+pub async fn token_name(pool: &AnyPool, token: &str) -> Result<Option<String>, StoreError> {
+    Ok(
+        sqlx::query_scalar("SELECT name FROM tokens WHERE hash = $1 AND revoked_at IS NULL")
+            .bind(hash(token))
+            .fetch_optional(pool)
+            .await?,
+    )
+}
+
 // ---------------------------------------------------------------- OpenAPI
 
 /// Adds the bearer scheme to the description and marks every operation with what it needs:

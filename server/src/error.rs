@@ -83,6 +83,9 @@ impl From<StoreError> for ApiError {
         match e {
             StoreError::NotFound(m) => ApiError::not_found(m),
             StoreError::Conflict(m) => ApiError::new(StatusCode::CONFLICT, "conflict", m),
+            e @ StoreError::StaleRevision { .. } => {
+                ApiError::new(StatusCode::CONFLICT, "stale_revision", e.to_string())
+            }
             e => ApiError::internal(e),
         }
     }

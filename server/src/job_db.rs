@@ -9,6 +9,7 @@ use std::path::Path;
 use std::str::FromStr;
 use std::time::Duration;
 
+use lidarlabel_worker::export::review::{Action, Edit};
 use lidarlabel_worker::{Control, JobResult};
 use serde::Serialize;
 use sqlx::any::{AnyPoolOptions, AnyRow};
@@ -70,6 +71,7 @@ const SQLITE_MIGRATIONS: &[(&str, &str)] = embedded!("sqlite":
     "20261222000001_tracks.sql",
     "20261223000001_bag_deleted.sql",
     "20261223000002_quality.sql",
+    "20261223000003_review.sql",
 );
 
 const POSTGRES_MIGRATIONS: &[(&str, &str)] = embedded!("postgres":
@@ -82,6 +84,7 @@ const POSTGRES_MIGRATIONS: &[(&str, &str)] = embedded!("postgres":
     "20261222000001_tracks.sql",
     "20261223000001_bag_deleted.sql",
     "20261223000002_quality.sql",
+    "20261223000003_review.sql",
 );
 
 /// Embedded migrations as sqlx reads a directory of `VERSION_DESCRIPTION.sql` files.
@@ -179,6 +182,12 @@ pub enum StoreError {
     NotFound(String),
     #[error("{0}")]
     Config(String),
+    #[error("job {job}'s review is at revision {current}, not {base}: someone else saved edits since it was read; reload and apply yours again")]
+    StaleRevision {
+        job: String,
+        base: i64,
+        current: i64,
+    },
 }
 
 #[derive(Debug, Clone, Serialize, ToSchema, PartialEq)]
@@ -337,11 +346,12 @@ pub struct Box3 {
     pub height: f64,
     pub yaw: f64,
     pub num_points: i64,
-    pub camera: String,
-    pub x1: f64,
-    pub y1: f64,
-    pub x2: f64,
-    pub y2: f64,
+    /// The camera of the 2D box it came from; null for a box a person drew (`source` review).
+    pub camera: Option<String>,
+    pub x1: Option<f64>,
+    pub y1: Option<f64>,
+    pub x2: Option<f64>,
+    pub y2: Option<f64>,
     /// The object's track, unique over the bag (0: labelled before tracks).
     pub track: i64,
     /// Velocity over the ground in the sweep's LiDAR frame, m/s; null until the track was
@@ -352,6 +362,12 @@ pub struct Box3 {
     pub quality: Option<f64>,
     /// What the quality assessment found wrong, comma-separated.
     pub flags: String,
+    /// `detector` (the pipeline's) or `review` (drawn by a person).
+    pub source: String,
+    /// What review did to it: `accepted`, `changed`, `added`, `deleted`; null: not reviewed.
+    /// The job store's boxes are the machine's; reviewed values come with the frame view and
+    /// `?corrected=true`.
+    pub review: Option<String>,
 }
 
 /// Progress of a running job: frames done of total, and the rate so far.
@@ -1076,6 +1092,10 @@ impl Store {
             .execute(&mut *tx)
             .await?;
         sqlx::query("DELETE FROM job_parts WHERE job_id = $1")
+            .bind(id)
+            .execute(&mut *tx)
+            .await?;
+        sqlx::query("DELETE FROM corrections WHERE job_id = $1")
             .bind(id)
             .execute(&mut *tx)
             .await?;
@@ -1813,6 +1833,132 @@ impl Store {
         Ok((boxes.iter().map(box_from_row).collect(), total))
     }
 
+    // ---- review ----
+
+    /// A job's review edits in the order they were made, with their revision, author and
+    /// time (ms).
+    pub async fn edit_log(&self, job: &str) -> Result<Vec<EditRecord>, StoreError> {
+        let rows =
+            sqlx::query("SELECT * FROM corrections WHERE job_id = $1 ORDER BY revision, seq")
+                .bind(job)
+                .fetch_all(&self.pool)
+                .await?;
+        Ok(rows.iter().map(edit_from_row).collect())
+    }
+
+    /// A job's review edits, in order, as the worker crate folds them.
+    pub async fn edits(&self, job: &str) -> Result<Vec<Edit>, StoreError> {
+        Ok(self
+            .edit_log(job)
+            .await?
+            .into_iter()
+            .map(|e| e.edit)
+            .collect())
+    }
+
+    /// The job's review revision: how many writes its review has had.
+    pub async fn review_revision(&self, job: &str) -> Result<i64, StoreError> {
+        let r: Option<i64> = sqlx::query_scalar("SELECT review_revision FROM jobs WHERE id = $1")
+            .bind(job)
+            .fetch_optional(&self.pool)
+            .await?;
+        r.ok_or_else(|| StoreError::NotFound(format!("no job {job}")))
+    }
+
+    /// Appends `edits` as the job's next review revision, only if the job is still at `base`:
+    /// a reviewer who did not see the latest write gets [`StoreError::StaleRevision`] and
+    /// loses nothing that was stored.
+    pub async fn append_edits(
+        &self,
+        job: &str,
+        base: i64,
+        edits: &[Edit],
+        author: &str,
+    ) -> Result<i64, StoreError> {
+        let mut tx = self.write_tx().await?;
+        let bumped = sqlx::query(
+            "UPDATE jobs SET review_revision = review_revision + 1 WHERE id = $1 AND review_revision = $2",
+        )
+        .bind(job)
+        .bind(base)
+        .execute(&mut *tx)
+        .await?;
+        if bumped.rows_affected() == 0 {
+            drop(tx);
+            let current = self.review_revision(job).await?;
+            return Err(StoreError::StaleRevision {
+                job: job.into(),
+                base,
+                current,
+            });
+        }
+        let revision = base + 1;
+        let now = now_ms();
+        for (seq, e) in edits.iter().enumerate() {
+            let g = |k: usize| e.geometry[k].map(f64::from);
+            sqlx::query(
+                "INSERT INTO corrections (job_id, revision, seq, frame, instance, action, label, x, y, z, length, width, height, yaw, track, author, created_at) \
+                 VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16, $17)",
+            )
+            .bind(job)
+            .bind(revision)
+            .bind(seq as i64)
+            .bind(e.frame as i64)
+            .bind(e.instance as i64)
+            .bind(action_str(e.action))
+            .bind(e.label.clone())
+            .bind(g(0))
+            .bind(g(1))
+            .bind(g(2))
+            .bind(g(3))
+            .bind(g(4))
+            .bind(g(5))
+            .bind(g(6))
+            .bind(e.track.map(i64::from))
+            .bind(author)
+            .bind(now)
+            .execute(&mut *tx)
+            .await?;
+        }
+        tx.commit().await?;
+        Ok(revision)
+    }
+
+    /// The highest instance of a frame's machine boxes and the highest track of the job: an
+    /// added box is numbered above both.
+    pub async fn box_numbering(&self, job: &str, frame: i64) -> Result<(i64, i64), StoreError> {
+        let instance: Option<i64> = sqlx::query_scalar(
+            "SELECT CAST(MAX(instance) AS BIGINT) FROM boxes WHERE job_id = $1 AND frame = $2",
+        )
+        .bind(job)
+        .bind(frame)
+        .fetch_one(&self.pool)
+        .await?;
+        let track: Option<i64> =
+            sqlx::query_scalar("SELECT CAST(MAX(track) AS BIGINT) FROM boxes WHERE job_id = $1")
+                .bind(job)
+                .fetch_one(&self.pool)
+                .await?;
+        Ok((instance.unwrap_or(0), track.unwrap_or(0)))
+    }
+
+    /// One machine box of a job.
+    pub async fn machine_box(
+        &self,
+        job: &str,
+        frame: i64,
+        instance: i64,
+    ) -> Result<Option<Box3>, StoreError> {
+        let r =
+            sqlx::query("SELECT * FROM boxes WHERE job_id = $1 AND frame = $2 AND instance = $3")
+                .bind(job)
+                .bind(frame)
+                .bind(instance)
+                .fetch_optional(&self.pool)
+                .await?;
+        Ok(r.as_ref().map(box_from_row))
+    }
+
     /// The boxes of one track of a job, in frame order.
     pub async fn track(&self, job: &str, track: i64) -> Result<Vec<Box3>, StoreError> {
         let boxes =
@@ -1877,6 +2023,89 @@ fn frame_from_row(r: &AnyRow) -> Frame {
     }
 }
 
+impl From<lidarlabel_worker::BoxRow> for Box3 {
+    fn from(b: lidarlabel_worker::BoxRow) -> Box3 {
+        let from_image = b.source == lidarlabel_worker::BoxSource::Detector;
+        let px = |k: usize| from_image.then_some(b.bbox[k] as f64);
+        Box3 {
+            frame: b.frame as i64,
+            instance: b.instance as i64,
+            score: b.score as f64,
+            x: b.xyz[0] as f64,
+            y: b.xyz[1] as f64,
+            z: b.xyz[2] as f64,
+            length: b.lwh[0] as f64,
+            width: b.lwh[1] as f64,
+            height: b.lwh[2] as f64,
+            yaw: b.yaw as f64,
+            num_points: b.num_points as i64,
+            x1: px(0),
+            y1: px(1),
+            x2: px(2),
+            y2: px(3),
+            camera: from_image.then_some(b.camera),
+            track: b.track as i64,
+            vx: b.velocity.map(|v| v[0] as f64),
+            vy: b.velocity.map(|v| v[1] as f64),
+            quality: Some(b.quality as f64),
+            flags: b.flags,
+            source: b.source.as_str().into(),
+            review: b.review.map(|r| r.as_str().into()),
+            label: b.label,
+        }
+    }
+}
+
+/// A stored review edit: what, by whom, when.
+#[derive(Debug, Clone)]
+pub struct EditRecord {
+    pub revision: i64,
+    pub author: String,
+    pub created_at: i64,
+    pub edit: Edit,
+}
+
+fn action_str(a: Action) -> &'static str {
+    match a {
+        Action::Accept => "accept",
+        Action::Delete => "delete",
+        Action::Change => "change",
+        Action::Add => "add",
+        Action::MarkFrameReviewed => "mark_frame_reviewed",
+    }
+}
+
+fn edit_from_row(r: &AnyRow) -> EditRecord {
+    let g = |c: &str| r.get::<Option<f64>, _>(c).map(|v| v as f32);
+    EditRecord {
+        revision: r.get("revision"),
+        author: r.get("author"),
+        created_at: r.get("created_at"),
+        edit: Edit {
+            frame: r.get::<i64, _>("frame") as u32,
+            instance: r.get::<i64, _>("instance") as u32,
+            action: match r.get::<&str, _>("action") {
+                "accept" => Action::Accept,
+                "delete" => Action::Delete,
+                "change" => Action::Change,
+                "add" => Action::Add,
+                _ => Action::MarkFrameReviewed,
+            },
+            label: r.get("label"),
+            geometry: [
+                g("x"),
+                g("y"),
+                g("z"),
+                g("length"),
+                g("width"),
+                g("height"),
+                g("yaw"),
+            ],
+            track: r.get::<Option<i64>, _>("track").map(|t| t as u32),
+        },
+    }
+}
+
 fn box_from_row(r: &AnyRow) -> Box3 {
     Box3 {
         frame: r.get("frame"),
@@ -1891,16 +2120,18 @@ fn box_from_row(r: &AnyRow) -> Box3 {
         height: r.get("height"),
         yaw: r.get("yaw"),
         num_points: r.get("num_points"),
-        camera: r.get("camera"),
-        x1: r.get("x1"),
-        y1: r.get("y1"),
-        x2: r.get("x2"),
-        y2: r.get("y2"),
+        camera: Some(r.get("camera")),
+        x1: Some(r.get("x1")),
+        y1: Some(r.get("y1")),
+        x2: Some(r.get("x2")),
+        y2: Some(r.get("y2")),
         track: r.get("track"),
         vx: r.get("vx"),
         vy: r.get("vy"),
         quality: r.get("quality"),
         flags: r.get("flags"),
+        source: "detector".into(),
+        review: None,
     }
 }
 

@@ -66,6 +66,11 @@ const ASSETS: &[(&str, &str, &[u8])] = &[
     ),
     ("js/job.js", JS, include_bytes!("../../assets/js/job.js")),
     (
+        "js/review.js",
+        JS,
+        include_bytes!("../../assets/js/review.js"),
+    ),
+    (
         "js/frame.js",
         JS,
         include_bytes!("../../assets/js/frame.js"),
@@ -269,8 +274,15 @@ struct FrameView {
     /// Why there are no camera views (the bag was deleted, ...), when there are none.
     cameras_unavailable: Option<String>,
     bev: BevView,
-    /// The frame's labelled objects: 3D boxes in the LiDAR frame and the 2D boxes they came from.
+    /// The frame's labelled objects, with the review's corrections: 3D boxes in the LiDAR
+    /// frame and the 2D boxes they came from (none for a box a person drew).
     boxes: Vec<Box3>,
+    /// The machine's boxes of the frame that review deleted, as the machine left them.
+    deleted: Vec<Box3>,
+    /// The job's review revision (what an edit of this view is made on) and whether this
+    /// frame is marked reviewed.
+    review_revision: i64,
+    reviewed: bool,
     /// Every 2D box of the frame and what became of it (`candidates.parquet`); empty for
     /// datasets written before that table.
     candidates: Vec<Candidate2d>,
@@ -323,16 +335,26 @@ async fn frame_view(
     }
     let (v, deleted) = viewer(&s, &id).await?;
     let frames = v.num_frames();
-    let mut view = tokio::task::spawn_blocking(move || v.frame(frame, cell))
+    // The revision first: edits saved between the two reads show, and a write on this
+    // revision is refused as stale, so nobody edits over what they did not see.
+    let review_revision = s.store.review_revision(&id).await?;
+    let corrections = lidarlabel_worker::export::review::fold(&s.store.edits(&id).await?);
+    let reviewed = corrections.frames_reviewed.contains(&frame);
+    let mut view = tokio::task::spawn_blocking(move || v.frame(frame, cell, &corrections))
         .await
         .map_err(ApiError::internal)?
         .map_err(view_error)?;
-    let boxes = s
-        .store
-        .frame(&id, frame as i64)
-        .await?
-        .map(|(_, b)| b)
-        .unwrap_or_default();
+    let boxes = std::mem::take(&mut view.boxes)
+        .into_iter()
+        .map(Box3::from)
+        .collect();
+    let deleted_boxes = std::mem::take(&mut view.deleted)
+        .into_iter()
+        .map(|b| Box3 {
+            review: Some("deleted".into()),
+            ..Box3::from(b)
+        })
+        .collect();
     let candidates = std::mem::take(&mut view.candidates)
         .into_iter()
         .map(|c| Candidate2d {
@@ -393,6 +415,9 @@ async fn frame_view(
             label: view.bev.label,
         },
         boxes,
+        deleted: deleted_boxes,
+        review_revision,
+        reviewed,
         candidates,
     };
     let ms = t0.elapsed().as_secs_f64() * 1e3;

@@ -19,7 +19,9 @@ use utoipa::{IntoParams, ToSchema};
 use crate::data_dir::Layout;
 use crate::error::{ApiError, ErrorBody};
 use crate::job_db::{now_ms, JobState, Store, StoreError};
+use crate::routes::review::{counts, ReviewCounts};
 use crate::state::{new_id, Shared};
+use lidarlabel_worker::export::review::fold;
 
 #[derive(Debug, Clone, Serialize, Deserialize, ToSchema, PartialEq)]
 #[serde(deny_unknown_fields)]
@@ -86,6 +88,10 @@ pub struct Dataset {
     /// What it lost, when it did: the jobs whose bag was deleted and the formats that went
     /// with it.
     pub degraded: Option<String>,
+    /// Exports only once every frame of every job is marked reviewed (409 until then).
+    pub require_review: bool,
+    /// The review of its jobs, summed: every export uses the corrections.
+    pub review: ReviewCounts,
     pub created_at: String,
 }
 
@@ -97,6 +103,9 @@ pub struct NewDataset {
     pub jobs: Vec<String>,
     #[serde(default)]
     pub split: Split,
+    /// Refuse exports (409) while any frame of its jobs is not marked reviewed.
+    #[serde(default)]
+    pub require_review: bool,
 }
 
 async fn dataset_from_row(store: &Store, r: &sqlx::any::AnyRow) -> Result<Dataset, StoreError> {
@@ -104,8 +113,24 @@ async fn dataset_from_row(store: &Store, r: &sqlx::any::AnyRow) -> Result<Datase
     let split: Split = serde_json::from_str(r.get::<&str, _>("split")).unwrap_or_default();
     let (mut train, mut val) = (0u64, 0u64);
     let mut lost = Vec::new();
+    let mut review = ReviewCounts::default();
     for j in &jobs {
         let job = store.job(j).await?;
+        let n = counts(
+            &fold(&store.edits(j).await?),
+            job.as_ref()
+                .and_then(|j| j.progress.frames_total)
+                .unwrap_or(0)
+                .max(0) as u64,
+        );
+        review.reviewed += n.reviewed;
+        review.accepted += n.accepted;
+        review.changed += n.changed;
+        review.deleted += n.deleted;
+        review.added += n.added;
+        review.frames += n.frames;
+        review.frames_reviewed += n.frames_reviewed;
+        review.frames_left += n.frames_left;
         if job.as_ref().is_some_and(|j| j.degraded.is_some()) {
             lost.push(j.clone());
         }
@@ -143,6 +168,8 @@ async fn dataset_from_row(store: &Store, r: &sqlx::any::AnyRow) -> Result<Datase
                     .join(" and ")
             )
         }),
+        require_review: r.get::<i64, _>("require_review") != 0,
+        review,
         created_at: time::OffsetDateTime::from_unix_timestamp_nanos(created as i128 * 1_000_000)
             .ok()
             .and_then(|t| {
@@ -210,12 +237,13 @@ pub async fn create(store: &Store, req: NewDataset) -> Result<Dataset, ApiError>
     }
     let id = new_id("ds");
     let r = sqlx::query(
-        "INSERT INTO datasets (id, name, jobs, split, created_at) VALUES ($1, $2, $3, $4, $5)",
+        "INSERT INTO datasets (id, name, jobs, split, require_review, created_at) VALUES ($1, $2, $3, $4, $5, $6)",
     )
     .bind(&id)
     .bind(&req.name)
     .bind(serde_json::to_string(&req.jobs).unwrap_or_default())
     .bind(serde_json::to_string(&req.split).unwrap_or_default())
+    .bind(req.require_review as i64)
     .bind(now_ms())
     .execute(store.pool())
     .await;
@@ -241,6 +269,16 @@ pub async fn request(
     ds: &Dataset,
     format: Format,
 ) -> Result<Request, ApiError> {
+    if ds.require_review && ds.review.frames_left > 0 {
+        return Err(ApiError::new(
+            StatusCode::CONFLICT,
+            "review_incomplete",
+            format!(
+                "dataset {} requires review: {} of its {} frames are not marked reviewed yet",
+                ds.name, ds.review.frames_left, ds.review.frames
+            ),
+        ));
+    }
     let mut jobs = Vec::new();
     let mut manifest_jobs = Vec::new();
     for id in &ds.jobs {
@@ -276,8 +314,11 @@ pub async fn request(
         let frames = job.progress.frames_total.unwrap_or(0) as u32;
         let config: lidarlabel_worker::Config =
             serde_json::from_value(job.config.clone()).map_err(ApiError::internal)?;
+        let corrections = fold(&store.edits(id).await?);
+        let revision = store.review_revision(id).await?;
         manifest_jobs.push(serde_json::json!({
             "id": id, "frames": frames, "config": job.config,
+            "review": {"revision": revision, "counts": counts(&corrections, frames as u64)},
             "bag": match &bag {
                 Some(bag) => serde_json::json!({"id": bag.id, "name": bag.name, "sha256": bag.sha256}),
                 None => serde_json::json!({"id": job.bag, "deleted": true}),
@@ -300,6 +341,7 @@ pub async fn request(
             config,
             subsets: ds.split.subsets(id, frames),
             frames,
+            corrections,
         });
     }
     let mut req = Request {
@@ -313,7 +355,7 @@ pub async fn request(
     };
     let classes = tokio::task::block_in_place(|| export::mcap_class_list(&req))
         .map_err(ApiError::internal)?;
-    req.manifest = serde_json::json!({"name": ds.name, "id": ds.id, "jobs": manifest_jobs, "classes": classes, "split": ds.split});
+    req.manifest = serde_json::json!({"name": ds.name, "id": ds.id, "jobs": manifest_jobs, "classes": classes, "split": ds.split, "review": ds.review});
     Ok(req)
 }
 

@@ -7,3 +7,4 @@ pub mod detectors;
 pub mod events;
 pub mod jobs;
 pub mod results;
+pub mod review;

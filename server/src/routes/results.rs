@@ -78,7 +78,8 @@ pub(crate) async fn job_track(
 
 #[derive(Serialize, ToSchema)]
 pub(crate) struct BoxList {
-    /// By ascending `quality`, then frame and instance.
+    /// By ascending `quality`, then frame and instance: the machine's boxes, each with what
+    /// review did to it (`review`).
     boxes: Vec<Box3>,
     /// Boxes of the job at or under `max_quality`, listed or not.
     total: i64,
@@ -112,7 +113,14 @@ pub(crate) async fn job_boxes(
         )));
     }
     succeeded(&s, &id).await?;
-    let (boxes, total) = s.store.doubtful_boxes(&id, max_quality, limit).await?;
+    let (mut boxes, total) = s.store.doubtful_boxes(&id, max_quality, limit).await?;
+    // What review did to each: a reviewer works down the queue and sees where they are.
+    let review = lidarlabel_worker::export::review::fold(&s.store.edits(&id).await?);
+    for b in &mut boxes {
+        if let Some(st) = review.boxes.get(&(b.frame as u32, b.instance as u32)) {
+            b.review = Some(st.review.map_or("deleted", |r| r.as_str()).to_string());
+        }
+    }
     Ok(Json(BoxList { boxes, total }))
 }
 
@@ -131,12 +139,22 @@ pub(crate) async fn succeeded(s: &Shared, id: &str) -> Result<Job, ApiError> {
     Ok(job)
 }
 
+#[derive(Debug, serde::Deserialize, utoipa::IntoParams)]
+pub(crate) struct FileQuery {
+    /// points.parquet and boxes.parquet with the review's corrections applied (deleted boxes
+    /// gone, changed and added ones as the reviewer left them, points inside a box a person
+    /// placed take its label); default false: the machine's output as written
+    #[serde(default)]
+    corrected: bool,
+}
+
 /// Download a file of the dataset: points.parquet, boxes.parquet, frames.parquet, candidates.parquet (the fate of every 2D box) or summary.json.
-#[utoipa::path(get, path = "/api/v1/jobs/{id}/{file}", params(("id" = String, Path), ("file" = String, Path, description = "points.parquet | boxes.parquet | frames.parquet | candidates.parquet | summary.json")),
+#[utoipa::path(get, path = "/api/v1/jobs/{id}/{file}", params(("id" = String, Path), ("file" = String, Path, description = "points.parquet | boxes.parquet | frames.parquet | candidates.parquet | summary.json"), FileQuery),
     responses((status = 200, content_type = "application/vnd.apache.parquet"), (status = 404, body = ErrorBody), (status = 409, body = ErrorBody)), tag = "results")]
 pub(crate) async fn job_file(
     State(s): State<Shared>,
     Path((id, file)): Path<(String, String)>,
+    axum::extract::Query(q): axum::extract::Query<FileQuery>,
 ) -> Result<Response, ApiError> {
     let content_type = match file.as_str() {
         "points.parquet" | "boxes.parquet" | "frames.parquet" | "candidates.parquet" => {
@@ -158,7 +176,37 @@ pub(crate) async fn job_file(
         .local_dataset(&dir)
         .await
         .map_err(ApiError::internal)?;
-    let f = match tokio::fs::File::open(local.join(&file)).await {
+    // Held until the response is built: the opened file stays readable after the temporary
+    // name is gone.
+    let mut corrected_tables = None;
+    let path = if q.corrected && (file == "points.parquet" || file == "boxes.parquet") {
+        let edits = s.store.edits(&id).await?;
+        let input = lidarlabel_worker::export::JobInput {
+            job: id.clone(),
+            dir: local.clone(),
+            bag: Default::default(),
+            config: Default::default(),
+            subsets: Vec::new(),
+            frames: 0,
+            corrections: lidarlabel_worker::export::review::fold(&edits),
+        };
+        let t = tokio::task::spawn_blocking(move || {
+            lidarlabel_worker::export::corrected_tables(&input, 0.0)
+        })
+        .await
+        .map_err(ApiError::internal)?
+        .map_err(ApiError::internal)?;
+        let p = if file == "points.parquet" {
+            t.points.path().to_path_buf()
+        } else {
+            t.boxes.path().to_path_buf()
+        };
+        corrected_tables = Some(t);
+        p
+    } else {
+        local.join(&file)
+    };
+    let f = match tokio::fs::File::open(&path).await {
         Ok(f) => f,
         // Datasets of earlier versions have no candidates.parquet.
         Err(e) if e.kind() == std::io::ErrorKind::NotFound && file == "candidates.parquet" => {
@@ -174,7 +222,11 @@ pub(crate) async fn job_file(
     if let Some(len) = len {
         headers.insert(header::CONTENT_LENGTH, len.into());
     }
-    let disposition = format!("attachment; filename=\"{id}-{file}\"");
+    drop(corrected_tables);
+    let disposition = format!(
+        "attachment; filename=\"{id}-{}{file}\"",
+        if q.corrected { "corrected-" } else { "" }
+    );
     headers.insert(
         header::CONTENT_DISPOSITION,
         disposition.parse().map_err(ApiError::internal)?,
