@@ -34,7 +34,7 @@ export function datasetsPage() {
         h(
           "table",
           { class: "datasets" },
-          h("thead", {}, h("tr", {}, ["Name", "Jobs", "Frames", "Train / val", "Split", "Created", "Download"].map((c) => h("th", {}, c)))),
+          h("thead", {}, h("tr", {}, ["Name", "Jobs", "Frames", "Train / val", "Split", "Review", "Created", "Download"].map((c) => h("th", {}, c)))),
           h(
             "tbody",
             {},
@@ -50,6 +50,12 @@ export function datasetsPage() {
                   h("td", { class: "num" }, fmtInt(d.frames)),
                   h("td", { class: "num" }, `${fmtInt(d.train_frames)} / ${fmtInt(d.val_frames)}`),
                   h("td", {}, d.split ? `by ${d.split.by}, val ${Math.round(100 * d.split.val_fraction)} %, seed ${d.split.seed}` : "—"),
+                  h(
+                    "td",
+                    { class: "review", "data-frames-left": d.review ? d.review.frames_left : "" },
+                    d.review ? `${fmtInt(d.review.frames_reviewed)} of ${fmtInt(d.review.frames)} frames reviewed · ${fmtInt(d.review.reviewed)} boxes reviewed (${fmtInt(d.review.changed)} changed, ${fmtInt(d.review.deleted)} deleted), ${fmtInt(d.review.added)} added` : "—",
+                    d.require_review ? h("div", { class: d.review && d.review.frames_left ? "muted" : "ok" }, d.review && d.review.frames_left ? `exports once reviewed: ${fmtInt(d.review.frames_left)} frames left` : "fully reviewed") : null,
+                  ),
                   h("td", { class: "time" }, fmtTime(d.created_at)),
                   h(
                     "td",
@@ -83,6 +89,7 @@ export function datasetsPage() {
     const by = h("select", { id: "split-by" }, h("option", { value: "frame" }, "single frames"), h("option", { value: "job" }, "whole jobs"));
     const val = h("input", { id: "split-val", type: "number", min: 0, max: 100, step: 1, value: 20 });
     const seed = h("input", { id: "split-seed", type: "number", min: 0, step: 1, value: 0 });
+    const requireReview = h("input", { id: "require-review", type: "checkbox" });
     const checks = jobs.map((j) =>
       h(
         "label",
@@ -100,6 +107,7 @@ export function datasetsPage() {
       h("label", { class: "row" }, "Name ", name),
       h("fieldset", {}, h("legend", {}, "Succeeded jobs"), checks.length ? checks : h("p", { class: "muted" }, "No succeeded jobs yet.")),
       h("fieldset", {}, h("legend", {}, "Train / val split"), h("label", { class: "row" }, "split ", by), h("label", { class: "row" }, "val share (%) ", val), h("label", { class: "row" }, "seed ", seed)),
+      h("label", { class: "row", title: "exports are refused until every frame of its jobs is marked reviewed" }, requireReview, " export only once every frame is reviewed"),
       h("button", { class: "primary", type: "submit", id: "create-dataset" }, "Create dataset"),
       status,
     );
@@ -110,6 +118,7 @@ export function datasetsPage() {
         name: name.value.trim(),
         jobs: ids,
         split: { by: by.value, val_fraction: Number(val.value) / 100, seed: Number(seed.value) },
+        require_review: requireReview.checked,
       };
       if (!req.name) return (status.textContent = "Give the dataset a name.");
       if (!ids.length) return (status.textContent = "Choose at least one succeeded job.");

@@ -5,6 +5,7 @@
 import { api, loadImage } from "./api.js";
 import { classColor, trackColor, UNLABELLED, UNLABELLED_BEV } from "./colors.js";
 import { clear, fmtInt, fmtNum, h, s, shortId } from "./dom.js";
+import { reviewPanel } from "./review.js";
 
 const BEV_SIZE = 760; // CSS pixels of the bird's-eye view
 const RANGES = [0, 20, 40, 80, 120]; // half the side in m around the sensor, 0 = fit the boxes
@@ -213,7 +214,7 @@ function bevWindow(view, half) {
   return { cx: (x0 + x1) / 2, cy: (y0 + y1) / 2, half: fit };
 }
 
-function bevPanel(view, rangeChoice) {
+function bevPanel(view, rangeChoice, selected, onPlace) {
   const { cx, cy, half: R } = bevWindow(view, rangeChoice);
   const S = BEV_SIZE;
   const dpr = Math.min(2, window.devicePixelRatio || 1);
@@ -252,7 +253,7 @@ function bevPanel(view, rangeChoice) {
     svg.append(
       s(
         "g",
-        { class: "box3d", "data-instance": bx.instance, "data-track": bx.track, "data-label": bx.label, "data-x": bx.x, "data-y": bx.y, "data-yaw": bx.yaw, style: { color } },
+        { class: bx === view.boxes[selected] ? "box3d selected" : "box3d", "data-review": bx.review || "", "data-instance": bx.instance, "data-track": bx.track, "data-label": bx.label, "data-x": bx.x, "data-y": bx.y, "data-yaw": bx.yaw, style: { color } },
         s("polygon", { class: "box3d-footprint", points: pts.map((p) => p.map((v) => v.toFixed(2)).join(",")).join(" "), fill: "none", stroke: "currentColor" }),
         s("line", { class: "heading", x1: cx.toFixed(2), y1: cy.toFixed(2), x2: tip[0].toFixed(2), y2: tip[1].toFixed(2), stroke: "currentColor" }),
         s("circle", { class: "front", cx: front[0].toFixed(2), cy: front[1].toFixed(2), r: 2.5, fill: "currentColor" }),
@@ -260,6 +261,12 @@ function bevPanel(view, rangeChoice) {
       ),
     );
   }
+  // A click from above places a box being added (review), in metres of the LiDAR frame.
+  svg.addEventListener("click", (e) => {
+    const r = svg.getBoundingClientRect();
+    const [px, py] = [((e.clientX - r.left) * S) / r.width, ((e.clientY - r.top) * S) / r.height];
+    onPlace(cx + (S / 2 - py) / k, cy + (S / 2 - px) / k);
+  });
   const wrap = h("div", { class: "bev-view" }, canvas, svg);
   wrap.style.width = `${S}px`;
   wrap.style.height = `${S}px`;
@@ -267,19 +274,19 @@ function bevPanel(view, rangeChoice) {
 }
 
 /** The frame's objects as a table beside the view from above; a track's button shows it. */
-function objectTable(view, onTrack) {
+function objectTable(view, onTrack, selected, onSelect) {
   if (!view.boxes.length) return h("p", { class: "muted" }, "No objects in this frame.");
   return h(
     "table",
     { class: "objects" },
-    h("thead", {}, h("tr", {}, ["#", "track", "class", "score", "quality", "x, y, z (m)", "l × w × h (m)", "heading", "points", "camera"].map((c) => h("th", {}, c)))),
+    h("thead", {}, h("tr", {}, ["#", "track", "class", "score", "quality", "x, y, z (m)", "l × w × h (m)", "heading", "points", "camera", "review"].map((c) => h("th", {}, c)))),
     h(
       "tbody",
       {},
-      view.boxes.map((b) =>
+      view.boxes.map((b, i) =>
         h(
           "tr",
-          { "data-instance": b.instance, "data-track": b.track },
+          { "data-instance": b.instance, "data-track": b.track, "data-review": b.review || "", "data-source": b.source, class: i === selected ? "selected" : null, title: "select for review", onclick: () => onSelect(i) },
           h("td", { class: "num" }, String(b.instance)),
           h("td", { class: "num" }, b.track > 0 ? h("button", { class: "link track-link", "data-track": b.track, title: "this track across frames", onclick: () => onTrack(b.track) }, String(b.track)) : "–"),
           h("td", {}, h("i", { class: "swatch", style: { background: boxColor(b) } }), b.label),
@@ -289,7 +296,8 @@ function objectTable(view, onTrack) {
           h("td", { class: "num" }, `${fmtNum(b.length)} × ${fmtNum(b.width)} × ${fmtNum(b.height)}`),
           h("td", { class: "num" }, `${fmtNum((b.yaw * 180) / Math.PI, 0)}°`),
           h("td", { class: "num" }, fmtInt(b.num_points)),
-          h("td", {}, b.camera),
+          h("td", {}, b.camera ?? "— drawn"),
+          h("td", { class: "review-state" }, b.review || ""),
         ),
       ),
     ),
@@ -315,6 +323,12 @@ export function framePage(jobId, startFrame) {
   let range = 0;
   let seq = 0;
   const cache = new Map();
+  // Review: the selected box (index into the view's boxes), the last save's outcome, and the
+  // panel of the frame shown.
+  let selected = 0;
+  let reviewMessage = null;
+  let review = null;
+  let lastView = null;
 
   const title = h("span", { class: "frame-title", id: "frame-title" });
   const counts = h("span", { class: "muted", id: "frame-counts" });
@@ -423,17 +437,50 @@ export function framePage(jobId, startFrame) {
     const cams = h("div", { class: "cameras" });
     if (view.cameras_unavailable) cams.append(h("p", { class: "muted" }, `No camera views: ${view.cameras_unavailable}`));
     for (const cam of view.cameras) cams.append(cameraPanel(view, cam, view.boxes, loads));
+    if (lastView && lastView.frame !== f) selected = 0;
+    lastView = view;
+    selected = Math.min(selected, Math.max(0, view.boxes.length - 1));
+    review = reviewPanel(view, {
+      jobId,
+      selected,
+      message: reviewMessage,
+      setSelected: (i) => {
+        selected = i;
+        show(frame);
+      },
+      reload: (message) => {
+        reviewMessage = message;
+        cache.clear();
+        show(frame);
+      },
+    });
+    reviewMessage = null;
     const bev = h(
       "section",
       { class: "bev" },
       h("h3", {}, "From above ", h("span", { class: "muted" }, `${fmtInt(view.bev.count)} of ${fmtInt(view.bev.total)} points (unlabelled thinned to one per ${view.bev.cell_m} m)`)),
-      h("div", { class: "bev-row" }, bevPanel(view, range), h("div", { class: "bev-side" }, h("h3", {}, "Objects"), objectTable(view, showTrack))),
+      h(
+        "div",
+        { class: "bev-row" },
+        bevPanel(view, range, selected, (x, y) => review && review.placeAt(x, y)),
+        h(
+          "div",
+          { class: "bev-side" },
+          h("h3", {}, "Objects"),
+          objectTable(view, showTrack, selected, (i) => {
+            selected = i;
+            show(frame);
+          }),
+          review.panel,
+        ),
+      ),
     );
     clear(body).append(legend(view), cams, bev);
     await Promise.all(loads);
     if (mine !== seq) return;
     const ms = performance.now() - t0;
     body.dataset.state = "ready";
+    body.dataset.renders = String(Number(body.dataset.renders || 0) + 1);
     body.dataset.frame = String(f);
     body.dataset.renderMs = ms.toFixed(1);
     body.dataset.dataMs = (tData - t0).toFixed(1);
@@ -467,7 +514,7 @@ export function framePage(jobId, startFrame) {
     else if (e.key === "ArrowLeft") step(-1);
     else if (e.key === "Home") show(0);
     else if (e.key === "End" && frames) show(frames - 1);
-    else return;
+    else if (!(review && body.dataset.state === "ready" && review.onKey(e))) return;
     e.preventDefault();
   };
   window.addEventListener("keydown", onKey);

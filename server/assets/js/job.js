@@ -242,14 +242,14 @@ export function jobPage(id) {
       h(
         "table",
         { class: "frames" },
-        h("thead", {}, h("tr", {}, ["frame", "stamp (s)", "points", "labelled", "removed", "boxes", "cameras", "decode ms", "detect ms", "fuse ms"].map((c) => h("th", {}, c)))),
+        h("thead", {}, h("tr", {}, ["frame", "stamp (s)", "points", "labelled", "removed", "boxes", "cameras", "decode ms", "detect ms", "fuse ms", "reviewed"].map((c) => h("th", {}, c)))),
         h(
           "tbody",
           {},
           shown.map((f) =>
             h(
               "tr",
-              {},
+              { "data-frame": f.frame },
               h("td", {}, h("a", { href: `#/jobs/${enc}/frames/${f.frame}` }, String(f.frame))),
               h("td", { class: "num" }, (f.stamp_ns / 1e9).toFixed(3)),
               h("td", { class: "num" }, fmtInt(f.num_points)),
@@ -260,6 +260,7 @@ export function jobPage(id) {
               h("td", { class: "num" }, fmtNum(f.decode_ms)),
               h("td", { class: "num" }, fmtNum(f.detect_ms)),
               h("td", { class: "num" }, fmtNum(f.fuse_ms)),
+              h("td", { class: "reviewed" }, ""),
             ),
           ),
         ),
@@ -272,8 +273,40 @@ export function jobPage(id) {
         ["points.parquet", "boxes.parquet", "frames.parquet", "candidates.parquet", "summary.json"].map((f) => [h("a", { href: `/api/v1/jobs/${enc}/${f}`, download: "" }, f), " "]),
       ),
     ]);
+    const reviewState = h("section", { id: "review-state" }, h("h2", {}, "Review"), h("p", { class: "muted" }, "Loading…"));
     const doubtful = h("section", { id: "doubtful" }, h("h2", {}, "Boxes to doubt first"), h("p", { class: "muted" }, "Loading…"));
-    results.append(doubtful);
+    results.append(reviewState, doubtful);
+    api(`/api/v1/jobs/${enc}/review`).then(
+      (r) => {
+        const last = r.edits.length ? r.edits[r.edits.length - 1] : null;
+        clear(reviewState).append(
+          h("h2", {}, "Review"),
+          h(
+            "p",
+            { id: "review-counts", "data-reviewed": r.reviewed, "data-changed": r.changed, "data-deleted": r.deleted, "data-added": r.added, "data-frames-left": r.frames_left },
+            `${fmtInt(r.frames_reviewed)} of ${fmtInt(r.frames)} frames reviewed · ${fmtInt(r.reviewed)} boxes reviewed: ${fmtInt(r.accepted)} accepted, ${fmtInt(r.changed)} changed, ${fmtInt(r.deleted)} deleted · ${fmtInt(r.added)} added`,
+            last ? h("span", { class: "muted" }, ` · revision ${r.revision}, last by ${last.author} at ${last.at}`) : h("span", { class: "muted" }, " · nothing reviewed yet: open a frame to review it"),
+          ),
+          h(
+            "p",
+            { class: "downloads" },
+            "With the corrections: ",
+            ["points.parquet", "boxes.parquet"].map((f) => [h("a", { href: `/api/v1/jobs/${enc}/${f}?corrected=true`, download: "" }, f), " "]),
+          ),
+        );
+        // Each reviewed frame ticked in the frame table above.
+        const done = new Set(r.reviewed_frames);
+        for (const tr of results.querySelectorAll("table.frames tbody tr")) {
+          const cell = tr.querySelector("td.reviewed");
+          if (cell && done.has(Number(tr.dataset.frame))) cell.textContent = "✓";
+        }
+        reviewState.dataset.state = "ready";
+      },
+      (e) => {
+        reviewState.dataset.state = "error";
+        clear(reviewState).append(h("h2", {}, "Review"), h("p", { class: "error" }, e.message));
+      },
+    );
     api(`/api/v1/jobs/${enc}/boxes?max_quality=0.5&limit=20`).then(
       (d) => {
         clear(doubtful).append(h("h2", {}, "Boxes to doubt first"));
@@ -287,14 +320,14 @@ export function jobPage(id) {
           h(
             "table",
             { class: "doubtful" },
-            h("thead", {}, h("tr", {}, ["frame", "#", "class", "quality", "score", "points", "flags"].map((c) => h("th", {}, c)))),
+            h("thead", {}, h("tr", {}, ["frame", "#", "class", "quality", "score", "points", "flags", "review"].map((c) => h("th", {}, c)))),
             h(
               "tbody",
               {},
               d.boxes.map((b) =>
                 h(
                   "tr",
-                  { "data-frame": b.frame, "data-instance": b.instance, "data-quality": b.quality ?? "" },
+                  { "data-frame": b.frame, "data-instance": b.instance, "data-quality": b.quality ?? "", "data-review": b.review || "" },
                   h("td", {}, h("a", { href: `#/jobs/${enc}/frames/${b.frame}` }, String(b.frame))),
                   h("td", { class: "num" }, String(b.instance)),
                   h("td", {}, h("i", { class: "swatch", style: { background: classColor(b.label) } }), b.label),
@@ -302,6 +335,7 @@ export function jobPage(id) {
                   h("td", { class: "num" }, fmtNum(b.score, 2)),
                   h("td", { class: "num" }, fmtInt(b.num_points)),
                   h("td", {}, b.flags ? b.flags.split(",").join(", ") : "–"),
+                  h("td", { class: "review-state" }, b.review || ""),
                 ),
               ),
             ),
