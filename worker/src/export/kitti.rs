@@ -77,7 +77,7 @@ pub fn label_line(
     let bottom = c.cam_from_lidar * Point3::new(x, y, z - h / 2.0);
     let ry = wrap_pi(-(b.yaw as f64) - std::f64::consts::FRAC_PI_2);
     let alpha = wrap_pi(-(-y).atan2(x) + ry);
-    let bbox = if b.camera == ref_camera {
+    let bbox = if from_image(b, ref_camera) {
         b.bbox.map(|v| v as f64)
     } else {
         projected_bbox(b, c)
@@ -86,6 +86,12 @@ pub fn label_line(
         "{kind} 0.00 0 {alpha:.6} {:.2} {:.2} {:.2} {:.2} {h:.6} {w:.6} {l:.6} {:.6} {:.6} {:.6} {ry:.6} {:.4}",
         bbox[0], bbox[1], bbox[2], bbox[3], bottom.x, bottom.y, bottom.z, b.score
     )
+}
+
+/// Whether a box's own 2D box is its KITTI one: it came from the reference camera and no
+/// person changed it (a changed box may have moved: its projection is its 2D box then).
+fn from_image(b: &crate::dataset::BoxRow, ref_camera: &str) -> bool {
+    b.camera == ref_camera && b.review != Some(crate::dataset::Review::Changed)
 }
 
 /// The image rectangle of a box's corners that lie in front of the camera, clipped.
@@ -216,7 +222,7 @@ fn per_camera(
 /// projection on the image. KITTI labels only what its camera sees; a box of another camera
 /// would get no 2D box and, behind this one, a negative depth.
 fn seen_by(b: &crate::dataset::BoxRow, c: &CameraCalib, ref_camera: &str) -> bool {
-    if b.camera == ref_camera {
+    if from_image(b, ref_camera) {
         return true;
     }
     let centre = c.cam_from_lidar * Point3::new(b.xyz[0] as f64, b.xyz[1] as f64, b.xyz[2] as f64);

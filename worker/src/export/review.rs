@@ -108,7 +108,15 @@ pub fn fold(edits: &[Edit]) -> Corrections {
                         continue;
                     }
                     Action::Delete => s.review = None,
-                    Action::Accept if s.review.is_none() => s.review = Some(Review::Accepted),
+                    // Restored: as it was before the delete, changed or not.
+                    Action::Accept if s.review.is_none() => {
+                        let changed = s.label.is_some() || s.geometry.iter().any(Option::is_some);
+                        s.review = Some(if changed {
+                            Review::Changed
+                        } else {
+                            Review::Accepted
+                        });
+                    }
                     Action::Accept => {}
                     _ => {
                         if e.label.is_some() {
@@ -375,6 +383,18 @@ mod tests {
         // Other frames are as the machine left them.
         let (other, fix) = c.apply(4, vec![machine(3, 30.0)]);
         assert!(fix.is_empty() && other[0].review.is_none());
+    }
+
+    #[test]
+    fn a_restored_box_is_as_it_was_before_the_delete() {
+        let mut relabel = edit(1, Action::Change);
+        relabel.label = Some("bus".into());
+        let c = fold(&[relabel, edit(1, Action::Delete), edit(1, Action::Accept)]);
+        assert_eq!(c.boxes[&(3, 1)].review, Some(Review::Changed));
+        let (boxes, _) = c.apply(3, vec![machine(1, 0.0)]);
+        assert_eq!(boxes[0].label, "bus");
+        let c = fold(&[edit(2, Action::Delete), edit(2, Action::Accept)]);
+        assert_eq!(c.counts().accepted, 1);
     }
 
     #[test]
