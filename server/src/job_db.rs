@@ -1849,11 +1849,21 @@ impl Store {
     /// A job's review edits, in order, as the worker crate folds them.
     pub async fn edits(&self, job: &str) -> Result<Vec<Edit>, StoreError> {
         Ok(self
-            .edit_log(job)
+            .review_at(job)
             .await?
+            .1
             .into_iter()
             .map(|e| e.edit)
             .collect())
+    }
+
+    /// The job's review revision and its edits up to it: one state, even while another
+    /// writer commits (the revision is read first, and only edits up to it are kept).
+    pub async fn review_at(&self, job: &str) -> Result<(i64, Vec<EditRecord>), StoreError> {
+        let revision = self.review_revision(job).await?;
+        let mut log = self.edit_log(job).await?;
+        log.retain(|e| e.revision <= revision);
+        Ok((revision, log))
     }
 
     /// The job's review revision: how many writes its review has had.
@@ -1895,30 +1905,50 @@ impl Store {
         let revision = base + 1;
         let now = now_ms();
         for (seq, e) in edits.iter().enumerate() {
-            let g = |k: usize| e.geometry[k].map(f64::from);
-            sqlx::query(
-                "INSERT INTO corrections (job_id, revision, seq, frame, instance, action, label, x, y, z, length, width, height, yaw, track, author, created_at) \
-                 VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16, $17)",
-            )
-            .bind(job)
-            .bind(revision)
-            .bind(seq as i64)
-            .bind(e.frame as i64)
-            .bind(e.instance as i64)
-            .bind(action_str(e.action))
-            .bind(e.label.clone())
-            .bind(g(0))
-            .bind(g(1))
-            .bind(g(2))
-            .bind(g(3))
-            .bind(g(4))
-            .bind(g(5))
-            .bind(g(6))
-            .bind(e.track.map(i64::from))
-            .bind(author)
-            .bind(now)
-            .execute(&mut *tx)
-            .await?;
+            // Absent fields are written as NULL literals: sqlx's Any driver binds a null
+            // float to PostgreSQL in a format it rejects (the boxes insert avoids it too).
+            let mut values = vec!["$1", "$2", "$3", "$4", "$5", "$6", "$7", "$8"]
+                .into_iter()
+                .map(String::from)
+                .collect::<Vec<_>>();
+            let mut n = values.len();
+            let mut slot = |present: bool| {
+                if present {
+                    n += 1;
+                    format!("${n}")
+                } else {
+                    "NULL".to_string()
+                }
+            };
+            let label = slot(e.label.is_some());
+            let geometry: Vec<String> = e.geometry.iter().map(|g| slot(g.is_some())).collect();
+            let track = slot(e.track.is_some());
+            values.push(label);
+            values.extend(geometry);
+            values.push(track);
+            let sql = format!(
+                "INSERT INTO corrections (job_id, revision, seq, frame, instance, action, author, created_at, label, x, y, z, length, width, height, yaw, track) VALUES ({})",
+                values.join(", ")
+            );
+            let mut q = sqlx::query(&sql)
+                .bind(job)
+                .bind(revision)
+                .bind(seq as i64)
+                .bind(e.frame as i64)
+                .bind(e.instance as i64)
+                .bind(action_str(e.action))
+                .bind(author)
+                .bind(now);
+            if let Some(l) = &e.label {
+                q = q.bind(l.clone());
+            }
+            for g in e.geometry.iter().flatten() {
+                q = q.bind(f64::from(*g));
+            }
+            if let Some(t) = e.track {
+                q = q.bind(i64::from(t));
+            }
+            q.execute(&mut *tx).await?;
         }
         tx.commit().await?;
         Ok(revision)

@@ -327,6 +327,7 @@ export function framePage(jobId, startFrame) {
   // panel of the frame shown.
   let selected = 0;
   let reviewMessage = null;
+  let reviewMessageIsError = false;
   let review = null;
   let lastView = null;
 
@@ -444,12 +445,14 @@ export function framePage(jobId, startFrame) {
       jobId,
       selected,
       message: reviewMessage,
+      messageIsError: reviewMessageIsError,
       setSelected: (i) => {
         selected = i;
         show(frame);
       },
-      reload: (message) => {
+      reload: (message, isError = false) => {
         reviewMessage = message;
+        reviewMessageIsError = isError;
         cache.clear();
         show(frame);
       },

@@ -33,11 +33,15 @@ const SIZES = {
  */
 export function reviewPanel(view, ctx) {
   const enc = encodeURIComponent(ctx.jobId);
-  const msg = h("p", { class: "muted", id: "review-msg", role: "status" }, ctx.message || "");
+  const msg = h("p", { class: ctx.messageIsError ? "error" : "muted", id: "review-msg", role: "status" }, ctx.message || "");
   const boxes = view.boxes;
   let form = null;
+  // One save at a time: a second one would be made on the same revision and refused.
+  let saving = false;
 
   async function save(edits, done) {
+    if (saving) return;
+    saving = true;
     msg.textContent = "saving…";
     msg.className = "muted";
     try {
@@ -50,6 +54,8 @@ export function reviewPanel(view, ctx) {
         msg.textContent = `Not saved: ${e.message}`;
         msg.className = "error";
       }
+    } finally {
+      saving = false;
     }
   }
 
@@ -65,9 +71,12 @@ export function reviewPanel(view, ctx) {
     const init = b || { label: "car", x: 10, y: 0, z: -0.9, length: SIZES.car[0], width: SIZES.car[1], height: SIZES.car[2], yaw: 0 };
     const label = h("input", { id: "edit-label", name: "label", value: init.label, list: "review-labels", size: 10, "aria-label": "class" });
     const inputs = {};
+    // Only what the reviewer typed is sent: the fields show rounded values, and a field sent
+    // unchanged would move the box by its rounding (and its points with it).
+    const touched = new Set();
     for (const [k] of FIELDS) {
       const v = k === "yaw" ? (init.yaw * 180) / Math.PI : init[k];
-      inputs[k] = h("input", { id: `edit-${k}`, name: k, type: "number", step: "any", value: Number(v.toFixed(3)), size: 6 });
+      inputs[k] = h("input", { id: `edit-${k}`, name: k, type: "number", step: "any", value: Number(v.toFixed(3)), size: 6, oninput: () => touched.add(k) });
     }
     label.addEventListener("change", () => {
       const sz = SIZES[label.value.trim()];
@@ -82,7 +91,7 @@ export function reviewPanel(view, ctx) {
       h("strong", {}, adding ? "New box " : `Box ${b.instance} `),
       h("label", {}, "class ", label),
       FIELDS.map(([k, name]) => h("label", {}, `${name} `, inputs[k])),
-      !adding && b.track > 0 ? h("label", { title: "label and size to every box of this track; each keeps its own position and heading" }, track, ` whole track ${b.track}`) : null,
+      !adding && b.track > 0 && b.source !== "review" ? h("label", { title: "label and size to every box of this track; each keeps its own position and heading" }, track, ` whole track ${b.track}`) : null,
       submit,
       cancel,
       adding ? h("span", { class: "muted" }, " click the view from above to place it") : null,
@@ -96,7 +105,7 @@ export function reviewPanel(view, ctx) {
       for (const [k] of FIELDS) {
         const raw = Number(inputs[k].value);
         const v = k === "yaw" ? (raw * Math.PI) / 180 : raw;
-        if (adding || Math.abs(v - b[k]) > 1e-4) edit[k] = v;
+        if (adding || touched.has(k)) edit[k] = v;
       }
       if (!adding && track.checked) edit.whole_track = true;
       if (!adding && Object.keys(edit).length === 3) {
@@ -106,6 +115,12 @@ export function reviewPanel(view, ctx) {
       save([edit], adding ? "box added" : `box ${b.instance} changed`);
     });
     cancel.addEventListener("click", () => closeForm());
+    f.addEventListener("keydown", (e) => {
+      if (e.key === "Escape") {
+        e.preventDefault();
+        closeForm();
+      }
+    });
     closeForm();
     form = { el: f, inputs, adding };
     formSlot.append(f);
@@ -158,6 +173,7 @@ export function reviewPanel(view, ctx) {
   );
 
   function onKey(e) {
+    if (e.repeat || saving) return false;
     const k = e.key;
     if (k === "Escape" && form) closeForm();
     else if (k === "a" || k === "A") accept();

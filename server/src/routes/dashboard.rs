@@ -335,10 +335,11 @@ async fn frame_view(
     }
     let (v, deleted) = viewer(&s, &id).await?;
     let frames = v.num_frames();
-    // The revision first: edits saved between the two reads show, and a write on this
-    // revision is refused as stale, so nobody edits over what they did not see.
-    let review_revision = s.store.review_revision(&id).await?;
-    let corrections = lidarlabel_worker::export::review::fold(&s.store.edits(&id).await?);
+    // The edits up to one revision, and that revision: a write made on it is refused if
+    // anything was saved since, so nobody edits over what they did not see.
+    let (review_revision, log) = s.store.review_at(&id).await?;
+    let edits: Vec<_> = log.into_iter().map(|e| e.edit).collect();
+    let corrections = lidarlabel_worker::export::review::fold(&edits);
     let reviewed = corrections.frames_reviewed.contains(&frame);
     let mut view = tokio::task::spawn_blocking(move || v.frame(frame, cell, &corrections))
         .await

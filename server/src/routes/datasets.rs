@@ -314,8 +314,9 @@ pub async fn request(
         let frames = job.progress.frames_total.unwrap_or(0) as u32;
         let config: lidarlabel_worker::Config =
             serde_json::from_value(job.config.clone()).map_err(ApiError::internal)?;
-        let corrections = fold(&store.edits(id).await?);
-        let revision = store.review_revision(id).await?;
+        let (revision, log) = store.review_at(id).await?;
+        let edits: Vec<_> = log.into_iter().map(|e| e.edit).collect();
+        let corrections = fold(&edits);
         manifest_jobs.push(serde_json::json!({
             "id": id, "frames": frames, "config": job.config,
             "review": {"revision": revision, "counts": counts(&corrections, frames as u64)},

@@ -167,8 +167,7 @@ fn rfc3339(ms: i64) -> String {
 }
 
 async fn state(s: &Shared, id: &str, frames: u64) -> Result<ReviewState, ApiError> {
-    let log = s.store.edit_log(id).await?;
-    let revision = s.store.review_revision(id).await?;
+    let (revision, log) = s.store.review_at(id).await?;
     let edits: Vec<Edit> = log.iter().map(|e| e.edit.clone()).collect();
     let c = fold(&edits);
     Ok(ReviewState {
@@ -271,7 +270,20 @@ pub async fn post_review(
     };
     // Checked against the review as it is now; the revision check at the write makes sure
     // it is still that.
-    let mut all = s.store.edits(&id).await?;
+    let (revision, log) = s.store.review_at(&id).await?;
+    if revision != w.revision {
+        // Checked here too, so that nothing is judged against a state the writer did not see.
+        return Err(crate::job_db::StoreError::StaleRevision {
+            job: id.clone(),
+            base: w.revision,
+            current: revision,
+        }
+        .into());
+    }
+    if frames == 0 {
+        return Err(invalid(0, "frame", format!("job {id} has no frames")));
+    }
+    let mut all: Vec<Edit> = log.into_iter().map(|e| e.edit).collect();
     let before = all.len();
     let mut current = fold(&all);
     for (k, e) in w.edits.iter().enumerate() {
@@ -352,8 +364,9 @@ pub async fn post_review(
                 );
             }
             Action::Accept | Action::Delete | Action::Change => {
-                let Some(instance) = e.instance else {
-                    return Err(invalid(k, "instance", "names no box (instance)"));
+                let Some(instance) = e.instance.filter(|i| (1..=u32::MAX as i64).contains(i))
+                else {
+                    return Err(invalid(k, "instance", "names no box (instance, 1 or more)"));
                 };
                 let machine = s.store.machine_box(&id, e.frame, instance).await?;
                 let mine = current
@@ -373,12 +386,31 @@ pub async fn post_review(
                 {
                     return Err(invalid(k, "", "change gives no field to change"));
                 }
+                let deleted = |f: u32, i: u32| {
+                    current
+                        .boxes
+                        .get(&(f, i))
+                        .is_some_and(|b| b.review.is_none())
+                };
+                if action == Action::Change && deleted(frame, instance as u32) {
+                    return Err(invalid(
+                        k,
+                        "instance",
+                        format!(
+                            "box {instance} of frame {} was deleted: accept it first to restore it",
+                            e.frame
+                        ),
+                    ));
+                }
                 edit.instance = instance as u32;
                 if e.whole_track {
                     let track = machine.map(|b| b.track).unwrap_or(0);
                     if track > 0 {
                         for b in s.store.track(&id, track).await? {
-                            if b.frame == e.frame && b.instance == instance {
+                            // The box itself comes last; a box deleted on its own stays so.
+                            if (b.frame == e.frame && b.instance == instance)
+                                || deleted(b.frame as u32, b.instance as u32)
+                            {
                                 continue;
                             }
                             let mut g = [None; 7];
