@@ -220,6 +220,22 @@ fn tokens_gate_writes_and_reads_and_revocation_is_immediate() {
         200
     );
 
+    // Review: a read token reads it and is refused an edit; an admin token's edit is recorded
+    // under the token's name, whatever the body claims.
+    let review = format!("/api/v1/jobs/{job}/review");
+    assert_eq!(call(&s, "GET", &review, Some(&read)).json()["revision"], 0);
+    let edit = json!({"revision": 0, "author": "somebody else",
+        "edits": [{"frame": 0, "action": "mark_frame_reviewed"}]});
+    refused(
+        &post_json(&s, &review, Some(&read), &edit),
+        403,
+        "forbidden",
+    );
+    refused(&post_json(&s, &review, None, &edit), 401, "unauthorized");
+    let r = post_json(&s, &review, Some(&admin), &edit);
+    assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
+    assert_eq!(r.json()["edits"][0]["author"], "ci uploads");
+
     // No CORS: a request from another origin gets no Access-Control-* header, preflight or not.
     let (r, headers) = reply(
         req(&s, "GET", "/api/v1/jobs", Some(&read))

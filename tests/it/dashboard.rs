@@ -561,3 +561,200 @@ fn the_frame_view_is_kitti_000001_projected() {
     );
     assert_eq!(restarted.get("/assets/nope.js").status, 404);
 }
+
+/// Review in Chromium (`tests/browser/review.mjs`): a person edits a box, deletes one, adds
+/// one and marks frame 0 reviewed with the keyboard and a click from above, reloads and sees
+/// it all, and a second reviewer's save in between is not lost; then the KITTI and Parquet
+/// exports carry exactly those corrections, points included.
+#[test]
+fn review_in_a_real_browser() {
+    let chromium = chromium();
+    assert!(
+        chromium.exists(),
+        "Chromium is not installed at {}: run scripts/setup-browser.sh",
+        chromium.display()
+    );
+    let dir = scratch("review-browser");
+    let s = serve(&dir.path().join("data"), &["--workers", "1"]);
+    let r = s.upload_file(&bag("kitti_dev").join("kitti_dev.mcap"), "dev");
+    assert_eq!(r.status, 201);
+    let job = s.create_job(r.json()["id"].as_str().unwrap(), json!({}));
+    assert_eq!(
+        s.wait_final(&job, Duration::from_secs(120))["state"],
+        "succeeded"
+    );
+    let machine_dir = dir.path().join("machine");
+    s.download_dataset(&job, &machine_dir);
+    let machine = read_boxes(&machine_dir);
+    let points = common::read_points(&machine_dir);
+    let mut f0: Vec<_> = machine.iter().filter(|b| b.frame == 0).collect();
+    f0.sort_by(|a, b| {
+        a.xyz[0]
+            .hypot(a.xyz[1])
+            .total_cmp(&b.xyz[0].hypot(b.xyz[1]))
+    });
+    assert!(f0.len() >= 2, "frame 0 has two boxes: {f0:?}");
+    let (a, d) = (f0[0], f0[1]);
+    let size = [2.0f32, 2.0, 2.0];
+    let spot = common::free_spot(&points, &machine, 0, size);
+    // Typed as the page shows them: 3 decimals.
+    let spot = spot.map(|v| (v * 1000.0).round() / 1000.0);
+    let new_length = ((a.lwh[0] + 1.0) * 1000.0).round() / 1000.0;
+
+    let artefacts = root().join("target/dashboard-screenshots");
+    std::fs::create_dir_all(&artefacts).unwrap();
+    let out = Command::new("node")
+        .arg(root().join("tests/browser/review.mjs"))
+        .arg(&s.base)
+        .arg(&artefacts)
+        .current_dir(root())
+        .env("CHROMIUM", &chromium)
+        .env("JOB", &job)
+        .env("EDIT", a.instance.to_string())
+        .env("DELETE", d.instance.to_string())
+        .env("NEW_LENGTH", new_length.to_string())
+        .env("ADD_X", spot[0].to_string())
+        .env("ADD_Y", spot[1].to_string())
+        .env("ADD_Z", spot[2].to_string())
+        .output()
+        .expect("run node tests/browser/review.mjs");
+    println!("{}", String::from_utf8_lossy(&out.stdout));
+    eprintln!("{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "the browser's review failed; see above and {}",
+        artefacts.display()
+    );
+    let res: Value =
+        serde_json::from_slice(&std::fs::read(artefacts.join("review.json")).unwrap()).unwrap();
+    let added = res["added_instance"].as_u64().unwrap() as u32;
+    // The second reviewer made it taller.
+    let size = [2.0f32, 2.0, 2.5];
+
+    // The store holds both reviewers' edits, with who made them.
+    let review = s.get(&format!("/api/v1/jobs/{job}/review")).json();
+    assert_eq!(review["revision"], 5, "{review}");
+    let authors: std::collections::BTreeSet<&str> = review["edits"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e["author"].as_str().unwrap())
+        .collect();
+    assert!(
+        authors.contains("second reviewer") && authors.contains("anonymous"),
+        "{authors:?}"
+    );
+    // The page's edit holds what the reviewer typed and nothing it only showed.
+    let first = &review["edits"][0];
+    assert_eq!(
+        (
+            &first["action"],
+            &first["label"],
+            &first["x"],
+            &first["width"]
+        ),
+        (
+            &json!("change"),
+            &json!("truck"),
+            &Value::Null,
+            &Value::Null
+        ),
+        "{first}"
+    );
+    assert!((first["length"].as_f64().unwrap() - new_length as f64).abs() < 1e-3);
+
+    // The exports: every frame of the job in the dataset, its corrections applied.
+    let r = s.post_json(
+        "/api/v1/datasets",
+        &json!({"name": "reviewed", "jobs": [job]}),
+    );
+    assert_eq!(r.status, 201, "{}", String::from_utf8_lossy(&r.body));
+    let id = r.json()["id"].as_str().unwrap().to_string();
+    let untar = |format: &str| -> PathBuf {
+        let r = s.get(&format!("/api/v1/datasets/{id}/export?format={format}"));
+        assert_eq!(r.status, 200, "{format}");
+        let tar = dir.path().join(format!("{format}.tar"));
+        std::fs::write(&tar, &r.body).unwrap();
+        let out = dir.path().join(format!("x-{format}"));
+        std::fs::create_dir_all(&out).unwrap();
+        assert!(Command::new("tar")
+            .arg("-xf")
+            .arg(&tar)
+            .arg("-C")
+            .arg(&out)
+            .status()
+            .unwrap()
+            .success());
+        out.join(format!("reviewed-{format}"))
+    };
+    let pq = untar("parquet");
+    let part = |t: &str| pq.join(format!("{t}/job={job}/part-0.parquet"));
+    let got_dir = dir.path().join("got");
+    std::fs::create_dir_all(&got_dir).unwrap();
+    std::fs::copy(part("points"), got_dir.join("points.parquet")).unwrap();
+    std::fs::copy(part("boxes"), got_dir.join("boxes.parquet")).unwrap();
+    let boxes = read_boxes(&got_dir);
+    let by = |i: u32| boxes.iter().find(|b| b.frame == 0 && b.instance == i);
+    let ea = by(a.instance).expect("the edited box");
+    assert_eq!(ea.label, "truck");
+    assert!((ea.lwh[0] - new_length).abs() < 1e-3, "{ea:?}");
+    assert!(by(d.instance).is_none(), "the deleted box is gone");
+    let na = by(added).expect("the added box");
+    assert!(
+        na.xyz.iter().zip(spot).all(|(g, w)| (g - w).abs() < 1e-3),
+        "{na:?}"
+    );
+    // Its points: those inside it, unless inside the edited box, which came first.
+    let grown = [new_length, a.lwh[1], a.lwh[2]];
+    let want = points
+        .iter()
+        .filter(|p| p.frame == 0)
+        .filter(|p| {
+            common::in_box(spot, size, 0.0, p.xyz) && !common::in_box(a.xyz, grown, a.yaw, p.xyz)
+        })
+        .count() as u32;
+    let got_points = common::read_points(&got_dir);
+    let labelled: Vec<_> = got_points
+        .iter()
+        .filter(|p| p.frame == 0 && p.instance == added)
+        .collect();
+    assert!(want >= 5, "the added box holds {want} points");
+    assert_eq!(labelled.len() as u32, want);
+    assert_eq!(na.num_points, want);
+    assert!(labelled.iter().all(|p| p.label.as_deref() == Some("car")));
+    assert!(!got_points
+        .iter()
+        .any(|p| p.frame == 0 && p.instance == d.instance));
+    // KITTI: the truck at its new length and the added car, as label_2 lines.
+    let kitti = untar("kitti");
+    let labels = std::fs::read_to_string(kitti.join("training/label_2/000000.txt")).unwrap();
+    let hwl = |l: &str| -> Vec<f32> {
+        l.split(' ')
+            .skip(8)
+            .take(3)
+            .map(|v| v.parse().unwrap())
+            .collect()
+    };
+    assert!(
+        labels
+            .lines()
+            .any(|l| l.starts_with("Truck ") && (hwl(l)[2] - new_length).abs() < 1e-3),
+        "{labels}"
+    );
+    assert!(
+        labels
+            .lines()
+            .any(|l| l.starts_with("Car ") && hwl(l) == vec![2.5, 2.0, 2.0]),
+        "{labels}"
+    );
+    let rj: Value =
+        serde_json::from_slice(&std::fs::read(kitti.join("review.json")).unwrap()).unwrap();
+    assert_eq!(
+        (
+            &rj["jobs"][0]["review"]["changed"],
+            &rj["jobs"][0]["review"]["added"]
+        ),
+        (&json!(1), &json!(1)),
+        "{rj}"
+    );
+}

@@ -1337,3 +1337,360 @@ fn settings_come_from_flags_then_environment_then_the_settings_file() {
         String::from_utf8_lossy(&o.stderr)
     );
 }
+
+/// `boxes.parquet` with the review's columns: (frame, instance) → (label, length, num_points,
+/// source, review, camera).
+type Reviewed = std::collections::BTreeMap<
+    (u32, u32),
+    (String, f32, u32, String, Option<String>, Option<String>),
+>;
+
+fn read_reviewed(path: &Path) -> Reviewed {
+    use arrow_array::{Array, Float32Array, StringArray, UInt32Array};
+    let mut out = Reviewed::new();
+    for b in common::read_table(path) {
+        let u = |n| common::col::<UInt32Array>(&b, n);
+        let st = |n| common::col::<StringArray>(&b, n);
+        let opt = |c: &StringArray, i: usize| (!c.is_null(i)).then(|| c.value(i).to_string());
+        for i in 0..b.num_rows() {
+            out.insert(
+                (u("frame").value(i), u("instance").value(i)),
+                (
+                    st("label").value(i).to_string(),
+                    common::col::<Float32Array>(&b, "length").value(i),
+                    u("num_points").value(i),
+                    st("source").value(i).to_string(),
+                    opt(st("review"), i),
+                    opt(st("camera"), i),
+                ),
+            );
+        }
+    }
+    out
+}
+
+/// Review over the API: edits are stored as revisions over the machine labels, a write on a
+/// stale revision or with a bad edit is refused whole, the corrected downloads and every export
+/// carry the corrections (points follow a moved or added box), and a dataset that requires
+/// review exports only once every frame is marked reviewed.
+#[test]
+fn review_edits_are_revisions_and_exports_use_them() {
+    let _g = serial();
+    let dir = scratch("svc-review");
+    let s = serve(&dir.path().join("data"), &["--workers", "1"]);
+    let b = upload(&s, &bag("kitti_dev").join("kitti_dev.mcap"), "dev");
+    let job = s.create_job(b["id"].as_str().unwrap(), json!({}));
+    assert_eq!(s.wait_final(&job, MIN)["state"], "succeeded");
+    let machine_dir = dir.path().join("machine");
+    s.download_dataset(&job, &machine_dir);
+    let machine = read_boxes(&machine_dir);
+    let points = common::read_points(&machine_dir);
+    let review = format!("/api/v1/jobs/{job}/review");
+    let r = s.get(&review).json();
+    assert_eq!(
+        (
+            &r["revision"],
+            &r["frames"],
+            &r["frames_left"],
+            &r["reviewed"]
+        ),
+        (&json!(0), &json!(3), &json!(3), &json!(0)),
+        "{r}"
+    );
+
+    // Frame 0 (KITTI 000001): the nearest box grows 1 m and becomes a truck, the next is
+    // deleted, and a box is added on a cluster of points no box holds, in the camera's view
+    // and 5 m from every box.
+    let mut f0: Vec<_> = machine.iter().filter(|b| b.frame == 0).collect();
+    f0.sort_by(|a, b| {
+        a.xyz[0]
+            .hypot(a.xyz[1])
+            .total_cmp(&b.xyz[0].hypot(b.xyz[1]))
+    });
+    assert!(f0.len() >= 2, "frame 0 has two boxes: {f0:?}");
+    let (a, d) = (f0[0], f0[1]);
+    let size = [2.0f32, 2.0, 2.0];
+    let centre = common::free_spot(&points, &machine, 0, size);
+    let grown = [a.lwh[0] + 1.0, a.lwh[1], a.lwh[2]];
+    let w = json!({"revision": 0, "author": "rev-a", "edits": [
+        {"frame": 0, "instance": a.instance, "action": "change", "label": "truck", "length": grown[0]},
+        {"frame": 0, "instance": d.instance, "action": "delete"},
+        {"frame": 0, "action": "add", "label": "car", "x": centre[0], "y": centre[1], "z": centre[2],
+         "length": size[0], "width": size[1], "height": size[2], "yaw": 0.0},
+    ]});
+    let r = s.post_json(&review, &w);
+    assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
+    let st = r.json();
+    assert_eq!(
+        (
+            &st["revision"],
+            &st["changed"],
+            &st["deleted"],
+            &st["added"],
+            &st["reviewed"]
+        ),
+        (&json!(1), &json!(1), &json!(1), &json!(1), &json!(2)),
+        "{st}"
+    );
+    let edits = st["edits"].as_array().unwrap();
+    assert_eq!(edits.len(), 3);
+    assert!(edits
+        .iter()
+        .all(|e| e["author"] == "rev-a" && e["revision"] == 1));
+    let added = edits[2]["instance"].as_u64().unwrap() as u32;
+    let max_instance = f0.iter().map(|b| b.instance).max().unwrap();
+    assert_eq!(
+        added,
+        max_instance + 1,
+        "the added box is numbered above the frame's"
+    );
+
+    // A second reviewer who read revision 0 is refused, whole, and told the current one.
+    let stale = s.post_json(
+        &review,
+        &json!({"revision": 0, "edits": [{"frame": 0, "instance": a.instance, "action": "delete"}]}),
+    );
+    assert_eq!(
+        stale.status,
+        409,
+        "{}",
+        String::from_utf8_lossy(&stale.body)
+    );
+    let e = stale.json();
+    assert_eq!(e["error"]["code"], "stale_revision");
+    assert!(
+        e["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("revision 1, not 0"),
+        "{e}"
+    );
+    // Bad edits: refused with the field named, nothing stored.
+    for (edit, field) in [
+        (
+            json!({"frame": 3, "instance": 1, "action": "accept"}),
+            "/edits/0/frame",
+        ),
+        (
+            json!({"frame": 0, "instance": 999, "action": "delete"}),
+            "/edits/0/instance",
+        ),
+        (
+            json!({"frame": 0, "instance": a.instance, "action": "change", "width": -1.0}),
+            "/edits/0/width",
+        ),
+        (
+            json!({"frame": 0, "action": "add", "label": "car", "x": 1.0}),
+            "/edits/0",
+        ),
+        (
+            json!({"frame": 0, "instance": d.instance, "action": "change", "label": "car"}),
+            "/edits/0/instance",
+        ),
+        (
+            json!({"frame": 0, "instance": 0, "action": "accept"}),
+            "/edits/0/instance",
+        ),
+    ] {
+        let r = s.post_json(&review, &json!({"revision": 1, "edits": [edit]}));
+        assert_eq!(
+            r.status,
+            422,
+            "{edit}: {}",
+            String::from_utf8_lossy(&r.body)
+        );
+        assert_eq!(r.json()["error"]["field"], field, "{edit}");
+    }
+    let r = s.get(&review).json();
+    assert_eq!(
+        (&r["revision"], r["edits"].as_array().unwrap().len()),
+        (&json!(1), 3)
+    );
+    // The review queue says what review did to each machine box.
+    let queue = s
+        .get(&format!("/api/v1/jobs/{job}/boxes?limit=1000"))
+        .json();
+    let state = |i: u32| {
+        queue["boxes"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|b| b["frame"] == 0 && b["instance"] == i)
+            .map(|b| b["review"].clone())
+    };
+    assert_eq!(state(a.instance), Some(json!("changed")));
+    assert_eq!(state(d.instance), Some(json!("deleted")));
+
+    // What the corrections make of frame 0's points, computed here: inside the moved box →
+    // it; inside the added box → it; of the moved or deleted box otherwise → nobody's.
+    let want: Vec<u32> = points
+        .iter()
+        .map(|p| {
+            if p.frame != 0 {
+                p.instance
+            } else if common::in_box(a.xyz, grown, a.yaw, p.xyz) {
+                a.instance
+            } else if common::in_box(centre, size, 0.0, p.xyz) {
+                added
+            } else if p.instance == a.instance || p.instance == d.instance {
+                0
+            } else {
+                p.instance
+            }
+        })
+        .collect();
+    // Instances are per frame: counted in frame 0.
+    let in_frame0 = |i: u32| {
+        points
+            .iter()
+            .zip(&want)
+            .filter(|(p, &w)| p.frame == 0 && w == i)
+            .count() as u32
+    };
+    let n_added = in_frame0(added);
+    assert!(n_added >= 5, "the added box holds {n_added} points");
+    let corrected = dir.path().join("corrected");
+    std::fs::create_dir_all(&corrected).unwrap();
+    for f in ["points.parquet", "boxes.parquet"] {
+        let r = s.get(&format!("/api/v1/jobs/{job}/{f}?corrected=true"));
+        assert_eq!(r.status, 200, "{f}");
+        std::fs::write(corrected.join(f), &r.body).unwrap();
+    }
+    let check = |points_file: &Path, boxes_file: &Path| {
+        let got = common::read_points(points_file);
+        assert_eq!(got.len(), points.len());
+        let inst: Vec<u32> = got.iter().map(|p| p.instance).collect();
+        assert!(inst == want, "points do not follow the corrected boxes");
+        for p in got.iter().filter(|p| p.frame == 0) {
+            let l = p.label.as_deref();
+            if p.instance == added {
+                assert_eq!(l, Some("car"));
+            } else if p.instance == a.instance {
+                assert_eq!(l, Some("truck"));
+            }
+        }
+        let boxes = read_reviewed(boxes_file);
+        assert_eq!(boxes.len(), machine.len(), "one deleted, one added");
+        assert!(!boxes.contains_key(&(0, d.instance)));
+        let ca = &boxes[&(0, a.instance)];
+        assert_eq!((ca.0.as_str(), ca.4.as_deref()), ("truck", Some("changed")));
+        assert!((ca.1 - grown[0]).abs() < 1e-4);
+        assert_eq!(ca.2, in_frame0(a.instance));
+        let cn = &boxes[&(0, added)];
+        assert_eq!(
+            (
+                cn.0.as_str(),
+                cn.2,
+                cn.3.as_str(),
+                cn.4.as_deref(),
+                cn.5.as_deref()
+            ),
+            ("car", n_added, "review", Some("added"), None)
+        );
+        let untouched = machine.iter().find(|b| b.frame == 1).unwrap();
+        assert_eq!(boxes[&(1, untouched.instance)].4, None);
+    };
+    check(&corrected, &corrected.join("boxes.parquet"));
+    // The job's own downloads stay the machine's.
+    assert!(read_boxes(&machine_dir) == machine);
+    let again = dir.path().join("again");
+    s.download(&job, "boxes.parquet", &again);
+    assert!(read_boxes(&again) == machine);
+
+    // A dataset that requires review refuses to export until every frame is marked reviewed.
+    let r = s.post_json(
+        "/api/v1/datasets",
+        &json!({"name": "reviewed", "jobs": [job], "require_review": true}),
+    );
+    assert_eq!(r.status, 201, "{}", String::from_utf8_lossy(&r.body));
+    let ds = r.json();
+    assert_eq!(
+        (&ds["require_review"], &ds["review"]["frames_left"]),
+        (&json!(true), &json!(3))
+    );
+    let id = ds["id"].as_str().unwrap();
+    let r = s.get(&format!("/api/v1/datasets/{id}/export?format=kitti"));
+    assert_eq!(r.status, 409);
+    let e = r.json();
+    assert_eq!(e["error"]["code"], "review_incomplete");
+    assert!(
+        e["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("3 of its 3 frames"),
+        "{e}"
+    );
+    let marks: Vec<Value> = (0..3)
+        .map(|f| json!({"frame": f, "action": "mark_frame_reviewed"}))
+        .collect();
+    let r = s.post_json(&review, &json!({"revision": 1, "edits": marks}));
+    assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
+    let done = r.json();
+    assert_eq!(
+        (
+            &done["frames_left"],
+            &done["frames_reviewed"],
+            &done["reviewed_frames"]
+        ),
+        (&json!(0), &json!(3), &json!([0, 1, 2]))
+    );
+    assert_eq!(
+        s.get(&format!("/api/v1/datasets/{id}")).json()["review"]["frames_left"],
+        0
+    );
+    let untar = |format: &str| -> PathBuf {
+        let r = s.get(&format!("/api/v1/datasets/{id}/export?format={format}"));
+        assert_eq!(r.status, 200, "{format}");
+        let tar = dir.path().join(format!("{format}.tar"));
+        std::fs::write(&tar, &r.body).unwrap();
+        let out = dir.path().join(format!("x-{format}"));
+        std::fs::create_dir_all(&out).unwrap();
+        assert!(Command::new("tar")
+            .arg("-xf")
+            .arg(&tar)
+            .arg("-C")
+            .arg(&out)
+            .status()
+            .unwrap()
+            .success());
+        out.join(format!("reviewed-{format}"))
+    };
+    let pq = untar("parquet");
+    let part = |t: &str| pq.join(format!("{t}/job={job}/part-0.parquet"));
+    std::fs::create_dir_all(dir.path().join("pq")).unwrap();
+    std::fs::copy(part("points"), dir.path().join("pq/points.parquet")).unwrap();
+    check(&dir.path().join("pq"), &part("boxes"));
+    let manifest: Value =
+        serde_json::from_slice(&std::fs::read(pq.join("dataset.json")).unwrap()).unwrap();
+    assert_eq!(manifest["review"]["changed"], 1, "{manifest}");
+    assert_eq!(manifest["jobs"][0]["review"]["revision"], 2);
+    // KITTI: the truck at its new length, the added car, no line for the deleted box.
+    let kitti = untar("kitti");
+    let labels = std::fs::read_to_string(kitti.join("training/label_2/000000.txt")).unwrap();
+    let lines: Vec<Vec<&str>> = labels.lines().map(|l| l.split(' ').collect()).collect();
+    let hwl = |l: &Vec<&str>| -> [f32; 3] { [8, 9, 10].map(|k| l[k].parse().unwrap()) };
+    let near = |x: [f32; 3], y: [f32; 3]| x.iter().zip(y).all(|(a, b)| (a - b).abs() < 1e-3);
+    assert!(
+        lines
+            .iter()
+            .any(|l| l[0] == "Truck" && near(hwl(l), [grown[2], grown[1], grown[0]])),
+        "{labels}"
+    );
+    assert!(
+        lines
+            .iter()
+            .any(|l| l[0] == "Car" && near(hwl(l), [2.0, 2.0, 2.0])),
+        "{labels}"
+    );
+    // The deleted box by its size and its detector score (the line's last field).
+    assert!(
+        !lines
+            .iter()
+            .any(|l| near(hwl(l), [d.lwh[2], d.lwh[1], d.lwh[0]])
+                && (l[15].parse::<f32>().unwrap() - d.score).abs() < 1e-3),
+        "the deleted box: {labels}"
+    );
+    let rj: Value =
+        serde_json::from_slice(&std::fs::read(kitti.join("review.json")).unwrap()).unwrap();
+    assert_eq!(rj["jobs"][0]["review"]["added"], 1, "{rj}");
+}

@@ -435,3 +435,94 @@ fn unrelated_frames_are_scene_cuts_and_label_as_without_tracking() {
     unique.dedup();
     assert_eq!(unique.len(), tracks.len(), "one track per object and frame");
 }
+
+/// Review of a track, on the service: kitti_raw_seq20's objects are tracked over its sweeps.
+/// A change with `whole_track` gives every box of the track the new class and size while each
+/// keeps its own position; without it only the one box changes.
+#[test]
+fn a_review_of_a_whole_track_changes_class_and_size_in_every_frame() {
+    use serde_json::json;
+    use std::time::Duration;
+    let dir = scratch("review-track");
+    let s = common::service::serve(&dir.path().join("data"), &["--workers", "1"]);
+    let r = s.upload_file(
+        &common::bag("kitti_raw_seq20").join("kitti_raw_seq20.mcap"),
+        "seq20",
+    );
+    assert_eq!(r.status, 201, "{}", String::from_utf8_lossy(&r.body));
+    let job = s.create_job(r.json()["id"].as_str().unwrap(), json!({}));
+    assert_eq!(
+        s.wait_final(&job, Duration::from_secs(300))["state"],
+        "succeeded"
+    );
+    let all = s
+        .get(&format!("/api/v1/jobs/{job}/boxes?limit=1000"))
+        .json();
+    let boxes = all["boxes"].as_array().unwrap();
+    let mut by_track: std::collections::BTreeMap<i64, Vec<&serde_json::Value>> = Default::default();
+    for b in boxes {
+        by_track
+            .entry(b["track"].as_i64().unwrap())
+            .or_default()
+            .push(b);
+    }
+    let (track, members) = by_track
+        .iter()
+        .max_by_key(|(t, m)| (m.len(), -**t))
+        .map(|(t, m)| (*t, m.clone()))
+        .unwrap();
+    assert!(members.len() >= 3, "no track over three sweeps");
+    let lone = boxes
+        .iter()
+        .find(|b| b["track"] != track)
+        .expect("a box of another track");
+    let one = members[0];
+    let f = |b: &serde_json::Value, k: &str| b[k].as_f64().unwrap() as f32;
+    let length = f(one, "length") + 0.5;
+    let r = s.post_json(
+        &format!("/api/v1/jobs/{job}/review"),
+        &json!({"revision": 0, "edits": [
+            {"frame": one["frame"], "instance": one["instance"], "action": "change",
+             "label": "truck", "length": length, "x": f(one, "x") + 0.3, "whole_track": true},
+            {"frame": lone["frame"], "instance": lone["instance"], "action": "change", "height": 1.9},
+        ]}),
+    );
+    assert_eq!(r.status, 200, "{}", String::from_utf8_lossy(&r.body));
+    assert_eq!(r.json()["changed"], members.len() + 1);
+    let out = dir.path().join("corrected");
+    std::fs::create_dir_all(&out).unwrap();
+    let got = s.get(&format!("/api/v1/jobs/{job}/boxes.parquet?corrected=true"));
+    assert_eq!(got.status, 200);
+    std::fs::write(out.join("boxes.parquet"), &got.body).unwrap();
+    let corrected = common::read_boxes(&out);
+    let find = |b: &serde_json::Value| {
+        corrected
+            .iter()
+            .find(|c| {
+                c.frame as i64 == b["frame"].as_i64().unwrap()
+                    && c.instance as i64 == b["instance"].as_i64().unwrap()
+            })
+            .unwrap()
+    };
+    for m in &members {
+        let c = find(m);
+        assert_eq!(c.label, "truck", "frame {}", m["frame"]);
+        assert!((c.lwh[0] - length).abs() < 1e-4, "frame {}", m["frame"]);
+        let dx = if m["frame"] == one["frame"] { 0.3 } else { 0.0 };
+        assert!(
+            (c.xyz[0] - (f(m, "x") + dx)).abs() < 1e-4,
+            "frame {}",
+            m["frame"]
+        );
+        assert!((c.xyz[1] - f(m, "y")).abs() < 1e-4);
+    }
+    let c = find(lone);
+    assert!((c.lwh[2] - 1.9).abs() < 1e-4 && c.label == lone["label"].as_str().unwrap());
+    // The others of that box's track are as the machine left them.
+    for b in boxes
+        .iter()
+        .filter(|b| b["track"] == lone["track"] && b["frame"] != lone["frame"])
+    {
+        assert!((find(b).lwh[2] - f(b, "height")).abs() < 1e-4);
+    }
+}

@@ -73,7 +73,7 @@ pub fn read_table(path: &Path) -> Vec<RecordBatch> {
         .collect()
 }
 
-fn col<'a, T: 'static>(b: &'a RecordBatch, name: &str) -> &'a T {
+pub fn col<'a, T: 'static>(b: &'a RecordBatch, name: &str) -> &'a T {
     b.column_by_name(name)
         .unwrap_or_else(|| panic!("column {name}"))
         .as_any()
@@ -132,6 +132,7 @@ pub struct BoxRowT {
     pub lwh: [f32; 3],
     pub yaw: f32,
     pub bbox: [f32; 4],
+    pub score: f32,
 }
 
 pub fn read_boxes(dir: &Path) -> Vec<BoxRowT> {
@@ -158,6 +159,7 @@ pub fn read_boxes(dir: &Path) -> Vec<BoxRowT> {
                     f("x2").value(i),
                     f("y2").value(i),
                 ],
+                score: f("score").value(i),
             });
         }
     }
@@ -440,4 +442,44 @@ pub fn read_quality(ds: &Path) -> HashMap<(u32, u32), (f32, String)> {
         }
     }
     out
+}
+
+/// A point inside an oriented box (centre, l w h, yaw), written here again so that the tests
+/// do not check the pipeline with its own geometry.
+pub fn in_box(c: [f32; 3], lwh: [f32; 3], yaw: f32, p: [f32; 3]) -> bool {
+    let (dx, dy) = (p[0] - c[0], p[1] - c[1]);
+    let along = yaw.cos() * dx + yaw.sin() * dy;
+    let across = -yaw.sin() * dx + yaw.cos() * dy;
+    along.abs() <= lwh[0] / 2.0
+        && across.abs() <= lwh[1] / 2.0
+        && (p[2] - c[2]).abs() <= lwh[2] / 2.0
+}
+
+/// Where a reviewer would add a box of `size` to `frame`: on the unlabelled point ahead (6 to
+/// 30 m, in a forward camera's view, 0.3 to 2 m up) whose box holds the most points, 5 m from
+/// every box.
+pub fn free_spot(points: &[PointRow], boxes: &[BoxRowT], frame: u32, size: [f32; 3]) -> [f32; 3] {
+    let p: Vec<&PointRow> = points.iter().filter(|p| p.frame == frame).collect();
+    let far = |c: [f32; 3]| {
+        boxes
+            .iter()
+            .filter(|b| b.frame == frame)
+            .all(|b| (b.xyz[0] - c[0]).hypot(b.xyz[1] - c[1]) > 5.0)
+    };
+    let near: Vec<[f32; 3]> = p
+        .iter()
+        .filter(|q| q.xyz[0] > 4.0 && q.xyz[0] < 32.0)
+        .map(|q| q.xyz)
+        .collect();
+    // Every 5th candidate: the best of a few hundred is spot enough.
+    p.iter()
+        .filter(|q| q.instance == 0 && q.xyz[0] > 6.0 && q.xyz[0] < 30.0)
+        .filter(|q| q.xyz[1].abs() < 0.5 * q.xyz[0])
+        // Above the ground (the KITTI LiDAR is 1.73 m up): something standing, not the road.
+        .filter(|q| q.xyz[2] > 0.3 && q.xyz[2] < 2.0)
+        .map(|q| q.xyz)
+        .filter(|&c| far(c))
+        .step_by(5)
+        .max_by_key(|&c| near.iter().filter(|q| in_box(c, size, 0.0, **q)).count())
+        .expect("an unlabelled point in view")
 }
