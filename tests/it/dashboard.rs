@@ -670,23 +670,7 @@ fn review_in_a_real_browser() {
     );
     assert_eq!(r.status, 201, "{}", String::from_utf8_lossy(&r.body));
     let id = r.json()["id"].as_str().unwrap().to_string();
-    let untar = |format: &str| -> PathBuf {
-        let r = s.get(&format!("/api/v1/datasets/{id}/export?format={format}"));
-        assert_eq!(r.status, 200, "{format}");
-        let tar = dir.path().join(format!("{format}.tar"));
-        std::fs::write(&tar, &r.body).unwrap();
-        let out = dir.path().join(format!("x-{format}"));
-        std::fs::create_dir_all(&out).unwrap();
-        assert!(Command::new("tar")
-            .arg("-xf")
-            .arg(&tar)
-            .arg("-C")
-            .arg(&out)
-            .status()
-            .unwrap()
-            .success());
-        out.join(format!("reviewed-{format}"))
-    };
+    let untar = |format: &str| s.export_dataset(&id, "reviewed", format, dir.path());
     let pq = untar("parquet");
     let part = |t: &str| pq.join(format!("{t}/job={job}/part-0.parquet"));
     let got_dir = dir.path().join("got");

@@ -1638,23 +1638,7 @@ fn review_edits_are_revisions_and_exports_use_them() {
         s.get(&format!("/api/v1/datasets/{id}")).json()["review"]["frames_left"],
         0
     );
-    let untar = |format: &str| -> PathBuf {
-        let r = s.get(&format!("/api/v1/datasets/{id}/export?format={format}"));
-        assert_eq!(r.status, 200, "{format}");
-        let tar = dir.path().join(format!("{format}.tar"));
-        std::fs::write(&tar, &r.body).unwrap();
-        let out = dir.path().join(format!("x-{format}"));
-        std::fs::create_dir_all(&out).unwrap();
-        assert!(Command::new("tar")
-            .arg("-xf")
-            .arg(&tar)
-            .arg("-C")
-            .arg(&out)
-            .status()
-            .unwrap()
-            .success());
-        out.join(format!("reviewed-{format}"))
-    };
+    let untar = |format: &str| s.export_dataset(id, "reviewed", format, dir.path());
     let pq = untar("parquet");
     let part = |t: &str| pq.join(format!("{t}/job={job}/part-0.parquet"));
     std::fs::create_dir_all(dir.path().join("pq")).unwrap();

@@ -385,6 +385,30 @@ impl Server {
         std::fs::create_dir_all(dir).unwrap();
         std::fs::write(dir.join(file), &r.body).unwrap();
     }
+    /// Downloads a dataset's export in `format` and unpacks it under `dir`; returns the
+    /// export's top directory (`<name>-<format>`).
+    pub fn export_dataset(&self, id: &str, name: &str, format: &str, dir: &Path) -> PathBuf {
+        let r = self.get(&format!("/api/v1/datasets/{id}/export?format={format}"));
+        assert_eq!(
+            r.status,
+            200,
+            "{format}: {}",
+            String::from_utf8_lossy(&r.body)
+        );
+        let tar = dir.join(format!("{name}-{format}.tar"));
+        std::fs::write(&tar, &r.body).unwrap();
+        let out = dir.join(format!("{name}-{format}-unpacked"));
+        std::fs::create_dir_all(&out).unwrap();
+        let st = std::process::Command::new("tar")
+            .arg("-xf")
+            .arg(&tar)
+            .arg("-C")
+            .arg(&out)
+            .status()
+            .unwrap();
+        assert!(st.success(), "tar -xf {}", tar.display());
+        out.join(format!("{name}-{format}"))
+    }
     pub fn download_dataset(&self, job: &str, dir: &Path) {
         for f in [
             "points.parquet",
