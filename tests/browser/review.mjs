@@ -138,6 +138,8 @@ try {
   await redrawn(() => page.keyboard.press("a"));
   const msg = await page.textContent("#review-msg");
   r = await rows();
+  const theirs = await page.evaluate(() => [...document.querySelectorAll("table.objects tbody tr.theirs")].map((tr) => [Number(tr.dataset.instance), tr.dataset.theirs]));
+  check("the page marks what the other reviewer changed, and only that", theirs.length === 1 && theirs[0][0] === mine.instance && theirs[0][1] === "size" && msg.includes(`#${mine.instance} size`), { theirs, msg });
   check(
     "a save over a newer revision is refused and the page shows the other reviewer's edit",
     msg.includes("somebody else saved") && r.some((x) => x.instance === mine.instance && x.size.endsWith("× 2.5")) && r.some((x) => x.instance === edit && x.review === "changed"),

@@ -274,7 +274,33 @@ function bevPanel(view, rangeChoice, selected, onPlace) {
 }
 
 /** The frame's objects as a table beside the view from above; a track's button shows it. */
-function objectTable(view, onTrack, selected, onSelect) {
+/**
+ * What another reviewer changed between two views of a frame: instance → what differs
+ * (class, place, size, heading, review), and the boxes that went.
+ */
+function theirChanges(before, after) {
+  const key = (b) => b.instance;
+  const old = new Map(before.boxes.map((b) => [key(b), b]));
+  const out = new Map();
+  for (const b of after.boxes) {
+    const o = old.get(key(b));
+    if (!o) {
+      out.set(b.instance, ["new"]);
+      continue;
+    }
+    const what = [];
+    if (o.label !== b.label) what.push("class");
+    if (["x", "y", "z"].some((k) => Math.abs(o[k] - b[k]) > 1e-4)) what.push("place");
+    if (["length", "width", "height"].some((k) => Math.abs(o[k] - b[k]) > 1e-4)) what.push("size");
+    if (Math.abs(o.yaw - b.yaw) > 1e-4) what.push("heading");
+    if ((o.review || "") !== (b.review || "") && !what.length) what.push(b.review || "review");
+    if (what.length) out.set(b.instance, what);
+  }
+  const gone = before.boxes.filter((o) => !after.boxes.some((b) => key(b) === key(o))).map((o) => o.instance);
+  return { changed: out, gone };
+}
+
+function objectTable(view, onTrack, selected, onSelect, theirs) {
   if (!view.boxes.length) return h("p", { class: "muted" }, "No objects in this frame.");
   return h(
     "table",
@@ -286,7 +312,16 @@ function objectTable(view, onTrack, selected, onSelect) {
       view.boxes.map((b, i) =>
         h(
           "tr",
-          { "data-instance": b.instance, "data-track": b.track, "data-review": b.review || "", "data-source": b.source, class: i === selected ? "selected" : null, title: "select for review", onclick: () => onSelect(i) },
+          {
+            "data-instance": b.instance,
+            "data-track": b.track,
+            "data-review": b.review || "",
+            "data-source": b.source,
+            "data-theirs": theirs && theirs.changed.has(b.instance) ? theirs.changed.get(b.instance).join(",") : null,
+            class: [i === selected ? "selected" : null, theirs && theirs.changed.has(b.instance) ? "theirs" : null],
+            title: theirs && theirs.changed.has(b.instance) ? `changed by another reviewer: ${theirs.changed.get(b.instance).join(", ")}` : "select for review",
+            onclick: () => onSelect(i),
+          },
           h("td", { class: "num" }, String(b.instance)),
           h("td", { class: "num" }, b.track > 0 ? h("button", { class: "link track-link", "data-track": b.track, title: "this track across frames", onclick: () => onTrack(b.track) }, String(b.track)) : "–"),
           h("td", {}, h("i", { class: "swatch", style: { background: boxColor(b) } }), b.label),
@@ -328,6 +363,8 @@ export function framePage(jobId, startFrame) {
   let selected = 0;
   let reviewMessage = null;
   let reviewMessageIsError = false;
+  // After a save refused as stale: the view the reviewer saw, to show what the other changed.
+  let seenBefore = null;
   let review = null;
   let lastView = null;
 
@@ -439,6 +476,12 @@ export function framePage(jobId, startFrame) {
     if (view.cameras_unavailable) cams.append(h("p", { class: "muted" }, `No camera views: ${view.cameras_unavailable}`));
     for (const cam of view.cameras) cams.append(cameraPanel(view, cam, view.boxes, loads));
     if (lastView && lastView.frame !== f) selected = 0;
+    const theirs = seenBefore && seenBefore.frame === f ? theirChanges(seenBefore, view) : null;
+    seenBefore = null;
+    if (theirs && reviewMessage) {
+      const parts = [...theirs.changed].map(([i, what]) => `#${i} ${what.join(", ")}`).concat(theirs.gone.map((i) => `#${i} deleted`));
+      reviewMessage += parts.length ? ` Their changes in this frame: ${parts.join("; ")}.` : " Nothing of this frame changed.";
+    }
     lastView = view;
     selected = Math.min(selected, Math.max(0, view.boxes.length - 1));
     review = reviewPanel(view, {
@@ -453,6 +496,7 @@ export function framePage(jobId, startFrame) {
       reload: (message, isError = false) => {
         reviewMessage = message;
         reviewMessageIsError = isError;
+        if (isError) seenBefore = view;
         cache.clear();
         show(frame);
       },
@@ -470,10 +514,16 @@ export function framePage(jobId, startFrame) {
           "div",
           { class: "bev-side" },
           h("h3", {}, "Objects"),
-          objectTable(view, showTrack, selected, (i) => {
-            selected = i;
-            show(frame);
-          }),
+          objectTable(
+            view,
+            showTrack,
+            selected,
+            (i) => {
+              selected = i;
+              show(frame);
+            },
+            theirs,
+          ),
           review.panel,
         ),
       ),
