@@ -283,10 +283,12 @@ pub async fn post_review(
     if frames == 0 {
         return Err(invalid(0, "frame", format!("job {id} has no frames")));
     }
-    let mut all: Vec<Edit> = log.into_iter().map(|e| e.edit).collect();
-    let before = all.len();
-    let mut current = fold(&all);
+    let history: Vec<Edit> = log.into_iter().map(|e| e.edit).collect();
+    // The review as each edit finds it: the stored one, then this write's edits before it.
+    let mut current = fold(&history);
+    let mut out: Vec<Edit> = Vec::new();
     for (k, e) in w.edits.iter().enumerate() {
+        let start = out.len();
         if !(0..frames).contains(&e.frame) {
             return Err(invalid(
                 k,
@@ -346,7 +348,7 @@ pub async fn post_review(
                         .collect::<Vec<_>>()
                 };
                 let in_frame = added(&|key| key.0 == frame);
-                let all = added(&|_| true);
+                let in_job = added(&|_| true);
                 edit.instance = in_frame
                     .iter()
                     .map(|a| a.0)
@@ -355,7 +357,8 @@ pub async fn post_review(
                     .unwrap_or(0)
                     + 1;
                 edit.track = Some(
-                    all.iter()
+                    in_job
+                        .iter()
                         .map(|a| a.1)
                         .chain([track as u32])
                         .max()
@@ -427,18 +430,19 @@ pub async fn post_review(
                                 || e2.label.is_some()
                                 || g.iter().any(Option::is_some)
                             {
-                                all.push(e2);
+                                out.push(e2);
                             }
                         }
                     }
                 }
             }
         }
-        all.push(edit);
-        current = fold(&all);
+        out.push(edit);
+        for e in &out[start..] {
+            current.push(e);
+        }
     }
-    let out = &all[before..];
-    s.store.append_edits(&id, w.revision, out, &author).await?;
+    s.store.append_edits(&id, w.revision, &out, &author).await?;
     tracing::info!(job = %id, author = %author, edits = out.len(), "review saved");
     Ok(Json(state(&s, &id, frames as u64).await?))
 }

@@ -77,13 +77,21 @@ pub struct Counts {
 pub fn fold(edits: &[Edit]) -> Corrections {
     let mut c = Corrections::default();
     for e in edits {
+        c.push(e);
+    }
+    c
+}
+
+impl Corrections {
+    /// One more edit, made after every edit folded so far.
+    pub fn push(&mut self, e: &Edit) {
         let key = (e.frame, e.instance);
         match e.action {
             Action::MarkFrameReviewed => {
-                c.frames_reviewed.insert(e.frame);
+                self.frames_reviewed.insert(e.frame);
             }
             Action::Add => {
-                c.boxes.insert(
+                self.boxes.insert(
                     key,
                     BoxState {
                         review: Some(Review::Added),
@@ -94,7 +102,7 @@ pub fn fold(edits: &[Edit]) -> Corrections {
                 );
             }
             Action::Accept | Action::Delete | Action::Change => {
-                let s = c.boxes.entry(key).or_insert(BoxState {
+                let s = self.boxes.entry(key).or_insert(BoxState {
                     review: Some(Review::Accepted),
                     label: None,
                     geometry: [None; 7],
@@ -104,8 +112,7 @@ pub fn fold(edits: &[Edit]) -> Corrections {
                 match e.action {
                     Action::Delete if added => {
                         // A person's own box deleted again was never there.
-                        c.boxes.remove(&key);
-                        continue;
+                        self.boxes.remove(&key);
                     }
                     Action::Delete => s.review = None,
                     // Restored: as it was before the delete, changed or not.
@@ -135,10 +142,7 @@ pub fn fold(edits: &[Edit]) -> Corrections {
             }
         }
     }
-    c
-}
 
-impl Corrections {
     pub fn is_empty(&self) -> bool {
         self.boxes.is_empty() && self.frames_reviewed.is_empty()
     }
