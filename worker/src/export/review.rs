@@ -278,14 +278,9 @@ impl FrameFix {
     }
 }
 
+/// Inside the box: in its footprint (denoising's test) and within its height.
 fn inside(b: &Box3d, p: [f32; 3]) -> bool {
-    let (dx, dy) = (p[0] - b.center[0], p[1] - b.center[1]);
-    let (s, c) = b.yaw.sin_cos();
-    let along = c * dx + s * dy;
-    let across = -s * dx + c * dy;
-    along.abs() <= b.length / 2.0
-        && across.abs() <= b.width / 2.0
-        && (p[2] - b.center[2]).abs() <= b.height / 2.0
+    crate::fusion::denoise::in_footprint(b, &p) && (p[2] - b.center[2]).abs() <= b.height / 2.0
 }
 
 /// Sets each box's `num_points` from the frame's relabelled points.
