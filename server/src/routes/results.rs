@@ -190,16 +190,16 @@ pub(crate) async fn job_file(
             frames: 0,
             corrections: lidarlabel_worker::export::review::fold(&edits),
         };
+        let with_points = file == "points.parquet";
         let t = tokio::task::spawn_blocking(move || {
-            lidarlabel_worker::export::corrected_tables(&input, 0.0)
+            lidarlabel_worker::export::corrected_tables(&input, 0.0, with_points)
         })
         .await
         .map_err(ApiError::internal)?
         .map_err(ApiError::internal)?;
-        let p = if file == "points.parquet" {
-            t.points.path().to_path_buf()
-        } else {
-            t.boxes.path().to_path_buf()
+        let p = match &t.points {
+            Some(points) => points.path().to_path_buf(),
+            None => t.boxes.path().to_path_buf(),
         };
         corrected_tables = Some(t);
         p

@@ -709,8 +709,10 @@ fn export_parquet(req: &Request, sink: &mut dyn Sink) -> Result<Stats, ExportErr
             sink.put_file(&format!("{t}/job={}/part-0.parquet", j.job), path)
         };
         if req.min_quality > 0.0 || !j.corrections.is_empty() {
-            let f = corrected_tables(j, req.min_quality)?;
-            put(sink, "points", f.points.path())?;
+            let f = corrected_tables(j, req.min_quality, true)?;
+            if let Some(p) = &f.points {
+                put(sink, "points", p.path())?;
+            }
             put(sink, "boxes", f.boxes.path())?;
             stats.objects += f.objects;
         } else {
@@ -747,14 +749,20 @@ fn export_parquet(req: &Request, sink: &mut dyn Sink) -> Result<Stats, ExportErr
 /// A job's `points` and `boxes` tables with its corrections and less the boxes under a
 /// quality, in temporary files beside its dataset (removed when dropped).
 pub struct Corrected {
-    pub points: tempfile::NamedTempFile,
+    /// `None` when only the boxes were asked for.
+    pub points: Option<tempfile::NamedTempFile>,
     pub boxes: tempfile::NamedTempFile,
     pub objects: u64,
 }
 
 /// Writes [`Corrected`] tables: the points relabelled as [`FrameReader`] relabels them, then
-/// the boxes, counted again where a person moved one.
-pub fn corrected_tables(j: &JobInput, min_quality: f32) -> Result<Corrected, ExportError> {
+/// the boxes, counted again where a person moved one. Without `with_points` the points are
+/// relabelled only to count the boxes', and not written.
+pub fn corrected_tables(
+    j: &JobInput,
+    min_quality: f32,
+    with_points: bool,
+) -> Result<Corrected, ExportError> {
     use arrow_array::builder::{Float32Builder, StringBuilder};
     use arrow_array::{ArrayRef, RecordBatch};
     use std::sync::Arc;
@@ -806,7 +814,6 @@ pub fn corrected_tables(j: &JobInput, min_quality: f32) -> Result<Corrected, Exp
         }
         Ok(())
     };
-    let points = temp()?;
     let f = std::fs::File::open(j.dir.join("points.parquet")).map_err(|e| ds_err(job, e))?;
     let reader = ParquetRecordBatchReaderBuilder::try_new(f)
         .map_err(|e| ds_err(job, e))?
@@ -884,7 +891,16 @@ pub fn corrected_tables(j: &JobInput, min_quality: f32) -> Result<Corrected, Exp
         }
         RecordBatch::try_new(b.schema(), cols).map_err(|e| ds_err(job, e))
     });
-    write(points.as_file(), "points.parquet", &mut relabelled)?;
+    let points = if with_points {
+        let points = temp()?;
+        write(points.as_file(), "points.parquet", &mut relabelled)?;
+        Some(points)
+    } else {
+        for b in relabelled {
+            b?;
+        }
+        None
+    };
     for b in kept.iter_mut().filter(|b| fixes.contains_key(&b.frame)) {
         b.num_points = counts.get(&(b.frame, b.instance)).copied().unwrap_or(0);
     }
