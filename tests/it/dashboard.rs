@@ -587,14 +587,7 @@ fn review_in_a_real_browser() {
     s.download_dataset(&job, &machine_dir);
     let machine = read_boxes(&machine_dir);
     let points = common::read_points(&machine_dir);
-    let mut f0: Vec<_> = machine.iter().filter(|b| b.frame == 0).collect();
-    f0.sort_by(|a, b| {
-        a.xyz[0]
-            .hypot(a.xyz[1])
-            .total_cmp(&b.xyz[0].hypot(b.xyz[1]))
-    });
-    assert!(f0.len() >= 2, "frame 0 has two boxes: {f0:?}");
-    let (a, d) = (f0[0], f0[1]);
+    let (a, d) = common::nearest_two(&machine);
     let size = [2.0f32, 2.0, 2.0];
     let spot = common::free_spot(&points, &machine, 0, size);
     // Typed as the page shows them: 3 decimals.

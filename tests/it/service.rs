@@ -1401,14 +1401,7 @@ fn review_edits_are_revisions_and_exports_use_them() {
     // Frame 0 (KITTI 000001): the nearest box grows 1 m and becomes a truck, the next is
     // deleted, and a box is added on a cluster of points no box holds, in the camera's view
     // and 5 m from every box.
-    let mut f0: Vec<_> = machine.iter().filter(|b| b.frame == 0).collect();
-    f0.sort_by(|a, b| {
-        a.xyz[0]
-            .hypot(a.xyz[1])
-            .total_cmp(&b.xyz[0].hypot(b.xyz[1]))
-    });
-    assert!(f0.len() >= 2, "frame 0 has two boxes: {f0:?}");
-    let (a, d) = (f0[0], f0[1]);
+    let (a, d) = common::nearest_two(&machine);
     let size = [2.0f32, 2.0, 2.0];
     let centre = common::free_spot(&points, &machine, 0, size);
     let grown = [a.lwh[0] + 1.0, a.lwh[1], a.lwh[2]];
@@ -1438,7 +1431,12 @@ fn review_edits_are_revisions_and_exports_use_them() {
         .iter()
         .all(|e| e["author"] == "rev-a" && e["revision"] == 1));
     let added = edits[2]["instance"].as_u64().unwrap() as u32;
-    let max_instance = f0.iter().map(|b| b.instance).max().unwrap();
+    let max_instance = machine
+        .iter()
+        .filter(|b| b.frame == 0)
+        .map(|b| b.instance)
+        .max()
+        .unwrap();
     assert_eq!(
         added,
         max_instance + 1,

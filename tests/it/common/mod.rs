@@ -455,6 +455,19 @@ pub fn in_box(c: [f32; 3], lwh: [f32; 3], yaw: f32, p: [f32; 3]) -> bool {
         && (p[2] - c[2]).abs() <= lwh[2] / 2.0
 }
 
+/// The two boxes of frame 0 nearest the LiDAR, nearest first: what the review tests change
+/// and delete.
+pub fn nearest_two(boxes: &[BoxRowT]) -> (&BoxRowT, &BoxRowT) {
+    let mut f0: Vec<_> = boxes.iter().filter(|b| b.frame == 0).collect();
+    f0.sort_by(|a, b| {
+        a.xyz[0]
+            .hypot(a.xyz[1])
+            .total_cmp(&b.xyz[0].hypot(b.xyz[1]))
+    });
+    assert!(f0.len() >= 2, "frame 0 has two boxes: {f0:?}");
+    (f0[0], f0[1])
+}
+
 /// Where a reviewer would add a box of `size` to `frame`: on the unlabelled point ahead (6 to
 /// 30 m, in a forward camera's view, 0.3 to 2 m up) whose box holds the most points, 5 m from
 /// every box.
