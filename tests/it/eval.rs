@@ -72,6 +72,7 @@ fn write_dataset(out: &Path, frames: &[(Vec<[f32; 3]>, Vec<Object>)], labelled: 
             &cloud,
             &labels,
             &tracks,
+            &[],
             &names,
             &["cam".to_string()],
         )

@@ -23,6 +23,10 @@ fn cfg() -> Config {
 }
 
 fn run_parts(parts: &[Part], out: &Path) -> Vec<PathBuf> {
+    run_parts_with(parts, out, &cfg())
+}
+
+fn run_parts_with(parts: &[Part], out: &Path, cfg: &Config) -> Vec<PathBuf> {
     parts
         .iter()
         .map(|p| {
@@ -31,7 +35,7 @@ fn run_parts(parts: &[Part], out: &Path) -> Vec<PathBuf> {
                 part: Some(p.clone()),
                 ..Default::default()
             };
-            let s = run(&seq20(), &dir, &cfg(), &opts, &lidarlabel_worker::Quiet)
+            let s = run(&seq20(), &dir, cfg, &opts, &lidarlabel_worker::Quiet)
                 .unwrap_or_else(|e| panic!("part {}: {e}", p.index));
             assert!(s.frames > 0, "part {} labelled nothing", p.index);
             dir
@@ -120,6 +124,39 @@ fn three_parts_assemble_into_the_whole_run_and_read_a_third_of_the_bag_each() {
     let cut = sum(mcap_split_records(&file).unwrap().unwrap());
     eprintln!("cut: {cut} of {size} bytes");
     assert!(cut * 100 < size * 12, "cutting reads {cut} of {size} bytes");
+}
+
+#[test]
+fn gaps_the_tracks_fill_are_filled_alike_whole_and_in_parts() {
+    // YOLOX misses some of seq20's cars for a sweep or two; with `tracking.fill_gaps` their
+    // tracks fill those sweeps, at the assembly for a split run, across part boundaries too.
+    let tmp = common::scratch("split-fill");
+    let mut c = cfg();
+    c.tracking.fill_gaps = true;
+    let whole = tmp.path().join("whole");
+    let summary = run(
+        &seq20(),
+        &whole,
+        &c,
+        &RunOptions::default(),
+        &lidarlabel_worker::Quiet,
+    )
+    .expect("whole run");
+    let filled = summary.tracking.filled;
+    assert!(filled > 0, "seq20 has gaps to fill: {:?}", summary.tracking);
+    let b = Bag::open(&seq20()).unwrap();
+    let parts = split::plan_split(&b, &c, 3).expect("kitti_raw_seq20 splits");
+    let dirs = run_parts_with(&parts, tmp.path(), &c);
+    let assembled = tmp.path().join("assembled");
+    let a = split::assemble(&dirs, &seq20(), &assembled, Duration::from_secs(1)).expect("assemble");
+    common::service::same_dataset(&assembled, &whole);
+    assert_eq!(a.summary["tracking"]["filled"], filled);
+    assert_eq!(a.summary["objects"], summary.objects);
+    assert_eq!(a.summary["points_labelled"], summary.points_labelled);
+    assert_eq!(
+        a.summary["objects_per_class"],
+        serde_json::to_value(&summary.objects_per_class).unwrap()
+    );
 }
 
 #[test]

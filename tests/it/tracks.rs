@@ -526,3 +526,144 @@ fn a_review_of_a_whole_track_changes_class_and_size_in_every_frame() {
         assert!((find(b).lwh[2] - f(b, "height")).abs() < 1e-4);
     }
 }
+
+/// The source, camera and first 2D corner of every box, in the table's order.
+fn provenance(out: &Path) -> Vec<(String, Option<String>, Option<f32>)> {
+    let mut v = Vec::new();
+    for b in read_table(&out.join("boxes.parquet")) {
+        let s = |n: &str| {
+            b.column_by_name(n)
+                .unwrap()
+                .as_any()
+                .downcast_ref::<arrow_array::StringArray>()
+                .unwrap()
+                .clone()
+        };
+        let (src, cam) = (s("source"), s("camera"));
+        let x1 = b.column_by_name("x1").unwrap();
+        let x1 = x1.as_any().downcast_ref::<Float32Array>().unwrap();
+        for i in 0..b.num_rows() {
+            v.push((
+                src.value(i).to_string(),
+                cam.is_valid(i).then(|| cam.value(i).to_string()),
+                x1.is_valid(i).then(|| x1.value(i)),
+            ));
+        }
+    }
+    v
+}
+
+#[test]
+fn a_gap_in_the_detections_is_filled_by_the_track() {
+    use lidarlabel_worker::{run, DetectionsConfig, Quiet, RunOptions};
+    let dir = scratch("tracks-gap");
+    let (bag, sidecar) = sequence(dir.path());
+    let (car, _) = ground_truth();
+    // The detector misses the car in sweeps 4 and 5 (max_gap is 2).
+    let gap = [4usize, 5];
+    let mut side: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&sidecar).unwrap()).unwrap();
+    side["detections"].as_array_mut().unwrap().retain(|e| {
+        !gap.iter()
+            .any(|&k| e["stamp_ns"] == START_NS + k as i64 * 100_000_000)
+    });
+    let missing = dir.path().join("boxes-gap.json");
+    std::fs::write(&missing, serde_json::to_vec(&side).unwrap()).unwrap();
+    let cfg = |fill: bool| {
+        let mut c = common::config();
+        c.detections = Some(DetectionsConfig {
+            file: Some(missing.clone()),
+            ..Default::default()
+        });
+        c.tracking.fill_gaps = fill;
+        c
+    };
+    let whole = |fill: bool, name: &str| {
+        let out = dir.path().join(name);
+        run(&bag, &out, &cfg(fill), &RunOptions::default(), &Quiet).expect("run");
+        out
+    };
+    let (filled, plain) = (whole(true, "filled"), whole(false, "plain"));
+
+    // Without filling, the sweeps of the gap have no box and the car's points no label.
+    let pb = boxes(&plain);
+    assert_eq!(pb.len(), SWEEPS - gap.len());
+    assert!(pb.iter().all(|b| !gap.contains(&(b.frame as usize))));
+    let plain_points = common::read_points(&plain);
+    for &k in &gap {
+        assert!(plain_points
+            .iter()
+            .filter(|p| p.frame == k as u32)
+            .all(|p| p.instance == 0));
+    }
+
+    // Filled: one box a sweep, one track, the gap's boxes from the track (no camera, no 2D
+    // box), as near the label as the detected sweeps' and of the track's one size.
+    let fb = boxes(&filled);
+    let prov = provenance(&filled);
+    assert_eq!(fb.len(), SWEEPS, "one box a sweep");
+    assert!(fb.iter().all(|b| b.track == fb[0].track), "one track");
+    for (b, (source, camera, x1)) in fb.iter().zip(&prov) {
+        if gap.contains(&(b.frame as usize)) {
+            assert_eq!((source.as_str(), camera, x1), ("track", &None, &None));
+        } else {
+            assert_eq!(source, "detector");
+            assert!(camera.is_some() && x1.is_some());
+        }
+    }
+    assert!(
+        fb.iter().all(|b| b.obb.lwh == fb[0].obb.lwh),
+        "one size for the track"
+    );
+    let iou = |b: &Box_| bev_iou(&b.obb, &in_sweep(&car, b.frame as usize));
+    let detected: Vec<f64> = fb
+        .iter()
+        .filter(|b| !gap.contains(&(b.frame as usize)))
+        .map(iou)
+        .collect();
+    let worst_detected = detected.iter().copied().fold(f64::INFINITY, f64::min);
+    for b in fb.iter().filter(|b| gap.contains(&(b.frame as usize))) {
+        eprintln!(
+            "sweep {}: filled box BEV IoU {:.3} (detected sweeps' worst {worst_detected:.3})",
+            b.frame,
+            iou(b)
+        );
+        assert!(
+            iou(b) >= worst_detected - 0.05 && iou(b) > 0.6,
+            "the filled box of sweep {} has BEV IoU {:.3}",
+            b.frame,
+            iou(b)
+        );
+    }
+    // The gap's points inside the filled box are the car's, of its track.
+    let points = common::read_points(&filled);
+    let tracks_of_points = column_u32(&filled.join("points.parquet"), "track");
+    let rows = common::read_boxes(&filled);
+    for &k in &gap {
+        let r = rows.iter().find(|r| r.frame == k as u32).unwrap();
+        let mine: Vec<usize> = (0..points.len())
+            .filter(|&i| points[i].frame == k as u32 && points[i].instance == r.instance)
+            .collect();
+        assert_eq!(mine.len() as u32, r.num_points);
+        assert!(r.num_points > 100, "sweep {k}: {} points", r.num_points);
+        assert!(mine
+            .iter()
+            .all(|&i| points[i].label.as_deref() == Some("car")
+                && tracks_of_points[i] == fb[0].track));
+    }
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(filled.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["tracking"]["filled"], 2);
+    assert_eq!(summary["objects"], SWEEPS);
+}
+
+fn column_u32(path: &Path, name: &str) -> Vec<u32> {
+    read_table(path)
+        .iter()
+        .flat_map(|b| {
+            let c = b.column_by_name(name).unwrap();
+            let c = c.as_any().downcast_ref::<UInt32Array>().unwrap().clone();
+            (0..c.len()).map(move |i| c.value(i)).collect::<Vec<_>>()
+        })
+        .collect()
+}

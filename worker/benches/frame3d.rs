@@ -119,7 +119,7 @@ fn bench(c: &mut Criterion) {
     c.bench_function("write a 120k-point frame", |b| {
         b.iter(|| {
             frame_no += 1;
-            w.write_frame(frame_no, &cloud, &labels, &tracks, &names, &cameras)
+            w.write_frame(frame_no, &cloud, &labels, &tracks, &[], &names, &cameras)
                 .unwrap()
         })
     });

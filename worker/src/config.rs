@@ -300,6 +300,10 @@ pub struct TrackingConfig {
     pub enabled: bool,
     /// Sweeps a track is carried without a detection before it ends.
     pub max_gap: u32,
+    /// Give a track a box in the sweeps (at most `max_gap` in a row) where the detector missed
+    /// it between two detections: interpolated between them, `source` "track", the points
+    /// inside it that no detection took labelled. Writing then waits `max_gap` sweeps.
+    pub fill_gaps: bool,
 }
 
 impl Default for TrackingConfig {
@@ -307,6 +311,7 @@ impl Default for TrackingConfig {
         TrackingConfig {
             enabled: true,
             max_gap: 2,
+            fill_gaps: false,
         }
     }
 }

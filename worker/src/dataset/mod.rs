@@ -27,7 +27,7 @@ use parquet::schema::types::ColumnPath;
 
 use crate::fusion::FrameLabels;
 use crate::input::cloud::Cloud;
-use crate::track::{FrameTracks, Refined};
+use crate::track::{label_fills, Fill, FrameTracks, Refined};
 
 #[derive(Debug, thiserror::Error)]
 pub enum DatasetError {
@@ -176,6 +176,9 @@ pub enum Source {
     Detector,
     /// A person, in review: drawn from above, so it has no camera and no 2D box.
     Review,
+    /// A track, in a sweep where the detector missed its object (`tracking.fill_gaps`): no
+    /// camera and no 2D box either.
+    Track,
 }
 
 /// What a person's review did to a box.
@@ -192,6 +195,7 @@ impl Source {
         match self {
             Source::Detector => "detector",
             Source::Review => "review",
+            Source::Track => "track",
         }
     }
 }
@@ -268,6 +272,39 @@ pub struct FrameRow {
 pub fn pose_row(m: &crate::track::ego::Motion) -> [f64; 7] {
     let (t, q) = (&m.translation.vector, &m.rotation);
     [t.x, t.y, t.z, q.i, q.j, q.k, q.w]
+}
+
+/// The row of a box a track gave a sweep where the detector missed it, holding `points`.
+pub fn fill_row(f: &Fill, points: &[[f32; 3]]) -> BoxRow {
+    let b = &f.box3d;
+    let mut row = BoxRow {
+        frame: f.frame,
+        instance: f.instance,
+        label: f.class.clone(),
+        score: f.score,
+        xyz: b.center,
+        lwh: [b.length, b.width, b.height],
+        yaw: b.yaw,
+        num_points: points.len() as u32,
+        camera: String::new(),
+        bbox: [0.0; 4],
+        track: f.track,
+        velocity: Some(f.velocity),
+        quality: 0.0,
+        flags: String::new(),
+        // No image agreed with it and no ground fit was made for it: judged on the rest.
+        evidence: crate::fusion::quality::Evidence {
+            iou_2d: None,
+            ground_z: None,
+            cover: crate::fusion::quality::cover(b, points),
+            truncated: false,
+            occluded: false,
+        },
+        source: Source::Track,
+        review: None,
+    };
+    row.assess();
+    row
 }
 
 /// Replaces the boxes of tracks refined from all their sweeps, found by (frame, instance).
@@ -463,14 +500,17 @@ impl DatasetWriter {
         })
     }
 
-    /// Appends one frame; frames must come in order. Returns the frame's rows of
-    /// `frames.parquet` and `boxes.parquet` (before [`DatasetWriter::refine_boxes`]).
+    /// Appends one frame; frames must come in order. `fills` are the frame's boxes from its
+    /// tracks (`tracking.fill_gaps`), numbered after its instances. Returns the frame's rows
+    /// of `frames.parquet` and `boxes.parquet` (before [`DatasetWriter::refine_boxes`]).
+    #[allow(clippy::too_many_arguments)]
     pub fn write_frame(
         &mut self,
         frame: u32,
         cloud: &Cloud,
         labels: &FrameLabels,
         tracks: &FrameTracks,
+        fills: &[Fill],
         class_names: &[String],
         camera_names: &[String],
     ) -> Result<(FrameRow, Vec<BoxRow>), DatasetError> {
@@ -479,24 +519,38 @@ impl DatasetWriter {
             file: "points.parquet",
             source,
         };
+        // Only a frame with fills pays for a copy of its instances.
+        let (filled_ids, filled) = if fills.is_empty() {
+            (None, Vec::new())
+        } else {
+            let mut ids = labels.instance.clone();
+            ids.resize(n, 0);
+            let taken = label_fills(&cloud.xyz, &mut ids, fills);
+            (Some(ids), taken)
+        };
+        let ids: &[u32] = filled_ids.as_deref().unwrap_or(&labels.instance);
+        let detected = labels.instances.len() as u32;
         let mut label = StringBuilder::with_capacity(n, labels.num_labelled as usize * 4);
         let mut score = Float32Builder::with_capacity(n);
         let mut instance = UInt32Builder::with_capacity(n);
         let mut track = UInt32Builder::with_capacity(n);
         for i in 0..n {
-            let id = labels.instance.get(i).copied().unwrap_or(0);
+            let id = ids.get(i).copied().unwrap_or(0);
             instance.append_value(id);
-            track.append_value(match id {
-                0 => 0,
-                id => tracks.track.get(id as usize - 1).copied().unwrap_or(0),
-            });
             if id == 0 {
+                track.append_value(0);
                 label.append_null();
                 score.append_null();
-            } else {
+            } else if id <= detected {
                 let inst = &labels.instances[id as usize - 1];
+                track.append_value(tracks.track.get(id as usize - 1).copied().unwrap_or(0));
                 label.append_value(&class_names[inst.class_id]);
                 score.append_value(inst.score);
+            } else {
+                let f = &fills[(id - detected - 1) as usize];
+                track.append_value(f.track);
+                label.append_value(&f.class);
+                score.append_value(f.score);
             }
         }
         let col = |f: fn(&[f32; 3]) -> f32| -> ArrayRef {
@@ -550,6 +604,9 @@ impl DatasetWriter {
                 b.assess();
             }
         }
+        for (f, pts) in fills.iter().zip(&filled) {
+            self.boxes.push(fill_row(f, pts));
+        }
         for c in &labels.candidates {
             let d = &c.detection;
             self.candidates.push(CandidateRow {
@@ -572,7 +629,7 @@ impl DatasetWriter {
             frame,
             stamp_ns: cloud.stamp_ns,
             num_points: n as u32,
-            num_labelled: labels.num_labelled,
+            num_labelled: labels.num_labelled + filled.iter().map(|p| p.len() as u32).sum::<u32>(),
             num_removed: labels.num_removed,
             segment: tracks.segment,
             pose: pose_row(&tracks.pose),

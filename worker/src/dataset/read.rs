@@ -180,6 +180,7 @@ pub fn read_boxes(dir: &Path) -> Result<Vec<BoxRow>, ReadError> {
                 // Datasets from before review hold only the pipeline's boxes.
                 source: match source.filter(|c| c.is_valid(i)).map(|c| c.value(i)) {
                     Some("review") => Source::Review,
+                    Some("track") => Source::Track,
                     _ => Source::Detector,
                 },
                 review: match review.filter(|c| c.is_valid(i)).map(|c| c.value(i)) {

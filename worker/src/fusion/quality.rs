@@ -113,7 +113,7 @@ pub fn projected_rect(b: &Box3d, calib: &CameraCalib) -> Option<[f32; 4]> {
 }
 
 /// How much of the box's length and width the points span.
-fn cover(b: &Box3d, pts: &[[f32; 3]]) -> [f32; 2] {
+pub(crate) fn cover(b: &Box3d, pts: &[[f32; 3]]) -> [f32; 2] {
     if pts.is_empty() {
         return [0.0, 0.0];
     }

@@ -2,7 +2,7 @@
 //! threads (one ONNX session each) decode, detect and fuse different frames at once, and the
 //! calling thread writes the frames in order. Queues are bounded, so memory stays flat.
 
-use std::collections::{BTreeMap, HashMap, HashSet};
+use std::collections::{BTreeMap, HashMap, HashSet, VecDeque};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -26,7 +26,7 @@ use crate::input::image::{decode_compressed, decode_raw};
 use crate::input::msgs::{self, types, CompressedImage, Image, PointCloud2};
 use crate::plan::Plan;
 use crate::track::ego::EgoParams;
-use crate::track::{Tracker, TrackingSummary};
+use crate::track::{Fill, FrameTracks, Tracker, TrackingSummary};
 use crate::Error;
 
 /// What a run needs besides the config.
@@ -768,29 +768,91 @@ struct Output<'a> {
     /// Split parts keep a record of their frames.
     part: bool,
     total: usize,
+    /// Frames tracked and not yet written: a gap the next sweeps close may still give them
+    /// boxes (`tracking.fill_gaps`); at most `delay` of them.
+    pending: VecDeque<Pending>,
+    delay: usize,
+    /// The next frame (of this run's) to track.
+    next: u32,
+}
+
+/// A frame tracked, waiting to be written.
+struct Pending {
+    frame: u32,
+    res: FrameResult,
+    tracks: FrameTracks,
+    /// Its time tracking.
+    track: Duration,
+    fills: Vec<Fill>,
 }
 
 impl Output<'_> {
-    /// Writes the next frame and adds it to the totals: what the progress report says of it.
-    fn write(&mut self, res: FrameResult, totals: &mut Totals) -> Result<FrameReport, Error> {
-        let (plan, class_names) = (self.plan, self.class_names);
+    /// Tracks the next frame and writes the frames no gap can reach any more, adding them to
+    /// the totals: what the progress reports say of them.
+    fn write(
+        &mut self,
+        mut res: FrameResult,
+        totals: &mut Totals,
+    ) -> Result<Vec<FrameReport>, Error> {
+        self.next += 1;
         let frame = res.frame + self.frame_offset;
         let tt = Instant::now();
-        let tracks = self.tracker.update(
+        let mut tracks = self.tracker.update(
             frame,
             res.cloud.stamp_ns,
             &res.cloud.xyz,
-            res.statics,
+            res.statics.take(),
             &res.labels,
-            class_names,
+            self.class_names,
         );
+        for f in std::mem::take(&mut tracks.fills) {
+            // A gap is at most `max_gap` = `delay` sweeps back: its frames are all pending.
+            if let Some(p) = self.pending.iter_mut().find(|p| p.frame == f.frame) {
+                p.fills.push(f);
+            }
+        }
         let track = res.track + tt.elapsed();
+        self.pending.push_back(Pending {
+            frame,
+            res,
+            tracks,
+            track,
+            fills: Vec::new(),
+        });
+        let mut reports = Vec::new();
+        while self.pending.len() > self.delay {
+            if let Some(p) = self.pending.pop_front() {
+                reports.push(self.emit(p, totals)?);
+            }
+        }
+        Ok(reports)
+    }
+
+    /// Writes the frames still pending at the end of the run.
+    fn flush(&mut self, totals: &mut Totals) -> Result<Vec<FrameReport>, Error> {
+        let mut reports = Vec::new();
+        while let Some(p) = self.pending.pop_front() {
+            reports.push(self.emit(p, totals)?);
+        }
+        Ok(reports)
+    }
+
+    fn emit(&mut self, p: Pending, totals: &mut Totals) -> Result<FrameReport, Error> {
+        let (plan, class_names) = (self.plan, self.class_names);
+        let Pending {
+            frame,
+            res,
+            tracks,
+            track,
+            fills,
+        } = p;
         let t = Instant::now();
         let (row, boxes) = self.writer.write_frame(
             frame,
             &res.cloud,
             &res.labels,
             &tracks,
+            &fills,
             class_names,
             &self.camera_names,
         )?;
@@ -858,13 +920,16 @@ impl Output<'_> {
         }
         totals.points += res.cloud.len() as u64;
         totals.in_frustums += res.labels.num_candidates as u64;
-        totals.labelled += res.labels.num_labelled as u64;
+        totals.labelled += row.num_labelled as u64;
         totals.removed += res.labels.num_removed as u64;
         for inst in &res.labels.instances {
             *totals
                 .per_class
                 .entry(class_names[inst.class_id].clone())
                 .or_default() += 1;
+        }
+        for f in &fills {
+            *totals.per_class.entry(f.class.clone()).or_default() += 1;
         }
         totals.done += 1;
         Ok(FrameReport {
@@ -939,10 +1004,10 @@ fn label_frames(
                     reorder.insert(res.frame, res);
                 }
             }
-            while let Some(res) = reorder.remove(&totals.done) {
+            while let Some(res) = reorder.remove(&output.next) {
                 match output.write(res, totals) {
-                    Ok(report) => {
-                        if !progress.frame_done(&report) {
+                    Ok(reports) => {
+                        if !reports.iter().all(|r| progress.frame_done(r)) {
                             abort.set();
                             first_err.get_or_insert(Error::Canceled);
                         }
@@ -970,6 +1035,11 @@ fn label_frames(
             return Err(e);
         }
         totals.times.read_s = read?.as_secs_f64();
+        for r in output.flush(totals)? {
+            if !progress.frame_done(&r) {
+                return Err(Error::Canceled);
+            }
+        }
         if (totals.done as usize) != output.total {
             return Err(Error::Thread(format!(
                 "only {} of {} frames were processed",
@@ -1113,6 +1183,14 @@ pub fn run(
         frame_offset: plan.window.map_or(0, |w| w.frame_offset),
         part: opts.part.is_some(),
         total,
+        pending: VecDeque::new(),
+        // A part tracks nothing, so it fills nothing: the assembly does.
+        delay: if cfg.tracking.enabled && cfg.tracking.fill_gaps && opts.part.is_none() {
+            cfg.tracking.max_gap as usize
+        } else {
+            0
+        },
+        next: 0,
     };
     let mut totals = Totals {
         times: StageTimes {

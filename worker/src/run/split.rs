@@ -12,18 +12,19 @@
 //! its part saw. [`assemble`] checks both from what each part recorded (`part.json`) and
 //! refuses ([`AssembleError::Mismatch`]) otherwise, so that the caller can run the bag whole.
 
-use std::collections::{BTreeMap, HashMap, HashSet};
+use std::collections::{BTreeMap, HashMap, HashSet, VecDeque};
 use std::fs::File;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-use arrow_array::{Float32Array, RecordBatch, UInt32Array};
+use arrow_array::builder::{Float32Builder, StringBuilder, UInt32Builder};
+use arrow_array::{Array, Float32Array, RecordBatch, StringArray, UInt32Array};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use serde::Deserialize;
 
 use crate::config::Config;
 use crate::dataset::read::{column, read_boxes, read_candidates, read_frames};
-use crate::dataset::{pose_row, refine_boxes, BoxRow, DatasetWriter, FrameRow};
+use crate::dataset::{fill_row, pose_row, refine_boxes, BoxRow, DatasetWriter, FrameRow};
 use crate::fusion::boxfit::Box3d;
 use crate::fusion::{FrameLabels, Instance};
 use crate::input::bag::Bag;
@@ -31,7 +32,7 @@ use crate::input::msgs::types;
 use crate::plan::part::{ContextMessage, Part, PartRecord, MAX_PARTS, PART_RECORD};
 use crate::run::pipeline::FrameReport;
 use crate::track::ego::EgoParams;
-use crate::track::Tracker;
+use crate::track::{label_fills, Fill, Tracker};
 
 /// Cuts `bag` into at most `parts` parts of about as many sweeps each. `Err` says why the
 /// bag is labelled whole instead (the caller runs it as one job).
@@ -286,6 +287,23 @@ struct Retrack<'a> {
     boxes_of: &'a HashMap<u32, Vec<usize>>,
     /// The class names met so far: the tracker knows classes by index.
     names: Vec<String>,
+    /// Sweeps tracked and not yet written, as a whole run's writer holds them
+    /// (`tracking.fill_gaps`); at most `delay`.
+    pending: VecDeque<Delayed>,
+    delay: usize,
+    /// The boxes the tracks gave sweeps where the detector missed them.
+    filled: Vec<BoxRow>,
+}
+
+/// A sweep tracked, waiting to be written.
+struct Delayed {
+    frame: u32,
+    path: PathBuf,
+    batches: Vec<RecordBatch>,
+    xyz: Vec<[f32; 3]>,
+    instance: Vec<u32>,
+    track: Vec<u32>,
+    fills: Vec<Fill>,
 }
 
 impl Retrack<'_> {
@@ -366,21 +384,91 @@ impl Retrack<'_> {
             self.boxes[i].track = t.track[k];
             self.boxes[i].velocity = t.velocity[k];
         }
-        for b in batches {
-            let id = column::<UInt32Array>(&b, "instance", path)?;
-            let track: UInt32Array = id
+        for f in t.fills {
+            if let Some(d) = self.pending.iter_mut().find(|d| d.frame == f.frame) {
+                d.fills.push(f);
+            }
+        }
+        self.pending.push_back(Delayed {
+            frame,
+            path: path.to_path_buf(),
+            batches,
+            xyz,
+            instance: labels.instance,
+            track: t.track,
+            fills: Vec::new(),
+        });
+        while self.pending.len() > self.delay {
+            if let Some(d) = self.pending.pop_front() {
+                self.write(d, writer)?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Writes the sweeps still pending at the end.
+    fn flush(&mut self, writer: &mut DatasetWriter) -> Result<(), AssembleError> {
+        while let Some(d) = self.pending.pop_front() {
+            self.write(d, writer)?;
+        }
+        Ok(())
+    }
+
+    /// Writes a sweep's points with their tracks and, where a track filled a gap, the points
+    /// its box took (as the whole run's `DatasetWriter::write_frame` labels them).
+    fn write(&mut self, d: Delayed, writer: &mut DatasetWriter) -> Result<(), AssembleError> {
+        let path = &d.path;
+        let mut ids = d.instance;
+        let taken = label_fills(&d.xyz, &mut ids, &d.fills);
+        if !d.fills.is_empty() {
+            let fi = self.frame_at[&d.frame];
+            self.frames[fi].num_labelled += taken.iter().map(|p| p.len() as u32).sum::<u32>();
+            for (f, pts) in d.fills.iter().zip(&taken) {
+                self.filled.push(fill_row(f, pts));
+            }
+        }
+        let detected = d.track.len() as u32;
+        let mut at = 0;
+        for b in d.batches {
+            let n = b.num_rows();
+            let rows = &ids[at..at + n];
+            at += n;
+            let track: UInt32Array = rows
                 .iter()
-                .map(|v| match v {
-                    Some(0) | None => Some(0),
-                    Some(v) => Some(t.track.get(v as usize - 1).copied().unwrap_or(0)),
+                .map(|&v| {
+                    Some(match v {
+                        0 => 0,
+                        v if v <= detected => d.track[v as usize - 1],
+                        v => d.fills[(v - detected - 1) as usize].track,
+                    })
                 })
                 .collect();
-            let k = b
-                .schema()
-                .index_of("track")
-                .map_err(|e| part_err(path, e))?;
+            let index = |name: &str| b.schema().index_of(name).map_err(|e| part_err(path, e));
             let mut cols = b.columns().to_vec();
-            cols[k] = std::sync::Arc::new(track);
+            cols[index("track")?] = std::sync::Arc::new(track);
+            if !d.fills.is_empty() {
+                let label = column::<StringArray>(&b, "label", path)?;
+                let score = column::<Float32Array>(&b, "score", path)?;
+                let (mut l, mut s, mut i) = (
+                    StringBuilder::new(),
+                    Float32Builder::with_capacity(n),
+                    UInt32Builder::with_capacity(n),
+                );
+                for (r, &v) in rows.iter().enumerate() {
+                    i.append_value(v);
+                    if v > detected {
+                        let f = &d.fills[(v - detected - 1) as usize];
+                        l.append_value(&f.class);
+                        s.append_value(f.score);
+                    } else {
+                        l.append_option(label.is_valid(r).then(|| label.value(r)));
+                        s.append_option(score.is_valid(r).then(|| score.value(r)));
+                    }
+                }
+                cols[index("label")?] = std::sync::Arc::new(l.finish());
+                cols[index("score")?] = std::sync::Arc::new(s.finish());
+                cols[index("instance")?] = std::sync::Arc::new(i.finish());
+            }
             let b = RecordBatch::try_new(b.schema(), cols).map_err(|e| part_err(path, e))?;
             writer.write_points(&b)?;
         }
@@ -586,6 +674,13 @@ pub fn assemble(
         frame_at: &frame_at,
         boxes_of: &boxes_of,
         names: Vec::new(),
+        pending: VecDeque::new(),
+        delay: if cfg.tracking.enabled && cfg.tracking.fill_gaps {
+            cfg.tracking.max_gap as usize
+        } else {
+            0
+        },
+        filled: Vec::new(),
     };
     for dir in parts {
         // Row group by row group, a sweep at a time: memory stays at one sweep however long
@@ -620,6 +715,15 @@ pub fn assemble(
             retrack.sweep(c, pending, &path, &mut writer)?;
         }
     }
+    retrack.flush(&mut writer)?;
+    let filled = std::mem::take(&mut retrack.filled);
+    // The parts' summaries count what the parts labelled; the fills are the assembly's.
+    let fill_counts: Vec<(String, u64)> = filled
+        .iter()
+        .map(|b| (b.label.clone(), b.num_points as u64))
+        .collect();
+    boxes.extend(filled);
+    boxes.sort_by_key(|b| (b.frame, b.instance));
     let (refined, tracking) = tracker.finish();
     refine_boxes(&mut boxes, &refined);
     let mut by_frame: BTreeMap<u32, Vec<BoxRow>> = BTreeMap::new();
@@ -647,6 +751,14 @@ pub fn assemble(
     }
     let mut summary = merge_summaries(&summaries, wall);
     summary["tracking"] = serde_json::to_value(&tracking).unwrap_or_default();
+    for (label, points) in fill_counts {
+        let add = |v: &mut serde_json::Value, k: u64| {
+            *v = serde_json::Value::from(v.as_u64().unwrap_or(0) + k);
+        };
+        add(&mut summary["objects"], 1);
+        add(&mut summary["points_labelled"], points);
+        add(&mut summary["objects_per_class"][label.as_str()], 1);
+    }
     summary["output"] = serde_json::Value::from(out.display().to_string());
     summary["bag"] = serde_json::Value::from(bag.display().to_string());
     writer.finish(&summary)?;

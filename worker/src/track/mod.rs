@@ -1,9 +1,12 @@
 //! Objects through time: the sweeps' own ego motion ([`ego`]), tracks across sweeps
-//! ([`tracker`]) and each track's boxes refined from all its sweeps ([`refine`]).
+//! ([`tracker`]), each track's boxes refined from all its sweeps ([`refine`]) and, asked for,
+//! its boxes in the sweeps where the detector missed it ([`fill`]).
 
 pub mod ego;
+mod fill;
 mod refine;
 mod tracker;
 
+pub use fill::{label_fills, Fill};
 pub use refine::Refined;
 pub use tracker::{FrameTracks, Tracker, TrackingSummary};

@@ -32,6 +32,8 @@ pub(crate) struct Obs {
     /// The sweep's own box, in its LiDAR frame.
     pub box3d: Box3d,
     pub num_points: u32,
+    /// The detection's.
+    pub score: f32,
 }
 
 /// A box of a track's sweep after refinement, in that sweep's LiDAR frame.
@@ -319,6 +321,7 @@ mod tests {
                 yaw: 0.0,
             },
             num_points: 100 + frame,
+            score: 0.9,
         }
     }
 

@@ -7,12 +7,13 @@
 //! KITTI object bags) gives one track per object and sweep, and its labels are what per-sweep
 //! labelling gives.
 
-use std::collections::HashMap;
+use std::collections::{HashMap, VecDeque};
 
 use nalgebra::{Matrix2, Matrix2x4, Matrix4, Point3, Vector2, Vector4};
 use pathfinding::prelude::{kuhn_munkres, Matrix};
 
 use super::ego::{register, EgoMotion, EgoParams, Motion};
+use super::fill::{interpolate, Fill, Placed};
 use super::refine::{refine_track, Obs, Refined};
 use crate::config::{SizePriors, TrackingConfig};
 use crate::fusion::FrameLabels;
@@ -62,6 +63,18 @@ struct Live {
     obs: Vec<Obs>,
     /// Its points in the segment's frame, one per voxel (bounded by [`MAX_TRACK_POINTS`]).
     points: HashMap<[i32; 3], [f32; 3]>,
+    /// Its boxes in the sweeps where the detector missed it, with those sweeps' poses and
+    /// stamps (refined again when the track ends).
+    fills: Vec<(Fill, Motion, i64)>,
+}
+
+/// A sweep of the current segment that a gap may still fill.
+struct Recent {
+    frame: u32,
+    stamp_ns: i64,
+    pose: Motion,
+    /// The instance the sweep's next fill takes.
+    next_instance: u32,
 }
 
 /// Side of the voxels a track's aggregated points are kept in, m: finer than the beam spacing
@@ -82,6 +95,9 @@ pub struct FrameTracks {
     /// Per instance: its velocity over the ground in this sweep's LiDAR frame, m/s; `None`
     /// until the track has been seen twice.
     pub velocity: Vec<Option<[f32; 2]>>,
+    /// Boxes for earlier sweeps (at most `max_gap` back) where the detector missed a track
+    /// that this sweep saw again (`tracking.fill_gaps`).
+    pub fills: Vec<Fill>,
 }
 
 impl FrameTracks {
@@ -93,6 +109,7 @@ impl FrameTracks {
             pose: Motion::identity(),
             track: (0..instances as u32).map(|k| first_track + k).collect(),
             velocity: vec![None; instances],
+            fills: Vec::new(),
         }
     }
 }
@@ -111,6 +128,9 @@ pub struct TrackingSummary {
     /// Tracks whose boxes were refined from all their sweeps, static and moving.
     pub refined_static: u32,
     pub refined_moving: u32,
+    /// Boxes given to sweeps where the detector missed a track (`tracking.fill_gaps`).
+    #[serde(default)]
+    pub filled: u32,
 }
 
 pub struct Tracker {
@@ -124,6 +144,8 @@ pub struct Tracker {
     segment: Option<u32>,
     pose: Motion,
     live: Vec<Live>,
+    /// The segment's last `max_gap` sweeps, oldest first.
+    recent: VecDeque<Recent>,
     next_id: u32,
     refined: HashMap<(u32, u32), Refined>,
     summary: TrackingSummary,
@@ -141,6 +163,7 @@ impl Tracker {
             segment: None,
             pose: Motion::identity(),
             live: Vec::new(),
+            recent: VecDeque::new(),
             next_id: 1,
             refined: HashMap::new(),
             summary: TrackingSummary {
@@ -197,7 +220,9 @@ impl Tracker {
         let mut track = vec![0u32; n];
         let mut velocity = vec![None; n];
         let mut seen = vec![false; self.live.len()];
+        let mut fills = Vec::new();
         for (d, inst) in labels.instances.iter().enumerate() {
+            let class = class_names.get(inst.class_id).cloned().unwrap_or_default();
             let t = match assigned[d] {
                 Some(t) => {
                     seen[t] = true;
@@ -207,7 +232,45 @@ impl Tracker {
                     live.x = x;
                     live.p = p;
                     live.stamp_ns = stamp_ns;
-                    live.missed = 0;
+                    let missed = std::mem::take(&mut live.missed) as usize;
+                    if self.cfg.fill_gaps && missed > 0 && missed <= self.recent.len() {
+                        let start = self.recent.len() - missed;
+                        let before = live.obs.last().expect("a live track was seen");
+                        let (a, b) = (
+                            Placed {
+                                box3d: &before.box3d,
+                                pose: &before.pose,
+                                stamp_ns: before.stamp_ns,
+                            },
+                            Placed {
+                                box3d: &inst.box3d,
+                                pose: &pose,
+                                stamp_ns,
+                            },
+                        );
+                        // The class of the surer detection: a van is a car in one sweep and a
+                        // truck in the next.
+                        let class = if before.score >= inst.score {
+                            before.class.clone()
+                        } else {
+                            class.clone()
+                        };
+                        for r in self.recent.range_mut(start..) {
+                            let (box3d, velocity) = interpolate(a, b, &r.pose, r.stamp_ns);
+                            let f = Fill {
+                                frame: r.frame,
+                                instance: r.next_instance,
+                                track: live.id,
+                                class: class.clone(),
+                                score: before.score.min(inst.score),
+                                box3d,
+                                velocity,
+                            };
+                            r.next_instance += 1;
+                            fills.push(f.clone());
+                            live.fills.push((f, r.pose, r.stamp_ns));
+                        }
+                    }
                     t
                 }
                 None => {
@@ -222,6 +285,7 @@ impl Tracker {
                         missed: 0,
                         obs: Vec::new(),
                         points: HashMap::new(),
+                        fills: Vec::new(),
                     });
                     seen.push(true);
                     self.live.len() - 1
@@ -239,9 +303,10 @@ impl Tracker {
                 instance: inst.id,
                 stamp_ns,
                 pose,
-                class: class_names.get(inst.class_id).cloned().unwrap_or_default(),
+                class,
                 box3d: inst.box3d,
                 num_points: inst.num_points,
+                score: inst.score,
             });
             if self.refine {
                 for &i in &members[d] {
@@ -272,11 +337,24 @@ impl Tracker {
             }
             k += 1;
         }
+        if self.cfg.fill_gaps {
+            self.recent.push_back(Recent {
+                frame,
+                stamp_ns,
+                pose,
+                next_instance: n as u32 + 1,
+            });
+            while self.recent.len() > max_gap as usize {
+                self.recent.pop_front();
+            }
+        }
+        self.summary.filled += fills.len() as u32;
         FrameTracks {
             segment,
             pose,
             track,
             velocity,
+            fills,
         }
     }
 
@@ -296,6 +374,8 @@ impl Tracker {
             }
             None => {
                 self.end_all();
+                // A gap never spans a scene cut: every track ended at it.
+                self.recent.clear();
                 self.segment = Some(self.segment.map_or(0, |s| s + 1));
                 self.summary.segments += 1;
                 self.pose = Motion::identity();
@@ -369,6 +449,37 @@ impl Tracker {
         }
         for (o, r) in t.obs.iter().zip(refined) {
             self.refined.insert((o.frame, o.instance), r);
+        }
+        // A fill lies between the refined boxes either side of its gap, as it lay between
+        // the sweeps' own ones: the track's one size, and its heading.
+        for (f, pose, stamp_ns) in &t.fills {
+            let before = t.obs.iter().rev().find(|o| o.frame < f.frame);
+            let after = t.obs.iter().find(|o| o.frame > f.frame);
+            let (Some(a), Some(b)) = (before, after) else {
+                continue;
+            };
+            let (Some(ra), Some(rb)) = (
+                self.refined.get(&(a.frame, a.instance)),
+                self.refined.get(&(b.frame, b.instance)),
+            ) else {
+                continue;
+            };
+            let (box3d, velocity) = interpolate(
+                Placed {
+                    box3d: &ra.box3d,
+                    pose: &a.pose,
+                    stamp_ns: a.stamp_ns,
+                },
+                Placed {
+                    box3d: &rb.box3d,
+                    pose: &b.pose,
+                    stamp_ns: b.stamp_ns,
+                },
+                pose,
+                *stamp_ns,
+            );
+            self.refined
+                .insert((f.frame, f.instance), Refined { box3d, velocity });
         }
     }
 
