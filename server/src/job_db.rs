@@ -72,6 +72,7 @@ const SQLITE_MIGRATIONS: &[(&str, &str)] = embedded!("sqlite":
     "20261223000001_bag_deleted.sql",
     "20261223000002_quality.sql",
     "20261223000003_review.sql",
+    "20261224000001_track_boxes.sql",
 );
 
 const POSTGRES_MIGRATIONS: &[(&str, &str)] = embedded!("postgres":
@@ -85,6 +86,7 @@ const POSTGRES_MIGRATIONS: &[(&str, &str)] = embedded!("postgres":
     "20261223000001_bag_deleted.sql",
     "20261223000002_quality.sql",
     "20261223000003_review.sql",
+    "20261224000001_track_boxes.sql",
 );
 
 /// Embedded migrations as sqlx reads a directory of `VERSION_DESCRIPTION.sql` files.
@@ -346,7 +348,8 @@ pub struct Box3 {
     pub height: f64,
     pub yaw: f64,
     pub num_points: i64,
-    /// The camera of the 2D box it came from; null for a box a person drew (`source` review).
+    /// The camera of the 2D box it came from; null for a box a person drew (`source` review)
+    /// or a track gave a sweep where the detector missed it (`source` track).
     pub camera: Option<String>,
     pub x1: Option<f64>,
     pub y1: Option<f64>,
@@ -362,7 +365,8 @@ pub struct Box3 {
     pub quality: Option<f64>,
     /// What the quality assessment found wrong, comma-separated.
     pub flags: String,
-    /// `detector` (the pipeline's) or `review` (drawn by a person).
+    /// `detector` (from a 2D box), `track` (a track's, where the detector missed it) or
+    /// `review` (drawn by a person).
     pub source: String,
     /// What review did to it: `accepted`, `changed`, `added`, `deleted`; null: not reviewed.
     /// The job store's boxes are the machine's; reviewed values come with the frame view and
@@ -1695,14 +1699,49 @@ impl Store {
         for b in &r.boxes {
             // No NULL is bound, as in `control`: the statement is prepared with its first
             // binds' types, a NULL f64 goes as float4, and every later box's velocity was
-            // refused ("incorrect binary data format in bind parameter 20"). A box without a
-            // velocity leaves vx, vy NULL.
-            let q = if b.velocity.is_some() {
-                "INSERT INTO boxes (job_id, frame, instance, label, score, x, y, z, length, width, height, yaw, num_points, camera, x1, y1, x2, y2, track, quality, flags, vx, vy) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16, $17, $18, $19, $20, $21, $22, $23)"
-            } else {
-                "INSERT INTO boxes (job_id, frame, instance, label, score, x, y, z, length, width, height, yaw, num_points, camera, x1, y1, x2, y2, track, quality, flags) VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16, $17, $18, $19, $20, $21)"
+            // refused ("incorrect binary data format in bind parameter 20"). What a box lacks
+            // (a velocity; a track's box: its camera and 2D box) is a NULL literal instead.
+            let from_image = b.source == lidarlabel_worker::BoxSource::Detector;
+            let mut cols = vec![
+                "job_id",
+                "frame",
+                "instance",
+                "label",
+                "score",
+                "x",
+                "y",
+                "z",
+                "length",
+                "width",
+                "height",
+                "yaw",
+                "num_points",
+                "track",
+                "quality",
+                "flags",
+                "source",
+            ];
+            let mut values: Vec<String> = (1..=cols.len()).map(|k| format!("${k}")).collect();
+            let mut binds = cols.len();
+            let mut optional = |names: &[&'static str], present: bool| {
+                for n in names {
+                    cols.push(n);
+                    values.push(if present {
+                        binds += 1;
+                        format!("${binds}")
+                    } else {
+                        "NULL".into()
+                    });
+                }
             };
-            let mut q = sqlx::query(q)
+            optional(&["camera", "x1", "y1", "x2", "y2"], from_image);
+            optional(&["vx", "vy"], b.velocity.is_some());
+            let sql = format!(
+                "INSERT INTO boxes ({}) VALUES ({})",
+                cols.join(", "),
+                values.join(", ")
+            );
+            let mut q = sqlx::query(&sql)
                 .bind(id)
                 .bind(b.frame as i64)
                 .bind(b.instance as i64)
@@ -1716,14 +1755,18 @@ impl Store {
                 .bind(b.lwh[2] as f64)
                 .bind(b.yaw as f64)
                 .bind(b.num_points as i64)
-                .bind(&b.camera)
-                .bind(b.bbox[0] as f64)
-                .bind(b.bbox[1] as f64)
-                .bind(b.bbox[2] as f64)
-                .bind(b.bbox[3] as f64)
                 .bind(b.track as i64)
                 .bind(b.quality as f64)
-                .bind(&b.flags);
+                .bind(&b.flags)
+                .bind(b.source.as_str());
+            if from_image {
+                q = q
+                    .bind(&b.camera)
+                    .bind(b.bbox[0] as f64)
+                    .bind(b.bbox[1] as f64)
+                    .bind(b.bbox[2] as f64)
+                    .bind(b.bbox[3] as f64);
+            }
             if let Some(v) = b.velocity {
                 q = q.bind(v[0] as f64).bind(v[1] as f64);
             }
@@ -2150,17 +2193,17 @@ fn box_from_row(r: &AnyRow) -> Box3 {
         height: r.get("height"),
         yaw: r.get("yaw"),
         num_points: r.get("num_points"),
-        camera: Some(r.get("camera")),
-        x1: Some(r.get("x1")),
-        y1: Some(r.get("y1")),
-        x2: Some(r.get("x2")),
-        y2: Some(r.get("y2")),
+        camera: r.get("camera"),
+        x1: r.get("x1"),
+        y1: r.get("y1"),
+        x2: r.get("x2"),
+        y2: r.get("y2"),
         track: r.get("track"),
         vx: r.get("vx"),
         vy: r.get("vy"),
         quality: r.get("quality"),
         flags: r.get("flags"),
-        source: "detector".into(),
+        source: r.get("source"),
         review: None,
     }
 }

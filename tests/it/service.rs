@@ -1676,3 +1676,87 @@ fn review_edits_are_revisions_and_exports_use_them() {
         serde_json::from_slice(&std::fs::read(kitti.join("review.json")).unwrap()).unwrap();
     assert_eq!(rj["jobs"][0]["review"]["added"], 1, "{rj}");
 }
+
+#[test]
+fn boxes_a_track_filled_are_stored_without_camera_or_2d_box() {
+    let _g = serial();
+    let dir = scratch("svc-fill");
+    let s = serve(&dir.path().join("data"), &["--workers", "1"]);
+    let b = upload(
+        &s,
+        &bag("kitti_raw_seq20").join("kitti_raw_seq20.mcap"),
+        "seq20",
+    );
+    let job = s.create_job(
+        b["id"].as_str().unwrap(),
+        json!({"tracking": {"fill_gaps": true}}),
+    );
+    let j = s.wait_final(&job, MIN);
+    assert_eq!(j["state"], "succeeded", "{j}");
+    let out = dir.path().join("out");
+    s.download_dataset(&job, &out);
+    // The dataset's track boxes: (frame, instance, track, points).
+    let mut filled = Vec::new();
+    for t in common::read_table(&out.join("boxes.parquet")) {
+        let col = |n: &str| t.column_by_name(n).unwrap().clone();
+        let source = col("source");
+        let source = source
+            .as_any()
+            .downcast_ref::<arrow_array::StringArray>()
+            .unwrap();
+        let u = |n: &str| {
+            col(n)
+                .as_any()
+                .downcast_ref::<arrow_array::UInt32Array>()
+                .unwrap()
+                .clone()
+        };
+        let (frame, instance, track, points) =
+            (u("frame"), u("instance"), u("track"), u("num_points"));
+        for i in 0..t.num_rows() {
+            if source.value(i) == "track" {
+                filled.push((
+                    frame.value(i),
+                    instance.value(i),
+                    track.value(i),
+                    points.value(i),
+                ));
+            }
+        }
+    }
+    assert!(!filled.is_empty(), "YOLOX misses some of seq20's objects");
+    for (frame, instance, track, points) in filled {
+        let f = s.get(&format!("/api/v1/jobs/{job}/frames/{frame}")).json();
+        let b = f["boxes"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|b| b["instance"] == instance)
+            .unwrap_or_else(|| panic!("frame {frame} has no box {instance}: {f}"));
+        assert_eq!(
+            (
+                &b["source"],
+                &b["camera"],
+                &b["x1"],
+                &b["y2"],
+                &b["track"],
+                &b["num_points"]
+            ),
+            (
+                &json!("track"),
+                &json!(null),
+                &json!(null),
+                &json!(null),
+                &json!(track),
+                &json!(points)
+            ),
+            "{b}"
+        );
+        let t = s.get(&format!("/api/v1/jobs/{job}/tracks/{track}")).json();
+        assert!(t["boxes"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|b| b["frame"] == frame && b["source"] == "track"));
+    }
+}
