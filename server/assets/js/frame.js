@@ -331,7 +331,8 @@ function objectTable(view, onTrack, selected, onSelect, theirs) {
           h("td", { class: "num" }, `${fmtNum(b.length)} × ${fmtNum(b.width)} × ${fmtNum(b.height)}`),
           h("td", { class: "num" }, `${fmtNum((b.yaw * 180) / Math.PI, 0)}°`),
           h("td", { class: "num" }, fmtInt(b.num_points)),
-          h("td", {}, b.camera ?? "— drawn"),
+          // No camera: a person drew it, or its track filled a sweep the detector missed.
+          h("td", { title: b.source === "track" ? "between its track's detections, in a sweep where the detector missed it" : null }, b.camera ?? (b.source === "track" ? "— track" : "— drawn")),
           h("td", { class: "review-state" }, b.review || ""),
         ),
       ),
