@@ -408,19 +408,21 @@ fn a_job_over_its_time_budget_fails_with_the_reason() {
     let dir = scratch("lim-time");
     let s = serve(
         &dir.path().join("data"),
-        &["--workers", "1", "--job-time-budget-secs", "1.5"],
+        &["--workers", "1", "--job-time-budget-secs", "0.4"],
     );
     let bag_id = upload_seq20(&s);
     let id = s.create_job(&bag_id, json!({"threads": 1}));
     let t0 = Instant::now();
     let j = s.wait_final(&id, Duration::from_secs(120));
     assert_eq!(j["state"], "failed", "{j}");
-    assert_eq!(j["error"], "exceeded time budget of 1.5 s");
+    assert_eq!(j["error"], "exceeded time budget of 0.4 s");
     assert_eq!(j["attempts"], 1, "a budget failure is not retried: {j}");
-    // Stopped early: the bag has 20 sweeps, one thread does not label them in 1.5 s.
+    // Stopped early: the bag has 20 sweeps, and one thread labels them in 1.5 s on an idle
+    // two-core machine (13 frames/s), 4 s on a busy one: a budget between the two was met,
+    // or not, by the machine's load.
     let done = j["progress"]["frames_done"].as_i64().unwrap();
     assert!(done < 20, "{j}");
-    assert!(t0.elapsed() >= Duration::from_millis(1500));
+    assert!(t0.elapsed() >= Duration::from_millis(400));
     no_files_left(&s, &id);
     // The worker is free again: the same bag without a budget problem succeeds.
     drop(s);
