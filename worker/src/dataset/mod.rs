@@ -27,7 +27,7 @@ use parquet::schema::types::ColumnPath;
 
 use crate::fusion::FrameLabels;
 use crate::input::cloud::Cloud;
-use crate::track::{label_fills, Fill, FrameTracks, Refined};
+use crate::track::{fill_of, label_fills, Fill, FrameTracks, Refined};
 
 #[derive(Debug, thiserror::Error)]
 pub enum DatasetError {
@@ -78,7 +78,8 @@ pub fn boxes_schema() -> SchemaRef {
         f("height"),
         f("yaw"),
         Field::new("num_points", DataType::UInt32, false),
-        // Null only for a box a person drew (`source` "review"): it came from no image.
+        // Null only for a box a person drew or a track gave (`source` "review", "track"): it
+        // came from no image.
         Field::new("camera", DataType::Utf8, true),
         Field::new("x1", DataType::Float32, true),
         Field::new("y1", DataType::Float32, true),
@@ -537,20 +538,22 @@ impl DatasetWriter {
         for i in 0..n {
             let id = ids.get(i).copied().unwrap_or(0);
             instance.append_value(id);
-            if id == 0 {
+            let fill = (id > detected)
+                .then(|| fill_of(fills, detected, id))
+                .flatten();
+            if id == 0 || (id > detected && fill.is_none()) {
                 track.append_value(0);
                 label.append_null();
                 score.append_null();
-            } else if id <= detected {
+            } else if let Some(f) = fill {
+                track.append_value(f.track);
+                label.append_value(&f.class);
+                score.append_value(f.score);
+            } else {
                 let inst = &labels.instances[id as usize - 1];
                 track.append_value(tracks.track.get(id as usize - 1).copied().unwrap_or(0));
                 label.append_value(&class_names[inst.class_id]);
                 score.append_value(inst.score);
-            } else {
-                let f = &fills[(id - detected - 1) as usize];
-                track.append_value(f.track);
-                label.append_value(&f.class);
-                score.append_value(f.score);
             }
         }
         let col = |f: fn(&[f32; 3]) -> f32| -> ArrayRef {

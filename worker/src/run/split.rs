@@ -32,7 +32,7 @@ use crate::input::msgs::types;
 use crate::plan::part::{ContextMessage, Part, PartRecord, MAX_PARTS, PART_RECORD};
 use crate::run::pipeline::FrameReport;
 use crate::track::ego::EgoParams;
-use crate::track::{label_fills, Fill, Tracker};
+use crate::track::{fill_of, label_fills, Fill, Tracker};
 
 /// Cuts `bag` into at most `parts` parts of about as many sweeps each. `Err` says why the
 /// bag is labelled whole instead (the caller runs it as one job).
@@ -421,28 +421,40 @@ impl Retrack<'_> {
         let mut ids = d.instance;
         let taken = label_fills(&d.xyz, &mut ids, &d.fills);
         if !d.fills.is_empty() {
-            let fi = self.frame_at[&d.frame];
-            self.frames[fi].num_labelled += taken.iter().map(|p| p.len() as u32).sum::<u32>();
+            if let Some(&fi) = self.frame_at.get(&d.frame) {
+                self.frames[fi].num_labelled += taken.iter().map(|p| p.len() as u32).sum::<u32>();
+            }
             for (f, pts) in d.fills.iter().zip(&taken) {
                 self.filled.push(fill_row(f, pts));
             }
         }
         let detected = d.track.len() as u32;
+        // A point of an instance the frame has no box for: the part's tables disagree.
+        let unknown = |v: u32| {
+            part_err(
+                path,
+                format!(
+                    "frame {}: a point of instance {v}, which has no box",
+                    d.frame
+                ),
+            )
+        };
         let mut at = 0;
         for b in d.batches {
             let n = b.num_rows();
-            let rows = &ids[at..at + n];
+            let rows = ids.get(at..at + n).ok_or_else(|| unknown(0))?;
             at += n;
-            let track: UInt32Array = rows
+            let track = rows
                 .iter()
-                .map(|&v| {
-                    Some(match v {
-                        0 => 0,
-                        v if v <= detected => d.track[v as usize - 1],
-                        v => d.fills[(v - detected - 1) as usize].track,
-                    })
+                .map(|&v| match v {
+                    0 => Ok(0),
+                    v if v <= detected => Ok(d.track[v as usize - 1]),
+                    v => fill_of(&d.fills, detected, v)
+                        .map(|f| f.track)
+                        .ok_or_else(|| unknown(v)),
                 })
-                .collect();
+                .collect::<Result<Vec<u32>, _>>()?;
+            let track = UInt32Array::from(track);
             let index = |name: &str| b.schema().index_of(name).map_err(|e| part_err(path, e));
             let mut cols = b.columns().to_vec();
             cols[index("track")?] = std::sync::Arc::new(track);
@@ -456,8 +468,10 @@ impl Retrack<'_> {
                 );
                 for (r, &v) in rows.iter().enumerate() {
                     i.append_value(v);
-                    if v > detected {
-                        let f = &d.fills[(v - detected - 1) as usize];
+                    if let Some(f) = (v > detected)
+                        .then(|| fill_of(&d.fills, detected, v))
+                        .flatten()
+                    {
                         l.append_value(&f.class);
                         s.append_value(f.score);
                     } else {
@@ -683,8 +697,8 @@ pub fn assemble(
         filled: Vec::new(),
     };
     for dir in parts {
-        // Row group by row group, a sweep at a time: memory stays at one sweep however long
-        // the bag.
+        // Row group by row group, a sweep at a time: memory stays at one sweep (`max_gap` + 1
+        // with `fill_gaps`) however long the bag.
         let path = dir.join("points.parquet");
         let file = File::open(&path).map_err(|e| part_err(&path, e))?;
         let reader = ParquetRecordBatchReaderBuilder::try_new(file)

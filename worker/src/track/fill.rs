@@ -106,6 +106,15 @@ pub(crate) fn interpolate(
     )
 }
 
+/// The fill that point instance `id` names in a sweep of `detected` detected instances.
+pub fn fill_of(fills: &[Fill], detected: u32, id: u32) -> Option<&Fill> {
+    let k = id.checked_sub(detected + 1)? as usize;
+    fills
+        .get(k)
+        .filter(|f| f.instance == id)
+        .or_else(|| fills.iter().find(|f| f.instance == id))
+}
+
 /// Gives a sweep's unlabelled points inside its fills (footprint and height, the first fill
 /// where two overlap) to them: `instance` is the sweep's per-point instance, and `fills` are
 /// numbered after its detected instances. Returns each fill's points, in `fills`' order.

@@ -7,6 +7,6 @@ mod fill;
 mod refine;
 mod tracker;
 
-pub use fill::{label_fills, Fill};
+pub use fill::{fill_of, label_fills, Fill};
 pub use refine::Refined;
 pub use tracker::{FrameTracks, Tracker, TrackingSummary};
