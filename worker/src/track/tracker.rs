@@ -75,6 +75,9 @@ struct Recent {
     pose: Motion,
     /// The instance the sweep's next fill takes.
     next_instance: u32,
+    /// Its detected boxes: a gap's box on one of them is that object, which another track
+    /// took in this sweep.
+    detected: Vec<crate::fusion::boxfit::Box3d>,
 }
 
 /// Side of the voxels a track's aggregated points are kept in, m: finer than the beam spacing
@@ -257,6 +260,9 @@ impl Tracker {
                         };
                         for r in self.recent.range_mut(start..) {
                             let (box3d, velocity) = interpolate(a, b, &r.pose, r.stamp_ns);
+                            if r.detected.iter().any(|d| overlaps(d, &box3d)) {
+                                continue;
+                            }
                             let f = Fill {
                                 frame: r.frame,
                                 instance: r.next_instance,
@@ -343,6 +349,7 @@ impl Tracker {
                 stamp_ns,
                 pose,
                 next_instance: n as u32 + 1,
+                detected: labels.instances.iter().map(|i| i.box3d).collect(),
             });
             while self.recent.len() > max_gap as usize {
                 self.recent.pop_front();
@@ -494,6 +501,12 @@ impl Tracker {
         self.end_all();
         (self.refined, self.summary)
     }
+}
+
+/// Whether two boxes are one object from above: either's centre in the other's footprint.
+fn overlaps(a: &crate::fusion::boxfit::Box3d, b: &crate::fusion::boxfit::Box3d) -> bool {
+    use crate::fusion::denoise::in_footprint;
+    in_footprint(a, &b.center) || in_footprint(b, &a.center)
 }
 
 fn dt_s(from_ns: i64, to_ns: i64) -> f64 {
