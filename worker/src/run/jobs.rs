@@ -222,22 +222,24 @@ impl Progress for JobProgress<'_> {
         if let Ok(mut f) = self.frames.lock() {
             f.push(r.clone());
         }
-        if self.shutdown.load(Ordering::SeqCst) {
-            return self.stop_with(Stop::Shutdown);
-        }
-        if !self.within_budget() {
+        if !self.keep_going() {
             return false;
-        }
-        if let Ok(g) = self.stop.lock() {
-            if g.is_some() {
-                return false;
-            }
         }
         let fps = r.done as f64 / self.started.elapsed().as_secs_f64().max(1e-6);
         self.control(
             self.queue
                 .progress(self.claim, self.worker, r.done, r.total, fps),
         )
+    }
+
+    fn keep_going(&self) -> bool {
+        if self.shutdown.load(Ordering::SeqCst) {
+            return self.stop_with(Stop::Shutdown);
+        }
+        if !self.within_budget() {
+            return false;
+        }
+        self.stop.lock().map_or(true, |g| g.is_none())
     }
 }
 

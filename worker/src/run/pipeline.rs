@@ -70,6 +70,11 @@ pub trait Progress: Sync {
     fn frame_done(&self, _report: &FrameReport) -> bool {
         true
     }
+    /// Asked after every frame tracked, written or not (with `tracking.fill_gaps` frames wait
+    /// `max_gap` sweeps): false stops the run as a false `frame_done` does.
+    fn keep_going(&self) -> bool {
+        true
+    }
 }
 
 /// No progress reporting.
@@ -1007,7 +1012,8 @@ fn label_frames(
             while let Some(res) = reorder.remove(&output.next) {
                 match output.write(res, totals) {
                     Ok(reports) => {
-                        if !reports.iter().all(|r| progress.frame_done(r)) {
+                        if !reports.iter().all(|r| progress.frame_done(r)) || !progress.keep_going()
+                        {
                             abort.set();
                             first_err.get_or_insert(Error::Canceled);
                         }
