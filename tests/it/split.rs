@@ -145,7 +145,21 @@ fn gaps_the_tracks_fill_are_filled_alike_whole_and_in_parts() {
     let filled = summary.tracking.filled;
     assert!(filled > 0, "seq20 has gaps to fill: {:?}", summary.tracking);
     let b = Bag::open(&seq20()).unwrap();
-    let parts = split::plan_split(&b, &c, 3).expect("kitti_raw_seq20 splits");
+    let parts = split::plan_split(&b, &c, 4).expect("kitti_raw_seq20 splits");
+    let offsets: Vec<u32> = parts.iter().map(|p| p.frame_offset).collect();
+    assert_eq!(offsets, [0, 5, 10, 15]);
+    // A gap that a later part closes: the filled sweep is written by the assembly only once
+    // the next part's first sweep has been tracked.
+    let rows = source_rows(&whole);
+    let across = rows.iter().filter(|(f, t, s)| {
+        s == "track"
+            && offsets.contains(&(f + 1))
+            && rows.contains(&(f + 1, *t, "detector".to_string()))
+    });
+    assert!(
+        across.count() > 0,
+        "no gap across a part boundary: {rows:?}"
+    );
     let dirs = run_parts_with(&parts, tmp.path(), &c);
     let assembled = tmp.path().join("assembled");
     let a = split::assemble(&dirs, &seq20(), &assembled, Duration::from_secs(1)).expect("assemble");
@@ -157,6 +171,29 @@ fn gaps_the_tracks_fill_are_filled_alike_whole_and_in_parts() {
         a.summary["objects_per_class"],
         serde_json::to_value(&summary.objects_per_class).unwrap()
     );
+}
+
+/// (frame, track, source) of every box of a dataset.
+fn source_rows(dir: &Path) -> Vec<(u32, u32, String)> {
+    use arrow_array::{Array, StringArray, UInt32Array};
+    let mut v = Vec::new();
+    for b in common::read_table(&dir.join("boxes.parquet")) {
+        let u = |n: &str| {
+            b.column_by_name(n)
+                .unwrap()
+                .as_any()
+                .downcast_ref::<UInt32Array>()
+                .unwrap()
+                .clone()
+        };
+        let s = b.column_by_name("source").unwrap();
+        let s = s.as_any().downcast_ref::<StringArray>().unwrap();
+        let (f, t) = (u("frame"), u("track"));
+        for i in 0..b.num_rows() {
+            v.push((f.value(i), t.value(i), s.value(i).to_string()));
+        }
+    }
+    v
 }
 
 #[test]
