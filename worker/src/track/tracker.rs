@@ -572,6 +572,85 @@ mod tests {
         assert!((x[3] - 0.5).abs() < 0.3, "{x:?}");
     }
 
+    /// Three sweeps of a standing ego (the same static scene: walls on three sides) with
+    /// `dets` per sweep as (class id, x, y): what the tracker filled.
+    fn fills_of(dets: &[Vec<(usize, f32, f32)>]) -> Vec<Fill> {
+        use crate::fusion::boxfit::Box3d;
+        use crate::fusion::Instance;
+        let mut walls = Vec::new();
+        for i in 0..40 {
+            for j in 0..10 {
+                let (a, h) = (i as f32 * 0.5 - 10.0, j as f32 * 0.3 + 0.5);
+                walls.push([a, 15.0, h]);
+                walls.push([a, -15.0, h]);
+                walls.push([20.0, a * 0.7, h]);
+            }
+        }
+        let cfg = TrackingConfig {
+            fill_gaps: true,
+            ..Default::default()
+        };
+        let names = ["car".to_string(), "person".to_string()];
+        let mut t = Tracker::new(&cfg, SizePriors::Kitti, false);
+        let mut fills = Vec::new();
+        for (k, d) in dets.iter().enumerate() {
+            let labels = FrameLabels {
+                instances: d
+                    .iter()
+                    .enumerate()
+                    .map(|(i, &(class_id, x, y))| Instance {
+                        id: i as u32 + 1,
+                        class_id,
+                        score: 0.8,
+                        camera: 0,
+                        bbox2d: [0.0; 4],
+                        box3d: Box3d {
+                            center: [x, y, -0.9],
+                            length: 4.0,
+                            width: 1.8,
+                            height: 1.5,
+                            yaw: 0.0,
+                        },
+                        num_points: 50,
+                        evidence: Default::default(),
+                    })
+                    .collect(),
+                ..Default::default()
+            };
+            let ft = t.update(
+                k as u32,
+                k as i64 * 100_000_000,
+                &[],
+                Some(walls.clone()),
+                &labels,
+                &names,
+            );
+            assert_eq!(ft.segment, 0, "sweep {k} registered");
+            fills.extend(ft.fills);
+        }
+        fills
+    }
+
+    #[test]
+    fn a_gap_is_filled_but_not_on_an_object_another_track_saw() {
+        // A car missed in sweep 1 is filled there, after the sweep's own objects.
+        let f = fills_of(&[
+            vec![(0, 10.0, 0.0)],
+            vec![(1, 5.0, 6.0)],
+            vec![(0, 10.0, 0.0)],
+        ]);
+        assert_eq!(f.len(), 1, "{f:?}");
+        assert_eq!((f[0].frame, f[0].instance, f[0].track), (1, 2, 1));
+        assert!((f[0].box3d.center[0] - 10.0).abs() < 1e-3, "{f:?}");
+        // Where sweep 1 saw something else there (a "person", so another track), no fill.
+        let f = fills_of(&[
+            vec![(0, 10.0, 0.0)],
+            vec![(1, 10.2, 0.1)],
+            vec![(0, 10.0, 0.0)],
+        ]);
+        assert!(f.is_empty(), "{f:?}");
+    }
+
     #[test]
     fn gates_grow_with_the_time_unseen() {
         assert!(gate(Group::Vehicle, 0.1) < gate(Group::Vehicle, 0.3));
