@@ -1698,19 +1698,9 @@ fn boxes_a_track_filled_are_stored_without_camera_or_2d_box() {
     // The dataset's track boxes: (frame, instance, track, points).
     let mut filled = Vec::new();
     for t in common::read_table(&out.join("boxes.parquet")) {
-        let col = |n: &str| t.column_by_name(n).unwrap().clone();
-        let source = col("source");
-        let source = source
-            .as_any()
-            .downcast_ref::<arrow_array::StringArray>()
-            .unwrap();
-        let u = |n: &str| {
-            col(n)
-                .as_any()
-                .downcast_ref::<arrow_array::UInt32Array>()
-                .unwrap()
-                .clone()
-        };
+        use arrow_array::{StringArray, UInt32Array};
+        let source = common::col::<StringArray>(&t, "source");
+        let u = |n: &str| common::col::<UInt32Array>(&t, n);
         let (frame, instance, track, points) =
             (u("frame"), u("instance"), u("track"), u("num_points"));
         for i in 0..t.num_rows() {

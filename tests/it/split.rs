@@ -175,20 +175,14 @@ fn gaps_the_tracks_fill_are_filled_alike_whole_and_in_parts() {
 
 /// (frame, track, source) of every box of a dataset.
 fn source_rows(dir: &Path) -> Vec<(u32, u32, String)> {
-    use arrow_array::{Array, StringArray, UInt32Array};
+    use arrow_array::{StringArray, UInt32Array};
     let mut v = Vec::new();
     for b in common::read_table(&dir.join("boxes.parquet")) {
-        let u = |n: &str| {
-            b.column_by_name(n)
-                .unwrap()
-                .as_any()
-                .downcast_ref::<UInt32Array>()
-                .unwrap()
-                .clone()
-        };
-        let s = b.column_by_name("source").unwrap();
-        let s = s.as_any().downcast_ref::<StringArray>().unwrap();
-        let (f, t) = (u("frame"), u("track"));
+        let (f, t) = (
+            common::col::<UInt32Array>(&b, "frame"),
+            common::col::<UInt32Array>(&b, "track"),
+        );
+        let s = common::col::<StringArray>(&b, "source");
         for i in 0..b.num_rows() {
             v.push((f.value(i), t.value(i), s.value(i).to_string()));
         }

@@ -529,19 +529,14 @@ fn a_review_of_a_whole_track_changes_class_and_size_in_every_frame() {
 
 /// The source, camera and first 2D corner of every box, in the table's order.
 fn provenance(out: &Path) -> Vec<(String, Option<String>, Option<f32>)> {
+    use arrow_array::StringArray;
     let mut v = Vec::new();
     for b in read_table(&out.join("boxes.parquet")) {
-        let s = |n: &str| {
-            b.column_by_name(n)
-                .unwrap()
-                .as_any()
-                .downcast_ref::<arrow_array::StringArray>()
-                .unwrap()
-                .clone()
-        };
-        let (src, cam) = (s("source"), s("camera"));
-        let x1 = b.column_by_name("x1").unwrap();
-        let x1 = x1.as_any().downcast_ref::<Float32Array>().unwrap();
+        let (src, cam) = (
+            common::col::<StringArray>(&b, "source"),
+            common::col::<StringArray>(&b, "camera"),
+        );
+        let x1 = common::col::<Float32Array>(&b, "x1");
         for i in 0..b.num_rows() {
             v.push((
                 src.value(i).to_string(),
@@ -660,10 +655,6 @@ fn a_gap_in_the_detections_is_filled_by_the_track() {
 fn column_u32(path: &Path, name: &str) -> Vec<u32> {
     read_table(path)
         .iter()
-        .flat_map(|b| {
-            let c = b.column_by_name(name).unwrap();
-            let c = c.as_any().downcast_ref::<UInt32Array>().unwrap().clone();
-            (0..c.len()).map(move |i| c.value(i)).collect::<Vec<_>>()
-        })
+        .flat_map(|b| common::col::<UInt32Array>(b, name).values().to_vec())
         .collect()
 }
