@@ -236,9 +236,9 @@ impl Tracker {
                     live.p = p;
                     live.stamp_ns = stamp_ns;
                     let missed = std::mem::take(&mut live.missed) as usize;
-                    if self.cfg.fill_gaps && missed > 0 && missed <= self.recent.len() {
+                    let gap = self.cfg.fill_gaps && missed > 0 && missed <= self.recent.len();
+                    if let (true, Some(before)) = (gap, live.obs.last()) {
                         let start = self.recent.len() - missed;
-                        let before = live.obs.last().expect("a live track was seen");
                         let (a, b) = (
                             Placed {
                                 box3d: &before.box3d,
