@@ -13,6 +13,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::dataset::{BoxRow, Review, Source};
 use crate::fusion::boxfit::Box3d;
+use crate::fusion::denoise::in_box;
 
 /// What a person did.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -263,7 +264,7 @@ impl FrameFix {
     /// nobody's; any other keeps its instance.
     pub fn owner(&self, p: [f32; 3], instance: u32) -> u32 {
         if p.iter().all(|v| v.is_finite()) {
-            if let Some((i, _)) = self.moved.iter().find(|(_, b)| inside(b, p)) {
+            if let Some((i, _)) = self.moved.iter().find(|(_, b)| in_box(b, &p)) {
                 return *i;
             }
         }
@@ -276,11 +277,6 @@ impl FrameFix {
             instance
         }
     }
-}
-
-/// Inside the box: in its footprint (denoising's test) and within its height.
-fn inside(b: &Box3d, p: [f32; 3]) -> bool {
-    crate::fusion::denoise::in_footprint(b, &p) && (p[2] - b.center[2]).abs() <= b.height / 2.0
 }
 
 /// Sets each box's `num_points` from the frame's relabelled points.
@@ -405,7 +401,7 @@ mod tests {
             height: 2.0,
             yaw: std::f32::consts::FRAC_PI_2,
         };
-        assert!(inside(&b, [0.0, 1.9, 0.0]));
-        assert!(!inside(&b, [1.9, 0.0, 0.0]));
+        assert!(in_box(&b, &[0.0, 1.9, 0.0]));
+        assert!(!in_box(&b, &[1.9, 0.0, 0.0]));
     }
 }

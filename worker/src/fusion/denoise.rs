@@ -543,6 +543,11 @@ fn gap2_between(pts: &[[f32; 3]], a: &[usize], ba: &Aabb, b: &[usize], bb: &Aabb
     }
 }
 
+/// Inside the box: in its footprint and within its height.
+pub fn in_box(b: &Box3d, p: &[f32; 3]) -> bool {
+    in_footprint(b, p) && (p[2] - b.center[2]).abs() <= b.height / 2.0
+}
+
 /// Whether a point lies in a box's ground-plane footprint.
 pub fn in_footprint(b: &Box3d, p: &[f32; 3]) -> bool {
     let (s, c) = b.yaw.sin_cos();

@@ -61,6 +61,22 @@ impl Default for EgoParams {
 /// `rotation.euler_angles().2`.
 pub type Motion = Isometry3<f64>;
 
+/// A motion's heading about +z, rad.
+pub(crate) fn yaw_of(m: &Motion) -> f64 {
+    m.rotation.euler_angles().2
+}
+
+/// `a` in (-π, π].
+pub(crate) fn wrap_pi(a: f64) -> f64 {
+    let t = std::f64::consts::TAU;
+    let a = a.rem_euclid(t);
+    if a > std::f64::consts::PI {
+        a - t
+    } else {
+        a
+    }
+}
+
 /// What registering two sweeps found.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum EgoMotion {

@@ -9,8 +9,9 @@
 
 use nalgebra::Point3;
 
-use super::ego::Motion;
+use super::ego::{wrap_pi, yaw_of, Motion};
 use crate::fusion::boxfit::Box3d;
+use crate::fusion::denoise::in_box;
 
 /// A box the track gave a sweep where the detector missed it.
 #[derive(Debug, Clone, PartialEq)]
@@ -37,27 +38,12 @@ pub(crate) struct Placed<'a> {
     pub stamp_ns: i64,
 }
 
-fn yaw_of(m: &Motion) -> f64 {
-    m.rotation.euler_angles().2
-}
-
 /// `a` in (-π/2, π/2]: a box turned by π is the same box.
 fn half_turn(a: f64) -> f64 {
     let pi = std::f64::consts::PI;
     let r = a.rem_euclid(pi);
     if r > pi / 2.0 {
         r - pi
-    } else {
-        r
-    }
-}
-
-/// `a` in (-π, π].
-fn wrap(a: f64) -> f64 {
-    let pi = std::f64::consts::PI;
-    let r = a.rem_euclid(2.0 * pi);
-    if r > pi {
-        r - 2.0 * pi
     } else {
         r
     }
@@ -100,7 +86,7 @@ pub(crate) fn interpolate(
             length: lerp(a.box3d.length, b.box3d.length),
             width: lerp(a.box3d.width, b.box3d.width),
             height: lerp(a.box3d.height, b.box3d.height),
-            yaw: wrap(yaw - yaw_of(pose)) as f32,
+            yaw: wrap_pi(yaw - yaw_of(pose)) as f32,
         },
         v,
     )
@@ -127,16 +113,12 @@ pub fn label_fills(xyz: &[[f32; 3]], instance: &mut [u32], fills: &[Fill]) -> Ve
         if *id != 0 {
             continue;
         }
-        if let Some(k) = fills.iter().position(|f| inside(&f.box3d, p)) {
+        if let Some(k) = fills.iter().position(|f| in_box(&f.box3d, p)) {
             *id = fills[k].instance;
             taken[k].push(*p);
         }
     }
     taken
-}
-
-fn inside(b: &Box3d, p: &[f32; 3]) -> bool {
-    crate::fusion::denoise::in_footprint(b, p) && (p[2] - b.center[2]).abs() <= b.height / 2.0
 }
 
 #[cfg(test)]

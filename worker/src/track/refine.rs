@@ -16,7 +16,7 @@
 
 use nalgebra::{Point3, Vector3};
 
-use super::ego::Motion;
+use super::ego::{wrap_pi, yaw_of, Motion};
 use crate::config::SizePriors;
 use crate::fusion::boxfit::{lshape_orientation, size_prior, Box3d};
 
@@ -51,10 +51,6 @@ const STATIC_SPEED: f64 = 0.7;
 /// Over this speed the direction of motion is the heading: below it the centres' wander
 /// decides the direction.
 const HEADING_SPEED: f64 = 2.0;
-
-fn yaw_of(m: &Motion) -> f64 {
-    m.rotation.euler_angles().2
-}
 
 /// The velocity (segment frame, m/s) of a least-squares line through the box centres over
 /// time.
@@ -289,16 +285,6 @@ fn refine_moving(obs: &[Obs], v: &Vector3<f64>, use_motion: bool, boxy: bool) ->
             velocity: [vs.x as f32, vs.y as f32],
         })
         .collect()
-}
-
-fn wrap_pi(a: f64) -> f64 {
-    let t = std::f64::consts::TAU;
-    let a = a.rem_euclid(t);
-    if a > std::f64::consts::PI {
-        a - t
-    } else {
-        a
-    }
 }
 
 #[cfg(test)]
