@@ -1701,7 +1701,7 @@ impl Store {
             // binds' types, a NULL f64 goes as float4, and every later box's velocity was
             // refused ("incorrect binary data format in bind parameter 20"). What a box lacks
             // (a velocity; a track's box: its camera and 2D box) is a NULL literal instead.
-            let from_image = b.source == lidarlabel_worker::BoxSource::Detector;
+            let from_image = b.from_image();
             let mut cols = vec![
                 "job_id",
                 "frame",
@@ -2098,7 +2098,7 @@ fn frame_from_row(r: &AnyRow) -> Frame {
 
 impl From<lidarlabel_worker::BoxRow> for Box3 {
     fn from(b: lidarlabel_worker::BoxRow) -> Box3 {
-        let from_image = b.source == lidarlabel_worker::BoxSource::Detector;
+        let from_image = b.from_image();
         let px = |k: usize| from_image.then_some(b.bbox[k] as f64);
         Box3 {
             frame: b.frame as i64,

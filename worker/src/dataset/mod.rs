@@ -212,6 +212,11 @@ impl Review {
 }
 
 impl BoxRow {
+    /// Whether it came from a 2D box (and so has a camera and `x1..y2`).
+    pub fn from_image(&self) -> bool {
+        self.source == Source::Detector
+    }
+
     pub fn box3d(&self) -> crate::fusion::boxfit::Box3d {
         crate::fusion::boxfit::Box3d {
             center: self.xyz,
@@ -328,10 +333,9 @@ pub fn boxes_batch(b: &[BoxRow]) -> Result<RecordBatch, DatasetError> {
     let f32col = |f: &dyn Fn(&BoxRow) -> f32| -> ArrayRef {
         Arc::new(Float32Array::from_iter_values(b.iter().map(f)))
     };
-    let from_image = |r: &BoxRow| r.source == Source::Detector;
     let bbox = |k: usize| -> ArrayRef {
         Arc::new(Float32Array::from_iter(
-            b.iter().map(|r| from_image(r).then_some(r.bbox[k])),
+            b.iter().map(|r| r.from_image().then_some(r.bbox[k])),
         ))
     };
     RecordBatch::try_new(
@@ -354,7 +358,8 @@ pub fn boxes_batch(b: &[BoxRow]) -> Result<RecordBatch, DatasetError> {
                 b.iter().map(|r| r.num_points),
             )),
             Arc::new(StringArray::from_iter(
-                b.iter().map(|r| from_image(r).then_some(r.camera.as_str())),
+                b.iter()
+                    .map(|r| r.from_image().then_some(r.camera.as_str())),
             )),
             bbox(0),
             bbox(1),
