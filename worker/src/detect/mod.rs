@@ -187,6 +187,73 @@ fn resize_bilinear_into(
     out: &mut [u8],
     out_stride: usize,
 ) {
+    let row_len = nw as usize * 3;
+    let mut rows = out.chunks_mut(out_stride);
+    resize_rows(img, src, nw, nh, &mut |_, row| {
+        if let Some(o) = rows.next() {
+            o[..row_len].copy_from_slice(row);
+        }
+    });
+}
+
+/// The resize of [`resize_bilinear_into`], handing each output row (`nw × 3` bytes, RGB) to
+/// `emit` with its index: a canvas copies it, a tensor spreads it over its planes.
+fn resize_rows(
+    img: &RgbImage,
+    src: [u32; 4],
+    nw: u32,
+    nh: u32,
+    emit: &mut dyn FnMut(usize, &[u8]),
+) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2, the only feature the function is compiled for.
+        return unsafe { resize_rows_avx2(img, src, nw, nh, emit) };
+    }
+    resize_rows_body(img, src, nw, nh, emit)
+}
+
+/// [`resize_rows_body`] compiled for AVX2: twice as many lanes for the float64 arithmetic,
+/// the same operations in the same order (no fused multiply-add), so the same bytes.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn resize_rows_avx2(
+    img: &RgbImage,
+    src: [u32; 4],
+    nw: u32,
+    nh: u32,
+    emit: &mut dyn FnMut(usize, &[u8]),
+) {
+    resize_rows_body(img, src, nw, nh, emit)
+}
+
+/// One source row `r` (RGB) interpolated along x at the taps `xt` into `buf`; `wide` is
+/// scratch of `r`'s length. A function, not a closure, so that it inlines into the AVX2 copy
+/// of its caller.
+#[inline(always)]
+fn hrow_into(r: &[u8], wide: &mut [f64], xt: &[(usize, usize, f64)], buf: &mut [f64]) {
+    for (d, &v) in wide.iter_mut().zip(r) {
+        *d = v as f64;
+    }
+    for (o, &(x0, x1, fx)) in buf.chunks_exact_mut(3).zip(xt) {
+        // Fixed-size arrays: one bounds check per pixel, not one per channel.
+        let a: [f64; 3] = wide[x0 * 3..x0 * 3 + 3].try_into().unwrap_or_default();
+        let b: [f64; 3] = wide[x1 * 3..x1 * 3 + 3].try_into().unwrap_or_default();
+        let o: &mut [f64; 3] = o.try_into().expect("chunks of 3");
+        for c in 0..3 {
+            o[c] = a[c] + (b[c] - a[c]) * fx;
+        }
+    }
+}
+
+#[inline(always)]
+fn resize_rows_body(
+    img: &RgbImage,
+    src: [u32; 4],
+    nw: u32,
+    nh: u32,
+    emit: &mut dyn FnMut(usize, &[u8]),
+) {
     let [ox, oy, w, h] = src;
     let taps = |n_out: u32, n_in: u32| -> Vec<(usize, usize, f64)> {
         (0..n_out)
@@ -208,27 +275,20 @@ fn resize_bilinear_into(
         (usize::MAX, vec![0.0; row_len]),
         (usize::MAX, vec![0.0; row_len]),
     ];
-    let hrow = |y: usize, buf: &mut [f64]| {
+    // A source row as float64 (exact), converted once in one vectorised pass rather than at
+    // each of its two taps.
+    let mut wide = vec![0f64; w as usize * 3];
+    let src_row = |y: usize| {
         let base = (oy as usize + y) * stride + ox as usize * 3;
-        let r = &img.data[base..base + w as usize * 3];
-        for (o, &(x0, x1, fx)) in buf.chunks_exact_mut(3).zip(&xt) {
-            // Fixed-size arrays: one bounds check per pixel, not one per channel.
-            let a: [u8; 3] = r[x0 * 3..x0 * 3 + 3].try_into().unwrap_or_default();
-            let b: [u8; 3] = r[x1 * 3..x1 * 3 + 3].try_into().unwrap_or_default();
-            let o: &mut [f64; 3] = o.try_into().expect("chunks of 3");
-            for c in 0..3 {
-                let (a, b) = (a[c] as f64, b[c] as f64);
-                o[c] = a + (b - a) * fx;
-            }
-        }
+        &img.data[base..base + w as usize * 3]
     };
-    for (o, &(y0, y1, fy)) in out.chunks_mut(out_stride).zip(&yt) {
-        let o = &mut o[..row_len];
+    let mut row = vec![0u8; row_len];
+    for (y, &(y0, y1, fy)) in yt.iter().enumerate() {
         if cache[0].0 != y0 {
             if cache[1].0 == y0 {
                 cache.swap(0, 1);
             } else {
-                hrow(y0, &mut cache[0].1);
+                hrow_into(src_row(y0), &mut wide, &xt, &mut cache[0].1);
                 cache[0].0 = y0;
             }
         }
@@ -237,16 +297,20 @@ fn resize_bilinear_into(
             if c0.0 == y1 {
                 c1.1.copy_from_slice(&c0.1);
             } else {
-                hrow(y1, &mut c1.1);
+                hrow_into(src_row(y1), &mut wide, &xt, &mut c1.1);
             }
             c1.0 = y1;
         }
         let (r0, r1) = (&cache[0].1, &cache[1].1);
-        for ((o, a), b) in o.iter_mut().zip(r0).zip(r1) {
-            // v lies in [0, 255], so v + 0.5 truncated is floor(v + 0.5); through i32 the
-            // cast needs no saturation (both casts are exact on this range).
-            *o = (a + (b - a) * fy + 0.5) as i32 as u8;
+        for ((o, a), b) in row.iter_mut().zip(r0).zip(r1) {
+            let v = a + (b - a) * fy + 0.5;
+            // SAFETY: a and b lie in [0, 255] and fy in [0, 1), so v lies in [0.5, 255.5]
+            // (rounding is monotonic: a + (b - a) * fy stays between a and b), and v
+            // truncated is floor(v + 0.5) of the rule. A plain `as` cast would saturate and
+            // test for NaN one value at a time; this one vectorises.
+            *o = unsafe { v.to_int_unchecked::<i32>() } as u8;
         }
+        emit(y, &row);
     }
 }
 
@@ -361,6 +425,68 @@ pub fn push_planes(rgb: &[u8], size: u32, pre: &Preprocess, out: &mut Vec<f32>) 
             out.extend(pixels.clone().map(|p| p[c] as f32));
         }
     }
+}
+
+/// The letterbox of `region` straight into the three planes of one tensor image (`planes`,
+/// `3 × size × size`): what [`letterbox_with`] and then [`push_planes`] give, with no canvas
+/// between them. Returns the placement `(scale, dx, dy)`.
+fn letterbox_planes(
+    img: &RgbImage,
+    region: [u32; 4],
+    size: u32,
+    pre: &Preprocess,
+    planes: &mut [f32],
+) -> (f64, u32, u32) {
+    let (r, nw, nh, dx, dy) = placement(region[2], region[3], size, pre);
+    let n = size as usize * size as usize;
+    let pad = if pre.unit {
+        pre.pad as f32 / 255.0
+    } else {
+        pre.pad as f32
+    };
+    let order = if pre.bgr { [2usize, 1, 0] } else { [0, 1, 2] };
+    let (size, dx, dy) = (size as usize, dx as usize, dy as usize);
+    let (width, height) = (nw as usize, nh as usize);
+    // Padding only where no content goes: the content rows are written whole below.
+    for k in 0..3 {
+        let plane = &mut planes[k * n..(k + 1) * n];
+        plane[..dy * size].fill(pad);
+        plane[(dy + height) * size..].fill(pad);
+    }
+    let (p0, rest) = planes.split_at_mut(n);
+    let (p1, p2) = rest.split_at_mut(n);
+    let mut planes = [p0, p1, &mut p2[..n]];
+    resize_rows(img, region, nw, nh, &mut |y, row| {
+        let line = (dy + y) * size;
+        let [a, b, c] = &mut planes;
+        let mut content = [a, b, c].map(|p| {
+            let line = &mut p[line..line + size];
+            line[..dx].fill(pad);
+            line[dx + width..].fill(pad);
+            &mut line[dx..dx + width]
+        });
+        let [a, b, c] = &mut content;
+        let pixels = a
+            .iter_mut()
+            .zip(b.iter_mut())
+            .zip(c.iter_mut())
+            .zip(row.chunks_exact(3));
+        // The same arithmetic as `push_planes`, so the same floats.
+        if pre.unit {
+            for (((a, b), c), p) in pixels {
+                (*a, *b, *c) = (
+                    p[order[0]] as f32 / 255.0,
+                    p[order[1]] as f32 / 255.0,
+                    p[order[2]] as f32 / 255.0,
+                );
+            }
+        } else {
+            for (((a, b), c), p) in pixels {
+                (*a, *b, *c) = (p[order[0]] as f32, p[order[1]] as f32, p[order[2]] as f32);
+            }
+        }
+    });
+    (r, dx as u32, dy as u32)
 }
 
 /// A candidate in canvas pixels, before NMS.
@@ -1015,11 +1141,85 @@ pub struct Detector {
     names_source: String,
     keep: Vec<bool>,
     run_time: std::time::Duration,
+    /// The input tensor's buffer lives as long as the detector: a fresh 10 MB for every
+    /// sweep's five passes cost more in page faults than filling it.
     input_buf: Vec<f32>,
-    /// Buffers of outputs and canvases decoded and done with, for the next sweep: fresh ones
-    /// every sweep cost page faults, as the allocator hands freed megabytes back to the system.
-    out_pool: Vec<Vec<f32>>,
-    canvas_pool: Vec<Vec<u8>>,
+}
+
+/// One session call on the `count` images of `input` (NCHW, `size × size`); `each(j, outs)`
+/// gets image `j`'s outputs in model order, borrowed from ONNX Runtime's. Returns what `each`
+/// made of every image, and the output shapes.
+#[allow(clippy::type_complexity)]
+fn run_session<R>(
+    session: &mut Session,
+    input: &str,
+    outputs: &[String],
+    buf: &[f32],
+    (count, size): (usize, u32),
+    run_time: &mut std::time::Duration,
+    mut each: impl FnMut(usize, &[&[f32]]) -> R,
+) -> Result<(Vec<R>, Vec<Vec<i64>>), DetectError> {
+    let shape = [count, 3, size as usize, size as usize];
+    let tensor =
+        TensorRef::from_array_view((shape, &buf[..count * 3 * size as usize * size as usize]))
+            .map_err(|e| DetectError::Run(e.to_string()))?;
+    let t = std::time::Instant::now();
+    let results = session
+        .run(ort::inputs![input => tensor])
+        .map_err(|e| DetectError::Run(e.to_string()))?;
+    *run_time += t.elapsed();
+    let mut datas: Vec<&[f32]> = Vec::with_capacity(outputs.len());
+    let mut shapes = Vec::with_capacity(outputs.len());
+    for name in outputs {
+        let (oshape, data) = results[name.as_str()]
+            .try_extract_tensor::<f32>()
+            .map_err(|e| DetectError::Run(e.to_string()))?;
+        if oshape.is_empty() || oshape[0] as usize != count {
+            return Err(DetectError::Run(format!(
+                "output {name} has shape {oshape:?} for a batch of {count}"
+            )));
+        }
+        datas.push(data);
+        shapes.push(oshape.iter().copied().collect());
+    }
+    let per_image = (0..count)
+        .map(|j| {
+            let outs: Vec<&[f32]> = datas
+                .iter()
+                .map(|d| {
+                    let per = d.len() / count;
+                    &d[j * per..(j + 1) * per]
+                })
+                .collect();
+            each(j, &outs)
+        })
+        .collect();
+    Ok((per_image, shapes))
+}
+
+/// Decodes the raw outputs of one canvas (placed as `lb` = (scale, dx, dy) says, showing
+/// `region` of an `img`-sized image) into detections of the kept classes in source pixels,
+/// before NMS.
+fn decode_canvas(
+    head: &Head,
+    keep: &[bool],
+    cfg: &DetectorConfig,
+    outs: &[&[f32]],
+    lb: (f64, u32, u32),
+    region: [u32; 4],
+    img: (u32, u32),
+) -> Vec<Detection> {
+    head.decode(outs, cfg.input_size, cfg.score_threshold)
+        .into_iter()
+        .filter(|c| keep.get(c.class_id).copied().unwrap_or(false))
+        .filter_map(|c| {
+            to_source(&c.bbox, lb, region, img).map(|bbox| Detection {
+                class_id: c.class_id,
+                score: c.score,
+                bbox,
+            })
+        })
+        .collect()
 }
 
 impl Detector {
@@ -1106,8 +1306,6 @@ impl Detector {
             keep: Vec::new(),
             run_time: std::time::Duration::ZERO,
             input_buf: Vec::new(),
-            out_pool: Vec::new(),
-            canvas_pool: Vec::new(),
         };
         // Symbolic output dims: run one padding canvas and read the real shapes.
         if shapes
@@ -1210,44 +1408,20 @@ impl Detector {
         batch: &[&[u8]],
     ) -> Result<(Vec<Vec<Vec<f32>>>, Vec<Vec<i64>>), DetectError> {
         let size = self.cfg.input_size;
-        // The input buffer lives as long as the detector: a fresh 10 MB for every sweep's
-        // five canvases cost more in page faults than filling it.
         let buf = &mut self.input_buf;
         buf.clear();
         for c in batch {
             push_planes(c, size, &self.pre, buf);
         }
-        let shape = [batch.len(), 3, size as usize, size as usize];
-        let tensor = TensorRef::from_array_view((shape, buf.as_slice()))
-            .map_err(|e| DetectError::Run(e.to_string()))?;
-        let t = std::time::Instant::now();
-        let outputs = self
-            .session
-            .run(ort::inputs![self.input.as_str() => tensor])
-            .map_err(|e| DetectError::Run(e.to_string()))?;
-        self.run_time += t.elapsed();
-        let mut per_canvas: Vec<Vec<Vec<f32>>> = vec![Vec::new(); batch.len()];
-        let mut shapes = Vec::new();
-        for name in &self.outputs {
-            let (oshape, data) = outputs[name.as_str()]
-                .try_extract_tensor::<f32>()
-                .map_err(|e| DetectError::Run(e.to_string()))?;
-            if oshape.is_empty() || oshape[0] as usize != batch.len() {
-                return Err(DetectError::Run(format!(
-                    "output {name} has shape {oshape:?} for a batch of {}",
-                    batch.len()
-                )));
-            }
-            let per = data.len() / batch.len();
-            for (dst, c) in per_canvas.iter_mut().zip(data.chunks(per.max(1))) {
-                let mut v = self.out_pool.pop().unwrap_or_default();
-                v.clear();
-                v.extend_from_slice(c);
-                dst.push(v);
-            }
-            shapes.push(oshape.iter().copied().collect());
-        }
-        Ok((per_canvas, shapes))
+        run_session(
+            &mut self.session,
+            &self.input,
+            &self.outputs,
+            &self.input_buf,
+            (batch.len(), size),
+            &mut self.run_time,
+            |_, outs| outs.iter().map(|o| o.to_vec()).collect(),
+        )
     }
 
     /// Runs the network on canvases (each `size × size` RGB, letterboxed as
@@ -1268,29 +1442,6 @@ impl Detector {
         }
     }
 
-    /// Decodes raw outputs of a canvas into detections in source pixels (before NMS).
-    fn to_detections(
-        &self,
-        outs: &[Vec<f32>],
-        lb: (f64, u32, u32),
-        region: [u32; 4],
-        img: (u32, u32),
-    ) -> Vec<Detection> {
-        let outs: Vec<&[f32]> = outs.iter().map(Vec::as_slice).collect();
-        self.head
-            .decode(&outs, self.cfg.input_size, self.cfg.score_threshold)
-            .into_iter()
-            .filter(|c| self.keep.get(c.class_id).copied().unwrap_or(false))
-            .filter_map(|c| {
-                to_source(&c.bbox, lb, region, img).map(|bbox| Detection {
-                    class_id: c.class_id,
-                    score: c.score,
-                    bbox,
-                })
-            })
-            .collect()
-    }
-
     /// Detects objects in an image, tiling it where the config says so.
     pub fn detect(&mut self, img: &RgbImage) -> Result<Vec<Detection>, DetectError> {
         Ok(self.detect_many(&[img])?.pop().unwrap_or_default())
@@ -1298,38 +1449,49 @@ impl Detector {
 
     /// Detects objects in several images (a sweep's cameras): every pass (tile) of every
     /// image goes through one session call where the model's batch dimension is dynamic.
+    /// The passes are letterboxed straight into the input tensor, and decoded from ONNX
+    /// Runtime's own output buffers: canvases and copies of the outputs cost as much as the
+    /// decoding itself.
     pub fn detect_many(&mut self, imgs: &[&RgbImage]) -> Result<Vec<Vec<Detection>>, DetectError> {
-        let mut owner = Vec::new();
-        let mut regions = Vec::new();
-        let mut boxes = Vec::new();
-        for (i, img) in imgs.iter().enumerate() {
-            for r in passes(img.width, img.height, &self.cfg) {
-                let buf = self.canvas_pool.pop().unwrap_or_default();
-                boxes.push(letterbox_reusing(
-                    img,
-                    r,
-                    self.cfg.input_size,
-                    &self.pre,
-                    buf,
-                ));
-                regions.push(r);
-                owner.push(i);
+        let size = self.cfg.input_size;
+        let per = 3 * size as usize * size as usize;
+        let jobs: Vec<(usize, [u32; 4])> = imgs
+            .iter()
+            .enumerate()
+            .flat_map(|(i, img)| {
+                passes(img.width, img.height, &self.cfg)
+                    .into_iter()
+                    .map(move |r| (i, r))
+            })
+            .collect();
+        let batch = if self.batch_dynamic { jobs.len() } else { 1 };
+        let mut per_image: Vec<Vec<Detection>> = vec![Vec::new(); imgs.len()];
+        for group in jobs.chunks(batch.max(1)) {
+            let buf = &mut self.input_buf;
+            buf.resize(group.len() * per, 0.0);
+            let placed: Vec<(f64, u32, u32)> = group
+                .iter()
+                .zip(buf.chunks_mut(per))
+                .map(|(&(i, r), planes)| letterbox_planes(imgs[i], r, size, &self.pre, planes))
+                .collect();
+            let (head, keep, cfg) = (&self.head, &self.keep, &self.cfg);
+            let (found, _) = run_session(
+                &mut self.session,
+                &self.input,
+                &self.outputs,
+                &self.input_buf,
+                (group.len(), size),
+                &mut self.run_time,
+                |j, outs| {
+                    let (i, region) = group[j];
+                    let img = (imgs[i].width, imgs[i].height);
+                    decode_canvas(head, keep, cfg, outs, placed[j], region, img)
+                },
+            )?;
+            for (&(i, _), dets) in group.iter().zip(found) {
+                per_image[i].extend(dets);
             }
         }
-        let canvases: Vec<&[u8]> = boxes.iter().map(|b| b.rgb.as_slice()).collect();
-        let outs = self.infer(&canvases)?;
-        let mut per_image: Vec<Vec<Detection>> = vec![Vec::new(); imgs.len()];
-        for (((out, lb), region), &i) in outs.iter().zip(&boxes).zip(&regions).zip(&owner) {
-            let img = imgs[i];
-            per_image[i].extend(self.to_detections(
-                out,
-                (lb.scale, lb.dx, lb.dy),
-                *region,
-                (img.width, img.height),
-            ));
-        }
-        self.out_pool.extend(outs.into_iter().flatten());
-        self.canvas_pool.extend(boxes.into_iter().map(|b| b.rgb));
         Ok(per_image
             .into_iter()
             .zip(imgs)
@@ -1362,7 +1524,16 @@ impl Detector {
             (0, 0)
         };
         let region = [0, 0, image_size.0, image_size.1];
-        let dets = self.to_detections(&out[0], (scale, dx, dy), region, image_size);
+        let outs: Vec<&[f32]> = out[0].iter().map(Vec::as_slice).collect();
+        let dets = decode_canvas(
+            &self.head,
+            &self.keep,
+            &self.cfg,
+            &outs,
+            (scale, dx, dy),
+            region,
+            image_size,
+        );
         Ok(nms_per_class(dets, self.cfg.nms_iou))
     }
 }
@@ -1449,6 +1620,70 @@ mod tests {
             assert_eq!(again.rgb, fresh.rgb);
             assert_eq!((again.dx, again.dy), (fresh.dx, fresh.dy));
             assert!(fresh.rgb.contains(&pre.pad));
+        }
+    }
+
+    #[test]
+    fn the_resize_gives_the_same_bytes_on_every_cpu() {
+        // Where the CPU has AVX2, `resize_rows` runs the AVX2 copy; the body called directly is
+        // the baseline x86-64 (SSE2) one. Odd sizes leave remainders for the vector loops.
+        let (w, h) = (203u32, 77u32);
+        let mut x = 3u32;
+        let img = RgbImage {
+            width: w,
+            height: h,
+            data: (0..w * h * 3)
+                .map(|_| {
+                    x = x.wrapping_mul(1103515245).wrapping_add(12345);
+                    (x >> 16) as u8
+                })
+                .collect(),
+        };
+        for (src, nw, nh) in [
+            ([0, 0, w, h], 67, 25),
+            ([0, 0, w, h], 417, 158),
+            ([11, 3, 77, 70], 131, 129),
+        ] {
+            let (mut dispatched, mut baseline) = (Vec::new(), Vec::new());
+            resize_rows(&img, src, nw, nh, &mut |_, r| {
+                dispatched.extend_from_slice(r)
+            });
+            resize_rows_body(&img, src, nw, nh, &mut |_, r| baseline.extend_from_slice(r));
+            assert_eq!(dispatched.len(), (nw * nh * 3) as usize);
+            assert!(dispatched == baseline, "{src:?} -> {nw}x{nh}");
+            assert!(baseline == naive(&img, src, nw, nh), "{src:?} -> {nw}x{nh}");
+        }
+    }
+
+    #[test]
+    fn planes_straight_from_the_image_equal_the_canvas_s_planes() {
+        let (w, h) = (157u32, 61u32);
+        let mut x = 11u32;
+        let img = RgbImage {
+            width: w,
+            height: h,
+            data: (0..w * h * 3)
+                .map(|_| {
+                    x = x.wrapping_mul(1103515245).wrapping_add(12345);
+                    (x >> 16) as u8
+                })
+                .collect(),
+        };
+        for pre in [
+            Preprocess::YOLOX,
+            Preprocess::DARKNET,
+            Preprocess::ULTRALYTICS,
+        ] {
+            for region in [[0, 0, w, h], [30, 5, 50, 50], [100, 0, 57, 61]] {
+                let lb = letterbox_with(&img, region, 64, &pre);
+                let mut want = Vec::new();
+                push_planes(&lb.rgb, 64, &pre, &mut want);
+                // A buffer that held something else before, as a detector's does.
+                let mut got = vec![-1.0f32; 3 * 64 * 64];
+                let placed = letterbox_planes(&img, region, 64, &pre, &mut got);
+                assert_eq!(placed, (lb.scale, lb.dx, lb.dy), "{pre:?} {region:?}");
+                assert!(got == want, "{pre:?} {region:?}");
+            }
         }
     }
 
