@@ -1542,6 +1542,22 @@ impl Detector {
 mod tests {
     use super::*;
 
+    /// A `w × h` image of pseudo-random bytes (an LCG from `seed`): every tap weight and
+    /// every rounding case of the resize gets exercised.
+    fn noise(w: u32, h: u32, seed: u32) -> RgbImage {
+        let mut x = seed;
+        RgbImage {
+            width: w,
+            height: h,
+            data: (0..w * h * 3)
+                .map(|_| {
+                    x = x.wrapping_mul(1103515245).wrapping_add(12345);
+                    (x >> 16) as u8
+                })
+                .collect(),
+        }
+    }
+
     /// The rule of MODELS.md written out pixel by pixel, as plainly as it reads.
     fn naive(img: &RgbImage, src: [u32; 4], nw: u32, nh: u32) -> Vec<u8> {
         let [ox, oy, w, h] = src;
@@ -1568,18 +1584,7 @@ mod tests {
     #[test]
     fn resize_follows_the_reference_rule_exactly() {
         let (w, h) = (157u32, 61u32);
-        let mut x = 7u32;
-        let data = (0..w * h * 3)
-            .map(|_| {
-                x = x.wrapping_mul(1103515245).wrapping_add(12345);
-                (x >> 16) as u8
-            })
-            .collect();
-        let img = RgbImage {
-            width: w,
-            height: h,
-            data,
-        };
+        let img = noise(w, h, 7);
         for (src, nw, nh) in [
             ([0, 0, w, h], 52, 20),    // shrink
             ([0, 0, w, h], 416, 162),  // enlarge: the bottom rows clamp
@@ -1598,20 +1603,7 @@ mod tests {
     #[test]
     fn a_reused_canvas_holds_what_a_fresh_one_does() {
         let (w, h) = (157u32, 61u32);
-        let img = |seed: u32| {
-            let mut x = seed;
-            RgbImage {
-                width: w,
-                height: h,
-                data: (0..w * h * 3)
-                    .map(|_| {
-                        x = x.wrapping_mul(1103515245).wrapping_add(12345);
-                        (x >> 16) as u8
-                    })
-                    .collect(),
-            }
-        };
-        let (a, b) = (img(7), img(8));
+        let (a, b) = (noise(w, h, 7), noise(w, h, 8));
         for pre in [Preprocess::YOLOX, Preprocess::DARKNET] {
             // A full-size canvas first, then a wide strip whose padding the first had covered.
             let used = letterbox_with(&a, [0, 0, 61, 61], 64, &pre).rgb;
@@ -1628,17 +1620,7 @@ mod tests {
         // Where the CPU has AVX2, `resize_rows` runs the AVX2 copy; the body called directly is
         // the baseline x86-64 (SSE2) one. Odd sizes leave remainders for the vector loops.
         let (w, h) = (203u32, 77u32);
-        let mut x = 3u32;
-        let img = RgbImage {
-            width: w,
-            height: h,
-            data: (0..w * h * 3)
-                .map(|_| {
-                    x = x.wrapping_mul(1103515245).wrapping_add(12345);
-                    (x >> 16) as u8
-                })
-                .collect(),
-        };
+        let img = noise(w, h, 3);
         for (src, nw, nh) in [
             ([0, 0, w, h], 67, 25),
             ([0, 0, w, h], 417, 158),
@@ -1658,17 +1640,7 @@ mod tests {
     #[test]
     fn planes_straight_from_the_image_equal_the_canvas_s_planes() {
         let (w, h) = (157u32, 61u32);
-        let mut x = 11u32;
-        let img = RgbImage {
-            width: w,
-            height: h,
-            data: (0..w * h * 3)
-                .map(|_| {
-                    x = x.wrapping_mul(1103515245).wrapping_add(12345);
-                    (x >> 16) as u8
-                })
-                .collect(),
-        };
+        let img = noise(w, h, 11);
         for pre in [
             Preprocess::YOLOX,
             Preprocess::DARKNET,
