@@ -118,6 +118,7 @@ pub fn run(args: DoctorArgs) -> Result<()> {
         "data_dir": {"path": settings.data_dir, "state": data_dir_state(&settings.data_dir)},
         "job_store": store,
         "storage": storage,
+        "optimized_models": {"dir": lidarlabel_worker::optimized_models_dir()},
     });
 
     if args.json {
@@ -197,6 +198,12 @@ fn print_table(r: &Value) {
             }
         ),
         _ => println!("storage         the data directory"),
+    }
+    match r["optimized_models"]["dir"].as_str() {
+        Some(d) => {
+            println!("model cache     {d} (ONNX Runtime's optimised graphs, kept between runs)")
+        }
+        None => println!("model cache     none (LIDARLABEL_CACHE_DIR=off, or no HOME)"),
     }
 }
 

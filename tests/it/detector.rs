@@ -166,3 +166,57 @@ fn tiled_default_finds_the_labelled_car_of_000003() {
         .iter()
         .all(|d| cfg.classes.iter().any(|c| c == COCO_CLASSES[d.class_id])));
 }
+
+/// ONNX Runtime's optimised graph is kept by the first session for the next
+/// (`detect::optimized`): the next loads it and finds exactly what a fresh one finds, on a
+/// real image; a damaged file is replaced, and a directory that cannot be written keeps
+/// nothing and stops nothing.
+#[test]
+fn a_kept_optimised_graph_gives_the_same_detections() {
+    let mut cfg = common::config().detector;
+    cfg.model = None;
+    cfg.classes = COCO_CLASSES.iter().map(|s| s.to_string()).collect();
+    let img = load_image(&shared().join("data/kitti/training/image_2/000003.png")).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let kept = || -> Vec<std::path::PathBuf> {
+        let mut v: Vec<_> = std::fs::read_dir(dir.path())
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .collect();
+        v.sort();
+        v
+    };
+    let open = |cache: &std::path::Path| Detector::with_cache(&cfg, None, Some(cache)).unwrap();
+
+    let mut fresh = open(dir.path());
+    assert_eq!(fresh.optimized_from(), None);
+    let files = kept();
+    assert_eq!(files.len(), 1, "{files:?}");
+    assert!(files[0].to_string_lossy().ends_with(".optimized.onnx"));
+    let want = fresh.detect(&img).unwrap();
+    assert!(
+        want.iter().any(|d| COCO_CLASSES[d.class_id] == "car"),
+        "{want:?}"
+    );
+
+    let mut again = open(dir.path());
+    assert_eq!(again.optimized_from(), Some(files[0].as_path()));
+    assert_eq!(again.detect(&img).unwrap(), want);
+    assert_eq!(again.class_names(), fresh.class_names());
+    assert_eq!(again.class_names_source(), fresh.class_names_source());
+    assert_eq!(again.head(), fresh.head());
+
+    std::fs::write(&files[0], b"not a model").unwrap();
+    let mut mended = open(dir.path());
+    assert_eq!(mended.optimized_from(), None);
+    assert_eq!(mended.detect(&img).unwrap(), want);
+    assert_eq!(kept(), files);
+    assert_eq!(open(dir.path()).optimized_from(), Some(files[0].as_path()));
+
+    // Beneath a file: no directory can be made there.
+    let blocked = files[0].join("below");
+    let mut plain = open(&blocked);
+    assert_eq!(plain.optimized_from(), None);
+    assert_eq!(plain.detect(&img).unwrap(), want);
+    assert_eq!(kept(), files);
+}

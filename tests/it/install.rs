@@ -141,6 +141,17 @@ fn a_copied_binary_labels_a_bag_from_any_directory_with_the_built_in_detector() 
     assert_eq!(v["default_model"]["name"], "yolox_nano");
     assert_eq!(v["default_model"]["embedded"], true);
     assert_eq!(v["job_store"]["kind"], "sqlite");
+    // The runs above kept ONNX Runtime's optimised graph of the built-in model where doctor
+    // says, under the HOME they ran with: one file, however many sessions built it.
+    let cache = i.dir.path().join(".cache/lidarlabel");
+    assert_eq!(v["optimized_models"]["dir"], cache.to_str().unwrap(), "{v}");
+    let kept: Vec<_> = std::fs::read_dir(&cache)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .collect();
+    // The built-in model and the shared file it was copied from are one model (one sha256).
+    assert_eq!(kept.len(), 1, "{kept:?}");
+    assert!(kept[0].ends_with(".optimized.onnx"), "{kept:?}");
 }
 
 #[test]

@@ -77,6 +77,7 @@ pub use detect::external::{sidecar_batch, SidecarEntry};
 pub use detect::models::{
     embedded_record, is_model_name, Model, ModelRecord, Models, EMBEDDED_MODEL_NAME,
 };
+pub use detect::optimized::default_dir as optimized_models_dir;
 pub use detect::runtime::{locate as locate_runtime, Located as RuntimeLocation};
 pub use detect::{
     init_runtime, iou, letterbox, letterbox_with, loaded_runtime, push_planes, Detection, Detector,

@@ -7,11 +7,13 @@ pub mod external;
 pub mod filter;
 pub mod kitti;
 pub mod models;
+pub mod optimized;
 pub mod runtime;
 
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
+use ort::session::builder::{GraphOptimizationLevel, SessionBuilder};
 use ort::session::Session;
 use ort::value::TensorRef;
 
@@ -1144,6 +1146,8 @@ pub struct Detector {
     /// The input tensor's buffer lives as long as the detector: a fresh 10 MB for every
     /// sweep's five passes cost more in page faults than filling it.
     input_buf: Vec<f32>,
+    /// The optimised graph it was loaded from, when an earlier run had kept one.
+    from_cache: Option<PathBuf>,
 }
 
 /// One session call on the `count` images of `input` (NCHW, `size × size`); `each(j, outs)`
@@ -1223,7 +1227,17 @@ fn decode_canvas(
 }
 
 impl Detector {
+    /// A detector whose optimised graph is kept in [`optimized::default_dir`].
     pub fn new(cfg: &DetectorConfig, runtime: Option<&Path>) -> Result<Self, DetectError> {
+        Self::with_cache(cfg, runtime, optimized::default_dir().as_deref())
+    }
+
+    /// A detector whose optimised graph is kept in `cache` (`None`: not kept).
+    pub fn with_cache(
+        cfg: &DetectorConfig,
+        runtime: Option<&Path>,
+        cache: Option<&Path>,
+    ) -> Result<Self, DetectError> {
         let env = init_runtime(runtime)?;
         // What errors call the model: its file, or the embedded one by name.
         let model_path = cfg.model.clone().unwrap_or_else(|| {
@@ -1240,22 +1254,81 @@ impl Detector {
             });
         }
         let threads = cfg.intra_threads.max(1);
-        let builder = Session::builder(env)
-            .map_err(model_err)?
-            .with_intra_threads(threads)
-            .map_err(|e| model_err(e.into()))?
-            .with_inter_threads(1)
-            .map_err(|e| model_err(e.into()))?
-            .with_optimization_level(ort::session::builder::GraphOptimizationLevel::All)
-            .map_err(|e| model_err(e.into()))?;
-        #[cfg(feature = "cuda")]
-        let builder = with_cuda(builder);
-        let mut builder = builder;
-        let session = match &cfg.model {
-            Some(p) => builder.commit_from_file(p),
-            None => builder.commit_from_memory(models::EMBEDDED_MODEL),
-        }
-        .map_err(model_err)?;
+        let builder = |level| -> Result<SessionBuilder, DetectError> {
+            let b = Session::builder(env)
+                .map_err(model_err)?
+                .with_intra_threads(threads)
+                .map_err(|e| model_err(e.into()))?
+                .with_inter_threads(1)
+                .map_err(|e| model_err(e.into()))?
+                .with_optimization_level(level)
+                .map_err(|e| model_err(e.into()))?;
+            #[cfg(feature = "cuda")]
+            let b = with_cuda(b);
+            Ok(b)
+        };
+        let commit = |b: &mut SessionBuilder| match &cfg.model {
+            Some(p) => b.commit_from_file(p),
+            None => b.commit_from_memory(models::EMBEDDED_MODEL),
+        };
+        // The graph an earlier run optimised (`optimized`). With CUDA the graph depends on
+        // the device as well: it is optimised afresh.
+        let kept = if cfg!(feature = "cuda") {
+            None
+        } else {
+            cache.and_then(|dir| {
+                let sha = match &cfg.model {
+                    Some(p) => models::sha256_file(p).ok()?,
+                    None => models::embedded_record().sha256.clone(),
+                };
+                optimized::path_in(dir, &sha, ort::info())
+            })
+        };
+        let mut from_cache = None;
+        let session = 'open: {
+            if let Some(k) = kept.as_deref().filter(|k| k.is_file()) {
+                match builder(GraphOptimizationLevel::Disable)?.commit_from_file(k) {
+                    Ok(s) => {
+                        from_cache = Some(k.to_path_buf());
+                        break 'open s;
+                    }
+                    Err(e) => {
+                        tracing::warn!(path = %k.display(), error = %e,
+                            "the optimised model kept from an earlier run does not load: optimising afresh");
+                        let _ = std::fs::remove_file(k);
+                    }
+                }
+            }
+            if let Some(k) = kept.as_deref() {
+                let scratch = optimized::scratch_beside(k);
+                if let Some(d) = k.parent() {
+                    let _ = std::fs::create_dir_all(d);
+                }
+                // ONNX Runtime warns that such a graph suits only this machine: the file's name
+                // holds the CPU it was made on.
+                let mut saving = builder(GraphOptimizationLevel::All)?
+                    .with_optimized_model_path(&scratch)
+                    .map_err(|e| model_err(e.into()))?
+                    .with_log_level(ort::logging::LogLevel::Error)
+                    .map_err(|e| model_err(e.into()))?;
+                match commit(&mut saving) {
+                    Ok(s) => {
+                        if let Err(e) = std::fs::rename(&scratch, k) {
+                            tracing::debug!(path = %k.display(), error = %e, "optimised model not kept");
+                            let _ = std::fs::remove_file(&scratch);
+                        }
+                        break 'open s;
+                    }
+                    // Perhaps the directory is not writable: a plain build says what is wrong
+                    // with the model, if anything is.
+                    Err(e) => {
+                        tracing::debug!(path = %k.display(), error = %e, "optimised model not kept");
+                        let _ = std::fs::remove_file(&scratch);
+                    }
+                }
+            }
+            commit(&mut builder(GraphOptimizationLevel::All)?).map_err(model_err)?
+        };
         let layout = |message: String| DetectError::ModelLayout {
             path: model_path.clone(),
             message,
@@ -1306,6 +1379,7 @@ impl Detector {
             keep: Vec::new(),
             run_time: std::time::Duration::ZERO,
             input_buf: Vec::new(),
+            from_cache,
         };
         // Symbolic output dims: run one padding canvas and read the real shapes.
         if shapes
@@ -1364,6 +1438,7 @@ impl Detector {
             model = %model_path.display(),
             family = ?det.head.family(),
             batch_dynamic,
+            optimized_from = ?det.from_cache,
             "detector ready"
         );
         Ok(det)
@@ -1376,6 +1451,12 @@ impl Detector {
     /// Where the class names came from.
     pub fn class_names_source(&self) -> &str {
         &self.names_source
+    }
+
+    /// The optimised graph kept by an earlier run that this detector was loaded from
+    /// ([`optimized`]); `None` when its graph was optimised afresh.
+    pub fn optimized_from(&self) -> Option<&Path> {
+        self.from_cache.as_deref()
     }
 
     pub fn head(&self) -> &Head {

@@ -66,7 +66,7 @@ pub fn is_model_name(s: &str) -> bool {
             .all(|c| c.is_ascii_alphanumeric() || matches!(c, b'.' | b'_' | b'-'))
 }
 
-fn sha256_file(path: &Path) -> Result<String, ModelsError> {
+pub(crate) fn sha256_file(path: &Path) -> Result<String, ModelsError> {
     let io = |source| ModelsError::Io {
         path: path.into(),
         source,
