@@ -1750,3 +1750,54 @@ fn boxes_a_track_filled_are_stored_without_camera_or_2d_box() {
             .any(|b| b["frame"] == frame && b["source"] == "track"));
     }
 }
+
+/// Makes the job store refuse every box (a trigger, as a full disk or a constraint would):
+/// the commit of a job's results fails inside the store's own transaction.
+fn refuse_boxes(data: &Path) {
+    const WHY: &str = "no room for boxes (test)";
+    let env = common::service::store_env(data);
+    let o = match env.iter().find(|(k, _)| *k == "LIDARLABEL_DATABASE") {
+        Some((_, url)) => Command::new("psql")
+            .arg(url)
+            .args(["-v", "ON_ERROR_STOP=1", "-qc"])
+            .arg(format!(
+                "CREATE FUNCTION refuse() RETURNS trigger AS $$ BEGIN RAISE EXCEPTION '{WHY}'; END $$ LANGUAGE plpgsql; \
+                 CREATE TRIGGER refuse BEFORE INSERT ON boxes FOR EACH ROW EXECUTE FUNCTION refuse();"
+            ))
+            .output()
+            .unwrap(),
+        None => Command::new(common::python())
+            .args(["-c", "import sqlite3, sys; c = sqlite3.connect(sys.argv[1]); c.execute(sys.argv[2]); c.commit()"])
+            .arg(data.join("lidarlabel.db"))
+            .arg(format!(
+                "CREATE TRIGGER refuse BEFORE INSERT ON boxes BEGIN SELECT RAISE(ABORT, '{WHY}'); END"
+            ))
+            .output()
+            .unwrap(),
+    };
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
+/// A store that refuses a job's results fails the job on that attempt, with the store's own
+/// words: not, after every retry, as "the worker stopped responding (lease expired)".
+#[test]
+fn a_refused_commit_fails_the_job_with_the_store_s_reason() {
+    let _g = serial();
+    let dir = scratch("svc-refused");
+    let data = dir.path().join("data");
+    let s = serve(&data, &["--workers", "1"]);
+    refuse_boxes(&data);
+    let b = upload(&s, &bag("kitti_dev").join("kitti_dev.mcap"), "dev");
+    let id = s.create_job(b["id"].as_str().unwrap(), json!({}));
+    let j = s.wait_final(&id, 3 * MIN);
+    assert_eq!(j["state"], "failed", "{j}");
+    let error = j["error"].as_str().unwrap();
+    assert!(error.starts_with("storing the results: "), "{error}");
+    assert!(error.contains("no room for boxes (test)"), "{error}");
+    assert_eq!(j["attempts"], 1, "{j}");
+    // Nothing of the refused results is served.
+    let r = s.get(&format!("/api/v1/jobs/{id}/boxes"));
+    assert_eq!(r.status, 409, "{}", String::from_utf8_lossy(&r.body));
+    assert_eq!(s.get(&format!("/api/v1/jobs/{id}/frames")).status, 409);
+    assert_eq!(s.get(&format!("/api/v1/jobs/{id}/boxes.parquet")).status, 409);
+}

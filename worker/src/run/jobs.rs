@@ -347,7 +347,8 @@ pub fn run_claim(
                 .flat_map(|f| f.boxes.iter().cloned())
                 .collect();
             tracing::info!(frames = a.frames.len(), "assembled");
-            queue.complete(
+            complete_or_fail(
+                queue,
                 claim,
                 worker,
                 &JobResult {
@@ -380,7 +381,8 @@ pub fn run_claim(
             };
             let summary = serde_json::to_value(&summary).map_err(|e| QueueError(e.to_string()))?;
             tracing::info!(frames = frames.len(), "succeeded");
-            queue.complete(
+            complete_or_fail(
+                queue,
                 claim,
                 worker,
                 &JobResult {
@@ -408,6 +410,25 @@ pub fn run_claim(
             queue.fail(claim, worker, &reason)
         }
     }
+}
+
+/// Commits the results; when the store refuses them, fails the job with the store's reason.
+/// Left to its lease, the job would run again on every attempt and end as a worker that
+/// stopped responding. A job another attempt took over stays that attempt's: the store fails
+/// only the attempt this worker holds.
+fn complete_or_fail(
+    queue: &dyn JobQueue,
+    claim: &Claim,
+    worker: &str,
+    result: &JobResult,
+) -> Result<(), QueueError> {
+    queue.complete(claim, worker, result).or_else(|e| {
+        let reason = format!("storing the results: {e}");
+        tracing::warn!("failed: {reason}");
+        queue
+            .fail(claim, worker, &reason)
+            .map_err(|f| QueueError(format!("{reason}; recording the failure: {f}")))
+    })
 }
 
 /// Claims and runs jobs until `shutdown` is set. Returns after the current job is finished
