@@ -1799,5 +1799,8 @@ fn a_refused_commit_fails_the_job_with_the_store_s_reason() {
     let r = s.get(&format!("/api/v1/jobs/{id}/boxes"));
     assert_eq!(r.status, 409, "{}", String::from_utf8_lossy(&r.body));
     assert_eq!(s.get(&format!("/api/v1/jobs/{id}/frames")).status, 409);
-    assert_eq!(s.get(&format!("/api/v1/jobs/{id}/boxes.parquet")).status, 409);
+    assert_eq!(
+        s.get(&format!("/api/v1/jobs/{id}/boxes.parquet")).status,
+        409
+    );
 }
