@@ -203,18 +203,78 @@ pub fn size_prior(class: &str, set: SizePriors) -> Option<SizePrior> {
 pub fn lshape_orientation(xy: &[[f32; 2]], steps: usize) -> (f32, [f32; 4]) {
     let steps = steps.max(1);
     let step = std::f32::consts::FRAC_PI_2 / steps as f32;
-    let mut scratch = (vec![0f32; xy.len()], vec![0f32; xy.len()]);
     // An exhaustive search: the criterion is not smooth enough for coarse-to-fine (a 3°
     // grid refined at 0.5° moved boxes of the shared frames by several degrees).
     let mut best = (f32::NEG_INFINITY, 0.0f32, [0f32; 4]);
-    for k in 0..steps {
-        let theta = k as f32 * step;
-        let (score, ext) = variance_score(xy, theta, &mut scratch);
-        if score > best.0 {
-            best = (score, theta, ext);
+    for first in (0..steps).step_by(LANES) {
+        let thetas: [f32; LANES] = std::array::from_fn(|l| (first + l) as f32 * step);
+        let scores = variance_scores(xy, &thetas);
+        for (l, (score, ext)) in scores.into_iter().enumerate().take(steps - first) {
+            if score > best.0 {
+                best = (score, thetas[l], ext);
+            }
         }
     }
     (best.1, best.2)
+}
+
+/// Headings scored at once by [`variance_scores`]: a multiple of the vector width.
+const LANES: usize = 8;
+
+/// [`variance_score`] of `LANES` headings in one pass over the points, each heading in its
+/// own lane with the same operations in the same order as the one-heading version, so the
+/// scores are bit for bit the same; the lanes make it vector code.
+fn variance_scores(xy: &[[f32; 2]], thetas: &[f32; LANES]) -> [(f32, [f32; 4]); LANES] {
+    let sc: [(f32, f32); LANES] = thetas.map(f32::sin_cos);
+    let (s, c): ([f32; LANES], [f32; LANES]) = (sc.map(|v| v.0), sc.map(|v| v.1));
+    let (mut a0, mut a1) = ([f32::INFINITY; LANES], [f32::NEG_INFINITY; LANES]);
+    let (mut b0, mut b1) = ([f32::INFINITY; LANES], [f32::NEG_INFINITY; LANES]);
+    for p in xy {
+        for l in 0..LANES {
+            let c1 = p[0] * c[l] + p[1] * s[l];
+            let c2 = -p[0] * s[l] + p[1] * c[l];
+            a0[l] = a0[l].min(c1);
+            a1[l] = a1[l].max(c1);
+            b0[l] = b0[l].min(c2);
+            b1[l] = b1[l].max(c2);
+        }
+    }
+    let lo1: [bool; LANES] = std::array::from_fn(|l| a0[l].abs() <= a1[l].abs());
+    let lo2: [bool; LANES] = std::array::from_fn(|l| b0[l].abs() <= b1[l].abs());
+    let (mut s1, mut q1, mut n1) = ([0f32; LANES], [0f32; LANES], [0f32; LANES]);
+    let (mut s2, mut q2, mut n2) = ([0f32; LANES], [0f32; LANES], [0f32; LANES]);
+    for p in xy {
+        for l in 0..LANES {
+            let c1 = p[0] * c[l] + p[1] * s[l];
+            let c2 = -p[0] * s[l] + p[1] * c[l];
+            let d1 = if lo1[l] { c1 - a0[l] } else { a1[l] - c1 };
+            let d2 = if lo2[l] { c2 - b0[l] } else { b1[l] - c2 };
+            // Adding +0.0 leaves a sum as it is (the sums start at +0.0 and the distances
+            // are never negative), so both sums can take every point, one of them zero.
+            let near1 = d1 < d2;
+            let (e1, e2) = if near1 { (d1, 0.0) } else { (0.0, d2) };
+            s1[l] += e1;
+            q1[l] += e1 * e1;
+            n1[l] += if near1 { 1.0 } else { 0.0 };
+            s2[l] += e2;
+            q2[l] += e2 * e2;
+            n2[l] += if near1 { 0.0 } else { 1.0 };
+        }
+    }
+    std::array::from_fn(|l| {
+        (
+            -(variance(s1[l], q1[l], n1[l]) + variance(s2[l], q2[l], n2[l])),
+            [a0[l], a1[l], b0[l], b1[l]],
+        )
+    })
+}
+
+fn variance(s: f32, q: f32, n: f32) -> f32 {
+    if n > 0.0 {
+        (q / n - (s / n).powi(2)).max(0.0)
+    } else {
+        0.0
+    }
 }
 
 /// The variance criterion of one heading: minus the summed variances of the points'
@@ -259,14 +319,10 @@ fn variance_score(
             n2 += 1.0;
         }
     }
-    let var = |s: f32, q: f32, n: f32| {
-        if n > 0.0 {
-            (q / n - (s / n).powi(2)).max(0.0)
-        } else {
-            0.0
-        }
-    };
-    (-(var(s1, q1, n1) + var(s2, q2, n2)), [a0, a1, b0, b1])
+    (
+        -(variance(s1, q1, n1) + variance(s2, q2, n2)),
+        [a0, a1, b0, b1],
+    )
 }
 
 /// Grows the extent `[lo, hi]` (coordinates along one box axis; the sensor is at `s`) to
@@ -391,6 +447,47 @@ pub fn angle_diff_half_pi(a: f32, b: f32) -> f32 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_heading_search_in_lanes_scores_exactly_as_one_heading_at_a_time() {
+        // Scattered points (a fixed linear congruential sequence) on both sides of the
+        // sensor, with duplicates and a point at the origin, in clouds of every size
+        // around the lane width.
+        let mut state = 12345u64;
+        let mut next = || {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((state >> 40) as f32 / (1u64 << 24) as f32) * 40.0 - 20.0
+        };
+        for n in [1usize, 2, 7, 8, 9, 63, 256, 1000] {
+            let mut xy: Vec<[f32; 2]> = (0..n).map(|_| [next(), next()]).collect();
+            if n > 2 {
+                xy[1] = xy[0];
+                xy[2] = [0.0, 0.0];
+            }
+            for steps in [1usize, 7, 90, 180] {
+                let step = std::f32::consts::FRAC_PI_2 / steps as f32;
+                let mut scratch = (vec![0f32; n], vec![0f32; n]);
+                let mut want = (f32::NEG_INFINITY, 0.0f32, [0f32; 4]);
+                for k in 0..steps {
+                    let theta = k as f32 * step;
+                    let one = variance_score(&xy, theta, &mut scratch);
+                    let lanes = variance_scores(&xy, &[theta; LANES]);
+                    for (score, ext) in lanes {
+                        assert_eq!(score.to_bits(), one.0.to_bits(), "n {n} θ {theta}");
+                        assert_eq!(ext.map(f32::to_bits), one.1.map(f32::to_bits));
+                    }
+                    if one.0 > want.0 {
+                        want = (one.0, theta, one.1);
+                    }
+                }
+                let (theta, ext) = lshape_orientation(&xy, steps);
+                assert_eq!(theta.to_bits(), want.1.to_bits(), "n {n} steps {steps}");
+                assert_eq!(ext.map(f32::to_bits), want.2.map(f32::to_bits));
+            }
+        }
+    }
 
     #[test]
     fn rotated_rectangle_is_recovered() {

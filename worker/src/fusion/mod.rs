@@ -853,7 +853,8 @@ impl Scene<'_, '_> {
         let mut added = found;
         if dn.method != DenoiseMethod::Ground && dn.object_ground_threshold < dn.ground_threshold {
             let cell = |p: &[f32; 3]| ((p[0] / 0.5).floor() as i32, (p[1] / 0.5).floor() as i32);
-            let near: HashSet<(i32, i32)> = all.iter().map(|&i| cell(&xyz[i as usize])).collect();
+            let near: rustc_hash::FxHashSet<(i32, i32)> =
+                all.iter().map(|&i| cell(&xyz[i as usize])).collect();
             added.extend((0..f.free.len()).filter(|&j| {
                 let (cx, cy) = cell(&f.pts[j]);
                 f.in_box[j]
