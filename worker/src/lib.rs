@@ -18,6 +18,7 @@
 
 mod calib;
 mod config;
+mod cputime;
 mod dataset;
 mod detect;
 pub mod eval;

@@ -1167,6 +1167,12 @@ fn run_session<R>(
     let tensor =
         TensorRef::from_array_view((shape, &buf[..count * 3 * size as usize * size as usize]))
             .map_err(|e| DetectError::Run(e.to_string()))?;
+    // The calling thread's CPU time: ONNX Runtime runs on it with one intra-op thread (the
+    // default); with more, their pool's time is not in the figure. A GPU's work is no
+    // thread's CPU time: with CUDA, the wall clock.
+    #[cfg(not(feature = "cuda"))]
+    let t = crate::cputime::ThreadTime::now();
+    #[cfg(feature = "cuda")]
     let t = std::time::Instant::now();
     let results = session
         .run(ort::inputs![input => tensor])

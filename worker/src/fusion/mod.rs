@@ -12,10 +12,11 @@ pub mod ground;
 pub mod quality;
 
 use std::collections::{HashMap, HashSet};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use crate::calib::{CameraCalib, Distortion};
 use crate::config::{DenoiseConfig, DenoiseMethod, FusionConfig, SizePriors};
+use crate::cputime::ThreadTime;
 use crate::detect::candidates::{self, Candidate, Reject, Tallies, Tally};
 use crate::detect::Detection;
 use crate::fusion::beyond::{at_border, grow_out_of_view, Pool};
@@ -288,7 +289,7 @@ fn label_per_frustum(
 ) -> FrameLabels {
     let n = xyz.len();
     let mut timings = FusionTimings::default();
-    let t0 = Instant::now();
+    let t0 = ThreadTime::now();
     let mut candidate = vec![false; n];
     let mut tallies = new_tallies(views);
     let mut frustums: Vec<(usize, usize, Vec<u32>)> = Vec::new();
@@ -308,7 +309,7 @@ fn label_per_frustum(
     }
     timings.project = t0.elapsed();
 
-    let t1 = Instant::now();
+    let t1 = ThreadTime::now();
     let mut claims: Vec<Claim> = Vec::new();
     for (vi, di, f) in frustums {
         if f.is_empty() {
@@ -328,7 +329,7 @@ fn label_per_frustum(
     let candidates = candidates::resolve(&cameras(views), &tallies, &groups, &owners);
     timings.denoise = t1.elapsed();
 
-    let t2 = Instant::now();
+    let t2 = ThreadTime::now();
     let instances = members
         .iter()
         .zip(&owners)
@@ -948,7 +949,7 @@ impl Scene<'_, '_> {
             l.tallies[c.view][c.det].reason = Some(Reject::NoRider);
             return;
         }
-        let tb = Instant::now();
+        let tb = ThreadTime::now();
         // The detection that leads an object is its highest-scoring one (the contract's
         // rule for one object seen in several boxes); it names the class and its prior.
         let objects = &l.objects;
@@ -1124,7 +1125,7 @@ fn label_scene(
     class_names: &[String],
 ) -> FrameLabels {
     let mut timings = FusionTimings::default();
-    let t0 = Instant::now();
+    let t0 = ThreadTime::now();
     let Projection {
         mut contexts,
         candidate,
@@ -1133,7 +1134,7 @@ fn label_scene(
     } = project_views(xyz, views, fusion, dn);
     timings.project = t0.elapsed();
 
-    let t1 = Instant::now();
+    let t1 = ThreadTime::now();
     let view_idx: Vec<u32> = (0..xyz.len() as u32)
         .filter(|&i| in_view[i as usize])
         .collect();
@@ -1174,7 +1175,7 @@ fn label_scene(
     let box_time = l.box_time;
     timings.denoise = t1.elapsed().saturating_sub(box_time);
 
-    let t2 = Instant::now();
+    let t2 = ThreadTime::now();
     let (instance, instances, candidates) = if scene.geometric {
         scene.geometric_instances(l)
     } else {

@@ -13,6 +13,7 @@ use serde::Serialize;
 
 use crate::calib::rectify::Rectifier;
 use crate::config::Config;
+use crate::cputime::ThreadTime;
 use crate::dataset::{BoxRow, DatasetWriter, FrameRow};
 use crate::detect::candidates::Candidate;
 use crate::detect::external::{ExternalBoxes, SidecarWriter};
@@ -341,7 +342,7 @@ fn process(
         class_names,
         rectifiers,
     } = *ctx;
-    let t0 = Instant::now();
+    let t0 = ThreadTime::now();
     let msg: PointCloud2 =
         msgs::decode(types::POINT_CLOUD2, &job.cloud).map_err(|source| Error::Decode {
             topic: plan.lidar_topic.clone(),
@@ -387,7 +388,7 @@ fn process(
     }
     let decode = t0.elapsed();
 
-    let t1 = Instant::now();
+    let t1 = ThreadTime::now();
     let mut dets: Vec<Vec<Detection>> = vec![Vec::new(); images.len()];
     let fp = &plan.frames[job.frame as usize];
     let mut to_detect: Vec<(usize, &crate::input::image::RgbImage)> = Vec::new();
@@ -456,7 +457,7 @@ fn process(
     // Per camera, the boxes fusion saw and then those the filter removed.
     labels.candidates.extend(filtered);
     labels.candidates.sort_by_key(|c| c.camera);
-    let t2 = Instant::now();
+    let t2 = ThreadTime::now();
     // Here rather than on the writing thread, which registers the sweeps one after another.
     // A split run's part tracks nothing: the assembly tracks the whole bag.
     let statics = (cfg.tracking.enabled && plan.window.is_none())
@@ -801,7 +802,7 @@ impl Output<'_> {
     ) -> Result<Vec<FrameReport>, Error> {
         self.next += 1;
         let frame = res.frame + self.frame_offset;
-        let tt = Instant::now();
+        let tt = ThreadTime::now();
         let mut tracks = self.tracker.update(
             frame,
             res.cloud.stamp_ns,
@@ -851,7 +852,7 @@ impl Output<'_> {
             track,
             fills,
         } = p;
-        let t = Instant::now();
+        let t = ThreadTime::now();
         let (row, boxes) = self.writer.write_frame(
             frame,
             &res.cloud,
