@@ -348,7 +348,7 @@ fn kill_9_at_random_moments_loses_nothing_and_half_stores_nothing() {
                     let agent = ureq::AgentBuilder::new()
                         .timeout(Duration::from_secs(10))
                         .build();
-                    let mut created = Vec::new();
+                    let (mut created, mut cut) = (Vec::new(), false);
                     while !stop2.load(std::sync::atomic::Ordering::SeqCst) && created.len() < 3 {
                         let r = agent
                             .post(&format!("{base}/api/v1/jobs"))
@@ -358,17 +358,35 @@ fn kill_9_at_random_moments_loses_nothing_and_half_stores_nothing() {
                                 let v: Value = r.into_json().unwrap();
                                 created.push(v["id"].as_str().unwrap().to_string());
                             }
-                            _ => break,
+                            _ => {
+                                cut = true;
+                                break;
+                            }
                         }
                         std::thread::sleep(Duration::from_millis(50));
                     }
-                    created
+                    (created, cut)
                 });
                 std::thread::sleep(wait);
                 c.server.proc.kill9();
                 stop.store(true, std::sync::atomic::Ordering::SeqCst);
-                c.jobs.extend(requests.join().unwrap());
+                let (created, cut) = requests.join().unwrap();
+                c.jobs.extend(created);
                 c.server = Cluster::start_server(&c.data);
+                // The request the kill cut off may have been committed before its reply was
+                // sent: that job exists though its client never heard of it. At most that
+                // one, and it must then run like the others.
+                let unknown: Vec<String> = c
+                    .listed_jobs()
+                    .iter()
+                    .map(|j| j["id"].as_str().unwrap().to_string())
+                    .filter(|id| !c.jobs.contains(id))
+                    .collect();
+                assert!(
+                    unknown.len() <= usize::from(cut),
+                    "seed {seed}, iteration {it}: jobs no request created: {unknown:?}"
+                );
+                c.jobs.extend(unknown);
             }
         }
         check_after_restart(&c, seed, it);
