@@ -193,8 +193,79 @@ impl<'a> Grid<'a> {
     }
 
     /// The nearest point within `max` of `q`, and its squared distance: the cells ring by
-    /// ring outwards, until a ring cannot hold anything nearer than what was found.
+    /// ring outwards, until a ring cannot hold anything nearer than what was found. A cell
+    /// (or a whole slab of them) farther from `q` than `max` or than the best so far is not
+    /// looked up: at the end distance that is most of the 27 cells around `q`.
     fn nearest(&self, q: &Vector3<f64>, max: f64) -> Option<(u32, f64)> {
+        let c = CELL as f64;
+        let reach = (max / c).ceil() as i32;
+        let k = [q.x, q.y, q.z].map(|v| (v / c).floor() as i32);
+        let mut best: Option<(u32, f64)> = None;
+        let max2 = max * max;
+        // The squared gap along one axis between `v` and the cells `k + d` (whose bounds
+        // are exact: CELL is a power of two). Summed in the order of a point's squared
+        // distance, so that the sum is never above that of a point in the cell, rounding
+        // included (every rounded operation is monotone).
+        let gap2 = |v: f64, k: i32| -> f64 {
+            let (lo, hi) = (k as f64 * c, (k + 1) as f64 * c);
+            if v < lo {
+                (lo - v).powi(2)
+            } else if v > hi {
+                (v - hi).powi(2)
+            } else {
+                0.0
+            }
+        };
+        let bound = |best: Option<(u32, f64)>| best.map_or(max2, |(_, b)| b.min(max2));
+        for r in 0..=reach {
+            for dx in -r..=r {
+                let gx = gap2(q.x, k[0] + dx);
+                if gx > bound(best) {
+                    continue;
+                }
+                for dy in -r..=r {
+                    let gxy = gx + gap2(q.y, k[1] + dy);
+                    if gxy > bound(best) {
+                        continue;
+                    }
+                    // Only the shell of ring r: its faces in z, every z on its sides.
+                    let side = dx.abs() == r || dy.abs() == r;
+                    let mut dz = -r;
+                    while dz <= r {
+                        let step = if side || dz == r { 1 } else { 2 * r };
+                        if gxy + gap2(q.z, k[2] + dz) > bound(best) {
+                            dz += step;
+                            continue;
+                        }
+                        if let Some(&(a, b)) =
+                            self.cells.get(&cell_key([k[0] + dx, k[1] + dy, k[2] + dz]))
+                        {
+                            for &j in &self.order[a as usize..b as usize] {
+                                let p = &self.points[j as usize];
+                                let d2 = (p[0] as f64 - q.x).powi(2)
+                                    + (p[1] as f64 - q.y).powi(2)
+                                    + (p[2] as f64 - q.z).powi(2);
+                                if d2 <= max2 && best.is_none_or(|(_, b)| d2 < b) {
+                                    best = Some((j, d2));
+                                }
+                            }
+                        }
+                        dz += step;
+                    }
+                }
+            }
+            // Every point of the rings beyond is at least r cells away.
+            if best.is_some_and(|(_, d2)| d2 <= (r as f64 * c).powi(2)) {
+                break;
+            }
+        }
+        best
+    }
+
+    /// [`Grid::nearest`] as it was before it skipped far cells: every cell of every ring
+    /// looked up. The test oracle.
+    #[cfg(test)]
+    fn nearest_every_cell(&self, q: &Vector3<f64>, max: f64) -> Option<(u32, f64)> {
         let c = CELL as f64;
         let reach = (max / c).ceil() as i32;
         let k = [q.x, q.y, q.z].map(|v| (v / c).floor() as i32);
@@ -355,6 +426,51 @@ pub fn register(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn skipping_far_cells_finds_exactly_the_nearest_point_every_cell_finds() {
+        // A street-like cloud (walls, poles, clutter) on the grid's scale, queried at and
+        // between its points, at the registration's distances.
+        let mut state = 0x9E37_79B9_7F4A_7C15u64;
+        let mut next = || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let mut pts: Vec<[f32; 3]> = (0..4000)
+            .map(|_| {
+                [
+                    (next() * 30.0 - 15.0) as f32,
+                    (next() * 30.0 - 15.0) as f32,
+                    (next() * 4.0 - 1.0) as f32,
+                ]
+            })
+            .collect();
+        // Points on cell bounds and twins at one place: the ties.
+        pts.extend((0..200).map(|i| [(i % 20) as f32 * 0.5, (i / 20) as f32 * 0.5, 0.5]));
+        pts.extend((0..50).map(|i| [i as f32 * 0.25, 1.0, 1.0]));
+        let grid = Grid::new(&pts);
+        for t in 0..20_000 {
+            let q = if t % 3 == 0 {
+                let p = pts[t % pts.len()];
+                Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64)
+            } else {
+                Vector3::new(
+                    next() * 34.0 - 17.0,
+                    next() * 34.0 - 17.0,
+                    next() * 6.0 - 2.0,
+                )
+            };
+            for max in [0.3, 0.6, 1.0, 2.0] {
+                assert_eq!(
+                    grid.nearest(&q, max),
+                    grid.nearest_every_cell(&q, max),
+                    "query {q:?} within {max}"
+                );
+            }
+        }
+    }
 
     #[test]
     fn kabsch_recovers_a_known_motion_exactly() {
