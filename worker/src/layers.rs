@@ -5,7 +5,7 @@
 /// Bottom first. A top-level file is its own unit; `lib` (the crate root's re-exports and
 /// `Error`) belongs to the run.
 const LAYERS: &[&[&str]] = &[
-    &["cputime"],
+    &["cputime", "num"],
     &["input"],
     &["calib"],
     &["config"],

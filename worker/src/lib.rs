@@ -26,6 +26,7 @@ pub mod export;
 mod fusion;
 mod input;
 mod job_config;
+mod num;
 mod plan;
 mod run;
 mod track;

@@ -28,6 +28,7 @@ use crate::fusion::project;
 use crate::input::bag::{Bag, BagError};
 use crate::input::image::{decode_compressed, decode_raw, RgbImage};
 use crate::input::msgs::{self, types, CompressedImage, Image};
+use crate::num::floor_i32;
 use crate::plan::{plan, Plan};
 
 #[derive(Debug, thiserror::Error)]
@@ -589,7 +590,7 @@ fn bev(pts: &FramePoints, cell: f32) -> BevPoints {
             continue;
         }
         if l == 0 && cell > 0.0 {
-            let key = ((p[0] / cell).floor() as i32, (p[1] / cell).floor() as i32);
+            let key = (floor_i32(p[0] / cell), floor_i32(p[1] / cell));
             if !taken.insert(key) {
                 continue;
             }

@@ -9,6 +9,7 @@ use std::hash::BuildHasherDefault;
 use crate::fusion::boxfit::{convex_hull, min_area_rect, SizePrior};
 use crate::fusion::cluster::{euclidean, CellHasher, Radius};
 use crate::fusion::ground::Ground;
+use crate::num::floor_i64;
 
 /// Whether a 2D box reaches the edge of its `width` × `height` image (within `margin` px):
 /// the object may go on past it.
@@ -111,7 +112,7 @@ pub fn grow_out_of_view(pool: &Pool<'_>, object: &[u32], prior: SizePrior, slack
     // takes its voxel's cluster.
     let voxel = (pool.radius.min / 2.0).max(1e-3);
     let key = |p: &[f32; 3]| {
-        let k = |v: f32| ((v / voxel).floor() as i64 & 0x1F_FFFF) as u64;
+        let k = |v: f32| (floor_i64(v / voxel) & 0x1F_FFFF) as u64;
         (k(p[0]) << 42) | (k(p[1]) << 21) | k(p[2])
     };
     let mut rep_of: HashMap<u64, u32, BuildHasherDefault<CellHasher>> =

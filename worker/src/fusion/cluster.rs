@@ -5,6 +5,8 @@
 
 use std::collections::HashMap;
 
+use crate::num::floor_i32;
+
 /// Neighbourhood radius at a given range from the sensor.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Radius {
@@ -68,7 +70,7 @@ struct Band {
 
 impl Band {
     fn key(&self, p: &[f32; 3]) -> [i32; 3] {
-        [0, 1, 2].map(|a| (p[a] / self.cell).floor() as i32)
+        [0, 1, 2].map(|a| floor_i32(p[a] / self.cell))
     }
 }
 

@@ -6,6 +6,8 @@
 //! those changes at the scale of one object, and the plane stays the reference where the
 //! grid has no ground returns (under large objects, far away).
 
+use crate::num::floor_i32;
+
 /// SplitMix64: tiny and well known, enough for a reproducible RANSAC.
 pub(crate) struct SplitMix64(pub u64);
 
@@ -196,7 +198,7 @@ impl Ground {
         // road beside it.
         let cell = prm.cell.max(0.1);
         let (mut lo, mut hi) = ([i32::MAX; 2], [i32::MIN; 2]);
-        let key = |p: &[f32; 3]| [(p[0] / cell).floor() as i32, (p[1] / cell).floor() as i32];
+        let key = |p: &[f32; 3]| [floor_i32(p[0] / cell), floor_i32(p[1] / cell)];
         let pts: Vec<([i32; 2], f32)> = idx
             .iter()
             .map(|&i| xyz[i as usize])
@@ -277,8 +279,8 @@ impl Ground {
     }
 
     fn local_offset(&self, x: f32, y: f32) -> f32 {
-        let kx = (x / self.cell).floor() as i32 - self.origin[0];
-        let ky = (y / self.cell).floor() as i32 - self.origin[1];
+        let kx = floor_i32(x / self.cell) - self.origin[0];
+        let ky = floor_i32(y / self.cell) - self.origin[1];
         if kx < 0 || ky < 0 || kx as usize >= self.dims[0] || ky as usize >= self.dims[1] {
             return 0.0;
         }

@@ -26,6 +26,7 @@ use crate::fusion::denoise::{
     denoise, in_footprint, object_points, ContextPoints, Explanation, Seed,
 };
 use crate::fusion::ground::{Ground, GroundParams};
+use crate::num::floor_i32;
 
 /// A 2D box this close to the image edge may be cut by it, px.
 const BORDER_PX: f32 = 2.0;
@@ -853,7 +854,7 @@ impl Scene<'_, '_> {
         // `object_ground_threshold`; elsewhere they are ground.
         let mut added = found;
         if dn.method != DenoiseMethod::Ground && dn.object_ground_threshold < dn.ground_threshold {
-            let cell = |p: &[f32; 3]| ((p[0] / 0.5).floor() as i32, (p[1] / 0.5).floor() as i32);
+            let cell = |p: &[f32; 3]| (floor_i32(p[0] / 0.5), floor_i32(p[1] / 0.5));
             let near: rustc_hash::FxHashSet<(i32, i32)> =
                 all.iter().map(|&i| cell(&xyz[i as usize])).collect();
             added.extend((0..f.free.len()).filter(|&j| {
@@ -1444,9 +1445,9 @@ fn merge_groups(
     }
     let cell = |p: [f32; 3]| {
         [
-            (p[0] / md).floor() as i32,
-            (p[1] / md).floor() as i32,
-            (p[2] / md).floor() as i32,
+            floor_i32(p[0] / md),
+            floor_i32(p[1] / md),
+            floor_i32(p[2] / md),
         ]
     };
     let mut grids: HashMap<usize, HashMap<[i32; 3], Vec<u32>>> = HashMap::new();

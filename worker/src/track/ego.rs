@@ -12,6 +12,7 @@ use rustc_hash::FxHashMap;
 use nalgebra::{Isometry3, Matrix3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
 
 use crate::fusion::ground::{Ground, GroundParams};
+use crate::num::{floor_f64_i32, floor_i32};
 
 /// How sweeps are registered.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -133,7 +134,7 @@ pub fn static_points(xyz: &[[f32; 3]], prm: &EgoParams) -> Vec<[f32; 3]> {
             continue;
         }
         voxels
-            .entry(p.map(|v| (v / prm.voxel).floor() as i32))
+            .entry(p.map(|v| floor_i32(v / prm.voxel)))
             .or_insert(i);
     }
     let mut kept: Vec<u32> = voxels.into_values().collect();
@@ -172,7 +173,7 @@ impl<'a> Grid<'a> {
         let mut keyed: Vec<(u64, u32)> = points
             .iter()
             .enumerate()
-            .map(|(i, p)| (cell_key(p.map(|v| (v / CELL).floor() as i32)), i as u32))
+            .map(|(i, p)| (cell_key(p.map(|v| floor_i32(v / CELL))), i as u32))
             .collect();
         keyed.sort_unstable();
         let mut cells = FxHashMap::default();
@@ -199,7 +200,7 @@ impl<'a> Grid<'a> {
     fn nearest(&self, q: &Vector3<f64>, max: f64) -> Option<(u32, f64)> {
         let c = CELL as f64;
         let reach = (max / c).ceil() as i32;
-        let k = [q.x, q.y, q.z].map(|v| (v / c).floor() as i32);
+        let k = [q.x, q.y, q.z].map(|v| floor_f64_i32(v / c));
         let mut best: Option<(u32, f64)> = None;
         let max2 = max * max;
         // The squared gap along one axis between `v` and the cells `k + d` (whose bounds

@@ -17,6 +17,7 @@ use super::fill::{interpolate, Fill, Placed};
 use super::refine::{refine_track, Obs, Refined};
 use crate::config::{SizePriors, TrackingConfig};
 use crate::fusion::FrameLabels;
+use crate::num::floor_i32;
 
 /// Which objects may be one track: a detector calls a van a car in one sweep and a truck in the
 /// next, but never a person.
@@ -323,7 +324,7 @@ impl Tracker {
                     let w = pose * Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
                     let w = [w.x as f32, w.y as f32, w.z as f32];
                     live.points
-                        .entry(w.map(|v| (v / TRACK_VOXEL).floor() as i32))
+                        .entry(w.map(|v| floor_i32(v / TRACK_VOXEL)))
                         .or_insert(w);
                 }
             }
