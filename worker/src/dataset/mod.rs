@@ -13,11 +13,11 @@ use std::fs::File;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use arrow_array::builder::{Float32Builder, StringBuilder, UInt32Builder};
 use arrow_array::{
     ArrayRef, BooleanArray, Float32Array, Float64Array, Int64Array, RecordBatch, StringArray,
     UInt32Array,
 };
+use arrow_buffer::{BooleanBuffer, Buffer, NullBuffer, OffsetBuffer, ScalarBuffer};
 use arrow_schema::{DataType, Field, Schema, SchemaRef};
 use parquet::arrow::ArrowWriter;
 use parquet::basic::{Compression, Encoding, ZstdLevel};
@@ -402,6 +402,110 @@ pub fn boxes_batch(b: &[BoxRow]) -> Result<RecordBatch, DatasetError> {
     })
 }
 
+/// The rows of one sweep in `points.parquet`. Each column is made in one pass over the points
+/// from a table of what every instance id stands for (its track, label and score), rather than
+/// by deciding it point by point through Arrow's builders, which was a fifth of the writer.
+fn points_batch(
+    frame: u32,
+    cloud: &Cloud,
+    ids: &[u32],
+    labels: &FrameLabels,
+    tracks: &FrameTracks,
+    fills: &[Fill],
+    class_names: &[String],
+) -> Result<RecordBatch, arrow_schema::ArrowError> {
+    let n = cloud.len();
+    let detected = labels.instances.len() as u32;
+    // What an id stands for: its track and, when labelled, its label and score. An id beyond
+    // the detected instances that no fill has is no object (track 0, no label).
+    struct Meaning<'a> {
+        track: u32,
+        label: Option<&'a str>,
+        score: f32,
+    }
+    let top = fills.iter().map(|f| f.instance).fold(detected, u32::max) as usize;
+    let meaning: Vec<Meaning<'_>> = (0..=top as u32)
+        .map(|id| {
+            let none = Meaning {
+                track: 0,
+                label: None,
+                score: 0.0,
+            };
+            if id == 0 {
+                none
+            } else if id > detected {
+                fill_of(fills, detected, id).map_or(none, |f| Meaning {
+                    track: f.track,
+                    label: Some(&f.class),
+                    score: f.score,
+                })
+            } else {
+                let inst = &labels.instances[id as usize - 1];
+                Meaning {
+                    track: tracks.track.get(id as usize - 1).copied().unwrap_or(0),
+                    label: Some(&class_names[inst.class_id]),
+                    score: inst.score,
+                }
+            }
+        })
+        .collect();
+    let none = Meaning {
+        track: 0,
+        label: None,
+        score: 0.0,
+    };
+    let of = |id: u32| meaning.get(id as usize).unwrap_or(&none);
+    // Points past the end of `ids` are no object's.
+    let instance: Vec<u32> = (0..n).map(|i| ids.get(i).copied().unwrap_or(0)).collect();
+    let labelled = NullBuffer::new(BooleanBuffer::collect_bool(n, |i| {
+        of(instance[i]).label.is_some()
+    }));
+    let mut offsets: Vec<i32> = Vec::with_capacity(n + 1);
+    let mut bytes: Vec<u8> = Vec::with_capacity(labels.num_labelled as usize * 4);
+    offsets.push(0);
+    for &id in &instance {
+        if let Some(l) = of(id).label {
+            bytes.extend_from_slice(l.as_bytes());
+        }
+        offsets.push(bytes.len() as i32);
+    }
+    let label = StringArray::try_new(
+        OffsetBuffer::new(ScalarBuffer::from(offsets)),
+        Buffer::from_vec(bytes),
+        Some(labelled.clone()),
+    )?;
+    let score = Float32Array::try_new(
+        instance.iter().map(|&id| of(id).score).collect(),
+        Some(labelled),
+    )?;
+    let track = UInt32Array::from_iter_values(instance.iter().map(|&id| of(id).track));
+    let (mut x, mut y, mut z) = (
+        Vec::with_capacity(n),
+        Vec::with_capacity(n),
+        Vec::with_capacity(n),
+    );
+    for p in &cloud.xyz {
+        x.push(p[0]);
+        y.push(p[1]);
+        z.push(p[2]);
+    }
+    RecordBatch::try_new(
+        points_schema(),
+        vec![
+            Arc::new(UInt32Array::from(vec![frame; n])),
+            Arc::new(UInt32Array::from_iter_values(0..n as u32)),
+            Arc::new(Float32Array::from(x)),
+            Arc::new(Float32Array::from(y)),
+            Arc::new(Float32Array::from(z)),
+            Arc::new(Float32Array::from(cloud.intensity.clone())),
+            Arc::new(label),
+            Arc::new(UInt32Array::from(instance)),
+            Arc::new(score),
+            Arc::new(track),
+        ],
+    )
+}
+
 pub struct DatasetWriter {
     out: PathBuf,
     tmp: Option<tempfile::TempDir>,
@@ -426,19 +530,25 @@ fn out_err(path: &Path, message: impl std::fmt::Display) -> DatasetError {
 /// rewrite a table (`min_quality`) use them too, so that the copy reads like the original.
 pub fn props(metadata: &[KeyValue]) -> WriterProperties {
     let col = |n: &str| ColumnPath::from(n);
-    // Measured on kitti_raw_seq20 (README "Benchmarks"): zstd over the coordinates took a third
-    // of the writer's time and saved a quarter of their size, as nearly all of them are distinct.
-    // `frame` (one value per frame) and `point` (0, 1, 2, …) delta-encode to almost nothing, and
-    // `instance` (mostly 0) is a short dictionary, which wins back the coordinates' bytes: the
-    // file keeps its size and the writer takes a quarter less time. Dictionary pages elsewhere
-    // would be built and thrown away for every column chunk of distinct values.
+    // Measured on kitti_raw_seq20 and KITTI 000001 (README "Benchmarks"): zstd over the
+    // coordinates took a third of the writer's time and saved a quarter of their size, as
+    // nearly all of them are distinct. `point` (0, 1, 2, …) delta-encodes to almost nothing;
+    // `frame` (one value per sweep) and `instance` (mostly 0) are plain, which zstd squeezes to
+    // as little as a delta or a dictionary would, for less work than either. Only `label`
+    // (a few class names) keeps a dictionary: dictionary pages elsewhere would be built and
+    // thrown away for every column chunk of distinct values.
+    //
+    // Pages end at their size (1 MiB) only, not at the default 20,000 rows: a page of floats
+    // is then about two sweeps, not a sixth of one, and the writer compresses (and starts a
+    // zstd context for) a twelfth as many pages. The frame view, which reads one sweep,
+    // decodes more rows than it keeps: 7.8 ms a view instead of 5.2 on kitti_raw_seq20, for
+    // 2-3 ms less of every sweep's writing.
     let mut b = WriterProperties::builder()
         .set_compression(Compression::ZSTD(ZstdLevel::try_new(1).unwrap_or_default()))
+        .set_data_page_row_count_limit(usize::MAX)
         .set_dictionary_enabled(false)
         .set_column_dictionary_enabled(col("label"), true)
         .set_column_dictionary_enabled(col("camera"), true)
-        .set_column_dictionary_enabled(col("instance"), true)
-        .set_column_encoding(col("frame"), Encoding::DELTA_BINARY_PACKED)
         .set_column_encoding(col("point"), Encoding::DELTA_BINARY_PACKED);
     for n in ["x", "y", "z"] {
         b = b.set_column_compression(col(n), Compression::UNCOMPRESSED);
@@ -535,51 +645,8 @@ impl DatasetWriter {
             (Some(ids), taken)
         };
         let ids: &[u32] = filled_ids.as_deref().unwrap_or(&labels.instance);
-        let detected = labels.instances.len() as u32;
-        let mut label = StringBuilder::with_capacity(n, labels.num_labelled as usize * 4);
-        let mut score = Float32Builder::with_capacity(n);
-        let mut instance = UInt32Builder::with_capacity(n);
-        let mut track = UInt32Builder::with_capacity(n);
-        for i in 0..n {
-            let id = ids.get(i).copied().unwrap_or(0);
-            instance.append_value(id);
-            let fill = (id > detected)
-                .then(|| fill_of(fills, detected, id))
-                .flatten();
-            if id == 0 || (id > detected && fill.is_none()) {
-                track.append_value(0);
-                label.append_null();
-                score.append_null();
-            } else if let Some(f) = fill {
-                track.append_value(f.track);
-                label.append_value(&f.class);
-                score.append_value(f.score);
-            } else {
-                let inst = &labels.instances[id as usize - 1];
-                track.append_value(tracks.track.get(id as usize - 1).copied().unwrap_or(0));
-                label.append_value(&class_names[inst.class_id]);
-                score.append_value(inst.score);
-            }
-        }
-        let col = |f: fn(&[f32; 3]) -> f32| -> ArrayRef {
-            Arc::new(Float32Array::from_iter_values(cloud.xyz.iter().map(f)))
-        };
-        let batch = RecordBatch::try_new(
-            points_schema(),
-            vec![
-                Arc::new(UInt32Array::from(vec![frame; n])),
-                Arc::new(UInt32Array::from_iter_values(0..n as u32)),
-                col(|p| p[0]),
-                col(|p| p[1]),
-                col(|p| p[2]),
-                Arc::new(Float32Array::from(cloud.intensity.clone())),
-                Arc::new(label.finish()),
-                Arc::new(instance.finish()),
-                Arc::new(score.finish()),
-                Arc::new(track.finish()),
-            ],
-        )
-        .map_err(perr)?;
+        let batch =
+            points_batch(frame, cloud, ids, labels, tracks, fills, class_names).map_err(perr)?;
         if let Some(w) = self.points.as_mut() {
             w.write(&batch).map_err(|source| DatasetError::Parquet {
                 file: "points.parquet",
