@@ -430,8 +430,8 @@ mod tests {
 
     #[test]
     fn skipping_far_cells_finds_exactly_the_nearest_point_every_cell_finds() {
-        // A street-like cloud (walls, poles, clutter) on the grid's scale, queried at and
-        // between its points, at the registration's distances.
+        // Random points over a 30 m square, queried at and between them at the
+        // registration's distances, and points on cell bounds and in line for the ties.
         let mut state = 0x9E37_79B9_7F4A_7C15u64;
         let mut next = || {
             state ^= state << 13;
