@@ -198,6 +198,17 @@ impl<'a> Grid<'a> {
     /// (or a whole slab of them) farther from `q` than `max` or than the best so far is not
     /// looked up: at the end distance that is most of the 27 cells around `q`.
     fn nearest(&self, q: &Vector3<f64>, max: f64) -> Option<(u32, f64)> {
+        self.search::<true>(q, max)
+    }
+
+    /// [`Grid::nearest`] with every cell of every ring looked up, as it was before it skipped
+    /// far cells: the test oracle.
+    #[cfg(test)]
+    fn nearest_every_cell(&self, q: &Vector3<f64>, max: f64) -> Option<(u32, f64)> {
+        self.search::<false>(q, max)
+    }
+
+    fn search<const SKIP_FAR: bool>(&self, q: &Vector3<f64>, max: f64) -> Option<(u32, f64)> {
         let c = CELL as f64;
         let reach = (max / c).ceil() as i32;
         let k = [q.x, q.y, q.z].map(|v| floor_f64_i32(v / c));
@@ -217,16 +228,19 @@ impl<'a> Grid<'a> {
                 0.0
             }
         };
-        let bound = |best: Option<(u32, f64)>| best.map_or(max2, |(_, b)| b.min(max2));
+        // Nothing in a cell this far can be taken: beyond `max`, or not nearer than the best.
+        let too_far = |gap: f64, best: Option<(u32, f64)>| {
+            SKIP_FAR && gap > best.map_or(max2, |(_, b)| b.min(max2))
+        };
         for r in 0..=reach {
             for dx in -r..=r {
                 let gx = gap2(q.x, k[0] + dx);
-                if gx > bound(best) {
+                if too_far(gx, best) {
                     continue;
                 }
                 for dy in -r..=r {
                     let gxy = gx + gap2(q.y, k[1] + dy);
-                    if gxy > bound(best) {
+                    if too_far(gxy, best) {
                         continue;
                     }
                     // Only the shell of ring r: its faces in z, every z on its sides.
@@ -234,7 +248,7 @@ impl<'a> Grid<'a> {
                     let mut dz = -r;
                     while dz <= r {
                         let step = if side || dz == r { 1 } else { 2 * r };
-                        if gxy + gap2(q.z, k[2] + dz) > bound(best) {
+                        if too_far(gxy + gap2(q.z, k[2] + dz), best) {
                             dz += step;
                             continue;
                         }
@@ -252,47 +266,6 @@ impl<'a> Grid<'a> {
                             }
                         }
                         dz += step;
-                    }
-                }
-            }
-            // Every point of the rings beyond is at least r cells away.
-            if best.is_some_and(|(_, d2)| d2 <= (r as f64 * c).powi(2)) {
-                break;
-            }
-        }
-        best
-    }
-
-    /// [`Grid::nearest`] as it was before it skipped far cells: every cell of every ring
-    /// looked up. The test oracle.
-    #[cfg(test)]
-    fn nearest_every_cell(&self, q: &Vector3<f64>, max: f64) -> Option<(u32, f64)> {
-        let c = CELL as f64;
-        let reach = (max / c).ceil() as i32;
-        let k = [q.x, q.y, q.z].map(|v| (v / c).floor() as i32);
-        let mut best: Option<(u32, f64)> = None;
-        let max2 = max * max;
-        for r in 0..=reach {
-            for dx in -r..=r {
-                for dy in -r..=r {
-                    // Only the shell of ring r: its faces in z, every z on its sides.
-                    let side = dx.abs() == r || dy.abs() == r;
-                    let mut dz = -r;
-                    while dz <= r {
-                        if let Some(&(a, b)) =
-                            self.cells.get(&cell_key([k[0] + dx, k[1] + dy, k[2] + dz]))
-                        {
-                            for &j in &self.order[a as usize..b as usize] {
-                                let p = &self.points[j as usize];
-                                let d2 = (p[0] as f64 - q.x).powi(2)
-                                    + (p[1] as f64 - q.y).powi(2)
-                                    + (p[2] as f64 - q.z).powi(2);
-                                if d2 <= max2 && best.is_none_or(|(_, b)| d2 < b) {
-                                    best = Some((j, d2));
-                                }
-                            }
-                        }
-                        dz += if side || dz == r { 1 } else { 2 * r };
                     }
                 }
             }
