@@ -423,18 +423,18 @@ fn points_batch(
         label: Option<&'a str>,
         score: f32,
     }
+    const NONE: Meaning<'static> = Meaning {
+        track: 0,
+        label: None,
+        score: 0.0,
+    };
     let top = fills.iter().map(|f| f.instance).fold(detected, u32::max) as usize;
     let meaning: Vec<Meaning<'_>> = (0..=top as u32)
         .map(|id| {
-            let none = Meaning {
-                track: 0,
-                label: None,
-                score: 0.0,
-            };
             if id == 0 {
-                none
+                NONE
             } else if id > detected {
-                fill_of(fills, detected, id).map_or(none, |f| Meaning {
+                fill_of(fills, detected, id).map_or(NONE, |f| Meaning {
                     track: f.track,
                     label: Some(&f.class),
                     score: f.score,
@@ -449,12 +449,7 @@ fn points_batch(
             }
         })
         .collect();
-    let none = Meaning {
-        track: 0,
-        label: None,
-        score: 0.0,
-    };
-    let of = |id: u32| meaning.get(id as usize).unwrap_or(&none);
+    let of = |id: u32| meaning.get(id as usize).unwrap_or(&NONE);
     // Points past the end of `ids` are no object's.
     let instance: Vec<u32> = (0..n).map(|i| ids.get(i).copied().unwrap_or(0)).collect();
     let labelled = NullBuffer::new(BooleanBuffer::collect_bool(n, |i| {
