@@ -169,8 +169,36 @@ pub fn euclidean(points: &[[f32; 3]], radius: &Radius) -> (Vec<u32>, usize) {
         }
     }
     let min2 = min * min;
+    // Joins the components of two band-0 cells when any of their pairs is within the radius.
+    let join = |mine: &[u32], theirs: &[u32], parent: &mut [u32]| {
+        if find(parent, mine[0]) == find(parent, theirs[0]) {
+            return;
+        }
+        for &i in mine {
+            let p = &points[i as usize];
+            for &j in theirs {
+                let q = &points[j as usize];
+                let d2 = (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2);
+                if d2 <= min2 {
+                    let (ra, rb) = (find(parent, i), find(parent, j));
+                    parent[ra.max(rb) as usize] = ra.min(rb);
+                    return;
+                }
+            }
+        }
+    };
+    // The neighbour offsets, each unordered pair of cells once. The components come out the
+    // same in any order of the pairs.
+    let offsets: Vec<[i32; 3]> = (-reach0..=reach0)
+        .flat_map(|dx| {
+            (-reach0..=reach0).flat_map(move |dy| (-reach0..=reach0).map(move |dz| [dx, dy, dz]))
+        })
+        .filter(|d| (d[0], d[1], d[2]) > (0, 0, 0))
+        .collect();
     // Most neighbour cells are empty, and a hash lookup costs more than the tests it saves:
     // over the band's bounding box a dense table answers instead, when it is not too large.
+    // The table has `reach0` empty cells around that box, so that every neighbour of an
+    // occupied cell is a fixed step away in it, with no test of the bounds.
     let (mut lo, mut hi) = ([i32::MAX; 3], [i32::MIN; 3]);
     for (k, _, _) in &occupied {
         for a in 0..3 {
@@ -178,63 +206,42 @@ pub fn euclidean(points: &[[f32; 3]], radius: &Radius) -> (Vec<u32>, usize) {
             hi[a] = hi[a].max(k[a]);
         }
     }
-    let dims = [0, 1, 2].map(|a| (hi[a] as i64 - lo[a] as i64 + 1).max(0) as usize);
-    let dense: Option<Vec<u32>> =
-        (!occupied.is_empty() && dims.iter().product::<usize>() <= 1 << 18).then(|| {
-            let mut t = vec![u32::MAX; dims[0] * dims[1] * dims[2]];
-            for (o, (k, _, _)) in occupied.iter().enumerate() {
-                let [x, y, z] = [0, 1, 2].map(|a| (k[a] - lo[a]) as usize);
-                t[(x * dims[1] + y) * dims[2] + z] = o as u32;
-            }
-            t
-        });
-    let lookup = |k: [i32; 3]| -> Option<(u32, u32)> {
-        match &dense {
-            Some(t) => {
-                let mut at = 0usize;
-                for a in 0..3 {
-                    let v = k[a] as i64 - lo[a] as i64;
-                    if v < 0 || v >= dims[a] as i64 {
-                        return None;
-                    }
-                    at = at * dims[a] + v as usize;
-                }
-                let o = t[at];
-                (o != u32::MAX).then(|| (occupied[o as usize].1, occupied[o as usize].2))
-            }
-            None => b0.cells.get(&pack(k)).copied(),
-        }
+    let pad = reach0 as i64;
+    let dims = [0, 1, 2].map(|a| (hi[a] as i64 - lo[a] as i64 + 1 + 2 * pad).max(0) as usize);
+    let at = |k: &[i32; 3]| {
+        let [x, y, z] = [0, 1, 2].map(|a| (k[a] as i64 - lo[a] as i64 + pad) as usize);
+        (x * dims[1] + y) * dims[2] + z
     };
-    for &(k, a, z) in &occupied {
-        let mine = &b0.order[a as usize..z as usize];
-        for dx in -reach0..=reach0 {
-            for dy in -reach0..=reach0 {
-                for dz in -reach0..=reach0 {
-                    // Each unordered pair of cells once.
-                    if (dx, dy, dz) <= (0, 0, 0) {
-                        continue;
-                    }
-                    let Some((c, d)) = lookup([k[0] + dx, k[1] + dy, k[2] + dz]) else {
-                        continue;
-                    };
-                    let theirs = &b0.order[c as usize..d as usize];
-                    if find(&mut parent, mine[0]) == find(&mut parent, theirs[0]) {
-                        continue;
-                    }
-                    'pairs: for &i in mine {
-                        let p = &points[i as usize];
-                        for &j in theirs {
-                            let q = &points[j as usize];
-                            let d2 = (p[0] - q[0]).powi(2)
-                                + (p[1] - q[1]).powi(2)
-                                + (p[2] - q[2]).powi(2);
-                            if d2 <= min2 {
-                                let (ra, rb) = (find(&mut parent, i), find(&mut parent, j));
-                                parent[ra.max(rb) as usize] = ra.min(rb);
-                                break 'pairs;
-                            }
-                        }
-                    }
+    if !occupied.is_empty() && dims.iter().product::<usize>() <= 1 << 18 {
+        let mut t = vec![u32::MAX; dims[0] * dims[1] * dims[2]];
+        for (o, (k, _, _)) in occupied.iter().enumerate() {
+            t[at(k)] = o as u32;
+        }
+        let steps: Vec<isize> = offsets
+            .iter()
+            .map(|d| {
+                (d[0] as isize * dims[1] as isize + d[1] as isize) * dims[2] as isize
+                    + d[2] as isize
+            })
+            .collect();
+        for (k, a, z) in &occupied {
+            let mine = &b0.order[*a as usize..*z as usize];
+            let base = at(k) as isize;
+            for &step in &steps {
+                let o = t[(base + step) as usize];
+                if o != u32::MAX {
+                    let (_, c, d) = occupied[o as usize];
+                    join(mine, &b0.order[c as usize..d as usize], &mut parent);
+                }
+            }
+        }
+    } else {
+        for (k, a, z) in &occupied {
+            let mine = &b0.order[*a as usize..*z as usize];
+            for d in &offsets {
+                if let Some(&(c, e)) = b0.cells.get(&pack([k[0] + d[0], k[1] + d[1], k[2] + d[2]]))
+                {
+                    join(mine, &b0.order[c as usize..e as usize], &mut parent);
                 }
             }
         }
