@@ -520,23 +520,37 @@ fn gap2_between(pts: &[[f32; 3]], a: &[usize], ba: &Aabb, b: &[usize], bb: &Aabb
     if na.is_empty() {
         return f32::INFINITY;
     }
-    let nb: Vec<&[f32; 3]> = b
-        .iter()
-        .map(|&j| &pts[j])
-        .filter(|p| ba.near(p, gap))
-        .collect();
-    let mut best = gap * gap;
-    let mut found = false;
+    // b's points near a, by coordinate and in whole runs of `LANES` (the rest +∞, never
+    // nearer), so that the inner loop is one vector of distances and a vector minimum.
+    const LANES: usize = 8;
+    let mut q: [Vec<f32>; 3] = Default::default();
+    for p in b.iter().map(|&j| &pts[j]).filter(|p| ba.near(p, gap)) {
+        for (v, &c) in q.iter_mut().zip(p) {
+            v.push(c);
+        }
+    }
+    let padded = q[0].len().div_ceil(LANES) * LANES;
+    for v in &mut q {
+        v.resize(padded, f32::INFINITY);
+    }
+    // The nearest pair, NaN never taken: the minimum is the same in any order.
+    let mut lane = [f32::INFINITY; LANES];
     for p in &na {
-        for q in &nb {
-            let d2 = (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2);
-            if d2 <= best {
-                best = d2;
-                found = true;
+        let runs = q[0]
+            .chunks_exact(LANES)
+            .zip(q[1].chunks_exact(LANES))
+            .zip(q[2].chunks_exact(LANES));
+        for ((x, y), z) in runs {
+            for k in 0..LANES {
+                let d2 = (p[0] - x[k]).powi(2) + (p[1] - y[k]).powi(2) + (p[2] - z[k]).powi(2);
+                lane[k] = if d2 < lane[k] { d2 } else { lane[k] };
             }
         }
     }
-    if found {
+    let best = lane
+        .iter()
+        .fold(f32::INFINITY, |m, &d| if d < m { d } else { m });
+    if best <= gap * gap {
         best
     } else {
         f32::INFINITY
@@ -722,6 +736,63 @@ mod tests {
         // Without a prior nothing is too large: the hedge, which covers more, wins.
         let found = explain(&pts, &bbox, -1.7, None).unwrap();
         assert!(found.points.iter().all(|&i| i >= car.len()), "{found:?}");
+    }
+
+    #[test]
+    fn the_gap_between_clusters_is_their_nearest_pair_within_the_gap() {
+        // What gap2_between answers, pair by pair.
+        let reference = |pts: &[[f32; 3]], a: &[usize], b: &[usize], gap: f32| {
+            let mut best = f32::INFINITY;
+            for &i in a {
+                for &j in b {
+                    let (p, q) = (pts[i], pts[j]);
+                    let d2 = (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2);
+                    if d2 < best {
+                        best = d2;
+                    }
+                }
+            }
+            if best <= gap * gap {
+                best
+            } else {
+                f32::INFINITY
+            }
+        };
+        let mut x = 7u64;
+        let mut next = || {
+            x = x
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (x >> 40) as f32 / (1u64 << 24) as f32
+        };
+        let mut pts: Vec<[f32; 3]> = Vec::new();
+        for trial in 0..200 {
+            let (na, nb) = (1 + trial % 13, 1 + (trial * 7) % 29);
+            let shift = next() * 4.0;
+            pts.clear();
+            pts.extend((0..na).map(|_| [next(), next(), next()]));
+            pts.extend((0..nb).map(|_| [next() + shift, next(), next() * 2.0]));
+            if trial == 0 {
+                // A pair exactly 1.5 m apart, at a gap of 1.5: within it.
+                pts = vec![[0.0, 0.0, 0.0], [1.5, 0.0, 0.0]];
+            }
+            let n = pts.len();
+            let (a, b): (Vec<usize>, Vec<usize>) = if trial == 0 {
+                (vec![0], vec![1])
+            } else {
+                ((0..na).collect(), (na..n).collect())
+            };
+            let (ba, bb) = (Aabb::of(&pts, &a), Aabb::of(&pts, &b));
+            for gap in [0.2f32, 0.7, 1.5, 3.0] {
+                let got = gap2_between(&pts, &a, &ba, &b, &bb, gap);
+                let want = reference(&pts, &a, &b, gap);
+                assert_eq!(got.to_bits(), want.to_bits(), "trial {trial} gap {gap}");
+            }
+        }
+        let one = [[0.0f32, 0.0, 0.0], [1.5, 0.0, 0.0]];
+        let (ba, bb) = (Aabb::of(&one, &[0]), Aabb::of(&one, &[1]));
+        assert_eq!(gap2_between(&one, &[0], &ba, &[1], &bb, 1.5), 2.25);
+        assert_eq!(gap2_between(&one, &[0], &ba, &[1], &bb, 1.4), f32::INFINITY);
     }
 
     #[test]
