@@ -429,8 +429,23 @@ fn oversize_clusters(
             xy[c as usize].push([pts[j][0] as f64, pts[j][1] as f64]);
         }
     }
+    // No side of a rectangle fitted to the points is longer than the diagonal of their
+    // axis-aligned box: a cluster whose diagonal is well below the limit needs no hull.
+    let limit = OVERSIZE * p.length.min(p.width);
     for (c, v) in xy.iter().enumerate() {
         if v.len() < 3 {
+            continue;
+        }
+        let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
+        let mut finite = true;
+        for q in v {
+            finite &= q[0].is_finite() && q[1].is_finite();
+            for a in 0..2 {
+                lo[a] = lo[a].min(q[a]);
+                hi[a] = hi[a].max(q[a]);
+            }
+        }
+        if finite && ((hi[0] - lo[0]).hypot(hi[1] - lo[1]) as f32) < 0.99 * limit {
             continue;
         }
         let (_, l, w, _) = min_area_rect(&convex_hull(v));
@@ -736,6 +751,72 @@ mod tests {
         // Without a prior nothing is too large: the hedge, which covers more, wins.
         let found = explain(&pts, &bbox, -1.7, None).unwrap();
         assert!(found.points.iter().all(|&i| i >= car.len()), "{found:?}");
+    }
+
+    #[test]
+    fn a_cluster_is_oversize_exactly_when_its_rectangle_is() {
+        // Clusters of 3 to 60 points from 0.2 m to 12 m across, some long and thin, tried
+        // against a pedestrian's and a car's prior: the shortcut for small clusters must
+        // agree with the rectangle every time.
+        let mut x = 3u64;
+        let mut next = || {
+            x = x
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (x >> 40) as f32 / (1u64 << 24) as f32
+        };
+        let mut pts: Vec<[f32; 3]> = Vec::new();
+        let mut cl: Vec<u32> = Vec::new();
+        for c in 0..300u32 {
+            let (n, span, thin) = (3 + (c as usize * 7) % 58, 0.2 + 12.0 * next(), next());
+            let (yaw, at) = (next() * 6.3, [next() * 40.0, next() * 40.0]);
+            for _ in 0..n {
+                let (u, v) = ((next() - 0.5) * span, (next() - 0.5) * span * thin);
+                let (s, co) = yaw.sin_cos();
+                pts.push([at[0] + u * co - v * s, at[1] + u * s + v * co, next()]);
+                cl.push(c);
+            }
+        }
+        let mut groups = vec![Explanation::empty(); 300];
+        for &c in &cl {
+            groups[c as usize].inside += 1;
+        }
+        let pedestrian = SizePrior {
+            length: 0.8,
+            width: 0.6,
+            height: 1.76,
+            compact: true,
+        };
+        let (mut skipped, mut oversize) = (0, 0);
+        for prior in [pedestrian, car_prior().unwrap()] {
+            let got = oversize_clusters(&pts, &cl, &groups, 3, Some(prior));
+            for (c, &got) in got.iter().enumerate() {
+                let xy: Vec<[f64; 2]> = (0..pts.len())
+                    .filter(|&j| cl[j] == c as u32)
+                    .map(|j| [pts[j][0] as f64, pts[j][1] as f64])
+                    .collect();
+                let (_, l, w, _) = min_area_rect(&convex_hull(&xy));
+                let want = l as f32 > OVERSIZE * prior.length || w as f32 > OVERSIZE * prior.width;
+                assert_eq!(got, want, "cluster {c}");
+                oversize += want as usize;
+                let (lo, hi) = xy
+                    .iter()
+                    .fold(([f64::MAX; 2], [f64::MIN; 2]), |(lo, hi), q| {
+                        (
+                            [lo[0].min(q[0]), lo[1].min(q[1])],
+                            [hi[0].max(q[0]), hi[1].max(q[1])],
+                        )
+                    });
+                skipped += (((hi[0] - lo[0]).hypot(hi[1] - lo[1]) as f32)
+                    < 0.99 * OVERSIZE * prior.length.min(prior.width))
+                    as usize;
+            }
+        }
+        // Both answers, and the shortcut, are exercised.
+        assert!(
+            skipped > 30 && oversize > 30 && oversize < 570,
+            "{skipped} {oversize}"
+        );
     }
 
     #[test]
