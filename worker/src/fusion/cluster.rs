@@ -212,7 +212,9 @@ pub fn euclidean(points: &[[f32; 3]], radius: &Radius) -> (Vec<u32>, usize) {
         let [x, y, z] = [0, 1, 2].map(|a| (k[a] as i64 - lo[a] as i64 + pad) as usize);
         (x * dims[1] + y) * dims[2] + z
     };
-    if !occupied.is_empty() && dims.iter().product::<usize>() <= 1 << 18 {
+    // (Checked: sweeps with garbage coordinates span more cells than a usize counts.)
+    let cells = dims.iter().try_fold(1usize, |n, &d| n.checked_mul(d));
+    if !occupied.is_empty() && cells.is_some_and(|n| n <= 1 << 18) {
         let mut t = vec![u32::MAX; dims[0] * dims[1] * dims[2]];
         for (o, (k, _, _)) in occupied.iter().enumerate() {
             t[at(k)] = o as u32;

@@ -430,7 +430,9 @@ fn oversize_clusters(
         }
     }
     // No side of a rectangle fitted to the points is longer than the diagonal of their
-    // axis-aligned box: a cluster whose diagonal is well below the limit needs no hull.
+    // axis-aligned box: a cluster whose diagonal is well below the limit needs no hull. (The
+    // 1 % leaves room for the rounding of the rectangle's rotation and of the f32 casts,
+    // some 1e-16 of the coordinates.)
     let limit = OVERSIZE * p.length.min(p.width);
     for (c, v) in xy.iter().enumerate() {
         if v.len() < 3 {
@@ -812,7 +814,8 @@ mod tests {
                     as usize;
             }
         }
-        // Both answers, and the shortcut, are exercised.
+        // The clusters lie on both sides of the shortcut's condition and of the answer, so a
+        // wrong shortcut would show above.
         assert!(
             skipped > 30 && oversize > 30 && oversize < 570,
             "{skipped} {oversize}"
@@ -821,7 +824,8 @@ mod tests {
 
     #[test]
     fn the_gap_between_clusters_is_their_nearest_pair_within_the_gap() {
-        // What gap2_between answers, pair by pair.
+        // The all-pairs rule the loop before the vector form implemented: the nearest
+        // pair's squared distance, when it is within the gap.
         let reference = |pts: &[[f32; 3]], a: &[usize], b: &[usize], gap: f32| {
             let mut best = f32::INFINITY;
             for &i in a {
@@ -853,6 +857,10 @@ mod tests {
             pts.clear();
             pts.extend((0..na).map(|_| [next(), next(), next()]));
             pts.extend((0..nb).map(|_| [next() + shift, next(), next() * 2.0]));
+            if trial % 5 == 1 {
+                // A point without a place (NaN) is never the nearest.
+                pts.push([f32::NAN, next(), next()]);
+            }
             if trial == 0 {
                 // A pair exactly 1.5 m apart, at a gap of 1.5: within it.
                 pts = vec![[0.0, 0.0, 0.0], [1.5, 0.0, 0.0]];
