@@ -760,13 +760,8 @@ mod tests {
         // Clusters of 3 to 60 points from 0.2 m to 12 m across, some long and thin, tried
         // against a pedestrian's and a car's prior: the shortcut for small clusters must
         // agree with the rectangle every time.
-        let mut x = 3u64;
-        let mut next = || {
-            x = x
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (x >> 40) as f32 / (1u64 << 24) as f32
-        };
+        let mut rng = SplitMix64(3u64);
+        let mut next = || rng.next_f64() as f32;
         let mut pts: Vec<[f32; 3]> = Vec::new();
         let mut cl: Vec<u32> = Vec::new();
         for c in 0..300u32 {
@@ -843,13 +838,8 @@ mod tests {
                 f32::INFINITY
             }
         };
-        let mut x = 7u64;
-        let mut next = || {
-            x = x
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (x >> 40) as f32 / (1u64 << 24) as f32
-        };
+        let mut rng = SplitMix64(7u64);
+        let mut next = || rng.next_f64() as f32;
         let mut pts: Vec<[f32; 3]> = Vec::new();
         for trial in 0..200 {
             let (na, nb) = (1 + trial % 13, 1 + (trial * 7) % 29);
