@@ -82,8 +82,8 @@ pub use detect::models::{
 pub use detect::optimized::default_dir as optimized_models_dir;
 pub use detect::runtime::{locate as locate_runtime, Located as RuntimeLocation};
 pub use detect::{
-    init_runtime, iou, letterbox, letterbox_with, loaded_runtime, push_planes, Detection, Detector,
-    Head, Preprocess, COCO_CLASSES,
+    init_runtime, iou, letterbox, letterbox_planes, letterbox_with, loaded_runtime, passes,
+    push_planes, Detection, Detector, Head, Preprocess, COCO_CLASSES,
 };
 
 // Fusion.

@@ -432,7 +432,7 @@ pub fn push_planes(rgb: &[u8], size: u32, pre: &Preprocess, out: &mut Vec<f32>) 
 /// The letterbox of `region` straight into the three planes of one tensor image (`planes`,
 /// `3 × size × size`): what [`letterbox_with`] and then [`push_planes`] give, with no canvas
 /// between them. Returns the placement `(scale, dx, dy)`.
-fn letterbox_planes(
+pub fn letterbox_planes(
     img: &RgbImage,
     region: [u32; 4],
     size: u32,
