@@ -189,23 +189,31 @@ fn resize_bilinear_into(
     out: &mut [u8],
     out_stride: usize,
 ) {
-    let row_len = nw as usize * 3;
+    let n = nw as usize;
     let mut rows = out.chunks_mut(out_stride);
-    resize_rows(img, src, nw, nh, &mut |_, row| {
+    resize_rows(img, src, nw, nh, &mut |_, planes| {
         if let Some(o) = rows.next() {
-            o[..row_len].copy_from_slice(row);
+            let (r, rest) = planes.split_at(n);
+            let (g, b) = rest.split_at(n);
+            // Whole numbers in [0, 255]: exact as bytes.
+            for (((o, &r), &g), &b) in o[..n * 3].chunks_exact_mut(3).zip(r).zip(g).zip(b) {
+                o.copy_from_slice(&[r as u8, g as u8, b as u8]);
+            }
         }
     });
 }
 
-/// The resize of [`resize_bilinear_into`], handing each output row (`nw × 3` bytes, RGB) to
-/// `emit` with its index: a canvas copies it, a tensor spreads it over its planes.
+/// The resize of [`resize_bilinear_into`], handing each output row to `emit` with its index,
+/// as three planes of `nw` values (R, then G, then B), whole numbers in [0, 255] as `f32`: a
+/// tensor copies each plane as it is, and only a canvas interleaves them and makes bytes. The
+/// conversion to float runs here, in the AVX2 copy, rather than in the baseline-compiled
+/// callback.
 fn resize_rows(
     img: &RgbImage,
     src: [u32; 4],
     nw: u32,
     nh: u32,
-    emit: &mut dyn FnMut(usize, &[u8]),
+    emit: &mut dyn FnMut(usize, &[f32]),
 ) {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") {
@@ -224,27 +232,32 @@ unsafe fn resize_rows_avx2(
     src: [u32; 4],
     nw: u32,
     nh: u32,
-    emit: &mut dyn FnMut(usize, &[u8]),
+    emit: &mut dyn FnMut(usize, &[f32]),
 ) {
     resize_rows_body(img, src, nw, nh, emit)
 }
 
-/// One source row `r` (RGB) interpolated along x at the taps `xt` into `buf`; `wide` is
-/// scratch of `r`'s length. A function, not a closure, so that it inlines into the AVX2 copy
-/// of its caller.
+/// One source row `r` (RGB) interpolated along x at the taps `xt` (the index of a tap's left
+/// pixel's first value in `r`, and its weight) into `buf`, as three planes of `xt.len()`
+/// values (R, G, B). `wide` is scratch of `r`'s length + 3: the row as float64, then its last
+/// pixel once more, so that a tap's right pixel is always the next three values (where the
+/// reference clamps the right tap to the last pixel, it is that pixel's copy). A function,
+/// not a closure, so that it inlines into the AVX2 copy of its caller.
 #[inline(always)]
-fn hrow_into(r: &[u8], wide: &mut [f64], xt: &[(usize, usize, f64)], buf: &mut [f64]) {
+fn hrow_into(r: &[u8], wide: &mut [f64], xt: &[(usize, f64)], buf: &mut [f64]) {
     for (d, &v) in wide.iter_mut().zip(r) {
         *d = v as f64;
     }
-    for (o, &(x0, x1, fx)) in buf.chunks_exact_mut(3).zip(xt) {
-        // Fixed-size arrays: one bounds check per pixel, not one per channel.
-        let a: [f64; 3] = wide[x0 * 3..x0 * 3 + 3].try_into().unwrap_or_default();
-        let b: [f64; 3] = wide[x1 * 3..x1 * 3 + 3].try_into().unwrap_or_default();
-        let o: &mut [f64; 3] = o.try_into().expect("chunks of 3");
-        for c in 0..3 {
-            o[c] = a[c] + (b[c] - a[c]) * fx;
-        }
+    let n = r.len();
+    wide.copy_within(n - 3..n, n);
+    let (o0, rest) = buf.split_at_mut(xt.len());
+    let (o1, o2) = rest.split_at_mut(xt.len());
+    for (((o0, o1), o2), &(i, fx)) in o0.iter_mut().zip(o1).zip(o2).zip(xt) {
+        // One fixed-size array: one bounds check per pixel, not one per value.
+        let p: [f64; 6] = wide[i..i + 6].try_into().unwrap_or_default();
+        *o0 = p[0] + (p[3] - p[0]) * fx;
+        *o1 = p[1] + (p[4] - p[1]) * fx;
+        *o2 = p[2] + (p[5] - p[2]) * fx;
     }
 }
 
@@ -254,7 +267,7 @@ fn resize_rows_body(
     src: [u32; 4],
     nw: u32,
     nh: u32,
-    emit: &mut dyn FnMut(usize, &[u8]),
+    emit: &mut dyn FnMut(usize, &[f32]),
 ) {
     let [ox, oy, w, h] = src;
     let taps = |n_out: u32, n_in: u32| -> Vec<(usize, usize, f64)> {
@@ -268,7 +281,10 @@ fn resize_rows_body(
             })
             .collect()
     };
+    // Right taps are the left ones + 1, but for the last pixel, which `wide` repeats.
     let xt = taps(nw, w);
+    debug_assert!(xt.iter().all(|&(x0, x1, _)| x1 == x0 + 1 || x1 == x0));
+    let xt: Vec<(usize, f64)> = xt.into_iter().map(|(x0, _, fx)| (x0 * 3, fx)).collect();
     let yt = taps(nh, h);
     let stride = img.width as usize * 3;
     let row_len = nw as usize * 3;
@@ -278,13 +294,13 @@ fn resize_rows_body(
         (usize::MAX, vec![0.0; row_len]),
     ];
     // A source row as float64 (exact), converted once in one vectorised pass rather than at
-    // each of its two taps.
-    let mut wide = vec![0f64; w as usize * 3];
+    // each of its two taps; and its last pixel again (`hrow_into`).
+    let mut wide = vec![0f64; w as usize * 3 + 3];
     let src_row = |y: usize| {
         let base = (oy as usize + y) * stride + ox as usize * 3;
         &img.data[base..base + w as usize * 3]
     };
-    let mut row = vec![0u8; row_len];
+    let mut row = vec![0f32; row_len];
     for (y, &(y0, y1, fy)) in yt.iter().enumerate() {
         if cache[0].0 != y0 {
             if cache[1].0 == y0 {
@@ -310,7 +326,7 @@ fn resize_rows_body(
             // (rounding is monotonic: a + (b - a) * fy stays between a and b), and v
             // truncated is floor(v + 0.5) of the rule. A plain `as` cast would saturate and
             // test for NaN one value at a time; this one vectorises.
-            *o = unsafe { v.to_int_unchecked::<i32>() } as u8;
+            *o = unsafe { v.to_int_unchecked::<i32>() } as f32;
         }
         emit(y, &row);
     }
@@ -460,31 +476,20 @@ pub fn letterbox_planes(
     let mut planes = [p0, p1, &mut p2[..n]];
     resize_rows(img, region, nw, nh, &mut |y, row| {
         let line = (dy + y) * size;
-        let [a, b, c] = &mut planes;
-        let mut content = [a, b, c].map(|p| {
+        for (k, p) in planes.iter_mut().enumerate() {
             let line = &mut p[line..line + size];
             line[..dx].fill(pad);
             line[dx + width..].fill(pad);
-            &mut line[dx..dx + width]
-        });
-        let [a, b, c] = &mut content;
-        let pixels = a
-            .iter_mut()
-            .zip(b.iter_mut())
-            .zip(c.iter_mut())
-            .zip(row.chunks_exact(3));
-        // The same arithmetic as `push_planes`, so the same floats.
-        if pre.unit {
-            for (((a, b), c), p) in pixels {
-                (*a, *b, *c) = (
-                    p[order[0]] as f32 / 255.0,
-                    p[order[1]] as f32 / 255.0,
-                    p[order[2]] as f32 / 255.0,
-                );
-            }
-        } else {
-            for (((a, b), c), p) in pixels {
-                (*a, *b, *c) = (p[order[0]] as f32, p[order[1]] as f32, p[order[2]] as f32);
+            let content = &mut line[dx..dx + width];
+            let values = &row[order[k] * width..(order[k] + 1) * width];
+            // The same arithmetic as `push_planes` (a byte as f32 is the same whole number), so
+            // the same floats.
+            if pre.unit {
+                for (d, &v) in content.iter_mut().zip(values) {
+                    *d = v / 255.0;
+                }
+            } else {
+                content.copy_from_slice(values);
             }
         }
     });
@@ -1720,7 +1725,13 @@ mod tests {
             resize_rows_body(&img, src, nw, nh, &mut |_, r| baseline.extend_from_slice(r));
             assert_eq!(dispatched.len(), (nw * nh * 3) as usize);
             assert!(dispatched == baseline, "{src:?} -> {nw}x{nh}");
-            assert!(baseline == naive(&img, src, nw, nh), "{src:?} -> {nw}x{nh}");
+            // The rows come as planes; the reference interleaves.
+            let planar: Vec<f32> = naive(&img, src, nw, nh)
+                .chunks_exact(nw as usize * 3)
+                .flat_map(|r| (0..3).flat_map(move |c| r.iter().skip(c).step_by(3)))
+                .map(|&v| v as f32)
+                .collect();
+            assert!(baseline == planar, "{src:?} -> {nw}x{nh}");
         }
     }
 
