@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Benchmarks: end-to-end frames/s on kitti_raw_seq20 (release build, best and median of
-# RUNS runs, time per stage), the criterion benchmark of the per-frame 3D work and that of the
-# dashboard's frame view (a 120k-point frame).
+# RUNS runs, time per stage), and the criterion benchmarks of the per-frame 3D work, of the
+# dashboard's frame view (a 120k-point frame) and of the detector's input (the five passes
+# of a KITTI image letterboxed into the tensor).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ./scripts/setup.sh
@@ -60,3 +61,4 @@ PY
 [ -z "${BIN:-}" ] || exit 0
 cargo bench -p lidarlabel-worker --bench frame3d -- --noplot 2>/dev/null | grep -E '^[a-z].*|time:'
 cargo bench -p lidarlabel-worker --bench frame_view -- --noplot 2>/dev/null | grep -E '^[a-z].*|time:'
+cargo bench -p lidarlabel-worker --bench detect_input -- --noplot 2>/dev/null | grep -E '^[a-z].*|time:'
