@@ -239,17 +239,16 @@ unsafe fn resize_rows_avx2(
 
 /// One source row `r` (RGB) interpolated along x at the taps `xt` (the index of a tap's left
 /// pixel's first value in `r`, and its weight) into `buf`, as three planes of `xt.len()`
-/// values (R, G, B). `wide` is scratch of `r`'s length + 3: the row as float64, then its last
-/// pixel once more, so that a tap's right pixel is always the next three values (where the
-/// reference clamps the right tap to the last pixel, it is that pixel's copy). A function,
-/// not a closure, so that it inlines into the AVX2 copy of its caller.
+/// values (R, G, B). `wide` is scratch of `r`'s length + 3, the row as float64 followed by
+/// three zeros: a tap's right pixel is always the next three values. Where the rule clamps
+/// the right tap to the last pixel, the weight is 0 (the position itself is clamped to that
+/// pixel), so `a + (0 - a) * 0` is `a`, as the rule's `a + (a - a) * 0` is. A function, not a
+/// closure, so that it inlines into the AVX2 copy of its caller.
 #[inline(always)]
 fn hrow_into(r: &[u8], wide: &mut [f64], xt: &[(usize, f64)], buf: &mut [f64]) {
     for (d, &v) in wide.iter_mut().zip(r) {
         *d = v as f64;
     }
-    let n = r.len();
-    wide.copy_within(n - 3..n, n);
     let (o0, rest) = buf.split_at_mut(xt.len());
     let (o1, o2) = rest.split_at_mut(xt.len());
     for (((o0, o1), o2), &(i, fx)) in o0.iter_mut().zip(o1).zip(o2).zip(xt) {
@@ -281,9 +280,12 @@ fn resize_rows_body(
             })
             .collect()
     };
-    // Right taps are the left ones + 1, but for the last pixel, which `wide` repeats.
+    // Right taps are the left ones + 1, but on the last pixel, where the weight is 0
+    // (`hrow_into`).
     let xt = taps(nw, w);
-    debug_assert!(xt.iter().all(|&(x0, x1, _)| x1 == x0 + 1 || x1 == x0));
+    debug_assert!(xt
+        .iter()
+        .all(|&(x0, x1, fx)| x1 == x0 + 1 || (x1 == x0 && fx == 0.0)));
     let xt: Vec<(usize, f64)> = xt.into_iter().map(|(x0, _, fx)| (x0 * 3, fx)).collect();
     let yt = taps(nh, h);
     let stride = img.width as usize * 3;
@@ -294,7 +296,7 @@ fn resize_rows_body(
         (usize::MAX, vec![0.0; row_len]),
     ];
     // A source row as float64 (exact), converted once in one vectorised pass rather than at
-    // each of its two taps; and its last pixel again (`hrow_into`).
+    // each of its two taps; three zeros after it (`hrow_into`).
     let mut wide = vec![0f64; w as usize * 3 + 3];
     let src_row = |y: usize| {
         let base = (oy as usize + y) * stride + ox as usize * 3;
